@@ -1,0 +1,40 @@
+"""testbed: a MuJoCo physics testbed for data-driven control of small Ackermann-steered cars."""
+
+from __future__ import annotations
+
+import os
+
+# dm_control's import picks an OpenGL backend and fails on a machine without a display unless
+# MUJOCO_GL is set; the testbed never renders, so it defaults to none (a user's setting wins).
+os.environ.setdefault("MUJOCO_GL", "disabled")
+
+from testbed.analytic import BicycleSettings, KinematicBicyclePlant  # noqa: E402
+from testbed.errors import (  # noqa: E402
+    ConfigError,
+    DataError,
+    InputError,
+    PhysicsDivergenceError,
+    SolverError,
+)
+from testbed.model import NigelVariant, load_model  # noqa: E402
+from testbed.plant import MujocoPlant, Plant, State, make_plant, plant_types  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BicycleSettings",
+    "ConfigError",
+    "DataError",
+    "InputError",
+    "KinematicBicyclePlant",
+    "MujocoPlant",
+    "NigelVariant",
+    "PhysicsDivergenceError",
+    "Plant",
+    "SolverError",
+    "State",
+    "__version__",
+    "load_model",
+    "make_plant",
+    "plant_types",
+]

@@ -1,0 +1,26 @@
+"""The testbed's exceptions. Each subclasses a built-in, so callers may catch either.
+
+Messages name the argument or field, say what was expected and what was got, and what to do.
+"""
+
+from __future__ import annotations
+
+
+class ConfigError(ValueError):
+    """A configuration value (plant variant, CLI option, campaign spec) is invalid."""
+
+
+class InputError(ValueError):
+    """A control input or input file is invalid (NaN, infinite, wrong shape or columns)."""
+
+
+class DataError(ValueError):
+    """A dataset or model file is malformed (missing column, NaN, bad shape, bad schema)."""
+
+
+class PhysicsDivergenceError(RuntimeError):
+    """The simulation diverged (non-finite state or a MuJoCo instability warning)."""
+
+
+class SolverError(RuntimeError):
+    """An optimization solver failed where the caller asked for failures to raise."""

@@ -1,0 +1,218 @@
+"""The one loader of the Nigel MJCF model, its variants built in code, and named sensor readout.
+
+``models/nigel.xml`` is the car, ``models/scene.xml`` the car on a floor. Variants (friction, mass,
+timestep, tire shape, motor constants) are made by editing an ``mujoco.MjSpec`` of the scene, never by
+copying XML. ``CarReadout`` resolves the sensor addresses once, so nothing outside this module and
+``plant.py`` indexes ``sensordata`` or ``qpos``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from testbed import vehicle
+from testbed.errors import ConfigError
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+"""Folder holding ``nigel.xml`` and ``scene.xml``."""
+CAR_XML = MODELS_DIR / "nigel.xml"
+SCENE_XML = MODELS_DIR / "scene.xml"
+
+TIRE_GEOMS = ("rear_left_tire", "rear_right_tire", "front_left_tire", "front_right_tire")
+TIRE_SHAPES = ("ellipsoid", "sphere", "cylinder")
+_WHEEL_BODIES = ("rear_left_wheel", "rear_right_wheel", "front_left_wheel", "front_right_wheel")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class NigelVariant:
+    """A variant of the Nigel model; the defaults are the calibrated car of DESIGN.md §2.
+
+    Attributes:
+        mu: sliding friction of tires and floor (MuJoCo takes the larger of the two), [-].
+        scrub_m: torsional (contact-patch scrub) friction of tires and floor, m.
+        mass_kg: total mass; the chassis' mass and inertia are scaled, wheels are kept, kg.
+        timestep: requested physics timestep, s; the plant uses the nearest exact divisor of its
+            control period (see ``substeps``).
+        control_rate_hz: control (and logging) rate of the plant, Hz.
+        tire: tire geom shape, one of ``TIRE_SHAPES``.
+        tire_width_m: tire width (ellipsoid and cylinder), m.
+        motor_gain: stall torque g of the drive motor at full throttle, on the differential, N m.
+        motor_emf_damping: back-EMF damping b_m (acts in proportion to throttle), N m s/rad.
+        motor_drag: drivetrain damping b_0 (acts always), N m s/rad.
+    """
+
+    mu: float = vehicle.FRICTION_MU
+    scrub_m: float = 0.002
+    mass_kg: float = vehicle.MASS_KG
+    timestep: float = 1.0 / 600.0
+    control_rate_hz: float = 30.0
+    tire: str = "ellipsoid"
+    tire_width_m: float = 0.025
+    motor_gain: float = 0.2406
+    motor_emf_damping: float = 0.002213
+    motor_drag: float = 0.02694
+
+    def __post_init__(self) -> None:
+        positive = ("mu", "mass_kg", "timestep", "control_rate_hz", "tire_width_m", "motor_gain")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"variant field {name!r} must be a positive number, got {value!r}")
+        for name in ("scrub_m", "motor_emf_damping", "motor_drag"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"variant field {name!r} must be a number >= 0, got {value!r}")
+        if self.tire not in TIRE_SHAPES:
+            raise ConfigError(f"variant field 'tire' must be one of {', '.join(TIRE_SHAPES)}, got {self.tire!r}")
+        if self.mass_kg <= _wheel_assembly_mass():
+            raise ConfigError(
+                f"variant field 'mass_kg' must exceed the wheels' and knuckles' {_wheel_assembly_mass():.3f} kg, "
+                f"got {self.mass_kg}"
+            )
+        if self.timestep > self.control_period:
+            raise ConfigError(
+                f"variant field 'timestep' ({self.timestep} s) must not exceed the control period "
+                f"{self.control_period:.6g} s"
+            )
+
+    @property
+    def control_period(self) -> float:
+        """Control period 1 / control_rate_hz, s."""
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step: round(control period / timestep), at least 1."""
+        return max(1, round(self.control_period / self.timestep))
+
+    @property
+    def physics_timestep(self) -> float:
+        """The timestep actually used: control period / substeps, s."""
+        return self.control_period / self.substeps
+
+    def to_dict(self) -> dict[str, Any]:
+        """The variant's fields, JSON-ready."""
+        return dataclasses.asdict(self)
+
+
+def _wheel_assembly_mass() -> float:
+    return 4 * 0.04 + 2 * 0.01 + 0.001
+
+
+def build_spec(variant: NigelVariant | None = None) -> mujoco.MjSpec:
+    """The scene's ``MjSpec`` with ``variant`` applied (not compiled)."""
+    variant = variant or NigelVariant()
+    spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+    spec.option.timestep = variant.physics_timestep
+
+    for name in (*TIRE_GEOMS, "floor"):
+        geom = spec.geom(name)
+        geom.friction = [variant.mu, variant.scrub_m, 0.0]
+    radius = vehicle.WHEEL_RADIUS_M
+    half_width = variant.tire_width_m / 2
+    for name in TIRE_GEOMS:
+        geom = spec.geom(name)
+        if variant.tire == "ellipsoid":
+            geom.type = mujoco.mjtGeom.mjGEOM_ELLIPSOID
+            geom.size = [radius, half_width, radius]
+        elif variant.tire == "sphere":
+            geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+            geom.size = [radius, 0.0, 0.0]
+        else:  # cylinder, its axis turned from z onto the wheel's y axis
+            geom.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+            geom.size = [radius, half_width, 0.0]
+            geom.quat = [math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0]
+
+    chassis = spec.body("chassis")
+    default_chassis_mass = chassis.mass
+    chassis_mass = variant.mass_kg - (vehicle.MASS_KG - default_chassis_mass)
+    scale = chassis_mass / default_chassis_mass
+    chassis.mass = chassis_mass
+    chassis.inertia = [i * scale for i in chassis.inertia]
+
+    motor = spec.actuator("drive_motor")
+    motor.gainprm[0] = variant.motor_gain
+    motor.gainprm[2] = -variant.motor_emf_damping
+    motor.biasprm[2] = -variant.motor_drag
+    return spec
+
+
+def load_model(variant: NigelVariant | None = None) -> mujoco.MjModel:
+    """Compile the Nigel scene with ``variant`` applied (the default variant if None)."""
+    return build_spec(variant).compile()
+
+
+def model_hash(variant: NigelVariant | None = None) -> str:
+    """SHA-256 of the model files and the variant: what a dataset's numbers depend on."""
+    digest = hashlib.sha256()
+    for path in (CAR_XML, SCENE_XML):
+        digest.update(path.read_bytes())
+    digest.update(json.dumps((variant or NigelVariant()).to_dict(), sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+def steering_rate_command(delta_cmd: float, target: float, period: float) -> float:
+    """Servo-rate ``ctrl`` that moves the servo target to ``delta_cmd`` within one control period.
+
+    The ``steering_servo`` actuator integrates its ``ctrl`` (a rate, rad/s) into its target angle, and
+    MuJoCo clamps the rate to the slew limit (ctrlrange) and the target to the steering range
+    (actrange). So the target ramps at the slew limit until it reaches the command, exactly.
+
+    Args:
+        delta_cmd: commanded bicycle-equivalent angle, rad.
+        target: the servo's current target angle (``data.act``), rad.
+        period: control period, s.
+
+    Returns:
+        the rate to write to ``ctrl``, rad/s (MuJoCo applies the limits).
+    """
+    return (delta_cmd - target) / period
+
+
+class CarReadout:
+    """Named access to the car's sensors in a compiled model; addresses resolved once.
+
+    Args:
+        model: a compiled Nigel model (from ``load_model``).
+    """
+
+    def __init__(self, model: mujoco.MjModel):
+        def adr(name: str) -> int:
+            sensor_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+            if sensor_id < 0:
+                raise ConfigError(f"model has no sensor named {name!r}")
+            return int(model.sensor_adr[sensor_id])
+
+        pos, quat, vel, gyro = adr("rear_axle_pos"), adr("rear_axle_quat"), adr("rear_axle_vel"), adr("rear_axle_gyro")
+        # x, y, qw, qx, qy, qz, v_forward, v_lateral, yaw rate, delta
+        self._index = np.array(
+            [pos, pos + 1, quat, quat + 1, quat + 2, quat + 3, vel, vel + 1, gyro + 2, adr("steer_angle")]
+        )
+        self.knuckle_index = np.array([adr("knuckle_left_angle"), adr("knuckle_right_angle")])
+        self.steer_act = int(model.actuator_actadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "steering_servo")])
+        self.throttle_ctrl = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "drive_motor")
+        self.steer_ctrl = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "steering_servo")
+
+    def read(self, data: mujoco.MjData) -> tuple[float, float, float, float, float, float, float]:
+        """(x, y, yaw, v, v_lateral, omega, delta) of the rear-axle point.
+
+        x, y in the world frame (m); yaw wrapped to (-pi, pi] (rad); v, v_lateral the forward and
+        leftward velocity in the body frame (m/s); omega the body yaw rate (rad/s); delta the
+        bicycle-equivalent steering angle (rad).
+        """
+        x, y, qw, qx, qy, qz, v, v_lat, omega, delta = data.sensordata[self._index].tolist()
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        return x, y, yaw, v, v_lat, omega, delta
+
+    def knuckles(self, data: mujoco.MjData) -> tuple[float, float]:
+        """(left, right) knuckle angles, rad."""
+        left, right = data.sensordata[self.knuckle_index].tolist()
+        return left, right

@@ -1,0 +1,339 @@
+"""Plants: what a controller or a maneuver drives, one control step at a time.
+
+A plant steps at its control rate (30 Hz by default) with inputs u = (tau, delta_cmd) and returns the
+``State`` (x, y, theta, v, omega, delta) of the rear-axle point (DESIGN.md §2–3). ``MujocoPlant`` is the
+Nigel car in MuJoCo; analytic plants live in ``testbed.analytic``; ``make_plant`` builds any of them by
+name with settings given as ``K=V`` strings or values.
+
+Input saturation, as on the real car: the throttle is clipped to [-1, 1] (the speed controller's
+range); the steering command is clipped to the steering range +-0.5236 rad and then slew-limited at
+5.51 rad/s (the servo), so the actual angle ``delta`` lags ``delta_cmd``. Non-finite inputs raise
+``InputError``; a diverging simulation raises ``PhysicsDivergenceError``.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+import typing
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from testbed import vehicle
+from testbed.errors import ConfigError, InputError, PhysicsDivergenceError
+from testbed.model import CarReadout, NigelVariant, load_model, model_hash, steering_rate_command
+
+STATE_NAMES = ("x", "y", "theta", "v", "omega", "delta")
+"""Names of the state components, in ``State.as_array`` order."""
+
+_DIVERGENCE_WARNINGS = (
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class State:
+    """The car's state at time ``t``, at the rear-axle centre (DESIGN.md §2 conventions).
+
+    Attributes:
+        t: simulated time since reset, s.
+        x, y: position in the world frame, m.
+        theta: yaw, counter-clockwise positive, unwrapped (continuous), rad.
+        v: forward speed in the body frame, m/s.
+        omega: yaw rate, rad/s.
+        delta: actual bicycle-equivalent steering angle, > 0 turns left, rad.
+    """
+
+    t: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+    delta: float
+
+    def as_array(self) -> np.ndarray:
+        """(x, y, theta, v, omega, delta), shape ``(6,)``, ``[m, m, rad, m/s, rad/s, rad]``."""
+        return np.array([self.x, self.y, self.theta, self.v, self.omega, self.delta])
+
+
+class Plant(abc.ABC):
+    """The plant interface: reset to a pose and speed, step with (tau, delta_cmd), read the state."""
+
+    name: ClassVar[str]
+    settings_type: ClassVar[type]
+
+    def __init__(self, settings: Any):
+        self.settings = settings
+        self.control_period = 1.0 / settings.control_rate_hz
+        self._state = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._last_input = (0.0, 0.0)
+        self._steps = 0
+
+    @abc.abstractmethod
+    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
+              delta: float = 0.0) -> State:
+        """Place the car at pose (x, y, theta) [m, m, rad] moving forward at ``v`` [m/s] with steering
+        angle ``delta`` [rad] held, at time 0, and return that state."""
+
+    @abc.abstractmethod
+    def _advance(self, tau: float, delta_cmd: float) -> State:
+        """Advance one control period with saturated, finite inputs."""
+
+    def step(self, tau: float, delta_cmd: float) -> State:
+        """Apply throttle ``tau`` [-] and steering command ``delta_cmd`` [rad] for one control period.
+
+        Raises:
+            InputError: if an input is NaN or infinite.
+            PhysicsDivergenceError: if the simulation diverged.
+        """
+        tau = float(tau)
+        delta_cmd = float(delta_cmd)
+        if not (math.isfinite(tau) and math.isfinite(delta_cmd)):
+            raise InputError(
+                f"plant {self.name}: inputs must be finite, got tau={tau!r}, delta_cmd={delta_cmd!r} "
+                f"at t={self._state.t:.4f} s"
+            )
+        tau = min(max(tau, -vehicle.THROTTLE_MAX), vehicle.THROTTLE_MAX)
+        delta_cmd = min(max(delta_cmd, -vehicle.STEER_MAX_RAD), vehicle.STEER_MAX_RAD)
+        self._last_input = (tau, delta_cmd)
+        self._steps += 1
+        self._state = self._advance(tau, delta_cmd)
+        return self._state
+
+    def _time(self) -> float:
+        """Time after the step in progress: steps x control period (no accumulated rounding), s."""
+        return self._steps * self.control_period
+
+    @property
+    def state(self) -> State:
+        """The current state."""
+        return self._state
+
+    @property
+    def last_input(self) -> tuple[float, float]:
+        """(tau, delta_cmd) applied in the last step, after saturation to the actuator ranges."""
+        return self._last_input
+
+    @property
+    def t(self) -> float:
+        """Simulated time since reset, s."""
+        return self._state.t
+
+    @property
+    def x(self) -> float:
+        """Rear-axle x in the world frame, m."""
+        return self._state.x
+
+    @property
+    def y(self) -> float:
+        """Rear-axle y in the world frame, m."""
+        return self._state.y
+
+    @property
+    def theta(self) -> float:
+        """Yaw, counter-clockwise positive, unwrapped, rad."""
+        return self._state.theta
+
+    @property
+    def v(self) -> float:
+        """Forward speed in the body frame, m/s."""
+        return self._state.v
+
+    @property
+    def omega(self) -> float:
+        """Yaw rate, rad/s."""
+        return self._state.omega
+
+    @property
+    def delta(self) -> float:
+        """Actual bicycle-equivalent steering angle, rad."""
+        return self._state.delta
+
+    def describe(self) -> dict[str, Any]:
+        """Plant name and settings, JSON-ready (for run metadata)."""
+        return {"plant": self.name, "settings": dataclasses.asdict(self.settings)}
+
+
+class MujocoPlant(Plant):
+    """The Nigel car in MuJoCo, stepped at the control rate with the physics substeps inside.
+
+    Args:
+        variant: model variant (friction, mass, timestep, tire, motor, control rate); default car if None.
+    """
+
+    name = "nigel"
+    settings_type = NigelVariant
+
+    def __init__(self, variant: NigelVariant | None = None):
+        variant = variant or NigelVariant()
+        super().__init__(variant)
+        self.model = load_model(variant)
+        self.data = mujoco.MjData(self.model)
+        self.substeps = variant.substeps
+        self.timestep = float(self.model.opt.timestep)
+        self.model_hash = model_hash(variant)
+        self._readout = CarReadout(self.model)
+        self._qpos_adr = {n: self._joint_adr(n) for n in _JOINTS}
+        self._dof_adr = {n: int(self.model.jnt_dofadr[self._joint_id(n)]) for n in _JOINTS}
+        self._knuckle_poly = {
+            side: self.model.eq_data[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_EQUALITY, f"ackermann_{side}")][:5].copy()
+            for side in ("left", "right")
+        }
+        self._rest_height, self._rest_tilt = self._settle()
+        self.reset()
+
+    def _joint_id(self, name: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+    def _joint_adr(self, name: str) -> int:
+        return int(self.model.jnt_qposadr[self._joint_id(name)])
+
+    def _settle(self) -> tuple[float, np.ndarray]:
+        """Let the car come to rest on the floor once; its ride height and tilt are the reset pose."""
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        for _ in range(round(2.0 / self.timestep)):
+            mujoco.mj_step(self.model, self.data)
+        free = self._qpos_adr["chassis_free"]
+        quat = self.data.qpos[free + 3:free + 7].copy()
+        quat /= np.linalg.norm(quat)
+        return float(self.data.qpos[free + 2]), quat
+
+    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
+              delta: float = 0.0) -> State:
+        for label, value in (("x", x), ("y", y), ("theta", theta), ("v", v), ("delta", delta)):
+            if not math.isfinite(value):
+                raise InputError(f"reset: {label} must be finite, got {value!r}")
+        if abs(delta) > vehicle.STEER_MAX_RAD:
+            raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {delta}")
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        free = self._qpos_adr["chassis_free"]
+        d.qpos[free:free + 3] = (x, y, self._rest_height)
+        yaw = np.array([math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)])
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(quat, yaw, self._rest_tilt)
+        d.qpos[free + 3:free + 7] = quat
+        omega = v * math.tan(delta) / vehicle.WHEELBASE_M
+        dof = self._dof_adr["chassis_free"]
+        d.qvel[dof:dof + 3] = (v * math.cos(theta), v * math.sin(theta), 0.0)
+        d.qvel[dof + 3:dof + 6] = (0.0, 0.0, omega)
+
+        d.qpos[self._qpos_adr["steer"]] = delta
+        d.act[self._readout.steer_act] = delta
+        knuckle = {side: float(np.polynomial.polynomial.polyval(delta, c)) for side, c in self._knuckle_poly.items()}
+        d.qpos[self._qpos_adr["knuckle_left"]] = knuckle["left"]
+        d.qpos[self._qpos_adr["knuckle_right"]] = knuckle["right"]
+        half_track = vehicle.TRACK_M / 2
+        wheels = {  # joint: (x, y) of the wheel centre in the body frame, wheel heading
+            "rear_left_spin": (0.0, half_track, 0.0),
+            "rear_right_spin": (0.0, -half_track, 0.0),
+            "front_left_spin": (vehicle.WHEELBASE_M, half_track, knuckle["left"]),
+            "front_right_spin": (vehicle.WHEELBASE_M, -half_track, knuckle["right"]),
+        }
+        for joint, (wx, wy, heading) in wheels.items():
+            rolling = (v - omega * wy) * math.cos(heading) + omega * wx * math.sin(heading)
+            d.qvel[self._dof_adr[joint]] = rolling / vehicle.WHEEL_RADIUS_M
+        mujoco.mj_forward(m, d)
+
+        self._warning_count = self._divergence_warnings()
+        self._last_input = (0.0, delta)
+        self._steps = 0
+        px, py, yaw_wrapped, fwd, _, om, dl = self._readout.read(d)
+        self._state = State(0.0, px, py, theta, fwd, om, dl)
+        return self._state
+
+    def _divergence_warnings(self) -> int:
+        counts = self.data.warning.number
+        return int(sum(counts[i] for i in _DIVERGENCE_WARNINGS))
+
+    def _advance(self, tau: float, delta_cmd: float) -> State:
+        d = self.data
+        readout = self._readout
+        d.ctrl[readout.throttle_ctrl] = tau
+        d.ctrl[readout.steer_ctrl] = steering_rate_command(delta_cmd, d.act[readout.steer_act], self.control_period)
+        mujoco.mj_step(self.model, d, nstep=self.substeps)
+        x, y, yaw, v, _, omega, delta = readout.read(d)
+        previous = self._state
+        if self._divergence_warnings() != self._warning_count or not (
+            math.isfinite(x) and math.isfinite(y) and math.isfinite(v) and math.isfinite(omega)
+            and abs(v) < _SPEED_LIMIT_MPS
+        ):
+            raise PhysicsDivergenceError(
+                f"plant nigel diverged at t={self._time():.4f} s "
+                f"(tau={tau}, delta_cmd={delta_cmd}, variant={self.settings.to_dict()}); "
+                "the simulation is unstable: use a smaller timestep or milder motor constants"
+            )
+        wrapped = yaw - previous.theta
+        theta = previous.theta + math.remainder(wrapped, math.tau)
+        self._state = State(self._time(), x, y, theta, v, omega, delta)
+        return self._state
+
+    def knuckle_angles(self) -> tuple[float, float]:
+        """(left, right) front knuckle angles, rad."""
+        return self._readout.knuckles(self.data)
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "model_hash": self.model_hash, "timestep": self.timestep,
+                "substeps": self.substeps}
+
+
+_JOINTS = ("chassis_free", "steer", "knuckle_left", "knuckle_right", "rear_left_spin", "rear_right_spin",
+           "front_left_spin", "front_right_spin")
+_SPEED_LIMIT_MPS = 100.0
+"""A speed no variant of a 1:14 car reaches: beyond it the simulation has blown up."""
+
+
+def plant_types() -> dict[str, type[Plant]]:
+    """Registered plants by name."""
+    from testbed.analytic import KinematicBicyclePlant
+
+    return {MujocoPlant.name: MujocoPlant, KinematicBicyclePlant.name: KinematicBicyclePlant}
+
+
+def parse_settings(plant: str, pairs: Mapping[str, Any]) -> Any:
+    """Settings of plant ``plant`` from ``{field: value}``; string values are converted to the field's type.
+
+    Raises:
+        ConfigError: unknown plant, unknown field, or a value of the wrong type or range.
+    """
+    types = plant_types()
+    if plant not in types:
+        raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(sorted(types))}")
+    settings_type = types[plant].settings_type
+    hints = typing.get_type_hints(settings_type)
+    fields = {f.name: f for f in dataclasses.fields(settings_type) if hints[f.name] in (float, int, str)}
+    values: dict[str, Any] = {}
+    for key, raw in pairs.items():
+        if key not in fields:
+            raise ConfigError(f"plant {plant}: unknown setting {key!r}; valid settings: {', '.join(sorted(fields))}")
+        kind = hints[key]
+        if isinstance(raw, str) and kind is not str:
+            try:
+                values[key] = kind(raw)
+            except ValueError:
+                raise ConfigError(f"plant {plant}: setting {key!r} must be a {kind.__name__}, got {raw!r}") from None
+        elif kind is float and isinstance(raw, (int, float)) and not isinstance(raw, bool):
+            values[key] = float(raw)
+        elif isinstance(raw, kind) and not isinstance(raw, bool):
+            values[key] = raw
+        else:
+            raise ConfigError(f"plant {plant}: setting {key!r} must be a {kind.__name__}, got {raw!r}")
+    return settings_type(**values)
+
+
+def make_plant(name: str = "nigel", settings: Mapping[str, Any] | None = None) -> Plant:
+    """Build the registered plant ``name`` with ``settings`` (field: value; strings are converted).
+
+    Raises:
+        ConfigError: unknown plant or invalid settings.
+    """
+    parsed = parse_settings(name, dict(settings or {}))
+    return plant_types()[name](parsed)
