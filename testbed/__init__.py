@@ -8,16 +8,16 @@ import os
 # MUJOCO_GL is set; the testbed never renders, so it defaults to none (a user's setting wins).
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
-from testbed.analytic import BicycleSettings, KinematicBicyclePlant  # noqa: E402
-from testbed.errors import (  # noqa: E402
+from testbed.analytic import BicycleSettings, KinematicBicyclePlant
+from testbed.errors import (
     ConfigError,
     DataError,
     InputError,
     PhysicsDivergenceError,
     SolverError,
 )
-from testbed.model import NigelVariant, load_model  # noqa: E402
-from testbed.plant import MujocoPlant, Plant, State, make_plant, plant_types  # noqa: E402
+from testbed.model import NigelVariant, load_model
+from testbed.plant import MujocoPlant, Plant, State, make_plant, plant_types
 
 __version__ = "0.1.0"
 

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from testbed import vehicle
-from testbed.errors import ConfigError, InputError
-from testbed.plant import Plant, State
+from testbed.errors import ConfigError
+from testbed.plant import Plant, State, validate_reset
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -76,11 +76,7 @@ class KinematicBicyclePlant(Plant):
 
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
               delta: float = 0.0) -> State:
-        for label, value in (("x", x), ("y", y), ("theta", theta), ("v", v), ("delta", delta)):
-            if not math.isfinite(value):
-                raise InputError(f"reset: {label} must be finite, got {value!r}")
-        if abs(delta) > vehicle.STEER_MAX_RAD:
-            raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {delta}")
+        validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
         self._last_input = (0.0, delta)
         self._steps = 0
         self._state = State(0.0, x, y, theta, v, v * math.tan(delta) / self.settings.wheelbase_m, delta)

@@ -28,7 +28,6 @@ SCENE_XML = MODELS_DIR / "scene.xml"
 
 TIRE_GEOMS = ("rear_left_tire", "rear_right_tire", "front_left_tire", "front_right_tire")
 TIRE_SHAPES = ("ellipsoid", "sphere", "cylinder")
-_WHEEL_BODIES = ("rear_left_wheel", "rear_right_wheel", "front_left_wheel", "front_right_wheel")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -177,29 +176,111 @@ def steering_rate_command(delta_cmd: float, target: float, period: float) -> flo
     return (delta_cmd - target) / period
 
 
-class CarReadout:
-    """Named access to the car's sensors in a compiled model; addresses resolved once.
+_JOINTS = ("chassis_free", "steer", "knuckle_left", "knuckle_right", "rear_left_spin", "rear_right_spin",
+           "front_left_spin", "front_right_spin")
+_WHEEL_JOINTS = {  # spin joint: (x, y) of the wheel centre in the body frame, knuckle (None: rear)
+    "rear_left_spin": (0.0, vehicle.TRACK_M / 2, None),
+    "rear_right_spin": (0.0, -vehicle.TRACK_M / 2, None),
+    "front_left_spin": (vehicle.WHEELBASE_M, vehicle.TRACK_M / 2, "left"),
+    "front_right_spin": (vehicle.WHEELBASE_M, -vehicle.TRACK_M / 2, "right"),
+}
+
+
+class CarRig:
+    """The car's joints, actuators and sensors in a compiled model, resolved by name once.
+
+    It places the car (``place``), applies inputs (``apply``) and reads the state (``read``) on any
+    ``MjData`` of the model, so the plant and the dm_control environment share one implementation.
 
     Args:
         model: a compiled Nigel model (from ``load_model``).
     """
 
     def __init__(self, model: mujoco.MjModel):
+        def find(kind: mujoco.mjtObj, name: str) -> int:
+            index = mujoco.mj_name2id(model, kind, name)
+            if index < 0:
+                raise ConfigError(f"model has no {kind.name[6:].lower()} named {name!r}")
+            return index
+
         def adr(name: str) -> int:
-            sensor_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
-            if sensor_id < 0:
-                raise ConfigError(f"model has no sensor named {name!r}")
-            return int(model.sensor_adr[sensor_id])
+            return int(model.sensor_adr[find(mujoco.mjtObj.mjOBJ_SENSOR, name)])
 
         pos, quat, vel, gyro = adr("rear_axle_pos"), adr("rear_axle_quat"), adr("rear_axle_vel"), adr("rear_axle_gyro")
         # x, y, qw, qx, qy, qz, v_forward, v_lateral, yaw rate, delta
         self._index = np.array(
             [pos, pos + 1, quat, quat + 1, quat + 2, quat + 3, vel, vel + 1, gyro + 2, adr("steer_angle")]
         )
-        self.knuckle_index = np.array([adr("knuckle_left_angle"), adr("knuckle_right_angle")])
-        self.steer_act = int(model.actuator_actadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "steering_servo")])
-        self.throttle_ctrl = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "drive_motor")
-        self.steer_ctrl = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "steering_servo")
+        self._knuckle_index = np.array([adr("knuckle_left_angle"), adr("knuckle_right_angle")])
+        self.throttle_ctrl = find(mujoco.mjtObj.mjOBJ_ACTUATOR, "drive_motor")
+        self.steer_ctrl = find(mujoco.mjtObj.mjOBJ_ACTUATOR, "steering_servo")
+        self.steer_act = int(model.actuator_actadr[self.steer_ctrl])
+        joints = {n: find(mujoco.mjtObj.mjOBJ_JOINT, n) for n in _JOINTS}
+        self._qpos = {n: int(model.jnt_qposadr[j]) for n, j in joints.items()}
+        self._dof = {n: int(model.jnt_dofadr[j]) for n, j in joints.items()}
+        self._knuckle_poly = {
+            side: model.eq_data[find(mujoco.mjtObj.mjOBJ_EQUALITY, f"ackermann_{side}")][:5].copy()
+            for side in ("left", "right")
+        }
+        self.rest_height, self.rest_tilt = self._settle(model)
+
+    def _settle(self, model: mujoco.MjModel) -> tuple[float, np.ndarray]:
+        """Let the car come to rest on the floor once; its ride height and tilt are the reset pose."""
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        mujoco.mj_step(model, data, nstep=round(2.0 / model.opt.timestep))
+        free = self._qpos["chassis_free"]
+        quat = data.qpos[free + 3:free + 7].copy()
+        return float(data.qpos[free + 2]), quat / np.linalg.norm(quat)
+
+    def knuckle_angles_for(self, delta: float) -> tuple[float, float]:
+        """(left, right) knuckle angles the Ackermann equalities prescribe for ``delta``, rad."""
+        left, right = (float(np.polynomial.polynomial.polyval(delta, self._knuckle_poly[s])) for s in ("left", "right"))
+        return left, right
+
+    def place(self, model: mujoco.MjModel, data: mujoco.MjData, *, x: float, y: float, theta: float,
+              v: float, delta: float) -> None:
+        """Reset ``data`` with the car at rest height at pose (x, y, theta) [m, m, rad], rolling forward
+        at ``v`` [m/s] on the kinematic circle of steering angle ``delta`` [rad] (servo target included)."""
+        mujoco.mj_resetData(model, data)
+        free = self._qpos["chassis_free"]
+        data.qpos[free:free + 3] = (x, y, self.rest_height)
+        yaw = np.array([math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)])
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(quat, yaw, self.rest_tilt)
+        data.qpos[free + 3:free + 7] = quat
+        omega = v * math.tan(delta) / vehicle.WHEELBASE_M
+        dof = self._dof["chassis_free"]
+        data.qvel[dof:dof + 3] = (v * math.cos(theta), v * math.sin(theta), 0.0)  # world frame
+        data.qvel[dof + 3:dof + 6] = (0.0, 0.0, omega)  # body frame
+
+        data.qpos[self._qpos["steer"]] = delta
+        data.act[self.steer_act] = delta
+        knuckle = dict(zip(("left", "right"), self.knuckle_angles_for(delta), strict=True))
+        data.qpos[self._qpos["knuckle_left"]] = knuckle["left"]
+        data.qpos[self._qpos["knuckle_right"]] = knuckle["right"]
+        for joint, (wx, wy, side) in _WHEEL_JOINTS.items():
+            heading = 0.0 if side is None else knuckle[side]
+            rolling = (v - omega * wy) * math.cos(heading) + omega * wx * math.sin(heading)
+            data.qvel[self._dof[joint]] = rolling / vehicle.WHEEL_RADIUS_M
+        mujoco.mj_forward(model, data)
+
+    def apply(self, data: mujoco.MjData, tau: float, delta_cmd: float, period: float) -> None:
+        """Write throttle ``tau`` and the servo rate that slews toward ``delta_cmd`` within ``period`` s."""
+        data.ctrl[self.throttle_ctrl] = tau
+        data.ctrl[self.steer_ctrl] = steering_rate_command(delta_cmd, data.act[self.steer_act], period)
+
+    @staticmethod
+    def refresh(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Recompute position- and velocity-stage quantities and sensors for the current state.
+
+        ``mj_step`` evaluates the sensors before it integrates, so after it ``sensordata`` lags the state
+        by one timestep; this brings them up to date at about a third of the cost of a step.
+        """
+        mujoco.mj_fwdPosition(model, data)
+        mujoco.mj_sensorPos(model, data)
+        mujoco.mj_fwdVelocity(model, data)
+        mujoco.mj_sensorVel(model, data)
 
     def read(self, data: mujoco.MjData) -> tuple[float, float, float, float, float, float, float]:
         """(x, y, yaw, v, v_lateral, omega, delta) of the rear-axle point.
@@ -214,5 +295,5 @@ class CarReadout:
 
     def knuckles(self, data: mujoco.MjData) -> tuple[float, float]:
         """(left, right) knuckle angles, rad."""
-        left, right = data.sensordata[self.knuckle_index].tolist()
+        left, right = data.sensordata[self._knuckle_index].tolist()
         return left, right

@@ -25,7 +25,7 @@ import numpy as np
 
 from testbed import vehicle
 from testbed.errors import ConfigError, InputError, PhysicsDivergenceError
-from testbed.model import CarReadout, NigelVariant, load_model, model_hash, steering_rate_command
+from testbed.model import CarRig, NigelVariant, load_model, model_hash
 
 STATE_NAMES = ("x", "y", "theta", "v", "omega", "delta")
 """Names of the state components, in ``State.as_array`` order."""
@@ -179,75 +179,18 @@ class MujocoPlant(Plant):
         self.substeps = variant.substeps
         self.timestep = float(self.model.opt.timestep)
         self.model_hash = model_hash(variant)
-        self._readout = CarReadout(self.model)
-        self._qpos_adr = {n: self._joint_adr(n) for n in _JOINTS}
-        self._dof_adr = {n: int(self.model.jnt_dofadr[self._joint_id(n)]) for n in _JOINTS}
-        self._knuckle_poly = {
-            side: self.model.eq_data[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_EQUALITY, f"ackermann_{side}")][:5].copy()
-            for side in ("left", "right")
-        }
-        self._rest_height, self._rest_tilt = self._settle()
+        self._rig = CarRig(self.model)
         self.reset()
-
-    def _joint_id(self, name: str) -> int:
-        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
-
-    def _joint_adr(self, name: str) -> int:
-        return int(self.model.jnt_qposadr[self._joint_id(name)])
-
-    def _settle(self) -> tuple[float, np.ndarray]:
-        """Let the car come to rest on the floor once; its ride height and tilt are the reset pose."""
-        mujoco.mj_resetData(self.model, self.data)
-        mujoco.mj_forward(self.model, self.data)
-        for _ in range(round(2.0 / self.timestep)):
-            mujoco.mj_step(self.model, self.data)
-        free = self._qpos_adr["chassis_free"]
-        quat = self.data.qpos[free + 3:free + 7].copy()
-        quat /= np.linalg.norm(quat)
-        return float(self.data.qpos[free + 2]), quat
 
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
               delta: float = 0.0) -> State:
-        for label, value in (("x", x), ("y", y), ("theta", theta), ("v", v), ("delta", delta)):
-            if not math.isfinite(value):
-                raise InputError(f"reset: {label} must be finite, got {value!r}")
-        if abs(delta) > vehicle.STEER_MAX_RAD:
-            raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {delta}")
-        m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
-        free = self._qpos_adr["chassis_free"]
-        d.qpos[free:free + 3] = (x, y, self._rest_height)
-        yaw = np.array([math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)])
-        quat = np.empty(4)
-        mujoco.mju_mulQuat(quat, yaw, self._rest_tilt)
-        d.qpos[free + 3:free + 7] = quat
-        omega = v * math.tan(delta) / vehicle.WHEELBASE_M
-        dof = self._dof_adr["chassis_free"]
-        d.qvel[dof:dof + 3] = (v * math.cos(theta), v * math.sin(theta), 0.0)
-        d.qvel[dof + 3:dof + 6] = (0.0, 0.0, omega)
-
-        d.qpos[self._qpos_adr["steer"]] = delta
-        d.act[self._readout.steer_act] = delta
-        knuckle = {side: float(np.polynomial.polynomial.polyval(delta, c)) for side, c in self._knuckle_poly.items()}
-        d.qpos[self._qpos_adr["knuckle_left"]] = knuckle["left"]
-        d.qpos[self._qpos_adr["knuckle_right"]] = knuckle["right"]
-        half_track = vehicle.TRACK_M / 2
-        wheels = {  # joint: (x, y) of the wheel centre in the body frame, wheel heading
-            "rear_left_spin": (0.0, half_track, 0.0),
-            "rear_right_spin": (0.0, -half_track, 0.0),
-            "front_left_spin": (vehicle.WHEELBASE_M, half_track, knuckle["left"]),
-            "front_right_spin": (vehicle.WHEELBASE_M, -half_track, knuckle["right"]),
-        }
-        for joint, (wx, wy, heading) in wheels.items():
-            rolling = (v - omega * wy) * math.cos(heading) + omega * wx * math.sin(heading)
-            d.qvel[self._dof_adr[joint]] = rolling / vehicle.WHEEL_RADIUS_M
-        mujoco.mj_forward(m, d)
-
+        validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
+        self._rig.place(self.model, self.data, x=x, y=y, theta=theta, v=v, delta=delta)
         self._warning_count = self._divergence_warnings()
         self._last_input = (0.0, delta)
         self._steps = 0
-        px, py, yaw_wrapped, fwd, _, om, dl = self._readout.read(d)
-        self._state = State(0.0, px, py, theta, fwd, om, dl)
+        px, py, _, fwd, _, omega, dl = self._rig.read(self.data)
+        self._state = State(0.0, px, py, theta, fwd, omega, dl)
         return self._state
 
     def _divergence_warnings(self) -> int:
@@ -255,12 +198,10 @@ class MujocoPlant(Plant):
         return int(sum(counts[i] for i in _DIVERGENCE_WARNINGS))
 
     def _advance(self, tau: float, delta_cmd: float) -> State:
-        d = self.data
-        readout = self._readout
-        d.ctrl[readout.throttle_ctrl] = tau
-        d.ctrl[readout.steer_ctrl] = steering_rate_command(delta_cmd, d.act[readout.steer_act], self.control_period)
-        mujoco.mj_step(self.model, d, nstep=self.substeps)
-        x, y, yaw, v, _, omega, delta = readout.read(d)
+        self._rig.apply(self.data, tau, delta_cmd, self.control_period)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        self._rig.refresh(self.model, self.data)
+        x, y, yaw, v, _, omega, delta = self._rig.read(self.data)
         previous = self._state
         if self._divergence_warnings() != self._warning_count or not (
             math.isfinite(x) and math.isfinite(y) and math.isfinite(v) and math.isfinite(omega)
@@ -278,17 +219,24 @@ class MujocoPlant(Plant):
 
     def knuckle_angles(self) -> tuple[float, float]:
         """(left, right) front knuckle angles, rad."""
-        return self._readout.knuckles(self.data)
+        return self._rig.knuckles(self.data)
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "model_hash": self.model_hash, "timestep": self.timestep,
                 "substeps": self.substeps}
 
 
-_JOINTS = ("chassis_free", "steer", "knuckle_left", "knuckle_right", "rear_left_spin", "rear_right_spin",
-           "front_left_spin", "front_right_spin")
 _SPEED_LIMIT_MPS = 100.0
 """A speed no variant of a 1:14 car reaches: beyond it the simulation has blown up."""
+
+
+def validate_reset(**values: float) -> None:
+    """Raise ``InputError`` unless every reset value is finite and delta is within the steering range."""
+    for label, value in values.items():
+        if not math.isfinite(value):
+            raise InputError(f"reset: {label} must be finite, got {value!r}")
+    if abs(values["delta"]) > vehicle.STEER_MAX_RAD:
+        raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {values['delta']}")
 
 
 def plant_types() -> dict[str, type[Plant]]:

@@ -1,0 +1,101 @@
+"""Throughput of the MuJoCo plant against bare MuJoCo stepping of the same compiled model.
+
+Prints simulated seconds per wall second for
+  - the plant: ``MujocoPlant.step`` at 30 Hz (input checks, saturation, 20 physics substeps, sensor
+    refresh, state object),
+  - a bare ``mj_step`` loop: one Python call of ``mujoco.mj_step`` per physics step, inputs set once,
+  - one ``mj_step(nstep=N)`` call: the whole run in C, no Python per step at all,
+and the plant's ratio to each. The three are measured interleaved in the same process, best of
+``--repeats``, so machine noise hits them alike. Target (issue 2): plant / bare loop >= 0.9.
+
+    python benchmarks/plant_speed.py [--seconds 60] [--repeats 5] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import mujoco
+
+from testbed import MujocoPlant
+
+TAU, DELTA = 0.6, 0.3  # a steady skidpad: four rolling contacts, steering held
+
+
+def plant_rate(plant: MujocoPlant, seconds: float) -> float:
+    plant.reset()
+    steps = round(seconds / plant.control_period)
+    start = time.perf_counter()
+    for _ in range(steps):
+        plant.step(TAU, DELTA)
+    return steps * plant.control_period / (time.perf_counter() - start)
+
+
+def _bare_data(plant: MujocoPlant) -> mujoco.MjData:
+    """A copy of the plant's data on the skidpad it drives (steering held: servo rate 0), so both
+    references integrate the same motion as the plant."""
+    plant.reset()
+    for _ in range(30):
+        plant.step(TAU, DELTA)
+    data = mujoco.MjData(plant.model)
+    mujoco.mj_copyData(data, plant.model, plant.data)
+    data.ctrl[:] = (TAU, 0.0)
+    return data
+
+
+def bare_loop_rate(plant: MujocoPlant, seconds: float) -> float:
+    model, data = plant.model, _bare_data(plant)
+    steps = round(seconds / model.opt.timestep)
+    step = mujoco.mj_step
+    start = time.perf_counter()
+    for _ in range(steps):
+        step(model, data)
+    return steps * model.opt.timestep / (time.perf_counter() - start)
+
+
+def batch_rate(plant: MujocoPlant, seconds: float) -> float:
+    model, data = plant.model, _bare_data(plant)
+    steps = round(seconds / model.opt.timestep)
+    start = time.perf_counter()
+    mujoco.mj_step(model, data, nstep=steps)
+    return steps * model.opt.timestep / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per measurement")
+    parser.add_argument("--repeats", type=int, default=5, help="measurements of each, best kept")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+
+    plant = MujocoPlant()
+    rates: dict[str, list[float]] = {"plant": [], "bare_loop": [], "batch": []}
+    for _ in range(args.repeats):
+        rates["plant"].append(plant_rate(plant, args.seconds))
+        rates["bare_loop"].append(bare_loop_rate(plant, args.seconds))
+        rates["batch"].append(batch_rate(plant, args.seconds))
+    best = {k: max(v) for k, v in rates.items()}
+    result = {
+        "simulated_s_per_wall_s": best,
+        "ratio_to_bare_loop": best["plant"] / best["bare_loop"],
+        "ratio_to_batch": best["plant"] / best["batch"],
+        "physics_timestep_s": plant.timestep,
+        "substeps": plant.substeps,
+        "control_rate_hz": plant.settings.control_rate_hz,
+        "target_ratio_to_bare_loop": 0.9,
+    }
+    if args.json:
+        print(json.dumps(result))
+        return
+    print(f"physics timestep {plant.timestep * 1e3:.4f} ms, {plant.substeps} substeps per 30 Hz control step")
+    print(f"  plant (MujocoPlant.step)   {best['plant']:8.1f} simulated s / wall s")
+    print(f"  bare mj_step loop          {best['bare_loop']:8.1f} simulated s / wall s")
+    print(f"  one mj_step(nstep=N) call  {best['batch']:8.1f} simulated s / wall s")
+    print(f"ratio plant / bare loop: {result['ratio_to_bare_loop']:.3f}  (target >= 0.9)")
+    print(f"ratio plant / one C call: {result['ratio_to_batch']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,184 @@
+"""Physics invariants and failure modes of the MuJoCo plant, and its agreement with the bicycle."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import constant, drive
+
+from testbed import (
+    InputError,
+    KinematicBicyclePlant,
+    MujocoPlant,
+    NigelVariant,
+    PhysicsDivergenceError,
+    make_plant,
+    vehicle,
+)
+from testbed.calibration import fit_circle
+
+
+def test_zero_steer_drives_straight(nigel: MujocoPlant) -> None:
+    """Full throttle, zero steer, 30 s (8 m): lateral drift under 1 mm, heading unchanged."""
+    nigel.reset()
+    states = drive(nigel, constant(1.0, 0.0, 30.0))
+    assert states[-1, 0] > 7.5
+    assert np.abs(states[:, 1]).max() < 1e-3
+    assert np.abs(states[:, 2]).max() < 1e-4
+
+
+def test_mirrored_steering_mirrors_the_path(nigel: MujocoPlant) -> None:
+    t = np.arange(300) / 30.0
+    inputs = np.column_stack([np.full_like(t, 0.7), 0.4 * np.sin(1.3 * t)])
+    nigel.reset()
+    left = drive(nigel, inputs)
+    nigel.reset()
+    right = drive(nigel, inputs * [1.0, -1.0])
+    mirror = np.array([1.0, -1.0, -1.0, 1.0, -1.0, -1.0])  # x, y, theta, v, omega, delta
+    np.testing.assert_allclose(right, left * mirror, atol=1e-7)
+    assert np.abs(left[:, 1]).max() > 0.1, "the path must actually turn"
+
+
+def test_car_at_rest_with_zero_throttle_stays_at_rest(nigel: MujocoPlant) -> None:
+    nigel.reset(x=0.3, y=-0.2, theta=1.0)
+    states = drive(nigel, constant(0.0, 0.0, 20.0))
+    assert np.abs(states[:, :3] - [0.3, -0.2, 1.0]).max() < 1e-6
+    assert np.abs(states[:, 3:5]).max() < 1e-6
+
+
+def test_same_inputs_give_bit_identical_states() -> None:
+    rng = np.random.default_rng(7)
+    inputs = np.column_stack([rng.uniform(-0.2, 1.0, 200), rng.uniform(-0.6, 0.6, 200)])
+    a, b = MujocoPlant(), MujocoPlant()
+    first = drive(a, inputs)
+    np.testing.assert_array_equal(first, drive(b, inputs))
+    a.reset()
+    np.testing.assert_array_equal(first, drive(a, inputs))
+
+
+@pytest.mark.parametrize("bad", [(math.nan, 0.0), (0.5, math.inf), (-math.inf, math.nan)])
+def test_non_finite_input_raises_and_keeps_the_state(nigel: MujocoPlant, bad: tuple[float, float]) -> None:
+    nigel.reset()
+    before = drive(nigel, constant(0.5, 0.1, 1.0))[-1]
+    with pytest.raises(InputError, match="finite"):
+        nigel.step(*bad)
+    np.testing.assert_array_equal(nigel.state.as_array(), before)
+
+
+def test_forced_divergence_raises() -> None:
+    """A motor a million times too strong blows the simulation up within one control step."""
+    plant = MujocoPlant(NigelVariant(motor_gain=1e6))
+    with pytest.raises(PhysicsDivergenceError, match="diverged"):
+        for _ in range(10):
+            plant.step(1.0, 0.0)
+
+
+def test_divergence_detected_even_after_mujoco_resets_itself(nigel: MujocoPlant) -> None:
+    """MuJoCo resets the state on a bad acceleration; the plant must notice, not log the reset pose."""
+    nigel.reset()
+    drive(nigel, constant(0.5, 0.0, 1.0))
+    nigel.data.qvel[0] = 1e12
+    with pytest.raises(PhysicsDivergenceError):
+        nigel.step(0.5, 0.0)
+
+
+def test_inputs_saturate_like_the_actuators(nigel: MujocoPlant) -> None:
+    nigel.reset()
+    over = drive(nigel, constant(5.0, 3.0, 2.0))
+    assert nigel.last_input == (1.0, vehicle.STEER_MAX_RAD)
+    nigel.reset()
+    limit = drive(nigel, constant(1.0, vehicle.STEER_MAX_RAD, 2.0))
+    np.testing.assert_array_equal(over, limit)
+    assert np.abs(over[:, 5]).max() <= vehicle.STEER_MAX_RAD + 1e-3
+
+
+def test_steering_is_slew_limited(nigel: MujocoPlant) -> None:
+    """A step command reaches the servo target at 5.51 rad/s: after one 1/30 s step the angle
+    has moved at most 5.51/30 rad, and the full 0.5236 rad takes about 0.095 s."""
+    nigel.reset()
+    first = nigel.step(0.3, vehicle.STEER_MAX_RAD)
+    assert 0.0 < first.delta <= vehicle.STEER_SLEW_RADPS / 30 + 1e-6
+    states = drive(nigel, constant(0.3, vehicle.STEER_MAX_RAD, 0.3))
+    assert states[-1, 5] == pytest.approx(vehicle.STEER_MAX_RAD, abs=3e-3)
+
+
+def test_reset_to_pose_and_speed_starts_in_steady_motion(nigel: MujocoPlant) -> None:
+    v0 = 0.2
+    state = nigel.reset(x=1.0, y=2.0, theta=2.5, v=v0)
+    assert (state.x, state.y, state.theta, state.t) == pytest.approx((1.0, 2.0, 2.5, 0.0), abs=1e-9)
+    assert state.v == pytest.approx(v0, abs=1e-6)
+    tau = float(vehicle.SpeedMap().throttle(v0))
+    states = drive(nigel, constant(tau, 0.0, 1.0))
+    assert np.abs(states[:, 3] - v0).max() < 0.01 * v0, "the wheels must start spinning at the car's speed"
+    assert states[-1, 2] == pytest.approx(2.5, abs=1e-4)
+
+
+def test_yaw_is_unwrapped_over_laps(nigel: MujocoPlant) -> None:
+    nigel.reset()
+    states = drive(nigel, constant(1.0, vehicle.STEER_MAX_RAD, 15.0))
+    theta = states[:, 2]
+    assert theta[-1] > 4 * math.pi
+    assert np.all(np.diff(theta[30:]) > 0)
+
+
+@pytest.mark.parametrize("delta", [0.1047, 0.3142, 0.5236])
+def test_low_speed_skidpad_keeps_the_kinematic_radius_both_ways(nigel: MujocoPlant, delta: float) -> None:
+    radii = []
+    for sign in (1.0, -1.0):
+        nigel.reset()
+        states = drive(nigel, constant(0.2, sign * delta, 40.0))[600:]
+        radii.append(fit_circle(states[:, :2]))
+        assert np.sign(states[-1, 4]) == sign, "delta > 0 must turn left (counter-clockwise)"
+    assert radii[0] == pytest.approx(radii[1], rel=1e-6)
+    assert radii[0] == pytest.approx(vehicle.kinematic_radius(delta), rel=0.03)
+
+
+def test_slows_down_in_tight_turns(nigel: MujocoPlant) -> None:
+    """Tire scrub: at full lock the car is slower than straight, the more so the tighter the turn."""
+    speeds = []
+    for delta in (0.0, 0.25, vehicle.STEER_MAX_RAD):
+        nigel.reset()
+        speeds.append(drive(nigel, constant(0.5, delta, 8.0))[-30:, 3].mean())
+    assert speeds[0] > speeds[1] > speeds[2]
+    assert speeds[2] < 0.97 * speeds[0]
+
+
+def test_coasts_down_and_brakes(nigel: MujocoPlant) -> None:
+    v0 = vehicle.SPEED_TABLE_MPS[-1]
+    nigel.reset(v=v0)
+    coast = drive(nigel, constant(0.0, 0.0, 2.0))
+    assert np.all(np.diff(coast[:, 3]) <= 1e-9), "coasting never speeds up"
+    assert coast[0, 3] > 0.5 * v0, "released throttle coasts, it does not stop dead"
+    assert abs(coast[-1, 3]) < 0.01 * v0
+    nigel.reset(v=v0)
+    brake = drive(nigel, constant(-1.0, 0.0, 2.0))
+    stop = np.argmax(brake[:, 3] <= 0.0)
+    assert 0 < stop and brake[stop, 0] < coast[-1, 0], "negative throttle stops the car"
+    assert brake[stop, 0] < np.interp(-0.05 * v0, -coast[:, 3], coast[:, 0])
+    assert brake[-1, 3] < 0, "held negative throttle then drives backwards"
+
+
+def test_bicycle_agrees_with_mujoco_on_gentle_low_speed_skidpad(nigel: MujocoPlant) -> None:
+    """tau = 0.3 (0.085 m/s), delta = 0.15 (radius 0.94 m) for 10 s: position within 4 % of the
+    distance travelled, heading within 0.05 rad, speed within 4 % (measured: 2.7 %, 0.033 rad, 2.5 %;
+    the MuJoCo car scrubs a little speed in the turn, which the kinematic bicycle cannot)."""
+    bicycle = KinematicBicyclePlant()
+    nigel.reset()
+    inputs = constant(0.3, 0.15, 10.0)
+    mj, kb = drive(nigel, inputs), drive(bicycle, inputs)
+    distance = kb[-1, 3] * 10.0
+    assert np.hypot(*(mj[:, :2] - kb[:, :2]).T).max() < 0.04 * distance
+    assert np.abs(mj[:, 2] - kb[:, 2]).max() < 0.05
+    assert np.abs(mj[60:, 3] / kb[60:, 3] - 1).max() < 0.04
+
+
+def test_plant_registry_and_settings_from_strings() -> None:
+    plant = make_plant("nigel", {"mu": "0.2", "tire": "sphere", "timestep": "0.001"})
+    assert isinstance(plant, MujocoPlant)
+    assert plant.settings.mu == 0.2 and plant.substeps == 33
+    geom = mujoco.mj_name2id(plant.model, mujoco.mjtObj.mjOBJ_GEOM, "rear_left_tire")
+    assert plant.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_SPHERE
+    assert isinstance(make_plant("kinematic-bicycle", {"speed_lag_s": "0.2"}), KinematicBicyclePlant)
