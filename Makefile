@@ -23,6 +23,7 @@ run: $(STAMP)
 ## test: lint, then the whole test suite
 test: $(STAMP)
 	$(BIN)/ruff check testbed tests benchmarks
+	$(BIN)/ruff format --check testbed tests benchmarks
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

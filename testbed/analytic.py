@@ -74,8 +74,7 @@ class KinematicBicyclePlant(Plant):
         self._h = self.control_period / settings.substeps
         self.reset()
 
-    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
-              delta: float = 0.0) -> State:
+    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
         validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
         self._last_input = (0.0, delta)
         self._steps = 0

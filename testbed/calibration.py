@@ -89,9 +89,7 @@ class CalibrationReport:
             "v_ss": all(abs(r["measured_mps"] / r["target_mps"] - 1) <= SPEED_TOLERANCE for r in self.v_ss),
             "rise_time": RISE_TIME_RANGE_S[0] <= self.rise_time_s <= RISE_TIME_RANGE_S[1],
             "slew_rate": abs(self.slew_rate_radps / vehicle.STEER_SLEW_RADPS - 1) <= SLEW_TOLERANCE,
-            "skidpad": all(
-                abs(r["radius_m"] / r["kinematic_radius_m"] - 1) <= RADIUS_TOLERANCE for r in self.skidpad
-            ),
+            "skidpad": all(abs(r["radius_m"] / r["kinematic_radius_m"] - 1) <= RADIUS_TOLERANCE for r in self.skidpad),
         }
         if self.ackermann_max_error_rad is not None:
             ok["ackermann"] = self.ackermann_max_error_rad <= ACKERMANN_TOLERANCE_RAD
@@ -117,27 +115,40 @@ class CalibrationReport:
         def mark(ok: bool) -> str:
             return "ok " if ok else "OUT"
 
-        lines = [f"calibration of plant {self.plant['plant']}", "", "steady-state speed (straight, 5 s):",
-                 "   tau  measured m/s  target m/s  error"]
+        lines = [
+            f"calibration of plant {self.plant['plant']}",
+            "",
+            "steady-state speed (straight, 5 s):",
+            "   tau  measured m/s  target m/s  error",
+        ]
         for r in self.v_ss:
             err = r["measured_mps"] / r["target_mps"] - 1
-            lines.append(f"  {r['tau']:4.1f}  {r['measured_mps']:12.5f}  {r['target_mps']:10.5f}  "
-                         f"{err:+6.2%} {mark(abs(err) <= SPEED_TOLERANCE)}")
+            lines.append(
+                f"  {r['tau']:4.1f}  {r['measured_mps']:12.5f}  {r['target_mps']:10.5f}  "
+                f"{err:+6.2%} {mark(abs(err) <= SPEED_TOLERANCE)}"
+            )
         lo, hi = RISE_TIME_RANGE_S
-        lines += ["", f"speed rise time 0 -> 63 % v_ss(1.0): {self.rise_time_s:.3f} s   "
-                      f"(target {lo}-{hi} s) {mark(checks['rise_time'])}",
-                  f"steering slew rate: {self.slew_rate_radps:.3f} rad/s   (target {vehicle.STEER_SLEW_RADPS} "
-                  f"+- 2 %) {mark(checks['slew_rate'])}"]
+        lines += [
+            "",
+            f"speed rise time 0 -> 63 % v_ss(1.0): {self.rise_time_s:.3f} s   "
+            f"(target {lo}-{hi} s) {mark(checks['rise_time'])}",
+            f"steering slew rate: {self.slew_rate_radps:.3f} rad/s   (target {vehicle.STEER_SLEW_RADPS} "
+            f"+- 2 %) {mark(checks['slew_rate'])}",
+        ]
         if self.ackermann_max_error_rad is None:
             lines.append("knuckle angles vs exact Ackermann: n/a (this plant has no knuckles)")
         else:
-            lines.append(f"knuckle angles vs exact Ackermann: max error {self.ackermann_max_error_rad:.2e} rad   "
-                         f"(target <= 1e-3) {mark(checks['ackermann'])}")
+            lines.append(
+                f"knuckle angles vs exact Ackermann: max error {self.ackermann_max_error_rad:.2e} rad   "
+                f"(target <= 1e-3) {mark(checks['ackermann'])}"
+            )
         lines += ["", f"skidpad at tau = {SKIDPAD_TAU}:", "  delta rad  radius m  L/tan(delta) m  error"]
         for r in self.skidpad:
             err = r["radius_m"] / r["kinematic_radius_m"] - 1
-            lines.append(f"  {r['delta']:9.4f}  {r['radius_m']:8.4f}  {r['kinematic_radius_m']:14.4f}  "
-                         f"{err:+6.2%} {mark(abs(err) <= RADIUS_TOLERANCE)}")
+            lines.append(
+                f"  {r['delta']:9.4f}  {r['radius_m']:8.4f}  {r['kinematic_radius_m']:14.4f}  "
+                f"{err:+6.2%} {mark(abs(err) <= RADIUS_TOLERANCE)}"
+            )
         b = self.behaviour
         lines += [
             "",
@@ -151,8 +162,9 @@ class CalibrationReport:
             f"{b['coast_distance_m']:.4f} m",
             f"  braking from v_ss(1.0), tau = -1: stops in {b['brake_stop_s']:.3f} s, {b['brake_distance_m']:.4f} m",
             "",
-            "all targets met" if all(checks.values()) else
-            "targets not met: " + ", ".join(k for k, v in checks.items() if not v),
+            "all targets met"
+            if all(checks.values())
+            else "targets not met: " + ", ".join(k for k, v in checks.items() if not v),
         ]
         return "\n".join(lines)
 
@@ -186,14 +198,16 @@ def calibrate(plant: Plant) -> CalibrationReport:
         plant.reset()
         run = _drive(plant, SKIDPAD_TAU, delta_cmd, 40.0)
         steady = run[run[:, 0] > 20.0]
-        skidpad.append({
-            "tau": SKIDPAD_TAU,
-            "delta": delta_cmd,
-            "radius_m": fit_circle(steady[:, 1:3]),
-            "kinematic_radius_m": vehicle.kinematic_radius(delta_cmd),
-            "speed_mps": float(steady[:, 4].mean()),
-            "yaw_rate_radps": float(steady[:, 5].mean()),
-        })
+        skidpad.append(
+            {
+                "tau": SKIDPAD_TAU,
+                "delta": delta_cmd,
+                "radius_m": fit_circle(steady[:, 1:3]),
+                "kinematic_radius_m": vehicle.kinematic_radius(delta_cmd),
+                "speed_mps": float(steady[:, 4].mean()),
+                "yaw_rate_radps": float(steady[:, 5].mean()),
+            }
+        )
 
     return CalibrationReport(
         plant=plant.describe(),

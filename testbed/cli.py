@@ -60,8 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate", help="drive a plant through the calibration experiments; print measured against target"
     )
     calibrate.add_argument("--plant", default="nigel", help="registered plant name (default: nigel)")
-    calibrate.add_argument("--set", action="append", default=[], metavar="K=V",
-                           help="plant setting, e.g. mu=0.2, mass_kg=3.0, tire=sphere (repeatable)")
+    calibrate.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="plant setting, e.g. mu=0.2, mass_kg=3.0, tire=sphere (repeatable)",
+    )
     calibrate.add_argument("--json", action="store_true", help="print one JSON object")
     calibrate.set_defaults(handler=_cmd_calibrate)
     return parser

@@ -71,8 +71,12 @@ class Cruise(base.Task):
             fixed, so it only seeds what a subclass randomizes.
     """
 
-    def __init__(self, target_speed: float = 0.2, control_period: float = 1.0 / 30.0,
-                 random: int | np.random.RandomState | None = None):
+    def __init__(
+        self,
+        target_speed: float = 0.2,
+        control_period: float = 1.0 / 30.0,
+        random: int | np.random.RandomState | None = None,
+    ):
         super().__init__(random=random)
         self.target_speed = float(target_speed)
         self._period = float(control_period)
@@ -85,7 +89,9 @@ class Cruise(base.Task):
 
     def action_spec(self, physics: NigelPhysics) -> specs.BoundedArray:
         return specs.BoundedArray(
-            shape=(2,), dtype=np.float64, name="tau,delta_cmd",
+            shape=(2,),
+            dtype=np.float64,
+            name="tau,delta_cmd",
             minimum=[-vehicle.THROTTLE_MAX, -vehicle.STEER_MAX_RAD],
             maximum=[vehicle.THROTTLE_MAX, vehicle.STEER_MAX_RAD],
         )
@@ -109,11 +115,20 @@ class Cruise(base.Task):
 
     def get_reward(self, physics: NigelPhysics) -> float:
         band = (0.9 * self.target_speed, 1.1 * self.target_speed)
-        return float(rewards.tolerance(physics.forward_speed(), bounds=band, margin=band[0], sigmoid="linear"))
+        return float(
+            rewards.tolerance(
+                physics.forward_speed(), bounds=band, margin=band[0], sigmoid="linear", value_at_margin=0.0
+            )
+        )
 
 
-def load(variant: NigelVariant | None = None, *, time_limit: float = 30.0, target_speed: float = 0.2,
-         random: int | np.random.RandomState | None = None) -> control.Environment:
+def load(
+    variant: NigelVariant | None = None,
+    *,
+    time_limit: float = 30.0,
+    target_speed: float = 0.2,
+    random: int | np.random.RandomState | None = None,
+) -> control.Environment:
     """The Nigel "cruise" environment.
 
     Args:

@@ -176,8 +176,16 @@ def steering_rate_command(delta_cmd: float, target: float, period: float) -> flo
     return (delta_cmd - target) / period
 
 
-_JOINTS = ("chassis_free", "steer", "knuckle_left", "knuckle_right", "rear_left_spin", "rear_right_spin",
-           "front_left_spin", "front_right_spin")
+_JOINTS = (
+    "chassis_free",
+    "steer",
+    "knuckle_left",
+    "knuckle_right",
+    "rear_left_spin",
+    "rear_right_spin",
+    "front_left_spin",
+    "front_right_spin",
+)
 _WHEEL_JOINTS = {  # spin joint: (x, y) of the wheel centre in the body frame, knuckle (None: rear)
     "rear_left_spin": (0.0, vehicle.TRACK_M / 2, None),
     "rear_right_spin": (0.0, -vehicle.TRACK_M / 2, None),
@@ -230,7 +238,7 @@ class CarRig:
         mujoco.mj_forward(model, data)
         mujoco.mj_step(model, data, nstep=round(2.0 / model.opt.timestep))
         free = self._qpos["chassis_free"]
-        quat = data.qpos[free + 3:free + 7].copy()
+        quat = data.qpos[free + 3 : free + 7].copy()
         return float(data.qpos[free + 2]), quat / np.linalg.norm(quat)
 
     def knuckle_angles_for(self, delta: float) -> tuple[float, float]:
@@ -238,21 +246,22 @@ class CarRig:
         left, right = (float(np.polynomial.polynomial.polyval(delta, self._knuckle_poly[s])) for s in ("left", "right"))
         return left, right
 
-    def place(self, model: mujoco.MjModel, data: mujoco.MjData, *, x: float, y: float, theta: float,
-              v: float, delta: float) -> None:
+    def place(
+        self, model: mujoco.MjModel, data: mujoco.MjData, *, x: float, y: float, theta: float, v: float, delta: float
+    ) -> None:
         """Reset ``data`` with the car at rest height at pose (x, y, theta) [m, m, rad], rolling forward
         at ``v`` [m/s] on the kinematic circle of steering angle ``delta`` [rad] (servo target included)."""
         mujoco.mj_resetData(model, data)
         free = self._qpos["chassis_free"]
-        data.qpos[free:free + 3] = (x, y, self.rest_height)
+        data.qpos[free : free + 3] = (x, y, self.rest_height)
         yaw = np.array([math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)])
         quat = np.empty(4)
         mujoco.mju_mulQuat(quat, yaw, self.rest_tilt)
-        data.qpos[free + 3:free + 7] = quat
+        data.qpos[free + 3 : free + 7] = quat
         omega = v * math.tan(delta) / vehicle.WHEELBASE_M
         dof = self._dof["chassis_free"]
-        data.qvel[dof:dof + 3] = (v * math.cos(theta), v * math.sin(theta), 0.0)  # world frame
-        data.qvel[dof + 3:dof + 6] = (0.0, 0.0, omega)  # body frame
+        data.qvel[dof : dof + 3] = (v * math.cos(theta), v * math.sin(theta), 0.0)  # world frame
+        data.qvel[dof + 3 : dof + 6] = (0.0, 0.0, omega)  # body frame
 
         data.qpos[self._qpos["steer"]] = delta
         data.act[self.steer_act] = delta

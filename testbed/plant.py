@@ -77,8 +77,7 @@ class Plant(abc.ABC):
         self._steps = 0
 
     @abc.abstractmethod
-    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
-              delta: float = 0.0) -> State:
+    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
         """Place the car at pose (x, y, theta) [m, m, rad] moving forward at ``v`` [m/s] with steering
         angle ``delta`` [rad] held, at time 0, and return that state."""
 
@@ -182,8 +181,7 @@ class MujocoPlant(Plant):
         self._rig = CarRig(self.model)
         self.reset()
 
-    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0,
-              delta: float = 0.0) -> State:
+    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
         validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
         self._rig.place(self.model, self.data, x=x, y=y, theta=theta, v=v, delta=delta)
         self._warning_count = self._divergence_warnings()
@@ -204,7 +202,10 @@ class MujocoPlant(Plant):
         x, y, yaw, v, _, omega, delta = self._rig.read(self.data)
         previous = self._state
         if self._divergence_warnings() != self._warning_count or not (
-            math.isfinite(x) and math.isfinite(y) and math.isfinite(v) and math.isfinite(omega)
+            math.isfinite(x)
+            and math.isfinite(y)
+            and math.isfinite(v)
+            and math.isfinite(omega)
             and abs(v) < _SPEED_LIMIT_MPS
         ):
             raise PhysicsDivergenceError(
@@ -222,8 +223,12 @@ class MujocoPlant(Plant):
         return self._rig.knuckles(self.data)
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "model_hash": self.model_hash, "timestep": self.timestep,
-                "substeps": self.substeps}
+        return {
+            **super().describe(),
+            "model_hash": self.model_hash,
+            "timestep": self.timestep,
+            "substeps": self.substeps,
+        }
 
 
 _SPEED_LIMIT_MPS = 100.0

@@ -35,9 +35,7 @@ THROTTLE_MAX = 1.0
 
 SPEED_TABLE_TAU = np.round(np.arange(1, 11) / 10, 1)
 """Throttle values of the steady-state speed table, shape ``(10,)``, [-]."""
-SPEED_TABLE_MPS = np.array(
-    [0.02867, 0.05685, 0.08457, 0.11185, 0.13871, 0.16516, 0.19122, 0.21688, 0.24215, 0.26703]
-)
+SPEED_TABLE_MPS = np.array([0.02867, 0.05685, 0.08457, 0.11185, 0.13871, 0.16516, 0.19122, 0.21688, 0.24215, 0.26703])
 """Steady-state speed on flat ground v_ss(tau) for ``SPEED_TABLE_TAU``, shape ``(10,)``, m/s."""
 SPEED_TABLE_MPS.flags.writeable = False
 SPEED_TABLE_TAU.flags.writeable = False
@@ -86,9 +84,7 @@ class SpeedMap:
         tau = np.asarray(tau, dtype=float)
         v_mps = np.asarray(v_mps, dtype=float)
         if tau.ndim != 1 or tau.shape != v_mps.shape or tau.size < 1:
-            raise ValueError(
-                f"speed map: tau and v_mps must be 1-D of equal length, got {tau.shape} and {v_mps.shape}"
-            )
+            raise ValueError(f"speed map: tau and v_mps must be 1-D of equal length, got {tau.shape} and {v_mps.shape}")
         if not (np.all(np.diff(tau) > 0) and tau[0] > 0 and np.all(np.diff(v_mps) > 0) and v_mps[0] > 0):
             raise ValueError("speed map: tau and v_mps must be positive and strictly increasing")
         self.tau = np.concatenate([[0.0], tau])

@@ -40,7 +40,11 @@ _NAMED = {
 }
 
 
-@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: ",".join(f"{k}={x}" for k, x in _changed(v).items()) or "default")
+def _variant_id(variant: NigelVariant) -> str:
+    return ",".join(f"{k}={x}" for k, x in _changed(variant).items()) or "default"
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=_variant_id)
 def test_every_variant_compiles_and_every_element_is_named(variant: NigelVariant) -> None:
     model = load_model(variant)
     for kind, (obj, count) in _NAMED.items():
@@ -107,6 +111,7 @@ def test_geometry_matches_published_figures() -> None:
     fl, fr = body_pos("front_left_wheel"), body_pos("front_right_wheel")
     assert rl[1] - rr[1] == pytest.approx(vehicle.TRACK_M)
     assert fl[0] - rl[0] == pytest.approx(vehicle.WHEELBASE_M)
+    assert fl[1] - fr[1] == pytest.approx(vehicle.TRACK_M)
     for name in TIRE_GEOMS:
         geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
         assert model.geom_size[geom][0] == pytest.approx(vehicle.WHEEL_RADIUS_M)
@@ -136,8 +141,15 @@ def test_ackermann_formula_turns_the_inner_wheel_more() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("mu", 0.0), ("mu", float("nan")), ("mass_kg", 0.1), ("timestep", 0.1), ("tire", "square"),
-     ("motor_drag", -1.0), ("control_rate_hz", -30.0)],
+    [
+        ("mu", 0.0),
+        ("mu", float("nan")),
+        ("mass_kg", 0.1),
+        ("timestep", 0.1),
+        ("tire", "square"),
+        ("motor_drag", -1.0),
+        ("control_rate_hz", -30.0),
+    ],
 )
 def test_bad_variant_fields_are_refused_by_name(field: str, value: object) -> None:
     with pytest.raises(ConfigError, match=field):

@@ -1,0 +1,54 @@
+"""The kinematic-bicycle plant against closed-form solutions of its own equations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import constant, drive
+
+from testbed import BicycleSettings, ConfigError, KinematicBicyclePlant, vehicle
+from testbed.calibration import fit_circle
+
+
+def test_speed_follows_first_order_lag_to_the_speed_map() -> None:
+    plant = KinematicBicyclePlant()
+    states = drive(plant, constant(0.7, 0.0, 1.0))
+    t = np.arange(1, 31) / 30.0
+    v_ss = vehicle.SPEED_TABLE_MPS[6]
+    np.testing.assert_allclose(states[:, 3], v_ss * (1 - np.exp(-t / 0.1)), rtol=1e-12)
+    # straight line: x is the integral of v
+    x_exact = v_ss * (t - 0.1 * (1 - np.exp(-t / 0.1)))
+    np.testing.assert_allclose(states[:, 0], x_exact, rtol=1e-7)  # RK4, 10 substeps
+
+
+@pytest.mark.parametrize("delta", [0.1047, -0.3142, 0.5236])
+def test_skidpad_radius_is_exactly_l_over_tan_delta(delta: float) -> None:
+    plant = KinematicBicyclePlant()
+    plant.reset(v=0.1, delta=delta)
+    states = drive(plant, constant(float(vehicle.SpeedMap().throttle(0.1)), delta, 20.0))
+    assert fit_circle(states[:, :2]) == pytest.approx(vehicle.kinematic_radius(delta), rel=1e-7)
+    assert states[-1, 4] == pytest.approx(0.1 * math.tan(delta) / vehicle.WHEELBASE_M, rel=1e-9)
+
+
+def test_steering_ramps_at_the_slew_rate() -> None:
+    plant = KinematicBicyclePlant()
+    deltas = drive(plant, constant(0.0, 0.5, 0.2))[:, 5]
+    expected = np.minimum(np.arange(1, 7) * vehicle.STEER_SLEW_RADPS / 30, 0.5)
+    np.testing.assert_allclose(deltas, expected, atol=1e-12)
+
+
+def test_speed_map_round_trips_and_is_odd() -> None:
+    speed_map = vehicle.SpeedMap()
+    tau = np.linspace(-1.2, 1.2, 49)
+    np.testing.assert_allclose(speed_map.throttle(speed_map.speed(tau)), tau, atol=1e-12)
+    np.testing.assert_allclose(speed_map.speed(vehicle.SPEED_TABLE_TAU), vehicle.SPEED_TABLE_MPS)
+    np.testing.assert_allclose(speed_map.speed(-tau), -speed_map.speed(tau))
+
+
+def test_bad_settings_are_refused_by_name() -> None:
+    with pytest.raises(ConfigError, match="speed_lag_s"):
+        BicycleSettings(speed_lag_s=0.0)
+    with pytest.raises(ConfigError, match="speed_map"):
+        BicycleSettings(speed_map_mps=(0.1, 0.05, *vehicle.SPEED_TABLE_MPS[2:]))

@@ -1,0 +1,77 @@
+"""`testbed calibrate`: the issue's acceptance figures, the JSON keys of DESIGN.md §8, and bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from testbed import cli, vehicle
+
+
+@pytest.fixture(scope="module")
+def report() -> dict:
+    """`testbed calibrate --json` on the default MuJoCo plant, parsed."""
+    out = subprocess.run(
+        [sys.executable, "-m", "testbed.cli", "calibrate", "--json"], capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout)
+
+
+def test_json_has_the_documented_keys(report: dict) -> None:
+    assert {"v_ss", "rise_time_s", "slew_rate_radps", "ackermann_max_error_rad", "skidpad"} <= report.keys()
+    assert [set(r) >= {"tau", "measured_mps", "target_mps"} for r in report["v_ss"]] == [True] * 10
+    assert [set(r) >= {"tau", "delta", "radius_m", "kinematic_radius_m"} for r in report["skidpad"]] == [True] * 3
+
+
+def test_every_steady_state_speed_within_3_percent(report: dict) -> None:
+    assert [r["tau"] for r in report["v_ss"]] == pytest.approx(list(vehicle.SPEED_TABLE_TAU))
+    for row in report["v_ss"]:
+        assert row["measured_mps"] == pytest.approx(row["target_mps"], rel=0.03)
+
+
+def test_rise_time_slew_rate_and_ackermann_within_targets(report: dict) -> None:
+    assert 0.05 <= report["rise_time_s"] <= 0.25
+    assert report["slew_rate_radps"] == pytest.approx(vehicle.STEER_SLEW_RADPS, rel=0.02)
+    assert 0.0 < report["ackermann_max_error_rad"] <= 1e-3
+
+
+def test_skidpad_radius_within_3_percent_of_kinematic(report: dict) -> None:
+    assert [r["delta"] for r in report["skidpad"]] == [0.1047, 0.3142, 0.5236]
+    for row in report["skidpad"]:
+        assert row["tau"] == 0.2
+        assert row["radius_m"] == pytest.approx(vehicle.WHEELBASE_M / math.tan(row["delta"]), rel=0.03)
+
+
+def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["calibrate", "--plant", "kinematic-bicycle", "--json"]) == 0
+    bicycle = json.loads(capsys.readouterr().out)
+    assert bicycle["ackermann_max_error_rad"] is None
+    assert bicycle["plant"]["plant"] == "kinematic-bicycle"
+    assert cli.main(["calibrate", "--set", "tire=sphere", "--set", "mu=1.0"]) == 0
+    text = capsys.readouterr().out
+    assert "calibration of plant nigel" in text and "steady-state speed" in text
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["calibrate", "--set", "foo=1"], "unknown setting 'foo'"),
+        (["calibrate", "--set", "mu=abc"], "'mu' must be a float"),
+        (["calibrate", "--set", "mu=-0.4"], "'mu' must be a positive number"),
+        (["calibrate", "--set", "mu"], "--set expects KEY=VALUE"),
+        (["calibrate", "--set", "tire=square"], "'tire' must be one of"),
+        (["calibrate", "--plant", "unicycle"], "unknown plant 'unicycle'"),
+        (["calibrate", "--bogus"], "unrecognized arguments: --bogus"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(argv: list[str], needle: str) -> None:
+    out = subprocess.run([sys.executable, "-m", "testbed.cli", *argv], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert needle in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "Traceback" not in out.stderr and out.stdout == ""
