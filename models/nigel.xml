@@ -1,12 +1,12 @@
 <!--
   Nigel: the 1:14-scale AutoDRIVE Ackermann car, as a MuJoCo model.
 
-  Frames, signs, actuators and sensors are documented in models/README.md; the vehicle figures and
-  the reasons behind every calibrated number are in models/README.md ("Calibration").
+  Frames, signs, actuators and sensors are documented in models/README.md, and so are the reasons
+  behind every calibrated number ("Calibration"); the vehicle figures are in DESIGN.md §2.
 
   The file holds the car only (no floor), so it can be included in any scene: models/scene.xml adds
   the floor and lights. Variants (friction, mass, timestep, tire shape, motor constants) are built in
-  code by testbed.plant, never by editing copies of this file.
+  code by testbed.model.build_spec, never by editing copies of this file.
 
   Body frame: origin at the rear-axle centre, x forward, y left, z up; at rest the origin sits one
   wheel radius (0.0325 m) above the floor.
@@ -22,7 +22,9 @@
     <default class="nigel">
       <geom contype="0" conaffinity="0" group="2" rgba="0.15 0.45 0.85 1"/>
       <default class="tire">
-        <!-- mu = 0.4 (DESIGN.md §2, polished concrete); the floor carries the same value. -->
+        <!-- Sliding friction mu = 0.4 (DESIGN.md §2, polished concrete); torsional friction 0.002 m, the
+             pivot (scrub) resistance of a 25 x 10 mm contact patch; the floor carries the same values.
+             Reasons for these and the softness: models/README.md, "Calibration". -->
         <geom type="ellipsoid" size="0.0325 0.0125 0.0325" contype="1" conaffinity="1" condim="4"
               friction="0.4 0.002 0" solref="0.01 1" solimp="0.95 0.99 0.001" group="0"
               rgba="0.1 0.1 0.1 1"/>
@@ -126,7 +128,7 @@
     <!-- Steering servo. ctrl is the commanded steering rate (rad/s), limited to the servo's slew
          rate 5.51 rad/s; the actuator state (act) integrates it into the servo's target angle,
          limited to the steering range 0.5236 rad; a PD servo (kp 20, critically damped with the
-         link's armature) holds the steering link on that target. testbed.plant turns a steering
+         link's armature) holds the steering link on that target. testbed.model.CarRig turns a steering
          command delta_cmd into ctrl once per control step. -->
     <general name="steering_servo" joint="steer" ctrlrange="-5.51 5.51" dyntype="integrator"
              actlimited="true" actrange="-0.5236 0.5236" gaintype="fixed" gainprm="20"
