@@ -7,9 +7,11 @@ Exit status: 0 ok, 2 bad usage, configuration or input (a one-line message namin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 from testbed.errors import ConfigError, DataError, InputError
@@ -48,6 +50,131 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from testbed.maneuvers import make_maneuver
+    from testbed.plant import make_plant
+    from testbed.simulate import simulate
+
+    if args.inputs is not None:
+        if args.param:
+            raise ConfigError("--param applies to --maneuver, not to --inputs")
+        maneuver = make_maneuver("replay", {"path": args.inputs})
+    else:
+        maneuver = make_maneuver(args.maneuver, parse_assignments(args.param, "--param"))
+    plant = make_plant(args.plant, parse_assignments(args.set))
+    out = Path(args.out)
+    if out.suffix != ".parquet":
+        raise ConfigError(f"--out must name a .parquet file, got {args.out!r}")
+    if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
+        raise ConfigError(f"--rrd must name a .rrd file, got {args.rrd!r}")
+    run_id = out.stem
+    if args.rrd is not None:
+        from testbed.recording import RunRecorder
+
+        track = maneuver.track().xy if hasattr(maneuver, "track") else None
+        with RunRecorder(Path(args.rrd), run_id=run_id, track_xy=track) as recorder:
+            trajectory = simulate(
+                plant, maneuver, duration_s=args.duration, seed=args.seed, run_id=run_id, sink=recorder
+            )
+    else:
+        trajectory = simulate(plant, maneuver, duration_s=args.duration, seed=args.seed, run_id=run_id)
+    trajectory.to_parquet(out)
+    result = {"out": str(out), "steps": len(trajectory.t), "duration_s": trajectory.meta["duration_s"]}
+    if args.rrd is not None:
+        result["rrd"] = args.rrd
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"wrote {out} ({result['steps']} steps, {result['duration_s']:.2f} s)"
+            + (f" and {args.rrd}" if args.rrd else "")
+        )
+    return 0
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from testbed.campaign import load_spec, run_campaign
+
+    spec = load_spec(args.config)
+    out = Path(args.out) if args.out else Path("runs") / spec.name
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    progress = None if args.json else _ProgressBar(sys.stderr)
+    with _executor(args.scheduler, args.workers) as executor:
+        result = run_campaign(spec, out, executor=executor, workers=args.workers, rrd=args.rrd, progress=progress)
+    if progress:
+        progress.finish()
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        print(
+            f"campaign {spec.name}: {result.succeeded}/{result.runs} runs succeeded, {result.failed} failed, "
+            f"{result.simulated_s:.0f} simulated s in {result.wall_s:.1f} s"
+        )
+        print(f"  manifest  {out / 'manifest.json'}")
+        print(f"  data      {out / 'data'}/")
+        if args.rrd:
+            print(f"  rrd       {out / 'rrd'}/   (open one with: rerun {out / 'rrd'}/<run_id>.rrd)")
+        if result.overview:
+            print(f"  overview  {result.overview}")
+    return 0 if result.failed == 0 else 1
+
+
+class _ProgressBar:
+    """Runs done, failures and ETA on one line (redrawn on a terminal, a line per 10 % otherwise)."""
+
+    def __init__(self, stream: Any):
+        self._stream = stream
+        self._tty = stream.isatty()
+        self._last_decile = -1
+
+    def __call__(self, done: int, total: int, failed: int, elapsed: float) -> None:
+        fraction = done / total if total else 1.0
+        started = getattr(self, "_start_done", None)
+        if started is None:
+            self._start_done = started = done
+        rate = (done - started) / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        bar = "#" * int(30 * fraction) + "." * (30 - int(30 * fraction))
+        eta_text = "--:--" if eta != eta else f"{int(eta) // 60}:{int(eta) % 60:02d}"
+        line = f"[{bar}] {done}/{total} runs, {failed} failed, ETA {eta_text}"
+        if self._tty:
+            self._stream.write("\r" + line)
+            self._stream.flush()
+        elif int(10 * fraction) > self._last_decile:
+            self._last_decile = int(10 * fraction)
+            self._stream.write(line + "\n")
+
+    def finish(self) -> None:
+        if self._tty:
+            self._stream.write("\n")
+
+
+@contextlib.contextmanager
+def _executor(scheduler: str | None, workers: int) -> Iterator[Any]:
+    """None (the runner's own process pool), or a Dask cluster's executor for ``--scheduler``."""
+    if scheduler is None:
+        yield None
+        return
+    from distributed import Client, LocalCluster
+
+    if scheduler == "local":
+        with (
+            LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+            ) as cluster,
+            Client(cluster) as client,
+        ):
+            yield client.get_executor()
+    else:
+        try:
+            client = Client(scheduler, timeout=10)
+        except (OSError, TimeoutError, ValueError) as error:
+            raise ConfigError(f"--scheduler {scheduler!r}: cannot connect ({error})") from None
+        with client:
+            yield client.get_executor()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = _Parser(prog="testbed", description=__doc__.splitlines()[0])
@@ -69,6 +196,44 @@ def build_parser() -> argparse.ArgumentParser:
     )
     calibrate.add_argument("--json", action="store_true", help="print one JSON object")
     calibrate.set_defaults(handler=_cmd_calibrate)
+
+    from testbed.maneuvers import MANEUVERS
+
+    simulate = commands.add_parser("simulate", help="drive one maneuver on a plant into a Parquet file")
+    source = simulate.add_mutually_exclusive_group(required=True)
+    source.add_argument("--maneuver", choices=[m for m in MANEUVERS if m != "replay"], help="maneuver name")
+    source.add_argument("--inputs", metavar="FILE.csv", help="replay a CSV of t, tau, delta_cmd")
+    simulate.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="maneuver parameter, e.g. tau=0.6, delta=0.3142, direction=cw (repeatable)",
+    )
+    simulate.add_argument("--plant", default="nigel", help="registered plant name (default: nigel)")
+    simulate.add_argument("--set", action="append", default=[], metavar="K=V", help="plant setting (repeatable)")
+    simulate.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="run length in s (default: the maneuver's own)"
+    )
+    simulate.add_argument("--seed", type=int, default=0, help="seed of the driver (default 0)")
+    simulate.add_argument("--out", required=True, metavar="RUN.parquet", help="output Parquet file")
+    simulate.add_argument("--rrd", default=None, metavar="RUN.rrd", help="also stream a Rerun recording here")
+    simulate.add_argument("--json", action="store_true", help="print one JSON object")
+    simulate.set_defaults(handler=_cmd_simulate)
+
+    campaign = commands.add_parser("campaign", help="run a campaign of maneuvers (TOML file or built-in name)")
+    campaign.add_argument("config", metavar="CONFIG", help="campaign TOML file, or a built-in name such as table1")
+    campaign.add_argument("--out", default=None, metavar="DIR", help="campaign directory (default runs/<name>)")
+    campaign.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    campaign.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS|local",
+        help="run on a Dask cluster at ADDRESS; 'local' starts a LocalCluster on loopback",
+    )
+    campaign.add_argument("--rrd", action="store_true", help="stream a Rerun recording of every run")
+    campaign.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
+    campaign.set_defaults(handler=_cmd_campaign)
     return parser
 
 

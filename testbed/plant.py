@@ -16,7 +16,6 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
-import typing
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -24,6 +23,7 @@ import mujoco
 import numpy as np
 
 from testbed import vehicle
+from testbed.config import from_mapping
 from testbed.errors import ConfigError, InputError, PhysicsDivergenceError
 from testbed.model import CarRig, NigelVariant, load_model, model_hash
 
@@ -260,26 +260,7 @@ def parse_settings(plant: str, pairs: Mapping[str, Any]) -> Any:
     types = plant_types()
     if plant not in types:
         raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(sorted(types))}")
-    settings_type = types[plant].settings_type
-    hints = typing.get_type_hints(settings_type)
-    fields = {f.name: f for f in dataclasses.fields(settings_type) if hints[f.name] in (float, int, str)}
-    values: dict[str, Any] = {}
-    for key, raw in pairs.items():
-        if key not in fields:
-            raise ConfigError(f"plant {plant}: unknown setting {key!r}; valid settings: {', '.join(sorted(fields))}")
-        kind = hints[key]
-        if isinstance(raw, str) and kind is not str:
-            try:
-                values[key] = kind(raw)
-            except ValueError:
-                raise ConfigError(f"plant {plant}: setting {key!r} must be a {kind.__name__}, got {raw!r}") from None
-        elif kind is float and isinstance(raw, (int, float)) and not isinstance(raw, bool):
-            values[key] = float(raw)
-        elif isinstance(raw, kind) and not isinstance(raw, bool):
-            values[key] = raw
-        else:
-            raise ConfigError(f"plant {plant}: setting {key!r} must be a {kind.__name__}, got {raw!r}")
-    return settings_type(**values)
+    return from_mapping(types[plant].settings_type, pairs, f"plant {plant}")
 
 
 def make_plant(name: str = "nigel", settings: Mapping[str, Any] | None = None) -> Plant:

@@ -59,7 +59,7 @@ def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixtu
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["calibrate", "--set", "foo=1"], "unknown setting 'foo'"),
+        (["calibrate", "--set", "foo=1"], "unknown key 'foo'"),
         (["calibrate", "--set", "mu=abc"], "'mu' must be a float"),
         (["calibrate", "--set", "mu=-0.4"], "'mu' must be a positive number"),
         (["calibrate", "--set", "mu"], "--set expects KEY=VALUE"),
