@@ -314,7 +314,8 @@ class _EightDriver:
         )
         a = self._decay
         self._noise = a * self._noise + math.sqrt(1 - a * a) * self._eight.noise_rad * self._rng.standard_normal()
-        self._queue.append(wanted + self._noise)
+        limit = vehicle.STEER_MAX_RAD
+        self._queue.append(min(max(wanted + self._noise, -limit), limit))  # a hand stops at full lock
         return self._eight.tau, self._queue.popleft()
 
 
