@@ -92,6 +92,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from testbed.dataset import load_dataset
+
+    dataset = load_dataset(*args.sources)
+    counts = dataset.maneuver_counts()
+    seconds = {m: 0.0 for m in counts}
+    for run, maneuver in zip(dataset, dataset.maneuvers, strict=True):
+        seconds[maneuver] += len(run.t) * run.dt
+    summary = {
+        "runs": len(dataset),
+        "rows": int(sum(len(run.t) for run in dataset)),
+        "dt_s": dataset.dt,
+        "maneuvers": {m: {"runs": counts[m], "simulated_s": seconds[m]} for m in sorted(counts)},
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['runs']} runs, {summary['rows']} rows, dt {dataset.dt * 1e3:.3f} ms; all files valid")
+        for m, row in summary["maneuvers"].items():
+            print(f"  {m:12s} {row['runs']:4d} runs  {row['simulated_s']:8.1f} s")
+    return 0
+
+
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from testbed.campaign import load_spec, run_campaign
 
@@ -220,6 +243,11 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--rrd", default=None, metavar="RUN.rrd", help="also stream a Rerun recording here")
     simulate.add_argument("--json", action="store_true", help="print one JSON object")
     simulate.set_defaults(handler=_cmd_simulate)
+
+    dataset = commands.add_parser("dataset", help="check a campaign directory or Parquet files and summarize them")
+    dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
+    dataset.add_argument("--json", action="store_true", help="print one JSON object")
+    dataset.set_defaults(handler=_cmd_dataset)
 
     campaign = commands.add_parser("campaign", help="run a campaign of maneuvers (TOML file or built-in name)")
     campaign.add_argument("config", metavar="CONFIG", help="campaign TOML file, or a built-in name such as table1")

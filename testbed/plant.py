@@ -218,6 +218,11 @@ class MujocoPlant(Plant):
         self._state = State(self._time(), x, y, theta, v, omega, delta)
         return self._state
 
+    @property
+    def rig(self) -> CarRig:
+        """The car's resolved joints, actuators and sensors in ``model`` (for code that drives ``data``)."""
+        return self._rig
+
     def knuckle_angles(self) -> tuple[float, float]:
         """(left, right) front knuckle angles, rad."""
         return self._rig.knuckles(self.data)

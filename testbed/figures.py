@@ -1,0 +1,120 @@
+"""Figures of datasets, written to files; nothing here opens a window or touches pyplot's global state.
+
+Each function builds a ``matplotlib.figure.Figure`` (rendered by the Agg canvas when saved), writes it
+atomically (temporary file, then rename) and returns the path. The format follows the file's suffix
+(``.png`` if none).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from testbed.dataset import Dataset
+from testbed.errors import DataError
+from testbed.trajectory import Trajectory, write_atomic
+
+_MAX_LEGEND_RUNS = 8
+_MIN_TAU_SPREAD = 1e-3  # below this, colour by run rather than by throttle
+_ROW_HEIGHT_IN = 3.4
+_WIDTH_IN = 15.0
+
+
+def campaign_overview(dataset: Dataset, path: str | Path, *, title: str | None = None, dpi: int = 110) -> Path:
+    """Write an overview of a dataset: one row per maneuver, with paths, speed and yaw rate.
+
+    Columns: (1) the x–y paths (equal aspect, start points dotted), (2) speed ``v`` against time, (3) yaw
+    rate ``omega`` against time. Each panel is titled with the maneuver and its number of runs. A row's
+    runs are coloured by their mean applied throttle (the row's colour bar on the right) or, when they
+    share one throttle, one colour per run; a maneuver with at most 8 runs gets a legend of run ids and
+    throttles. Lines are thin and translucent, so that hundreds of runs stay readable.
+
+    Args:
+        dataset: the runs to draw (at least one).
+        path: the file to write; its suffix picks the format (``.png`` if none).
+        title: the figure's title; default: the number of runs and the sample period.
+        dpi: resolution, dots per inch.
+
+    Returns:
+        ``path``, as a ``Path``.
+
+    Raises:
+        DataError: the dataset is empty.
+    """
+    if not len(dataset):
+        raise DataError("campaign_overview: the dataset has no runs to draw")
+    path = Path(path)
+    by_maneuver: dict[str, list[Trajectory]] = {}
+    for run, maneuver in zip(dataset, dataset.maneuvers, strict=True):
+        by_maneuver.setdefault(maneuver, []).append(run)
+    names = sorted(by_maneuver)
+    fig = Figure(figsize=(_WIDTH_IN, _ROW_HEIGHT_IN * len(names) + 0.6), layout="constrained")
+    axes = fig.subplots(len(names), 3, squeeze=False)
+    for row, name in zip(axes, names, strict=True):
+        _draw_row(fig, row, name, by_maneuver[name])
+    fig.suptitle(title or f"{len(dataset)} runs, {len(names)} maneuvers, dt = {dataset.dt * 1e3:.4g} ms")
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    write_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=dpi))
+    return path
+
+
+def _draw_row(fig: Figure, row: np.ndarray, name: str, runs: list[Trajectory]) -> None:
+    """Paths, speed and yaw rate of one maneuver's runs on the three axes of ``row``."""
+    heading = f"{name} ({len(runs)} run{'s' if len(runs) != 1 else ''})"
+    taus = np.array([run.inputs[:, 0].mean() for run in runs])
+    mappable = _throttle_scale(taus)
+    colours = _colours(len(runs)) if mappable is None else mappable.to_rgba(taus)
+    alpha = float(np.clip(3.0 / np.sqrt(len(runs)), 0.15, 0.9))
+    path_ax, speed_ax, yaw_ax = row
+    _lines(path_ax, [run.states[:, :2] for run in runs], colours, alpha)
+    starts = np.array([run.states[0, :2] for run in runs])
+    path_ax.scatter(starts[:, 0], starts[:, 1], s=10, c=colours, zorder=3)
+    path_ax.set_aspect("equal", adjustable="datalim")
+    _label(path_ax, f"{heading}: path", "x [m]", "y [m]")
+    _lines(speed_ax, [np.column_stack([run.t, run.states[:, 3]]) for run in runs], colours, alpha)
+    _label(speed_ax, f"{heading}: speed", "t [s]", "v [m/s]")
+    _lines(yaw_ax, [np.column_stack([run.t, run.states[:, 4]]) for run in runs], colours, alpha)
+    _label(yaw_ax, f"{heading}: yaw rate", "t [s]", "omega [rad/s]")
+    if mappable is not None:
+        fig.colorbar(mappable, ax=yaw_ax, label="mean throttle tau [-]", fraction=0.06, pad=0.02)
+    if len(runs) <= _MAX_LEGEND_RUNS:
+        handles = [Line2D([], [], color=c, lw=1.5) for c in colours]
+        labels = [f"{_short(run.run_id)}  tau {tau:.2f}" for run, tau in zip(runs, taus, strict=True)]
+        path_ax.legend(handles, labels, fontsize=7, loc="best", framealpha=0.8)
+
+
+def _lines(ax: Axes, curves: list[np.ndarray], colours: np.ndarray, alpha: float) -> None:
+    """Draw curves (each shape ``(n, 2)``) as one collection and rescale the axes to them."""
+    ax.add_collection(LineCollection(curves, colors=colours, linewidths=0.8, alpha=alpha))
+    ax.autoscale_view()
+
+
+def _label(ax: Axes, title: str, xlabel: str, ylabel: str) -> None:
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, lw=0.4, alpha=0.5)
+
+
+def _throttle_scale(taus: np.ndarray) -> ScalarMappable | None:
+    """Colour scale of the runs' mean throttles, or None when they (nearly) share one."""
+    if np.ptp(taus) < _MIN_TAU_SPREAD:
+        return None
+    return ScalarMappable(Normalize(taus.min(), taus.max()), colormaps["viridis"])
+
+
+def _colours(n: int) -> np.ndarray:
+    """One RGBA colour per run, shape ``(n, 4)``: qualitative for a few runs, else a sequence."""
+    return colormaps["tab10"](np.arange(n)) if n <= 10 else colormaps["viridis"](np.linspace(0.0, 0.9, n))
+
+
+def _short(run_id: str, width: int = 28) -> str:
+    return run_id if len(run_id) <= width else run_id[: width - 1] + "…"
