@@ -11,6 +11,8 @@ __version__ = "0.1.0"
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
 from testbed.analytic import BicycleSettings, KinematicBicyclePlant
+from testbed.campaign import CampaignSpec, load_spec, run_campaign
+from testbed.dataset import Dataset, load_dataset, split
 from testbed.errors import (
     ConfigError,
     DataError,
@@ -18,8 +20,11 @@ from testbed.errors import (
     PhysicsDivergenceError,
     SolverError,
 )
+from testbed.maneuvers import MANEUVERS, Maneuver, make_maneuver
 from testbed.model import NigelVariant, load_model
 from testbed.plant import MujocoPlant, Plant, State, make_plant, plant_types
+from testbed.simulate import simulate
+from testbed.trajectory import Trajectory
 
 __all__ = [
     "MANEUVERS",
