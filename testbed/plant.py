@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import logging
 import math
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -29,6 +30,20 @@ from testbed.model import CarRig, NigelVariant, load_model, model_hash
 
 STATE_NAMES = ("x", "y", "theta", "v", "omega", "delta")
 """Names of the state components, in ``State.as_array`` order."""
+
+_LOG = logging.getLogger("testbed.plant")
+
+
+def _route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to the ``testbed.plant`` logger instead of stdout and MUJOCO_LOG.TXT.
+
+    The plant detects divergence from MuJoCo's warning counters and raises ``PhysicsDivergenceError``
+    itself, so the printed warning only corrupts ``--json`` output and litters the working directory.
+    A handler the user installed is left alone.
+    """
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(lambda message: _LOG.debug("MuJoCo: %s", message))
+
 
 _DIVERGENCE_WARNINGS = (
     int(mujoco.mjtWarning.mjWARN_BADQPOS),
@@ -173,6 +188,7 @@ class MujocoPlant(Plant):
     def __init__(self, variant: NigelVariant | None = None):
         variant = variant or NigelVariant()
         super().__init__(variant)
+        _route_mujoco_warnings()
         self.model = load_model(variant)
         self.data = mujoco.MjData(self.model)
         self.substeps = variant.substeps
