@@ -117,3 +117,53 @@ class KinematicBicyclePlant(Plant):
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "speed_map": self.speed_map.to_dict()}
+
+
+def bicycle_rollout(initial: np.ndarray, inputs: np.ndarray, settings: BicycleSettings | None = None) -> np.ndarray:
+    """The kinematic-bicycle plant's equations for many runs at once (the same integration as
+    ``KinematicBicyclePlant``, vectorized over the batch; ``tests/test_analytic.py`` checks they agree).
+
+    Args:
+        initial: initial states (x, y, theta, v, delta), shape ``(w, 5)``, ``[m, m, rad, m/s, rad]``.
+        inputs: (tau, delta_cmd) per control step, shape ``(w, h, 2)``, ``[-, rad]``; saturated here as
+            the plant does.
+        settings: plant settings (wheelbase, speed lag, speed map, rate, substeps); defaults if None.
+
+    Returns:
+        states (x, y, theta, v, delta), shape ``(w, h + 1, 5)``; ``[:, 0]`` is ``initial``.
+    """
+    settings = settings or BicycleSettings()
+    speed_map = vehicle.SpeedMap(np.array(settings.speed_map_tau), np.array(settings.speed_map_mps))
+    period = 1.0 / settings.control_rate_hz
+    h = period / settings.substeps
+    inv_l = 1.0 / settings.wheelbase_m
+    lag = settings.speed_lag_s
+    slew = vehicle.STEER_SLEW_RADPS
+    inputs = np.asarray(inputs, dtype=float)
+    tau = np.clip(inputs[..., 0], -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
+    command = np.clip(inputs[..., 1], -vehicle.STEER_MAX_RAD, vehicle.STEER_MAX_RAD)
+    v_targets = speed_map.speed(tau)
+    out = np.empty((inputs.shape[0], inputs.shape[1] + 1, 5))
+    out[:, 0] = initial
+    x, y, theta, v0, d0 = (np.array(initial[:, i], dtype=float) for i in range(5))
+    for k in range(inputs.shape[1]):
+        v_target, d_cmd = v_targets[:, k], command[:, k]
+        rate = np.copysign(slew, d_cmd - d0)
+        reach = np.abs(d_cmd - d0) / slew
+
+        def speed_steer(s: float, v0=v0, d0=d0, v_target=v_target, d_cmd=d_cmd, rate=rate, reach=reach):
+            v = v_target + (v0 - v_target) * math.exp(-s / lag)
+            return v, v * np.tan(np.where(s >= reach, d_cmd, d0 + rate * s)) * inv_l
+
+        for j in range(settings.substeps):
+            (va, wa), (vm, wm), (vb, wb) = (speed_steer(j * h + f * h) for f in (0.0, 0.5, 1.0))
+            th2 = theta + h / 2 * wa
+            th3 = theta + h / 2 * wm
+            th4 = theta + h * wm
+            x = x + h / 6 * (va * np.cos(theta) + 2 * vm * np.cos(th2) + 2 * vm * np.cos(th3) + vb * np.cos(th4))
+            y = y + h / 6 * (va * np.sin(theta) + 2 * vm * np.sin(th2) + 2 * vm * np.sin(th3) + vb * np.sin(th4))
+            theta = theta + h / 6 * (wa + 4 * wm + wb)
+        v0 = v_target + (v0 - v_target) * math.exp(-period / lag)
+        d0 = np.where(period >= reach, d_cmd, d0 + rate * period)
+        out[:, k + 1] = np.column_stack([x, y, theta, v0, d0])
+    return out

@@ -9,6 +9,7 @@ import pytest
 from conftest import constant, drive
 
 from testbed import BicycleSettings, ConfigError, KinematicBicyclePlant, vehicle
+from testbed.analytic import bicycle_rollout
 from testbed.calibration import fit_circle
 
 
@@ -52,3 +53,18 @@ def test_bad_settings_are_refused_by_name() -> None:
         BicycleSettings(speed_lag_s=0.0)
     with pytest.raises(ConfigError, match="speed_map"):
         BicycleSettings(speed_map_mps=(0.1, 0.05, *vehicle.SPEED_TABLE_MPS[2:]))
+
+
+def test_batch_rollout_equals_the_plant_step_by_step() -> None:
+    """The vectorized rollout used for prediction against the plant, run by run."""
+    rng = np.random.default_rng(4)
+    settings = BicycleSettings(speed_lag_s=0.15)
+    initial = np.column_stack([rng.normal(size=(6, 3)), rng.uniform(0, 0.2, 6), rng.uniform(-0.5, 0.5, 6)])
+    inputs = np.stack([np.column_stack([rng.uniform(-1.2, 1.2, 40), rng.uniform(-0.7, 0.7, 40)]) for _ in range(6)])
+    batch = bicycle_rollout(initial, inputs, settings)
+    for w in range(6):
+        plant = KinematicBicyclePlant(settings)
+        x, y, theta, v, delta = initial[w]
+        plant.reset(x=x, y=y, theta=theta, v=v, delta=delta)
+        states = drive(plant, inputs[w])[:, [0, 1, 2, 3, 5]]
+        np.testing.assert_allclose(batch[w, 1:], states, rtol=1e-12, atol=1e-12)
