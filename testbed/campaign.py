@@ -303,7 +303,7 @@ def _recorder(path: Path, run_id: str, maneuver: Any) -> Iterator[Any]:
     """A Rerun recorder streaming to a partial file, renamed onto ``path`` when the run completes."""
     from testbed.recording import RunRecorder
 
-    partial = path.with_name(path.name + ".partial")
+    partial = path.with_name(path.stem + ".partial.rrd")
     track = maneuver.track().xy if hasattr(maneuver, "track") else None
     path.parent.mkdir(parents=True, exist_ok=True)
     with RunRecorder(partial, run_id=run_id, track_xy=track) as recorder:
@@ -402,7 +402,7 @@ def _open_manifest(spec: CampaignSpec, out: Path, rrd: bool) -> dict[str, Any]:
     path = out / "manifest.json"
     for folder in (out, out / "data", out / "rrd"):
         cleanup_temporaries(folder)
-    for partial in (out / "rrd").glob("*.partial") if (out / "rrd").is_dir() else ():
+    for partial in (out / "rrd").glob("*.partial.rrd") if (out / "rrd").is_dir() else ():
         partial.unlink()
     old: dict[str, Any] = {}
     if path.exists():

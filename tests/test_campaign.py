@@ -230,3 +230,20 @@ def test_missing_campaign_file_exit_2_from_the_console(tmp_path: Path) -> None:
     assert out.returncode == 2
     assert "no such file, and not a built-in campaign (table1)" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_rrd_campaign_writes_a_verified_recording_per_run(reference: Path, tmp_path: Path) -> None:
+    from testbed.recording import read_recording, verify_rrd
+
+    out = tmp_path / "rrd"
+    result = run_campaign(load_spec(_write(tmp_path, SMALL)), out, workers=2, rrd=True, overview=False)
+    assert result.succeeded == 8
+    assert _hashes(out) == _hashes(reference), "recording does not change the data"
+    manifest = json.loads((out / "manifest.json").read_text())
+    for run in manifest["runs"]:
+        path = out / run["rrd"]
+        verify_rrd(path)
+        rows = read_recording(path)
+        assert rows["signals/v"] == rows["signals/tau"] == rows["map/car"] == run["rows"]
+        assert ("map/track" in rows) == (run["maneuver"] == "eight")
+    assert not list((out / "rrd").glob("*.partial.rrd"))
