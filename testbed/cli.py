@@ -115,6 +115,30 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_lifting(args: argparse.Namespace) -> int:
+    from testbed import lie
+    from testbed.lifting import describe_dictionaries
+
+    if args.derive:
+        if args.system not in lie.SYSTEMS:
+            raise ConfigError(f"unknown system {args.system!r}; valid systems: {', '.join(lie.SYSTEMS)}")
+        derivation = lie.derive(lie.SYSTEMS[args.system]())
+        if args.json:
+            print(json.dumps(derivation.to_dict(n_samples=200, seed=0)))
+        else:
+            print(lie.derivation_report(derivation))
+        return 0
+    dictionaries = describe_dictionaries()
+    if args.json:
+        print(json.dumps({"dictionaries": dictionaries}))
+        return 0
+    for d in dictionaries:
+        params = ", ".join(f"{k}={v['default']}" for k, v in d["parameters"].items()) or "no parameters"
+        size = d["n_features"] if d["n_features"] is not None else "depends"
+        print(f"{d['name']:10s} N={size!s:3s} ({params}) {d['summary']}")
+    return 0
+
+
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from testbed.campaign import load_spec, run_campaign
 
@@ -248,6 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
     dataset.add_argument("--json", action="store_true", help="print one JSON object")
     dataset.set_defaults(handler=_cmd_dataset)
+
+    lifting = commands.add_parser("lifting", help="list the lifting dictionaries, or derive the Lie-bracket one")
+    lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")
+    lifting.add_argument("--system", default="ackermann", help="system to derive (ackermann, unicycle)")
+    lifting.add_argument("--json", action="store_true", help="print one JSON object")
+    lifting.set_defaults(handler=_cmd_lifting)
 
     campaign = commands.add_parser("campaign", help="run a campaign of maneuvers (TOML file or built-in name)")
     campaign.add_argument("config", metavar="CONFIG", help="campaign TOML file, or a built-in name such as table1")

@@ -1,0 +1,613 @@
+"""Symbolic controllability of driftless systems and the lifting functions it suggests (DESIGN.md §6).
+
+A driftless control-affine system q' = sum_i g_i(q) u_i (paper eqs. 1-3) is given by its control vector
+fields, or by velocity constraints A(q) q' = 0 whose null space the fields span (``admissible_fields``).
+``derive`` closes the fields under the Lie bracket [f, g] = (dg/dq) f - (df/dq) g, level by level, keeping
+each new bracket only if it is not in the span (over functions of q) of the fields kept before it, and
+evaluates the Lie algebra rank condition (LARC) symbolically; ``check_rank`` evaluates it numerically at
+sampled configurations. The derivation's candidate lifting functions (paper §4.2, eq. 17) are the distinct
+non-constant components of the fields, up to sign and constant factors, and the components of the drive
+field times the speed v (that is, the velocities the drive produces).
+
+Two systems are ready-made: ``ackermann_car`` (q = (x, y, theta, delta), paper eqs. 11-16, with the
+corrections of DESIGN.md §6) and ``unicycle`` (q = (x, y, theta)). ``derivation_report`` prints a
+derivation; ``Derivation.to_dict`` is its JSON form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import sympy as sp
+
+from testbed import vehicle
+from testbed.errors import ConfigError
+
+X, Y, THETA, DELTA, V = sp.symbols("x y theta delta v", real=True)
+"""The symbols of the car's state: positions (m), heading (rad), steering angle (rad), speed (m/s)."""
+L = sp.Symbol("L", positive=True)
+"""The wheelbase symbol (m)."""
+
+Field = sp.ImmutableMatrix
+"""A vector field: a column matrix of expressions in the coordinates, shape ``(n, 1)``."""
+
+
+def _column(values: Any, n: int, what: str) -> Field:
+    try:
+        column = sp.ImmutableMatrix(values)
+    except (ValueError, TypeError, sp.SympifyError) as error:
+        raise ConfigError(f"{what} must be a column of {n} expressions, got {values!r} ({error})") from None
+    if column.shape != (n, 1):
+        raise ConfigError(f"{what} must be a column of {n} expressions (shape ({n}, 1)), got shape {column.shape}")
+    return column
+
+
+def _is_zero(expr: sp.Expr) -> bool:
+    return sp.simplify(expr) == 0
+
+
+def _simplify(field: sp.MatrixBase) -> Field:
+    return sp.ImmutableMatrix(field.applyfunc(sp.simplify))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
+class ControlSystem:
+    """A driftless control-affine system q' = sum_i g_i(q) u_i, with the constraints it satisfies.
+
+    Attributes:
+        name: a short name (``"ackermann"``).
+        coordinates: the configuration coordinates q, ``n`` distinct sympy symbols.
+        fields: the control vector fields g_i, each a column of ``n`` expressions in ``coordinates`` and
+            ``parameters``.
+        field_names: a name per field; default ``g1, g2, ...``.
+        inputs: what drives each field, in words with units (``"v [m/s]"``); default empty strings.
+        drive: index into ``fields`` of the field driven by the speed ``speed``, or None.
+        speed: the speed symbol v (its products with the drive field are lifting candidates).
+        constraints: A(q), shape ``(r, n)``, with A(q) g_i(q) = 0 for every field; None if not given.
+        parameters: value of each free parameter symbol (the wheelbase ``L``, m).
+        bounds: ``(low, high)`` per coordinate: where ``check_rank`` samples configurations.
+        notes: remarks printed with the derivation (where the paper differs).
+
+    Raises:
+        ConfigError: a field of the wrong shape or in unknown symbols, a field that violates a constraint
+            row (the message names both), a bad ``drive`` index, bounds of the wrong length or empty.
+    """
+
+    name: str
+    coordinates: tuple[sp.Symbol, ...]
+    fields: tuple[Field, ...]
+    field_names: tuple[str, ...] = ()
+    inputs: tuple[str, ...] = ()
+    drive: int | None = None
+    speed: sp.Symbol = V
+    constraints: sp.ImmutableMatrix | None = None
+    parameters: Mapping[sp.Symbol, float] = dataclasses.field(default_factory=dict)
+    bounds: tuple[tuple[float, float], ...] = ()
+    notes: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        coordinates = tuple(self.coordinates)
+        n = len(coordinates)
+        if n == 0 or len(set(coordinates)) != n or not all(isinstance(c, sp.Symbol) for c in coordinates):
+            raise ConfigError(f"'coordinates' must be distinct sympy symbols, got {coordinates!r}")
+        fields = tuple(_column(g, n, f"field {k + 1}") for k, g in enumerate(self.fields))
+        if not fields:
+            raise ConfigError("'fields' must hold at least one vector field, got none")
+        names = tuple(self.field_names) or tuple(f"g{k + 1}" for k in range(len(fields)))
+        inputs = tuple(self.inputs) or ("",) * len(fields)
+        for what, values in (("field_names", names), ("inputs", inputs)):
+            if len(values) != len(fields):
+                raise ConfigError(f"{what!r} must have one entry per field ({len(fields)}), got {len(values)}")
+        known = set(coordinates) | set(self.parameters)
+        for name, g in zip(names, fields, strict=True):
+            unknown = g.free_symbols - known
+            if unknown:
+                raise ConfigError(f"field {name}: unknown symbols {sorted(map(str, unknown))}; declare them")
+        if self.drive is not None and not 0 <= self.drive < len(fields):
+            raise ConfigError(f"'drive' must index a field (0..{len(fields) - 1}) or be None, got {self.drive}")
+        bounds = tuple((float(lo), float(hi)) for lo, hi in self.bounds) or ((-1.0, 1.0),) * n
+        if len(bounds) != n or not all(lo < hi for lo, hi in bounds):
+            raise ConfigError(f"'bounds' must be {n} (low, high) pairs with low < high, got {self.bounds!r}")
+        constraints = None
+        if self.constraints is not None:
+            constraints = sp.ImmutableMatrix(self.constraints)
+            if constraints.cols != n:
+                raise ConfigError(f"'constraints' must have {n} columns (one per coordinate), got {constraints.cols}")
+            residual = constraint_residuals(constraints, fields)
+            for row in range(residual.rows):
+                for k in range(residual.cols):
+                    if residual[row, k] != 0:
+                        raise ConfigError(
+                            f"field {names[k]} violates constraint row {row + 1} {list(constraints.row(row))}: "
+                            f"that row times {names[k]} is {residual[row, k]}, expected 0"
+                        )
+        object.__setattr__(self, "coordinates", coordinates)
+        object.__setattr__(self, "fields", fields)
+        object.__setattr__(self, "field_names", names)
+        object.__setattr__(self, "inputs", inputs)
+        object.__setattr__(self, "bounds", bounds)
+        object.__setattr__(self, "constraints", constraints)
+        object.__setattr__(self, "parameters", dict(self.parameters))
+
+    @classmethod
+    def from_constraints(
+        cls,
+        name: str,
+        coordinates: Sequence[sp.Symbol],
+        constraints: Any,
+        *,
+        drive: int | None = None,
+        parameters: Mapping[sp.Symbol, float] | None = None,
+        bounds: tuple[tuple[float, float], ...] = (),
+        notes: tuple[str, ...] = (),
+    ) -> ControlSystem:
+        """The system whose fields are ``admissible_fields(constraints, coordinates)``; options as the class."""
+        return cls(
+            name=name,
+            coordinates=tuple(coordinates),
+            fields=admissible_fields(constraints, coordinates),
+            constraints=constraints,
+            drive=drive,
+            parameters=parameters or {},
+            bounds=bounds,
+            notes=notes,
+        )
+
+
+def admissible_fields(constraints: Any, coordinates: Sequence[sp.Symbol]) -> tuple[Field, ...]:
+    """A basis of the null space of A(q): the velocity directions the constraints allow (paper eq. 2).
+
+    Each basis vector is simplified and multiplied by the common denominator of its entries (tangents
+    written as sin/cos first), so it is defined wherever A is: the car's raw basis divides by tan(delta)
+    and would be singular when driving straight. The basis spans the same distribution as any other (the
+    paper's g1, g2 included) but its fields are scaled differently, so their brackets differ by terms in
+    the span.
+
+    Args:
+        constraints: A(q), shape ``(r, n)``, rows independent for generic q.
+        coordinates: q, ``n`` symbols.
+
+    Returns:
+        ``n - rank(A)`` fields, each shape ``(n, 1)``.
+    """
+    matrix = sp.Matrix(constraints)
+    if matrix.cols != len(coordinates):
+        raise ConfigError(f"'constraints' must have {len(coordinates)} columns, got {matrix.cols}")
+    basis = []
+    for vector in matrix.nullspace(simplify=True):
+        entries = [
+            sp.together(sp.simplify(e).replace(sp.tan, lambda a: sp.sin(a) / sp.cos(a)).replace(sp.cot, _cot))
+            for e in vector
+        ]
+        denominator = sp.lcm_list([sp.fraction(e)[1] for e in entries])
+        basis.append(_simplify(sp.Matrix([sp.cancel(e * denominator) for e in entries])))
+    return tuple(basis)
+
+
+def _cot(a: sp.Expr) -> sp.Expr:
+    return sp.cos(a) / sp.sin(a)
+
+
+def constraint_residuals(constraints: Any, fields: Sequence[Field]) -> sp.ImmutableMatrix:
+    """A(q) [g_1 ... g_k], simplified, shape ``(r, k)``: all zero when every field satisfies every row."""
+    return _simplify(sp.Matrix(constraints) * sp.Matrix.hstack(*fields))
+
+
+def lie_bracket(f: Field, g: Field, coordinates: Sequence[sp.Symbol]) -> Field:
+    """The Lie bracket [f, g] = (dg/dq) f - (df/dq) g, simplified, shape ``(n, 1)``."""
+    q = sp.Matrix(coordinates)
+    return _simplify(sp.Matrix(g).jacobian(q) * sp.Matrix(f) - sp.Matrix(f).jacobian(q) * sp.Matrix(g))
+
+
+def in_span(field: Field, fields: Sequence[Field]) -> bool:
+    """Whether ``field`` is in the span of ``fields`` over functions of q (for generic q).
+
+    Decided by the Gram determinant det(M^T M) of M = [fields, field] simplifying to zero (the fields
+    themselves assumed independent); with as many fields as coordinates the span is everything.
+    """
+    if all(_is_zero(e) for e in field):
+        return True
+    if not fields:
+        return False
+    if len(fields) >= field.rows:
+        return True
+    matrix = sp.Matrix.hstack(*fields, field)
+    gram = matrix if matrix.rows == matrix.cols else matrix.T * matrix
+    return _is_zero(gram.det(method="berkowitz"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """A candidate lifting function: ``expression`` (in the coordinates, the speed and the parameters)
+    and where it came from (``"g4[x]"``: the x component of g4; ``"v*g2[x]"``: that times the speed)."""
+
+    expression: sp.Expr
+    source: str
+
+    @property
+    def name(self) -> str:
+        """The expression as sympy prints it, e.g. ``"sin(theta)/(L*cos(delta)**2)"``."""
+        return str(self.expression)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Derivation:
+    """The fields and brackets of a system, its rank, and the lifting candidates they give.
+
+    Attributes:
+        system: the system derived.
+        names: a name per kept field (the system's names, then ``g<k>`` continuing the numbering).
+        labels: how each kept field was made (``"g2"``, ``"[g1, g2]"``, ``"[g2, g3]"``).
+        fields: the kept fields, each shape ``(n, 1)``, independent for generic q.
+        dropped: ``(label, field)`` of each bracket computed and dropped (zero or in the span of the
+            fields kept before it).
+        determinant: det[g_1 ... g_n], simplified, when ``n`` fields were kept; None otherwise.
+        candidates: the candidate lifting functions, in the order described by ``lifting_candidates``.
+    """
+
+    system: ControlSystem
+    names: tuple[str, ...]
+    labels: tuple[str, ...]
+    fields: tuple[Field, ...]
+    dropped: tuple[tuple[str, Field], ...]
+    determinant: sp.Expr | None
+    candidates: tuple[Candidate, ...]
+
+    @property
+    def matrix(self) -> sp.ImmutableMatrix:
+        """[g_1 ... g_k], shape ``(n, k)``."""
+        return sp.ImmutableMatrix(sp.Matrix.hstack(*self.fields))
+
+    @property
+    def rank(self) -> int:
+        """Generic rank of the Lie algebra (the number of independent fields kept)."""
+        return len(self.fields)
+
+    @property
+    def full_rank(self) -> bool:
+        """Whether the LARC holds for generic q: the fields span all ``n`` directions."""
+        return self.rank == len(self.system.coordinates)
+
+    def compile(self) -> Callable[[np.ndarray], np.ndarray]:
+        """The field matrix as numpy code: configurations ``(m, n)`` -> ``(m, n, k)``, parameters bound."""
+        system = self.system
+        flat = compile_functions(list(self.matrix), system.coordinates, system.parameters)
+        n, k = self.matrix.shape
+        return lambda q: flat(q).reshape(-1, n, k)
+
+    def to_dict(self, *, n_samples: int = 0, seed: int = 0) -> dict[str, Any]:
+        """JSON-ready: expressions as strings (sympy syntax), parameters as floats; with ``n_samples`` > 0
+        also ``"numeric"``: ``check_rank``'s summary (``n_samples``, ``seed``, ``full_rank_samples``,
+        ``min_singular_value``)."""
+        system = self.system
+        data = {
+            "system": system.name,
+            "coordinates": [str(c) for c in system.coordinates],
+            "parameters": {str(k): float(v) for k, v in system.parameters.items()},
+            "constraints": None
+            if system.constraints is None
+            else [[str(e) for e in row] for row in system.constraints.tolist()],
+            "fields": [
+                {"name": name, "label": label, "components": [str(e) for e in field]}
+                for name, label, field in zip(self.names, self.labels, self.fields, strict=True)
+            ],
+            "dropped": [{"label": label, "components": [str(e) for e in field]} for label, field in self.dropped],
+            "rank": self.rank,
+            "dimension": len(system.coordinates),
+            "full_rank": self.full_rank,
+            "determinant": None if self.determinant is None else str(self.determinant),
+            "candidates": [{"name": c.name, "source": c.source} for c in self.candidates],
+            "notes": list(system.notes),
+        }
+        if n_samples > 0:
+            check = check_rank(self, n_samples=n_samples, seed=seed)
+            data["numeric"] = {
+                "n_samples": n_samples,
+                "seed": seed,
+                "full_rank_samples": int((check.ranks == len(system.coordinates)).sum()),
+                "min_singular_value": float(check.min_singular_values.min()),
+            }
+        return data
+
+
+def derive(system: ControlSystem, *, max_depth: int = 3) -> Derivation:
+    """Close the system's fields under Lie brackets and collect the lifting candidates.
+
+    Level 1 brackets the given fields pairwise ([g_i, g_j], i < j); level d > 1 brackets each given field
+    with each field kept at level d - 1 ([g_i, h]). Left-normed brackets of the generators span the Lie
+    algebra, and dropping a bracket in the span of earlier ones loses nothing (over functions of q). Each
+    bracket is kept only if it is not zero and not in the span of the fields kept before it; the closure
+    stops when ``n`` fields are kept or after ``max_depth`` levels. For the car this gives
+    g3 = [g1, g2] and g4 = [g2, g3], and drops [g1, g3] = 2 tan(delta) g3 (the paper's "g4").
+
+    Args:
+        system: the system.
+        max_depth: most bracket levels (bracket length - 1), >= 0.
+
+    Returns:
+        The derivation.
+
+    Raises:
+        ConfigError: ``max_depth`` negative.
+    """
+    if max_depth < 0:
+        raise ConfigError(f"'max_depth' must be >= 0, got {max_depth}")
+    q = system.coordinates
+    n = len(q)
+    names, labels, fields = [], [], []
+    dropped: list[tuple[str, Field]] = []
+    for name, g in zip(system.field_names, system.fields, strict=True):
+        if in_span(g, fields):
+            dropped.append((name, g))
+        else:
+            names.append(name)
+            labels.append(name)
+            fields.append(g)
+    base = list(zip(names, fields, strict=True))
+    level = list(base)
+    for depth in range(1, max_depth + 1):
+        if len(fields) >= n or not level:
+            break
+        if depth == 1:
+            pairs = [(a, b) for i, a in enumerate(base) for b in base[i + 1 :]]
+        else:
+            pairs = [(a, b) for b in level for a in base]
+        level = []
+        for (name_a, a), (name_b, b) in pairs:
+            if len(fields) >= n:
+                break
+            label = f"[{name_a}, {name_b}]"
+            bracket = lie_bracket(a, b, q)
+            if in_span(bracket, fields):
+                dropped.append((label, bracket))
+                continue
+            name = f"g{len(fields) + 1}"
+            names.append(name)
+            labels.append(label)
+            fields.append(bracket)
+            level.append((name, bracket))
+    determinant = None
+    if len(fields) == n:
+        determinant = sp.simplify(sp.Matrix.hstack(*fields).det(method="berkowitz"))
+    return Derivation(
+        system=system,
+        names=tuple(names),
+        labels=tuple(labels),
+        fields=tuple(fields),
+        dropped=tuple(dropped),
+        determinant=determinant,
+        candidates=lifting_candidates(system, names, fields),
+    )
+
+
+def _normalized(expr: sp.Expr) -> sp.Expr:
+    expr = sp.simplify(expr)
+    return -expr if expr.could_extract_minus_sign() else expr
+
+
+def lifting_candidates(system: ControlSystem, names: Sequence[str], fields: Sequence[Field]) -> tuple[Candidate, ...]:
+    """The candidate lifting functions of a set of fields (paper §4.2: "the terms in the G(q) matrix").
+
+    In order: the components of each field (fields in order, components in coordinate order), then the
+    speed times each component of the drive field (the velocities q' = v g_drive). Kept only if not
+    constant and not a constant multiple of a coordinate, the speed, or an earlier candidate; the sign
+    is normalized so the expression does not start with a minus. Constant factors such as 1/L are kept.
+
+    Returns:
+        The candidates; their ``name`` is the sympy string.
+    """
+    state = set(system.coordinates) | {system.speed}
+    kept: list[Candidate] = []
+
+    def duplicate(expr: sp.Expr) -> bool:
+        # Constant multiples depend on the same variables: compare only those (simplify is slow).
+        variables = expr.free_symbols & state
+        others = [c.expression for c in kept] + sorted(state, key=str)
+        return any(
+            (other.free_symbols & state) == variables and not (sp.simplify(expr / other).free_symbols & state)
+            for other in others
+        )
+
+    def offer(expr: sp.Expr, source: str) -> None:
+        expr = _normalized(expr)
+        if expr.free_symbols & state and not duplicate(expr):
+            kept.append(Candidate(expr, source))
+
+    for name, field in zip(names, fields, strict=True):
+        for coordinate, component in zip(system.coordinates, field, strict=True):
+            offer(component, f"{name}[{coordinate}]")
+    if system.drive is not None:
+        drive = system.field_names[system.drive]
+        for coordinate, component in zip(system.coordinates, system.fields[system.drive], strict=True):
+            if component != 0:
+                offer(system.speed * component, f"{system.speed}*{drive}[{coordinate}]")
+    return tuple(kept)
+
+
+def compile_functions(
+    expressions: Sequence[sp.Expr], symbols: Sequence[sp.Symbol], parameters: Mapping[sp.Symbol, float] | None = None
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Expressions as vectorized numpy code (``sympy.lambdify``, common subexpressions shared).
+
+    Args:
+        expressions: ``k`` expressions in ``symbols`` and the keys of ``parameters``.
+        symbols: the ``m`` symbols, in the column order of the argument.
+        parameters: the value of each other free symbol, bound at compile time.
+
+    Returns:
+        ``f(values)``: ``values`` shape ``(rows, m)`` -> shape ``(rows, k)``, float64; constant expressions
+        are broadcast over the rows.
+
+    Raises:
+        ConfigError: an expression has a free symbol that is neither in ``symbols`` nor in ``parameters``.
+    """
+    parameters = dict(parameters or {})
+    symbols = tuple(symbols)
+    exprs = [sp.sympify(e) for e in expressions]
+    free = set().union(*(e.free_symbols for e in exprs)) if exprs else set()
+    unknown = free - set(symbols) - set(parameters)
+    if unknown:
+        raise ConfigError(f"expressions use unbound symbols {sorted(map(str, unknown))}; pass their values")
+    names = tuple(parameters)
+    function = sp.lambdify(symbols + names, exprs, modules="numpy", cse=True)
+    values = tuple(float(parameters[p]) for p in names)
+    m = len(symbols)
+
+    def evaluate(points: np.ndarray) -> np.ndarray:
+        points = np.asarray(points, dtype=float)
+        if points.ndim != 2 or points.shape[1] != m:
+            raise ConfigError(f"values must have shape (rows, {m}), got {points.shape}")
+        rows = points.shape[0]
+        out = np.empty((rows, len(exprs)))
+        if exprs:
+            for k, column in enumerate(function(*points.T, *values)):
+                out[:, k] = column
+        return out
+
+    return evaluate
+
+
+def sample_configurations(system: ControlSystem, n: int, *, rng: np.random.Generator) -> np.ndarray:
+    """``n`` configurations drawn uniformly in the system's bounds, shape ``(n, len(coordinates))``."""
+    low, high = np.array(system.bounds).T
+    return rng.uniform(low, high, size=(n, len(low)))
+
+
+@dataclasses.dataclass(frozen=True)
+class RankCheck:
+    """The field matrix evaluated at sampled configurations.
+
+    Attributes:
+        configurations: where, shape ``(m, n)``.
+        ranks: numeric rank there, shape ``(m,)``.
+        min_singular_values: smallest singular value of the field matrix there, shape ``(m,)``.
+    """
+
+    configurations: np.ndarray
+    ranks: np.ndarray
+    min_singular_values: np.ndarray
+
+
+def check_rank(derivation: Derivation, *, n_samples: int = 200, seed: int = 0, rtol: float = 1e-9) -> RankCheck:
+    """The LARC evaluated numerically at ``n_samples`` configurations sampled in the system's bounds.
+
+    Args:
+        derivation: the derivation whose field matrix is checked.
+        n_samples: number of configurations, >= 1.
+        seed: seed of the ``numpy.random.Generator`` that samples them.
+        rtol: a singular value below ``rtol`` times the largest counts as zero.
+
+    Returns:
+        The ranks and smallest singular values.
+    """
+    if n_samples < 1:
+        raise ConfigError(f"'n_samples' must be >= 1, got {n_samples}")
+    q = sample_configurations(derivation.system, n_samples, rng=np.random.default_rng(seed))
+    singular = np.linalg.svd(derivation.compile()(q), compute_uv=False)
+    ranks = (singular > rtol * singular[:, :1]).sum(axis=1)
+    return RankCheck(configurations=q, ranks=ranks, min_singular_values=singular[:, -1])
+
+
+def _vector(field: Field) -> str:
+    return "(" + ", ".join(str(e) for e in field) + ")"
+
+
+def derivation_report(derivation: Derivation, *, n_samples: int = 200, seed: int = 0) -> str:
+    """A printable account of a derivation: constraints, fields, brackets, rank (symbolic and at
+    ``n_samples`` configurations sampled with ``seed``), candidates and notes."""
+    system = derivation.system
+    coordinates = ", ".join(map(str, system.coordinates))
+    params = ", ".join(f"{k} = {v:g}" for k, v in system.parameters.items())
+    lines = [f"system {system.name}: q = ({coordinates})" + (f", {params}" if params else "")]
+    if system.constraints is not None:
+        lines.append("constraints A(q) q' = 0, rows:")
+        lines += [f"  {list(row)}" for row in system.constraints.tolist()]
+    lines.append("fields:")
+    inputs = dict(zip(system.field_names, system.inputs, strict=True))
+    for name, label, field in zip(derivation.names, derivation.labels, derivation.fields, strict=True):
+        how = f" = {label}" if label != name else ""
+        driven = f"  (input {inputs[name]})" if inputs.get(name) else ""
+        lines.append(f"  {name}{how} = {_vector(field)}{driven}")
+    for label, field in derivation.dropped:
+        lines.append(f"  dropped {label} = {_vector(field)}: in the span of the fields before it")
+    n = len(system.coordinates)
+    lines.append(
+        f"Lie algebra rank (generic): {derivation.rank} of {n}; LARC {'holds' if derivation.full_rank else 'fails'}"
+    )
+    if derivation.determinant is not None:
+        lines.append(f"  det[{' '.join(derivation.names)}] = {derivation.determinant}")
+    check = check_rank(derivation, n_samples=n_samples, seed=seed)
+    full = int((check.ranks == n).sum())
+    lines.append(
+        f"  numerically: rank {n} at {full} of {n_samples} sampled configurations (seed {seed}); "
+        f"smallest singular value {check.min_singular_values.min():.3g}"
+    )
+    lines.append("candidate lifting functions:")
+    lines += [f"  {c.name}    from {c.source}" for c in derivation.candidates]
+    if system.notes:
+        lines.append("notes:")
+        lines += [f"  {note}" for note in system.notes]
+    return "\n".join(lines)
+
+
+PAPER_NOTES = (
+    "the paper's eq. (14) adds a row (0 0 0 1) to A(q); g1 = (0, 0, 0, 1) violates it (A g1 = 1).",
+    "the paper's eq. (16) reads cos^2(theta) in g3 and g4 where the derivation gives cos^2(delta).",
+    "the paper writes g4 = [g1, g3]; that bracket is 2 tan(delta) g3, parallel to g3; g4 is [g2, g3].",
+)
+
+
+def ackermann_car(wheelbase: float = vehicle.WHEELBASE_M) -> ControlSystem:
+    """The kinematic Ackermann car (paper eqs. 11-15): q = (x, y, theta, delta).
+
+    Fields: steering g1 = (0, 0, 0, 1) (input: steering rate, rad/s) and drive
+    g2 = (cos theta, sin theta, tan(delta)/L, 0) (input: rear-axle speed v, m/s). Constraints: no side
+    slip of the rear axle, (-sin theta, cos theta, 0, 0), and of the front axle,
+    (-sin(theta + delta), cos(theta + delta), L cos delta, 0).
+
+    Args:
+        wheelbase: L, m, > 0.
+    """
+    if not (math.isfinite(wheelbase) and wheelbase > 0):
+        raise ConfigError(f"'wheelbase' must be a positive length in m, got {wheelbase}")
+    return ControlSystem(
+        name="ackermann",
+        coordinates=(X, Y, THETA, DELTA),
+        fields=(
+            sp.ImmutableMatrix([0, 0, 0, 1]),
+            sp.ImmutableMatrix([sp.cos(THETA), sp.sin(THETA), sp.tan(DELTA) / L, 0]),
+        ),
+        inputs=("steering rate [rad/s]", "v [m/s]"),
+        drive=1,
+        constraints=sp.ImmutableMatrix(
+            [
+                [-sp.sin(THETA), sp.cos(THETA), 0, 0],
+                [-sp.sin(THETA + DELTA), sp.cos(THETA + DELTA), L * sp.cos(DELTA), 0],
+            ]
+        ),
+        parameters={L: wheelbase},
+        bounds=((-5.0, 5.0), (-5.0, 5.0), (-math.pi, math.pi), (-vehicle.STEER_MAX_RAD, vehicle.STEER_MAX_RAD)),
+        notes=PAPER_NOTES,
+    )
+
+
+def unicycle() -> ControlSystem:
+    """The unicycle: q = (x, y, theta), drive g1 = (cos theta, sin theta, 0), turn g2 = (0, 0, 1);
+    constraint: no side slip, (-sin theta, cos theta, 0)."""
+    return ControlSystem(
+        name="unicycle",
+        coordinates=(X, Y, THETA),
+        fields=(sp.ImmutableMatrix([sp.cos(THETA), sp.sin(THETA), 0]), sp.ImmutableMatrix([0, 0, 1])),
+        inputs=("v [m/s]", "yaw rate [rad/s]"),
+        drive=0,
+        constraints=sp.ImmutableMatrix([[-sp.sin(THETA), sp.cos(THETA), 0]]),
+        bounds=((-5.0, 5.0), (-5.0, 5.0), (-math.pi, math.pi)),
+    )
+
+
+SYSTEMS: Mapping[str, Callable[[], ControlSystem]] = {"ackermann": ackermann_car, "unicycle": unicycle}
+"""The ready-made systems by name (for ``testbed lifting --derive``)."""
