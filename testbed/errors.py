@@ -24,3 +24,7 @@ class PhysicsDivergenceError(RuntimeError):
 
 class SolverError(RuntimeError):
     """An optimization solver failed where the caller asked for failures to raise."""
+
+
+class NotFittedError(ValueError, AttributeError):
+    """An estimator (lifting dictionary, Koopman model) is used before ``fit`` or ``load``, as in scikit-learn."""

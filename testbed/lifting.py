@@ -42,7 +42,7 @@ import sympy as sp
 
 from testbed import lie, vehicle
 from testbed.config import from_mapping, settable_fields
-from testbed.errors import ConfigError, DataError
+from testbed.errors import ConfigError, DataError, NotFittedError
 
 STATE_NAMES = ("x", "y", "theta", "v", "delta")
 """Columns of the state X every dictionary lifts (and returns first)."""
@@ -52,10 +52,6 @@ N_STATE = len(STATE_NAMES)
 _STATE_SYMBOLS = (lie.X, lie.Y, lie.THETA, lie.V, lie.DELTA)
 EPS = sp.Symbol("eps", positive=True)
 """The guard symbol of ``lie-paper``."""
-
-
-class NotFittedError(ValueError, AttributeError):
-    """A dictionary that learns from data was used before ``fit`` (as scikit-learn's)."""
 
 
 def _check_state(X: Any, what: str = "X") -> np.ndarray:
