@@ -115,6 +115,93 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from testbed.dataset import load_dataset
+    from testbed.edmd import KoopmanEDMDc
+    from testbed.lifting import make_dictionary
+
+    dictionary = make_dictionary(args.lifting, **parse_assignments(args.param, "--param"))
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out must name a .npz file, got {args.out!r}")
+    ridge: float | str = args.ridge
+    if ridge != "cv":
+        try:
+            ridge = float(ridge)
+        except ValueError:
+            raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
+    dataset = load_dataset(*args.data)
+    train, test = dataset.split(test_fraction=args.test_fraction, seed=args.seed)
+    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed).fit(train)
+    model.save(out)
+    result = {
+        "out": str(out),
+        "lifting": args.lifting,
+        "n_observables": int(model.A_.shape[0]),
+        "ridge": model.ridge_,
+        "train_runs": len(train),
+        "test_runs": len(test),
+        "spectral_radius": model.spectral_radius(),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"fitted {args.lifting} ({result['n_observables']} observables, ridge {model.ridge_:g}) on "
+            f"{len(train)} runs, {len(test)} held out; spectral radius {result['spectral_radius']:.5f}; wrote {out}"
+        )
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from testbed.dataset import load_dataset
+    from testbed.edmd import KoopmanEDMDc
+    from testbed.evaluate import evaluate_models, example_predictions
+    from testbed.figures import prediction_figure
+    from testbed.trajectory import write_atomic
+
+    *model_paths, data = args.paths
+    if not model_paths:
+        raise ConfigError("evaluate needs MODEL [MODEL...] DATA")
+    models = [(KoopmanEDMDc.load(p), p) for p in model_paths]
+    dataset = load_dataset(data)
+    train_runs = sorted({r for model, _ in models for r in model.train_runs_})
+    horizons = args.horizon or [0.5, 1.0, 3.0]
+    named = [(model.meta()["dictionary"]["name"], path, model) for model, path in models]
+    evaluation = evaluate_models(named, dataset, train_runs, horizons_s=horizons, stride=args.stride)
+    out = Path(args.out) if args.out else Path(model_paths[0]).parent
+    write_atomic(out / "evaluation.md", lambda tmp: Path(tmp).write_text(evaluation.to_markdown()))
+    write_atomic(out / "evaluation.csv", lambda tmp: Path(tmp).write_text(evaluation.to_csv()))
+    write_atomic(out / "evaluation.json", lambda tmp: Path(tmp).write_text(json.dumps(evaluation.to_dict())))
+    test = dataset.select(run_ids=evaluation.test_runs)
+    examples = []
+    for maneuver in ("skidpad", "slalom", "eight"):
+        examples += list(test.select(maneuvers=maneuver))[:2]
+    figure = None
+    if examples:
+        from testbed.evaluate import BicyclePredictor, identify_bicycle
+
+        training = dataset.select(run_ids=[r for r in dataset.run_ids if r in set(train_runs)])
+        predictors = {name: model for name, _, model in named}
+        predictors["kinematic bicycle"] = BicyclePredictor(identify_bicycle(training if len(training) else dataset))
+        horizon = max(horizons)
+        figure = prediction_figure(
+            examples,
+            example_predictions(predictors, examples, horizon_s=horizon),
+            out / "prediction.png",
+            horizon_s=horizon,
+        )
+    if args.json:
+        print(json.dumps(evaluation.to_dict()))
+    else:
+        print(evaluation.to_markdown(), end="")
+        print(
+            f"wrote {out / 'evaluation.md'}, {out / 'evaluation.csv'}, {out / 'evaluation.json'}"
+            + (f", {figure}" if figure else "")
+        )
+    return 0
+
+
 def _cmd_lifting(args: argparse.Namespace) -> int:
     from testbed import lie
     from testbed.lifting import describe_dictionaries
@@ -272,6 +359,34 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
     dataset.add_argument("--json", action="store_true", help="print one JSON object")
     dataset.set_defaults(handler=_cmd_dataset)
+
+    fit = commands.add_parser("fit", help="fit a Koopman EDMDc model on a dataset, split by run")
+    fit.add_argument("data", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet files")
+    fit.add_argument("--lifting", required=True, metavar="NAME", help="lifting dictionary (see `testbed lifting`)")
+    fit.add_argument("--param", action="append", default=[], metavar="K=V", help="dictionary parameter (repeatable)")
+    fit.add_argument("--out", required=True, metavar="MODEL.npz", help="output model file")
+    fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
+    fit.add_argument("--test-fraction", type=float, default=0.2, help="share of runs held out per maneuver")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the split and the cross-validation folds")
+    fit.add_argument("--json", action="store_true", help="print one JSON object")
+    fit.set_defaults(handler=_cmd_fit)
+
+    evaluate = commands.add_parser("evaluate", help="open-loop prediction errors of models on held-out runs")
+    evaluate.add_argument("paths", nargs="+", metavar="MODEL... DATA", help="one or more model files, then DATA")
+    evaluate.add_argument(
+        "--horizon",
+        type=float,
+        action="append",
+        default=None,
+        metavar="S",
+        help="prediction horizon in s (repeatable; default 0.5, 1, 3)",
+    )
+    evaluate.add_argument("--stride", type=int, default=15, help="control steps between window starts")
+    evaluate.add_argument(
+        "--out", default=None, metavar="DIR", help="where the table and figure go (default: the first model's folder)"
+    )
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate.set_defaults(handler=_cmd_evaluate)
 
     lifting = commands.add_parser("lifting", help="list the lifting dictionaries, or derive the Lie-bracket one")
     lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")

@@ -161,3 +161,147 @@ def horizon_key(horizon: float) -> str:
 
 def scores_to_dict(scores: dict[float, HorizonScore]) -> dict[str, Any]:
     return {horizon_key(h): s.to_dict() for h, s in scores.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelScores:
+    """One model's prediction errors on the held-out runs, overall and per maneuver."""
+
+    name: str
+    source: str
+    overall: dict[float, HorizonScore]
+    by_maneuver: dict[str, dict[float, HorizonScore]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "model": self.source,
+            "horizons": scores_to_dict(self.overall),
+            "by_maneuver": {m: scores_to_dict(s) for m, s in self.by_maneuver.items()},
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """Models and the kinematic-bicycle reference scored on the same held-out runs."""
+
+    models: list[ModelScores]
+    bicycle: ModelScores
+    test_runs: list[str]
+    horizons_s: tuple[float, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """DESIGN.md §8's keys for the first model (``model``, ``horizons``, ``bicycle``), then ``models``."""
+        first = self.models[0]
+        return {
+            "model": first.source,
+            "horizons": scores_to_dict(first.overall),
+            "bicycle": scores_to_dict(self.bicycle.overall),
+            "models": [m.to_dict() for m in self.models],
+            "bicycle_by_maneuver": {m: scores_to_dict(s) for m, s in self.bicycle.by_maneuver.items()},
+            "test_runs": self.test_runs,
+        }
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One row per model (bicycle last) and horizon: overall RMSE, JSON/CSV-ready."""
+        out = []
+        for m in [*self.models, self.bicycle]:
+            for h, s in m.overall.items():
+                out.append({"model": m.name, "horizon_s": h, **s.to_dict()})
+        return out
+
+    def to_csv(self) -> str:
+        header = "model,horizon_s,pos_rmse_m,theta_rmse_rad,v_rmse_mps,windows"
+        lines = [header] + [
+            f"{r['model']},{r['horizon_s']:g},{r['pos_rmse_m']:.6g},{r['theta_rmse_rad']:.6g},{r['v_rmse_mps']:.6g},"
+            f"{r['windows']}"
+            for r in self.rows()
+        ]
+        return "\n".join(lines) + "\n"
+
+    def to_markdown(self) -> str:
+        """Position RMSE (mm), heading RMSE (mrad) and speed RMSE (mm/s) per horizon, best position bold."""
+        hs = self.horizons_s
+        head = (
+            "| model | "
+            + " | ".join(f"pos {h:g} s [mm]" for h in hs)
+            + " | "
+            + " | ".join(f"θ {h:g} s [mrad]" for h in hs)
+            + " | "
+            + " | ".join(f"v {h:g} s [mm/s]" for h in hs)
+            + " |"
+        )
+        rule = "|---" * (1 + 3 * len(hs)) + "|"
+        entries = [*self.models, self.bicycle]
+        best = {h: min(m.overall[h].pos_rmse_m for m in entries) for h in hs}
+        lines = [head, rule]
+        for m in entries:
+            pos = [
+                f"**{m.overall[h].pos_rmse_m * 1e3:.2f}**"
+                if m.overall[h].pos_rmse_m == best[h]
+                else f"{m.overall[h].pos_rmse_m * 1e3:.2f}"
+                for h in hs
+            ]
+            theta = [f"{m.overall[h].theta_rmse_rad * 1e3:.1f}" for h in hs]
+            speed = [f"{m.overall[h].v_rmse_mps * 1e3:.2f}" for h in hs]
+            lines.append(f"| {m.name} | " + " | ".join(pos + theta + speed) + " |")
+        windows = {h: self.bicycle.overall[h].windows for h in hs}
+        lines.append("")
+        lines.append(
+            f"{len(self.test_runs)} held-out runs; windows per horizon: "
+            + ", ".join(f"{h:g} s: {n}" for h, n in windows.items())
+            + "."
+        )
+        return "\n".join(lines) + "\n"
+
+
+def evaluate_models(
+    models: Sequence[tuple[str, str, Predictor]],
+    dataset: Dataset,
+    train_runs: Sequence[str],
+    *,
+    horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
+    stride: int = 15,
+) -> Evaluation:
+    """Score ``models`` ((name, source, predictor)) and the identified bicycle on the runs of ``dataset``
+    not in ``train_runs``; the bicycle's tau -> v map comes from the training runs' straight runs.
+
+    Raises:
+        ConfigError: no held-out runs.
+    """
+    train = set(train_runs)
+    test = dataset.select(run_ids=[r for r in dataset.run_ids if r not in train])
+    if len(test) == 0:
+        raise ConfigError("no held-out runs: every run of DATA was used to fit the model")
+    training = dataset.select(run_ids=[r for r in dataset.run_ids if r in train])
+    bicycle = BicyclePredictor(identify_bicycle(training if len(training) else dataset))
+    horizons = tuple(float(h) for h in horizons_s)
+
+    def scored(name: str, source: str, predictor: Predictor) -> ModelScores:
+        return ModelScores(
+            name,
+            source,
+            score(predictor, test, horizons_s=horizons, stride=stride),
+            score_by_maneuver(predictor, test, horizons_s=horizons, stride=stride),
+        )
+
+    return Evaluation(
+        models=[scored(*m) for m in models],
+        bicycle=scored("kinematic bicycle", "identified tau->v map", bicycle),
+        test_runs=list(test.run_ids),
+        horizons_s=horizons,
+    )
+
+
+def example_predictions(
+    predictors: dict[str, Predictor], runs: Sequence[Trajectory], *, horizon_s: float, windows_per_run: int = 4
+) -> dict[str, list[np.ndarray]]:
+    """Predicted (x, y) paths of a few evenly spaced windows per run, for ``figures.prediction_figure``."""
+    out: dict[str, list[np.ndarray]] = {name: [] for name in predictors}
+    for run in runs:
+        steps = max(1, round(horizon_s / run.dt))
+        stride = max(1, (len(run.t) - steps - 1) // windows_per_run)
+        batch = prediction_windows([run], horizon=steps, stride=stride)
+        for name, predictor in predictors.items():
+            out[name].append(predictor.predict_batch(batch.x0, batch.u)[:, :, :2])
+    return out

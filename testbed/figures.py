@@ -118,3 +118,48 @@ def _colours(n: int) -> np.ndarray:
 
 def _short(run_id: str, width: int = 28) -> str:
     return run_id if len(run_id) <= width else run_id[: width - 1] + "…"
+
+
+def prediction_figure(
+    runs: list[Trajectory],
+    predictions: dict[str, list[np.ndarray]],
+    path: str | Path,
+    *,
+    horizon_s: float,
+    dpi: int = 110,
+) -> Path:
+    """Predicted against true paths: one panel per run (titled with its maneuver).
+
+    Args:
+        runs: the true runs.
+        predictions: model name -> per run, predicted (x, y) paths of the windows, each ``(w, h + 1, 2)``, m.
+        path: output file.
+        horizon_s: the windows' length, for the title.
+    """
+    if not runs:
+        raise DataError(f"{path}: no runs to plot")
+    columns = min(3, len(runs))
+    rows = -(-len(runs) // columns)
+    figure = Figure(figsize=(5.0 * columns, 4.4 * rows), layout="constrained")
+    colours = colormaps["tab10"]
+    for i, run in enumerate(runs):
+        ax = figure.add_subplot(rows, columns, i + 1)
+        ax.plot(run.states[:, 0], run.states[:, 1], color="black", lw=1.6, label="true")
+        for j, (name, per_run) in enumerate(predictions.items()):
+            windows = per_run[i]
+            for k, window in enumerate(windows):
+                ax.plot(
+                    window[:, 0], window[:, 1], color=colours(j % 10), lw=1.0, alpha=0.9, label=name if k == 0 else None
+                )
+                ax.plot(window[0, 0], window[0, 1], "o", color="black", ms=2.5)
+        ax.set_title(f"{run.meta.get('maneuver', '?')}: {run.run_id}", fontsize=9)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+        if i == 0:
+            ax.legend(fontsize=8, loc="best")
+    figure.suptitle(f"open-loop predictions over {horizon_s:g} s windows (dots: window starts) against the true path")
+    out = Path(path)
+    write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
+    return out

@@ -282,6 +282,37 @@ class LiePaper(_Expressions):
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class LieTower(_Expressions):
+    """The Lie-bracket features closed one step further under the car's own flow, N = 17.
+
+    ``lie`` holds the velocities v cos(theta), v sin(theta) and the yaw rate w = v tan(delta)/L, but their
+    time derivatives are not linear in those features: d/dt (v cos theta) = v' cos theta - w v sin theta,
+    and so on. This dictionary adds the products the derivatives need, to second order in w:
+    w*v*cos(theta), w*v*sin(theta), w**2*v*cos(theta), w**2*v*sin(theta) (the rotation of the velocity),
+    and tan(delta)/L*cos(theta), tan(delta)/L*sin(theta) (the curvature vector), after cos(theta),
+    sin(theta), tan(delta)/L, w, v*cos(theta), v*sin(theta).
+
+    Attributes:
+        wheelbase: L, m, > 0.
+    """
+
+    name = "lie-tower"
+    wheelbase: float = vehicle.WHEELBASE_M
+
+    def __post_init__(self) -> None:
+        _check_wheelbase(self.wheelbase)
+
+    def _expressions(self) -> list[sp.Expr]:
+        theta, delta, v, length = lie.THETA, lie.DELTA, lie.V, lie.L
+        c, s, kappa = sp.cos(theta), sp.sin(theta), sp.tan(delta) / length
+        w = v * kappa
+        return [c, s, kappa, w, v * c, v * s, w * v * c, w * v * s, w**2 * v * c, w**2 * v * s, kappa * c, kappa * s]
+
+    def _parameters(self) -> dict[sp.Symbol, float]:
+        return {lie.L: self.wheelbase}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Dubins(_Expressions):
     """The Dubins-car set of Joglekar et al. (2023), N = 14.
 
@@ -500,7 +531,7 @@ class Sum(Dictionary):
 
 
 DICTIONARIES: Mapping[str, type[Dictionary]] = {
-    cls.name: cls for cls in (Identity, LieFeatures, LiePaper, Dubins, Poly, Rbf)
+    cls.name: cls for cls in (Identity, LieFeatures, LiePaper, LieTower, Dubins, Poly, Rbf)
 }
 """Every registered dictionary by name."""
 

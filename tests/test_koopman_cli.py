@@ -1,0 +1,145 @@
+"""`testbed fit`, `testbed evaluate` and `testbed lifting` end to end on a small campaign, and their bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from testbed import cli, load_spec, run_campaign
+from testbed.edmd import KoopmanEDMDc
+
+SPEC = """
+name = "koopman-small"
+root_seed = 5
+[[maneuvers]]
+maneuver = "straight"
+grid = { tau = [0.2, 0.5, 0.8, 1.0] }
+duration_s = 4
+[[maneuvers]]
+maneuver = "skidpad"
+grid = { tau = [0.4, 0.8], delta = [0.2094, 0.4189], direction = ["ccw", "cw"] }
+duration_s = 6
+[[maneuvers]]
+maneuver = "slalom"
+grid = { tau = [0.4, 0.8], delta = [0.2094, 0.4189] }
+duration_s = 6
+"""
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("koopman")
+    (root / "spec.toml").write_text(SPEC)
+    run_campaign(load_spec(root / "spec.toml"), root / "data", workers=2, overview=False)
+    return root / "data"
+
+
+def test_fit_then_evaluate_writes_model_table_and_figure(campaign: Path, tmp_path: Path, capsys) -> None:
+    model = tmp_path / "lie.npz"
+    assert cli.main(["fit", str(campaign), "--lifting", "lie", "--out", str(model), "--json"]) == 0
+    fitted = json.loads(capsys.readouterr().out)
+    assert fitted["lifting"] == "lie" and fitted["n_observables"] == 14
+    assert fitted["train_runs"] + fitted["test_runs"] == 16 and fitted["test_runs"] >= 3
+    assert {"out", "ridge", "spectral_radius"} <= fitted.keys()
+
+    other = tmp_path / "dubins.npz"
+    assert cli.main(["fit", str(campaign), "--lifting", "dubins", "--ridge", "1e-6", "--out", str(other)]) == 0
+    capsys.readouterr()
+    status = cli.main(
+        [
+            "evaluate",
+            str(model),
+            str(other),
+            str(campaign),
+            "--horizon",
+            "0.5",
+            "--horizon",
+            "1",
+            "--out",
+            str(tmp_path / "eval"),
+            "--json",
+        ]
+    )
+    assert status == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["horizons"]) == set(report["bicycle"]) == {"0.5", "1.0"}
+    for block in (report["horizons"]["1.0"], report["bicycle"]["1.0"]):
+        assert {"pos_rmse_m", "theta_rmse_rad", "v_rmse_mps"} <= block.keys()
+        assert all(np.isfinite(block[k]) and block[k] >= 0 for k in ("pos_rmse_m", "theta_rmse_rad", "v_rmse_mps"))
+    assert [m["name"] for m in report["models"]] == ["lie", "dubins"]
+    held_out = set(report["test_runs"])
+    assert held_out.isdisjoint(KoopmanEDMDc.load(model).train_runs_)
+    for name in ("evaluation.md", "evaluation.csv", "evaluation.json", "prediction.png"):
+        assert (tmp_path / "eval" / name).stat().st_size > 100
+    table = (tmp_path / "eval" / "evaluation.md").read_text()
+    assert "| kinematic bicycle |" in table and "| lie |" in table
+
+
+def test_errors_grow_with_the_horizon(campaign: Path, tmp_path: Path, capsys) -> None:
+    model = tmp_path / "lie-tower.npz"
+    assert cli.main(["fit", str(campaign), "--lifting", "lie-tower", "--out", str(model)]) == 0
+    assert cli.main(["evaluate", str(model), str(campaign), "--out", str(tmp_path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.splitlines()[-1])
+    for block in (report["horizons"], report["bicycle"]):
+        assert block["0.5"]["pos_rmse_m"] < block["1.0"]["pos_rmse_m"] < block["3.0"]["pos_rmse_m"]
+
+
+def test_lifting_lists_and_derives(capsys) -> None:
+    assert cli.main(["lifting", "--json"]) == 0
+    names = [d["name"] for d in json.loads(capsys.readouterr().out)["dictionaries"]]
+    assert names == ["identity", "lie", "lie-paper", "lie-tower", "dubins", "poly", "rbf"]
+    assert cli.main(["lifting", "--derive"]) == 0
+    text = capsys.readouterr().out
+    assert "g3 = [g1, g2] = (0, 0, 1/(L*cos(delta)**2), 0)" in text
+    assert "det[g1 g2 g3 g4] = -1/(L**2*cos(delta)**4)" in text
+
+
+def _one_line_error(argv: list[str], needle: str, cwd: Path | None = None) -> None:
+    out = subprocess.run([sys.executable, "-m", "testbed.cli", *argv], capture_output=True, text=True, cwd=cwd)
+    assert out.returncode == 2, out.stderr
+    assert needle in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+
+def test_unknown_dictionary_lists_the_valid_ones(campaign: Path, tmp_path: Path) -> None:
+    _one_line_error(
+        ["fit", str(campaign), "--lifting", "fourier", "--out", str(tmp_path / "m.npz")],
+        "unknown lifting dictionary 'fourier'; valid dictionaries: identity, lie, lie-paper, lie-tower",
+    )
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_damaged_model_files_are_refused(campaign: Path, tmp_path: Path) -> None:
+    good = tmp_path / "good.npz"
+    assert cli.main(["fit", str(campaign), "--lifting", "identity", "--ridge", "0", "--out", str(good)]) == 0
+    arrays = dict(np.load(good, allow_pickle=False))
+    missing = tmp_path / "missing.npz"
+    np.savez(missing, **{k: v for k, v in arrays.items() if k != "B"})
+    _one_line_error(["evaluate", str(missing), str(campaign)], "missing array(s) B")
+    shaped = tmp_path / "shaped.npz"
+    np.savez(shaped, **{**arrays, "A": arrays["A"][:, :3]})
+    _one_line_error(["evaluate", str(shaped), str(campaign)], str(shaped))
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, **{**arrays, "B": np.array([object()], dtype=object)})
+    _one_line_error(["evaluate", str(pickled), str(campaign)], str(pickled))
+
+
+def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Path) -> None:
+    source = next((campaign / "data").glob("slalom*.parquet"))
+    bad = tmp_path / "nan" / source.name
+    bad.parent.mkdir()
+    table = pq.read_table(source)
+    values = table.column("theta").to_numpy().copy()
+    values[3] = np.nan
+    pq.write_table(table.set_column(table.schema.get_field_index("theta"), "theta", pa.array(values)), bad)
+    _one_line_error(
+        ["fit", str(bad.parent), "--lifting", "lie", "--out", str(tmp_path / "m.npz")],
+        f"{bad}: column 'theta': non-finite value nan at row 3",
+    )
