@@ -9,6 +9,7 @@ STAMP := $(VENV)/.installed
 .PHONY: run test lint bench koopman clean
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
+BILINEAR := lie lie-paper lie-tower dubins
 
 $(STAMP): requirements.lock pyproject.toml
 	$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required")'
@@ -36,7 +37,10 @@ koopman: $(STAMP)
 	$(BIN)/testbed campaign table1 --out runs/table1
 	mkdir -p runs/koopman docs
 	for d in $(DICTIONARIES); do $(BIN)/testbed fit runs/table1 --lifting $$d --out runs/koopman/$$d.npz || exit 1; done
-	$(BIN)/testbed evaluate $(foreach d,$(DICTIONARIES),runs/koopman/$(d).npz) runs/table1 --out runs/koopman
+	for d in $(BILINEAR); do $(BIN)/testbed fit runs/table1 --lifting $$d --inputs bilinear \
+	  --out runs/koopman/$$d+bilinear.npz || exit 1; done
+	$(BIN)/testbed evaluate $(foreach d,$(DICTIONARIES),runs/koopman/$(d).npz) \
+	  $(foreach d,$(BILINEAR),runs/koopman/$(d)+bilinear.npz) runs/table1 --out runs/koopman
 	cp runs/koopman/evaluation.md docs/koopman_evaluation.md
 	cp runs/koopman/prediction.png docs/koopman_prediction.png
 	cp runs/table1/overview.png docs/table1_overview.png

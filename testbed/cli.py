@@ -132,11 +132,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
     dataset = load_dataset(*args.data)
     train, test = dataset.split(test_fraction=args.test_fraction, seed=args.seed)
-    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed).fit(train)
+    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed, inputs=args.inputs).fit(train)
     model.save(out)
     result = {
         "out": str(out),
         "lifting": args.lifting,
+        "inputs": args.inputs,
         "n_observables": int(model.A_.shape[0]),
         "ridge": model.ridge_,
         "train_runs": len(train),
@@ -167,7 +168,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     dataset = load_dataset(data)
     train_runs = sorted({r for model, _ in models for r in model.train_runs_})
     horizons = args.horizon or [0.5, 1.0, 3.0]
-    named = [(model.meta()["dictionary"]["name"], path, model) for model, path in models]
+    named = [
+        (model.meta()["dictionary"]["name"] + ("+bilinear" if model.inputs == "bilinear" else ""), path, model)
+        for model, path in models
+    ]
     evaluation = evaluate_models(named, dataset, train_runs, horizons_s=horizons, stride=args.stride)
     out = Path(args.out) if args.out else Path(model_paths[0]).parent
     write_atomic(out / "evaluation.md", lambda tmp: Path(tmp).write_text(evaluation.to_markdown()))
@@ -182,7 +186,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from testbed.evaluate import BicyclePredictor, identify_bicycle
 
         training = dataset.select(run_ids=[r for r in dataset.run_ids if r in set(train_runs)])
-        predictors = {name: model for name, _, model in named}
+        predictors = {name: model for name, _, model in named if name in _figure_models(evaluation)}
         predictors["kinematic bicycle"] = BicyclePredictor(identify_bicycle(training if len(training) else dataset))
         horizon = max(horizons)
         figure = prediction_figure(
@@ -200,6 +204,24 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             + (f", {figure}" if figure else "")
         )
     return 0
+
+
+def _figure_models(evaluation: Any) -> set[str]:
+    """The models worth drawing: the paper's (lie-paper), the best with linear inputs, the best overall
+    (by position RMSE at the middle horizon); all of them if there are at most three."""
+    if len(evaluation.models) <= 3:
+        return {m.name for m in evaluation.models}
+    horizon = sorted(evaluation.horizons_s)[len(evaluation.horizons_s) // 2]
+
+    def error(m: Any) -> float:
+        return m.overall[horizon].pos_rmse_m
+
+    chosen = {min(evaluation.models, key=error).name}
+    linear = [m for m in evaluation.models if not m.name.endswith("+bilinear")]
+    if linear:
+        chosen.add(min(linear, key=error).name)
+    chosen |= {m.name for m in evaluation.models if m.name == "lie-paper"}
+    return chosen
 
 
 def _cmd_lifting(args: argparse.Namespace) -> int:
@@ -365,6 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--lifting", required=True, metavar="NAME", help="lifting dictionary (see `testbed lifting`)")
     fit.add_argument("--param", action="append", default=[], metavar="K=V", help="dictionary parameter (repeatable)")
     fit.add_argument("--out", required=True, metavar="MODEL.npz", help="output model file")
+    fit.add_argument(
+        "--inputs",
+        default="linear",
+        choices=["linear", "bilinear"],
+        help="how inputs enter: linear, z+ = Az + Bu (the paper's EDMDc, default), or bilinear, "
+        "z+ = Az + B phi(x, u) with the state-input products of the car's kinematics",
+    )
     fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
     fit.add_argument("--test-fraction", type=float, default=0.2, help="share of runs held out per maneuver")
     fit.add_argument("--seed", type=int, default=0, help="seed of the split and the cross-validation folds")

@@ -36,12 +36,46 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from testbed.errors import ConfigError, DataError, InputError, NotFittedError
 from testbed.trajectory import Trajectory, write_atomic
+from testbed.vehicle import WHEELBASE_M
 
 STATE_NAMES = ("x", "y", "theta", "v", "delta")
 """The lifted state x, ``[m, m, rad, m/s, rad]``."""
 STATE_COLUMNS = (0, 1, 2, 3, 5)
 """Columns of ``Trajectory.states`` that make the lifted state (omega is left out)."""
 INPUT_NAMES = ("tau", "delta_cmd")
+INPUT_LIFTINGS = ("linear", "bilinear")
+"""How the inputs enter: ``"linear"``, z+ = A z + B u (eq. 7 of the paper); ``"bilinear"``, z+ = A z + B
+phi(x, u) with phi(x, u) = (tau, delta_cmd, w, tau cos theta, tau sin theta, w v cos theta, w v sin theta)
+and w = v tan(delta_cmd) / L, the yaw rate the steering command asks for: the products of state and
+input through which the car's kinematics act, which no linear-in-u model can express."""
+
+
+def input_names(kind: str) -> tuple[str, ...]:
+    """Names of the (lifted) inputs of input lifting ``kind``."""
+    if kind == "linear":
+        return INPUT_NAMES
+    return ("tau", "delta_cmd", "w_cmd", "tau*cos(theta)", "tau*sin(theta)", "w_cmd*v*cos(theta)", "w_cmd*v*sin(theta)")
+
+
+def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The inputs as the model takes them: ``u`` itself, or phi(x, u) (``INPUT_LIFTINGS``).
+
+    Args:
+        kind: ``"linear"`` or ``"bilinear"``.
+        x: states (x, y, theta, v, delta), shape ``(..., 5)``.
+        u: inputs (tau, delta_cmd), shape ``(..., 2)``.
+
+    Returns:
+        shape ``(..., m)`` with m = len(input_names(kind)).
+    """
+    if kind == "linear":
+        return u
+    tau, theta, v = u[..., 0], x[..., 2], x[..., 3]
+    w = v * np.tan(u[..., 1]) / WHEELBASE_M
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([tau, u[..., 1], w, tau * c, tau * s, w * v * c, w * v * s], axis=-1)
+
+
 """The inputs u, ``[-, rad]``."""
 MODEL_FORMAT = "testbed-koopman/1"
 DEFAULT_RIDGE_GRID = (0.0, *(10.0**k for k in range(-10, 1)))
@@ -203,6 +237,7 @@ class KoopmanEDMDc:
         seed: int = 0,
         chunk_size: int = 16384,
         dictionary_samples: int = 100_000,
+        inputs: str = "linear",
     ) -> None:
         for method in ("fit", "transform", "to_dict"):
             if not callable(getattr(dictionary, method, None)):
@@ -220,7 +255,10 @@ class KoopmanEDMDc:
         columns = tuple(cv_columns)
         if not columns or not all(isinstance(c, int) and 0 <= c < len(STATE_NAMES) for c in columns):
             raise ConfigError(f"KoopmanEDMDc: cv_columns must be state columns in 0..4, got {cv_columns!r}")
+        if inputs not in INPUT_LIFTINGS:
+            raise ConfigError(f"KoopmanEDMDc: inputs must be one of {', '.join(INPUT_LIFTINGS)}, got {inputs!r}")
         self.dictionary = dictionary
+        self.inputs = inputs
         self.ridge = ridge if ridge == "cv" else float(ridge)
         self.ridge_grid = tuple(sorted(grid))
         self.cv_folds, self.cv_horizon, self.cv_stride, self.cv_columns = cv_folds, cv_horizon, cv_stride, columns
@@ -266,14 +304,14 @@ class KoopmanEDMDc:
                 f"{len(sample[:64])} states, n_features is {n_features}, {len(names)} feature_names"
             )
         selects = n_features >= 5 and np.allclose(lifted[:, :5], sample[:64], rtol=1e-12, atol=1e-12)
-        layout = _Layout(n_features, 2, 0 if selects else 5)
+        layout = _Layout(n_features, len(input_names(self.inputs)), 0 if selects else 5)
         seen, cv = _RunLog(), None
         if self.ridge == "cv":
             total, cv = self._cross_validate(runs, dictionary, layout, seen)
             ridge = cv.ridge
         else:
             total, ridge = _Accumulator(dictionary, layout, self.chunk_size), self.ridge
-            for piece in _pieces(runs, self.chunk_size, STATE_COLUMNS, seen):
+            for piece in _pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs):
                 total.add(piece)
             total.finish()
         if total.n == 0:
@@ -334,7 +372,7 @@ class KoopmanEDMDc:
         fold = np.empty(len(runs), dtype=int)
         fold[np.random.default_rng(self.seed).permutation(len(runs))] = np.arange(len(runs)) % n_folds
         folds = [_Accumulator(dictionary, layout, self.chunk_size) for _ in range(n_folds)]
-        for piece in _pieces(runs, self.chunk_size, STATE_COLUMNS, seen):
+        for piece in _pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs):
             folds[fold[piece.index]].add(piece)
         for accumulator in folds:
             accumulator.finish()
@@ -358,7 +396,8 @@ class KoopmanEDMDc:
                     sse[f, j] = math.inf
                     continue
                 with np.errstate(over="ignore", invalid="ignore"):
-                    error = _rollout(model.A, model.B, model.C, z0, uw)[:, 1:, columns] - truth[:, 1:, columns]
+                    predicted = _rollout(model.A, model.B, model.C, z0, uw, self.inputs)
+                    error = predicted[:, 1:, columns] - truth[:, 1:, columns]
                     sse[f, j] += float(np.sum(error**2))
         if not count.any():
             raise ConfigError(
@@ -426,7 +465,7 @@ class KoopmanEDMDc:
             )
         if not (np.isfinite(x0).all() and np.isfinite(u).all()):
             raise InputError("KoopmanEDMDc.predict: x0 and u must be finite")
-        return _rollout(self.A_, self.B_, self.C_, self.lift(x0), u)
+        return _rollout(self.A_, self.B_, self.C_, self.lift(x0), u, self.inputs)
 
     def spectral_radius(self) -> float:
         """max |eig(A_)|: above 1, the lifted model's free response grows."""
@@ -447,7 +486,7 @@ class KoopmanEDMDc:
                 "dictionary": self.dictionary_.to_dict(),
                 "feature_names": self.feature_names_,
                 "state_names": list(STATE_NAMES),
-                "input_names": list(INPUT_NAMES),
+                "input_names": list(input_names(self.inputs)),
                 "dt": self.dt_,
                 "normalization": {
                     "method": "rms",
@@ -467,6 +506,7 @@ class KoopmanEDMDc:
                     "seed": self.seed,
                     "chunk_size": self.chunk_size,
                     "dictionary_samples": self.dictionary_samples,
+                    "inputs": self.inputs,
                 },
             }
         )
@@ -511,7 +551,17 @@ class KoopmanEDMDc:
         if n_features != arrays["A"].shape[0]:
             raise DataError(f"{path}: the dictionary has {n_features} features but A is {arrays['A'].shape}")
         settings = meta.get("settings") if isinstance(meta.get("settings"), dict) else {}
-        known = ("ridge", "ridge_grid", "cv_folds", "cv_horizon", "cv_stride", "cv_columns", "seed", "chunk_size")
+        known = (
+            "ridge",
+            "ridge_grid",
+            "cv_folds",
+            "cv_horizon",
+            "cv_stride",
+            "cv_columns",
+            "seed",
+            "chunk_size",
+            "inputs",
+        )
         try:
             model = cls(dictionary, **{"ridge": meta["ridge"], **{k: settings[k] for k in known if k in settings}})
         except ConfigError as error:
@@ -603,7 +653,11 @@ class _RunLog:
 
 
 def _pieces(
-    runs: Iterable[Trajectory], chunk_size: float, state_columns: Sequence[int], seen: _RunLog | None = None
+    runs: Iterable[Trajectory],
+    chunk_size: float,
+    state_columns: Sequence[int],
+    seen: _RunLog | None = None,
+    inputs: str = "linear",
 ) -> Iterator[_Piece]:
     """Each run in pieces of at most ``chunk_size`` pairs (consecutive pieces share one state)."""
     seen = seen if seen is not None else _RunLog()
@@ -624,7 +678,7 @@ def _pieces(
         step = int(min(chunk_size, n - 1))
         for a in range(0, n - 1, step):
             b = min(a + step, n - 1)
-            yield _Piece(index, run_id, x[a : b + 1], u[a:b])
+            yield _Piece(index, run_id, x[a : b + 1], lift_inputs(inputs, x[a:b], u[a:b]))
 
 
 def _check_finite(run_id: str, x: np.ndarray, u: np.ndarray) -> None:
@@ -649,13 +703,15 @@ def _windows(x: np.ndarray, u: np.ndarray, horizon: int, stride: int) -> tuple[n
     return x[starts], np.ascontiguousarray(uw), np.ascontiguousarray(truth)
 
 
-def _rollout(a: np.ndarray, b: np.ndarray, c: np.ndarray, z: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """x_k = C z_k with z_k+1 = A z_k + B u_k, for a batch: z (W, N), u (W, H, m) -> (W, H + 1, n)."""
+def _rollout(
+    a: np.ndarray, b: np.ndarray, c: np.ndarray, z: np.ndarray, u: np.ndarray, inputs: str = "linear"
+) -> np.ndarray:
+    """x_k = C z_k with z_k+1 = A z_k + B phi(x_k, u_k), for a batch: z (W, N), u (W, H, 2) -> (W, H + 1, n)."""
     out = np.empty((len(z), u.shape[1] + 1, c.shape[0]))
     at, bt, ct = a.T, b.T, c.T
     out[:, 0] = z @ ct
     for k in range(u.shape[1]):
-        z = z @ at + u[:, k] @ bt
+        z = z @ at + lift_inputs(inputs, out[:, k], u[:, k]) @ bt
         out[:, k + 1] = z @ ct
     return out
 

@@ -21,6 +21,8 @@ from testbed.edmd import (
     STATE_NAMES,
     KoopmanEDMDc,
     NotFittedError,
+    input_names,
+    lift_inputs,
     lift_state,
     prediction_windows,
     snapshot_pairs,
@@ -411,3 +413,34 @@ def test_non_finite_features_name_the_run() -> None:
     runs[1].states[7, 2] = np.pi / 2
     with pytest.raises(DataError, match=r"run 'run1': dictionary 'identity' gave non-finite features"):
         KoopmanEDMDc(Tangent()).fit(runs)
+
+
+def test_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path) -> None:
+    """x+ = A x + B phi(x, u) with the documented phi: recovered to 1e-8, and predictions equal the
+    system's own rollout (phi re-evaluated on the predicted state at every step), also after a reload."""
+    rng = np.random.default_rng(3)
+    a, _ = stable_system(seed=3, radius=0.9)
+    b = 0.05 * rng.normal(size=(5, 7))
+    runs = []
+    for k in range(5):
+        u = np.column_stack([rng.uniform(-1, 1, 50), rng.uniform(-0.5, 0.5, 50)])
+        x = np.empty((50, 5))
+        x[0] = rng.normal(size=5)
+        for i in range(49):
+            x[i + 1] = a @ x[i] + b @ lift_inputs("bilinear", x[i], u[i])
+        states = np.zeros((50, 6))
+        states[:, list(STATE_COLUMNS)] = x
+        runs.append(Trajectory(np.arange(50) * DT, states, u, {"run_id": f"b{k}"}))
+    model = KoopmanEDMDc(Identity(), ridge=0.0, inputs="bilinear", chunk_size=13).fit(runs)
+    np.testing.assert_allclose(model.A_, a, atol=1e-8)
+    np.testing.assert_allclose(model.B_, b, atol=1e-8)
+    truth = lift_state(runs[0].states)
+    np.testing.assert_allclose(model.predict(truth[0], runs[0].inputs[:-1]), truth, atol=1e-7)
+    path = model.save(tmp_path / "bilinear.npz")
+    loaded = KoopmanEDMDc.load(path, dictionary_factory=factory)
+    assert loaded.inputs == "bilinear" and loaded.meta()["input_names"] == list(input_names("bilinear"))
+    np.testing.assert_array_equal(
+        loaded.predict(truth[0], runs[0].inputs[:-1]), model.predict(truth[0], runs[0].inputs[:-1])
+    )
+    with pytest.raises(ConfigError, match="inputs must be one of linear, bilinear"):
+        KoopmanEDMDc(Identity(), inputs="quadratic")
