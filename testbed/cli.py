@@ -179,7 +179,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     write_atomic(out / "evaluation.json", lambda tmp: Path(tmp).write_text(json.dumps(evaluation.to_dict())))
     test = dataset.select(run_ids=evaluation.test_runs)
     examples = []
-    for maneuver in ("skidpad", "slalom", "eight"):
+    for maneuver in sorted(set(test.maneuvers)):
         examples += list(test.select(maneuvers=maneuver))[:2]
     figure = None
     if examples:
