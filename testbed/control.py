@@ -1,0 +1,56 @@
+"""What every tracking controller returns, and the interface the closed loop drives (DESIGN.md §7).
+
+A controller is stepped once per control period: given the measured state and the reference over its
+horizon, it returns a ``Plan``: the input to apply now, the planned inputs and predicted states over
+the horizon, and the solver's status, iterations and time. When a solve fails, the controller applies
+the shifted previous plan itself and says so (``fallback``); the closed loop records it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol
+
+import numpy as np
+
+REFERENCE_NAMES = ("x", "y", "theta", "v")
+"""Columns of a tracking reference, ``[m, m, rad (unwrapped), m/s]``."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plan:
+    """One controller step.
+
+    Attributes:
+        u: the input to apply now, (tau, delta_cmd), shape ``(2,)``, ``[-, rad]``.
+        inputs: planned inputs (tau, delta_cmd) over the horizon, shape ``(H, 2)``; ``inputs[0] == u``.
+        states: predicted (x, y, theta, v) at steps 0 .. H, shape ``(H + 1, 4)``, ``[m, m, rad, m/s]``.
+        status: the solver's status text (``"solved"`` when it succeeded).
+        iterations: solver iterations (summed over SQP iterations for an SQP).
+        solve_time_s: wall time of the whole controller step (lift, update, solve), s.
+        fallback: True when the solve failed and ``u`` comes from the shifted previous plan.
+    """
+
+    u: np.ndarray
+    inputs: np.ndarray
+    states: np.ndarray
+    status: str
+    iterations: int
+    solve_time_s: float
+    fallback: bool = False
+
+
+class Controller(Protocol):
+    """A tracking controller at a fixed control period."""
+
+    name: str
+    horizon: int
+
+    def reset(self, x0: np.ndarray, u0: np.ndarray) -> None:
+        """Forget warm starts; ``x0`` is the initial (x, y, theta, v, delta), ``u0`` the input held before."""
+        ...
+
+    def step(self, x: np.ndarray, reference: np.ndarray) -> Plan:
+        """Plan from the measured state ``x`` = (x, y, theta, v, delta) ``(5,)`` for the reference at steps
+        1 .. H, shape ``(H, 4)`` (``REFERENCE_NAMES``; theta unwrapped like the state)."""
+        ...
