@@ -62,17 +62,18 @@ class Paths:
         car_heading: the heading, a static ``Arrows2D`` from the rear axle along body x.
         trail: the path driven, one ``LineStrips2D`` segment (previous position to this one) per step.
         track: the track to follow (e.g. a figure-eight), a static ``LineStrips2D``.
-        reference: reserved for a reference path (``LineStrips2D``).
-        plan: reserved for an MPC's predicted plan (``LineStrips2D``, one per step). The map view
-            shows the whole history of what it holds, so a per-step plan needs a latest-at
-            override in the blueprint, or static geometry under a transform, as the car has.
+        reference: a closed loop's reference path, a static ``LineStrips2D`` on the map.
+        plan_root: the plan view's frame (the same y-flip as ``map``); it shows the latest step only.
+        plan: the controller's predicted path at each step, a ``LineStrips2D`` per step.
+        plan_reference: the reference path again, static, in the plan view.
+        plan_car: the car's position at each step, in the plan view.
         signals: the root of the time series (``Scalars``, one row per step).
         v: forward speed, m/s.
         omega: yaw rate, rad/s.
         delta: actual steering angle, rad.
         delta_cmd: steering command, rad.
         tau: throttle applied, [-].
-        solve_ms: reserved for the MPC solve time per step, ms.
+        solve_ms: the controller's time per step (lift, update, solve), ms.
     """
 
     map: str = "map"
@@ -82,7 +83,10 @@ class Paths:
     trail: str = "map/trail"
     track: str = "map/track"
     reference: str = "map/reference"
-    plan: str = "map/plan"
+    plan_root: str = "plan"
+    plan: str = "plan/predicted"
+    plan_reference: str = "plan/reference"
+    plan_car: str = "plan/car"
     signals: str = "signals"
     v: str = "signals/v"
     omega: str = "signals/omega"
@@ -108,6 +112,7 @@ _SERIES_STYLE = (  # signal, legend, colour
 _CAR_COLOR = (31, 119, 180)
 _TRAIL_COLOR = (255, 127, 14)
 _TRACK_COLOR = (150, 150, 150)
+_PLAN_COLOR = (214, 39, 40)
 _OVERHANG_M = 0.04
 """Body length beyond each axle, m (drawing only)."""
 
@@ -148,6 +153,7 @@ class RunRecorder:
         flush_every: int = 30,
         min_flush_interval_s: float = 0.1,
         application_id: str = "testbed",
+        reference_xy: np.ndarray | None = None,
     ):
         if not run_id:
             raise ConfigError("RunRecorder: run_id must be a non-empty string")
@@ -156,6 +162,7 @@ class RunRecorder:
         if not (isinstance(min_flush_interval_s, (int, float)) and min_flush_interval_s >= 0.0):
             raise ConfigError(f"RunRecorder: min_flush_interval_s must be >= 0, got {min_flush_interval_s!r}")
         track = None if track_xy is None else _validate_track(track_xy)
+        reference = None if reference_xy is None else _validate_track(reference_xy)
         self.path = _writable_rrd_path(path)
         self.run_id = run_id
         self.flush_every = flush_every
@@ -168,9 +175,13 @@ class RunRecorder:
         self._stream = rr.RecordingStream(application_id, recording_id=run_id)
         try:
             self._stream.save(self.path)
-            self._stream.send_blueprint(blueprint(), make_active=True, make_default=True)
+            self._stream.send_blueprint(
+                blueprint(closed_loop=reference is not None), make_active=True, make_default=True
+            )
             self._stream.send_recording_name(run_id)
             _log_static(self._stream, track)
+            if reference is not None:
+                _log_reference(self._stream, reference)
             self._stream.flush(timeout_sec=0.0)
         except BaseException:
             self._stream.disconnect()
@@ -215,6 +226,17 @@ class RunRecorder:
                 self._last_write = now
                 self._send_buffer()
                 self._stream.flush(timeout_sec=0.0)  # start writing; do not wait for the disk
+
+    def log_plan(self, t: float, predicted_xy: np.ndarray, solve_ms: float) -> None:
+        """Log a controller step at ``t``: its predicted path (shape ``(H + 1, 2)``, m, world frame) and
+        its time, ms. Written at once (a closed loop runs near real time, so there is nothing to batch)."""
+        if self._closed:
+            raise ConfigError(f"RunRecorder {self.run_id}: log_plan after close")
+        xy = np.asarray(predicted_xy, dtype=float)
+        self._stream.set_time(TIMELINE, duration=float(t))
+        self._stream.log(PATHS.plan, rr.LineStrips2D([xy], colors=[_PLAN_COLOR], radii=0.004))
+        self._stream.log(PATHS.plan_car, rr.Points2D([xy[0]], colors=[_CAR_COLOR], radii=0.01))
+        self._stream.log(PATHS.solve_ms, rr.Scalars([float(solve_ms)]))
 
     def log_rows(self, rows: np.ndarray) -> None:
         """Log many steps at once (after any buffered ones) and flush them.
@@ -336,8 +358,9 @@ class _ComponentColumns:
         return [rr.ComponentColumn(self.scalar, rr.components.ScalarBatch(pa.array(values)), offsets=offsets)]
 
 
-def blueprint() -> rrb.Blueprint:
-    """The viewer layout: the map (car, trail, track) beside speed, yaw rate, steering and throttle."""
+def blueprint(*, closed_loop: bool = False) -> rrb.Blueprint:
+    """The viewer layout: the map (car, trail, track) beside speed, yaw rate, steering and throttle;
+    for a closed loop also the plan view (reference, the latest predicted plan) and the solve time."""
     up_to_cursor = rrb.VisibleTimeRange(
         TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
     )
@@ -346,13 +369,19 @@ def blueprint() -> rrb.Blueprint:
     def series(name: str, *signals: str) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(name=name, origin=f"/{PATHS.signals}", contents=[f"/{s}" for s in signals])
 
-    plots = rrb.Vertical(
+    views = [
         series("speed v [m/s]", PATHS.v),
         series("yaw rate omega [rad/s]", PATHS.omega),
         series("steering delta, delta_cmd [rad]", PATHS.delta, PATHS.delta_cmd),
         series("throttle tau [-]", PATHS.tau),
-    )
-    return rrb.Blueprint(rrb.Horizontal(map_view, plots, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE))
+    ]
+    left: rrb.Container | rrb.View = map_view
+    if closed_loop:
+        views.append(series("controller time [ms]", PATHS.solve_ms))
+        plan_view = rrb.Spatial2DView(name="plan (latest step)", origin="/", contents=f"/{PATHS.plan_root}/**")
+        left = rrb.Vertical(map_view, plan_view)
+    plots = rrb.Vertical(*views)
+    return rrb.Blueprint(rrb.Horizontal(left, plots, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE))
 
 
 def record_trajectory(trajectory: Trajectory, path: str | Path, *, track_xy: np.ndarray | None = None) -> Path:
@@ -512,6 +541,15 @@ def _log_static(stream: rr.RecordingStream, track: np.ndarray | None) -> None:
         stream.log(getattr(PATHS, name), rr.SeriesLines(names=legend, colors=[color]), static=True, strict=True)
     if track is not None:
         stream.log(PATHS.track, rr.LineStrips2D([track], colors=[_TRACK_COLOR], radii=0.003), static=True, strict=True)
+
+
+def _log_reference(stream: rr.RecordingStream, reference: np.ndarray) -> None:
+    """A closed loop's reference path on the map and in the plan view (with the plan view's y-flip)."""
+    stream.log(PATHS.plan_root, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True, strict=True)
+    line = rr.LineStrips2D([reference], colors=[_TRACK_COLOR], radii=0.003)
+    stream.log(PATHS.reference, line, static=True, strict=True)
+    stream.log(PATHS.plan_reference, line, static=True, strict=True)
+    stream.log(PATHS.solve_ms, rr.SeriesLines(names="controller [ms]", colors=[_PLAN_COLOR]), static=True, strict=True)
 
 
 def _strip_ansi(text: str) -> str:

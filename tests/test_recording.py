@@ -285,5 +285,5 @@ def test_paths_are_fixed() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         PATHS.car = "elsewhere"  # type: ignore[misc]
     assert PATHS.reference == "map/reference"
-    assert PATHS.plan == "map/plan"
+    assert PATHS.plan == "plan/predicted" and PATHS.plan_root == "plan"
     assert PATHS.solve_ms == "signals/solve_ms"
