@@ -206,6 +206,75 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_track(args: argparse.Namespace) -> int:
+    from testbed.closed_loop import check_reference
+    from testbed.edmd import KoopmanEDMDc
+    from testbed.evaluate import identify_bicycle
+    from testbed.reproduce import CONTROLLERS, track
+    from testbed.trajectory import Trajectory, write_atomic
+
+    if args.controller not in CONTROLLERS:
+        raise ConfigError(f"unknown controller {args.controller!r}; valid controllers: {', '.join(CONTROLLERS)}")
+    model = KoopmanEDMDc.load(args.model) if args.model else None
+    if args.controller == "koopman" and model is None:
+        raise ConfigError("--controller koopman needs --model MODEL.npz")
+    reference = Trajectory.from_parquet(args.reference)
+    check_reference(reference, 1.0 / 30.0, args.reference)
+    if model is not None and tuple(model.meta()["state_names"]) != ("x", "y", "theta", "v", "delta"):
+        raise ConfigError(
+            f"{args.model}: state names {model.meta()['state_names']} do not match the plant's (x, y, theta, v, delta)"
+        )
+    bicycle = identify_bicycle([]) if not args.bicycle_data else _bicycle_from(args.bicycle_data)
+    out = Path(args.out)
+    run_id = reference.run_id or Path(args.reference).stem
+    closed = track(
+        args.controller,
+        model,
+        bicycle,
+        reference,
+        plant_name=args.plant,
+        plant_settings=parse_assignments(args.set),
+        rrd_path=out / f"{args.controller}-{run_id}.rrd" if args.rrd else None,
+    )
+    closed.to_parquet(out / f"{args.controller}-{run_id}.parquet")
+    metrics = closed.metrics()
+    write_atomic(out / f"{args.controller}-{run_id}.json", lambda tmp: Path(tmp).write_text(json.dumps(metrics)))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        ms = metrics["solve_ms"]
+        print(
+            f"{args.controller} tracking {run_id}: x-MSE {metrics['x_mse']:.3e} m^2, y-MSE {metrics['y_mse']:.3e} "
+            f"m^2, theta-MSE {metrics['theta_mse']:.3e} rad^2, {metrics['failures']} fallbacks of "
+            f"{metrics['steps']} steps; step time median {ms['median']:.2f} ms, p99 {ms['p99']:.2f} ms; wrote {out}"
+        )
+    return 0
+
+
+def _bicycle_from(sources: list[str]) -> Any:
+    from testbed.dataset import load_dataset
+    from testbed.evaluate import identify_bicycle
+
+    return identify_bicycle(load_dataset(*sources))
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from testbed.reproduce import ReproduceSettings, reproduce
+
+    settings = ReproduceSettings(out=Path(args.out), quick=args.quick, workers=args.workers, rrd=not args.no_rrd)
+    say = None if args.json else (lambda message: print(message, file=sys.stderr, flush=True))
+    result = reproduce(settings, progress=say)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print((Path(args.out) / "table2.md").read_text(), end="")
+        for name, path in result["outputs"].items():
+            print(f"  {name:9s} {path}")
+        if settings.rrd:
+            print(f"  open a recording with: rerun {Path(args.out) / 'tracking' / 'koopman'}/<run_id>.rrd")
+    return 0
+
+
 def _figure_models(evaluation: Any) -> set[str]:
     """The models worth drawing: the paper's (lie-paper), the best with linear inputs, the best overall
     (by position RMSE at the middle horizon); all of them if there are at most three."""
@@ -416,6 +485,32 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_cmd_evaluate)
+
+    track = commands.add_parser("track", help="track a reference run with a controller on a plant")
+    track.add_argument("--controller", required=True, help="koopman (LMPC on --model) or bicycle (NMPC)")
+    track.add_argument("--model", default=None, metavar="MODEL.npz", help="Koopman model (for --controller koopman)")
+    track.add_argument("--reference", required=True, metavar="RUN.parquet", help="the run to follow")
+    track.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    track.add_argument("--plant", default="nigel", help="registered plant name (default: nigel)")
+    track.add_argument("--set", action="append", default=[], metavar="K=V", help="plant setting (repeatable)")
+    track.add_argument(
+        "--bicycle-data",
+        nargs="+",
+        default=None,
+        metavar="DATA",
+        help="identify the bicycle's tau -> v map from these runs' straight runs (default: the table)",
+    )
+    track.add_argument("--rrd", action="store_true", help="also write a Rerun recording")
+    track.add_argument("--json", action="store_true", help="print one JSON object")
+    track.set_defaults(handler=_cmd_track)
+
+    repro = commands.add_parser("reproduce", help="the paper end to end: campaign, fit, tracking, Table 2, figures")
+    repro.add_argument("--out", default="runs/reproduce", metavar="DIR", help="output folder (default runs/reproduce)")
+    repro.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
+    repro.add_argument("--workers", type=int, default=2, help="campaign worker processes (default 2)")
+    repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
+    repro.add_argument("--json", action="store_true", help="print one JSON object; no progress")
+    repro.set_defaults(handler=_cmd_reproduce)
 
     lifting = commands.add_parser("lifting", help="list the lifting dictionaries, or derive the Lie-bracket one")
     lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")

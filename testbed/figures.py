@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.cm import ScalarMappable
@@ -160,6 +161,44 @@ def prediction_figure(
         if i == 0:
             ax.legend(fontsize=8, loc="best")
     figure.suptitle(f"open-loop predictions over {horizon_s:g} s windows (dots: window starts) against the true path")
+    out = Path(path)
+    write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
+    return out
+
+
+def tracking_figure(runs: dict[str, dict[str, pd.DataFrame]], path: str | Path, *, dpi: int = 110) -> Path:
+    """Figure-2-style tracking plot: per maneuver, the paths on the map, the position error and the heading
+    against time, the reference and each controller.
+
+    Args:
+        runs: maneuver -> controller -> ``ClosedLoopResult.to_pandas()`` of one tracking run (same reference).
+        path: output file.
+    """
+    if not runs:
+        raise DataError(f"{path}: no tracking runs to plot")
+    colours = {"koopman": "tab:blue", "bicycle": "tab:orange"}
+    labels = {"koopman": "Koopman + linear MPC", "bicycle": "kinematic bicycle + NMPC"}
+    figure = Figure(figsize=(15.0, 4.0 * len(runs)), layout="constrained")
+    axes = figure.subplots(len(runs), 3, squeeze=False)
+    for row, (maneuver, by_controller) in enumerate(runs.items()):
+        any_run = next(iter(by_controller.values()))
+        t = any_run["t"].to_numpy()
+        ax_map, ax_err, ax_theta = axes[row]
+        ax_map.plot(any_run["ref_x"], any_run["ref_y"], color="black", lw=2.2, alpha=0.5, label="reference")
+        ax_theta.plot(t, any_run["ref_theta"], color="black", lw=2.2, alpha=0.5, label="reference")
+        for controller, frame in by_controller.items():
+            colour, label = colours.get(controller, "tab:green"), labels.get(controller, controller)
+            ax_map.plot(frame["x"], frame["y"], color=colour, lw=1.1, label=label)
+            error = np.hypot(frame["x"] - frame["ref_x"], frame["y"] - frame["ref_y"])
+            ax_err.plot(frame["t"], error * 1e3, color=colour, lw=1.1, label=label)
+            ax_theta.plot(frame["t"], frame["theta"], color=colour, lw=1.1, label=label)
+        ax_map.set(title=f"{maneuver}: path", xlabel="x [m]", ylabel="y [m]")
+        ax_map.set_aspect("equal", adjustable="datalim")
+        ax_err.set(title=f"{maneuver}: position error", xlabel="t [s]", ylabel="|p - p_ref| [mm]")
+        ax_theta.set(title=f"{maneuver}: heading", xlabel="t [s]", ylabel="theta [rad]")
+        for ax in (ax_map, ax_err, ax_theta):
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8, loc="best")
     out = Path(path)
     write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
     return out
