@@ -1,0 +1,217 @@
+"""Per-step time of the Koopman MPC (testbed.mpc) against the same QP posed in CVXPY and solved by SCS.
+
+A closed loop of ``--steps`` steps (default 600 = 20 s at 30 Hz) on the kinematic-bicycle plant tracks a
+figure eight the same plant drove (``eight`` maneuver). The model is ``--model FILE`` (a ``testbed fit``
+output; ``inputs="bilinear"`` files run the LTV-MPC), else a synthetic lifted model: ``lie-tower``
+(N = 17, m = 2) fitted by EDMDc on six kinematic-bicycle runs (``--inputs`` picks linear or bilinear).
+
+It prints, over the steps (median and p99, ms):
+  - the LMPC step (``Plan.solve_time_s``: lift + QP data + OSQP update + solve), from an uninstrumented run;
+  - its parts, from a second, instrumented run (wrappers add ~1 us each): the lift, the QP data (gradient,
+    and for a bilinear model the linearization and Hessian), the OSQP update and warm start, the solve;
+  - the same QPs (recorded from a third run) posed once in CVXPY with Parameters (1/2 |L U|^2 + g'U,
+    box bounds; L the Hessian's Cholesky factor, a Parameter when the Hessian changes) and solved by SCS
+    with the same tolerances and warm starts: per solve, parameter updates included; and once the time
+    of building the problem plus its first solve. The ratio CVXPY+SCS / LMPC is of the medians; the
+    differences between their inputs say they solved the same problem (to tolerance: at 1e-5 the weakly
+    penalized late-horizon inputs stay loose, so the plan's largest gap exceeds the applied input's).
+Targets (issue): LMPC median <= 0.5 ms, and >= 20x faster than CVXPY+SCS.
+
+    python benchmarks/mpc_speed.py [--model runs/koopman/lie-tower.npz] [--inputs linear] [--steps 600] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg
+
+from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed.edmd import KoopmanEDMDc, lift_state
+from testbed.lifting import make_dictionary
+from testbed.mpc import SOLVED, KoopmanLMPC, LMPCSettings
+
+TRAINING = (
+    ("skidpad", {"delta": 0.2, "tau": 0.4}),
+    ("skidpad", {"delta": 0.45, "tau": 0.8, "direction": "cw"}),
+    ("slalom", {"tau": 0.6}),
+    ("slalom", {"tau": 0.3, "delta": 0.5}),
+    ("eight", {"tau": 0.4}),
+    ("straight", {"tau": 0.9}),
+)
+
+
+def synthetic_model(inputs: str) -> KoopmanEDMDc:
+    """``lie-tower`` (N = 17) fitted on six 10 s kinematic-bicycle runs."""
+    plant = KinematicBicyclePlant()
+    runs = [simulate(plant, make_maneuver(n, p), duration_s=10, run_id=f"r{i}") for i, (n, p) in enumerate(TRAINING)]
+    return KoopmanEDMDc(make_dictionary("lie-tower"), ridge=1e-8, inputs=inputs).fit(runs)
+
+
+def closed_loop(controller: KoopmanLMPC, target: np.ndarray, each: Callable | None = None) -> dict[str, np.ndarray]:
+    """The loop from rest at the target's first pose; ``each(controller, x, window)`` runs before each step."""
+    plant = KinematicBicyclePlant()
+    x = lift_state(plant.reset(x=target[0, 0], y=target[0, 1], theta=target[0, 2]).as_array())
+    controller.reset(x, np.zeros(2))
+    out = defaultdict(list)
+    for k in range(len(target) - 1):
+        window = target[np.minimum(np.arange(k + 1, k + 1 + controller.horizon), len(target) - 1), :4]
+        if each is not None:
+            each(controller, x, window)
+        plan = controller.step(x, window)
+        out["total"].append(plan.solve_time_s)
+        out["iterations"].append(plan.iterations)
+        out["solved"].append(plan.status == SOLVED)
+        out["inputs"].append(plan.inputs.ravel())
+        x = lift_state(plant.step(*plan.u).as_array())
+        out["error"].append(float(np.hypot(*(x[:2] - target[k + 1, :2]))))
+    return {key: np.array(value) for key, value in out.items()}
+
+
+def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-step time of the lift, the OSQP update + warm start, the solve and the rest (the QP data)."""
+    controller = KoopmanLMPC(copy.deepcopy(model), settings)
+    calls: dict[str, list[float]] = defaultdict(list)
+
+    def timed(obj: Any, method: str) -> None:
+        original = getattr(obj, method)
+
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            result = original(*args, **kwargs)
+            calls[method].append(time.perf_counter() - start)
+            return result
+
+        setattr(obj, method, wrapper)  # on the instance: each step calls each method once
+
+    timed(controller.model, "lift")
+    for method in ("update", "warm_start", "solve"):
+        timed(controller.solver, method)
+    total = closed_loop(controller, target)["total"]
+    parts = {"lift": np.array(calls["lift"]), "update": np.add(calls["update"], calls["warm_start"])}
+    parts["solve"] = np.array(calls["solve"])
+    parts["qp data"] = total - parts["lift"] - parts["update"] - parts["solve"]
+    return parts
+
+
+def cvxpy_scs(model: Any, settings: LMPCSettings, target: np.ndarray, osqp_inputs: np.ndarray) -> dict[str, Any]:
+    """The recorded QPs solved by CVXPY + SCS (Parameters set per step, warm-started)."""
+    recorded: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def record(controller: KoopmanLMPC, x: np.ndarray, window: np.ndarray) -> None:
+        qp = controller.qp(x, window)
+        upper = qp.P.toarray()
+        recorded.append((upper + np.triu(upper, 1).T, qp.q, qp.lower, qp.upper))
+
+    closed_loop(KoopmanLMPC(model, settings), target, record)
+    size = len(recorded[0][1])
+    changing = not all(np.array_equal(r[0], recorded[0][0]) for r in recorded)
+
+    def factor(hessian: np.ndarray) -> np.ndarray:
+        return scipy.linalg.cholesky(hessian)  # upper triangular R, R'R = P
+
+    start = time.perf_counter()
+    u = cp.Variable(size)
+    g = cp.Parameter(size)
+    chol = cp.Parameter((size, size)) if changing else factor(recorded[0][0])
+    problem = cp.Problem(
+        cp.Minimize(0.5 * cp.sum_squares(chol @ u) + g @ u), [u >= recorded[0][2], u <= recorded[0][3]]
+    )
+    options = {"solver": cp.SCS, "warm_start": True, "eps_abs": settings.eps_abs, "eps_rel": settings.eps_rel}
+    times, statuses, gaps = [], [], []
+    for k, (hessian, gradient, _, _) in enumerate(recorded):
+        t0 = time.perf_counter()
+        g.value = gradient
+        if changing:
+            chol.value = factor(hessian)
+        problem.solve(**options)
+        elapsed = time.perf_counter() - t0
+        if k == 0:
+            construction = time.perf_counter() - start
+        else:
+            times.append(elapsed)
+        statuses.append(problem.status)
+        gaps.append(np.abs(u.value - osqp_inputs[k]) if u.value is not None else np.full(size, np.inf))
+    return {
+        "per_solve": np.array(times),
+        "construction_and_first_solve_s": construction,
+        "optimal": sum(s == cp.OPTIMAL for s in statuses),
+        "input_gap": np.array(gaps),
+        "hessian_changes": changing,
+    }
+
+
+def stats(values: np.ndarray) -> dict[str, float]:
+    return {"median_ms": float(np.median(values) * 1e3), "p99_ms": float(np.percentile(values, 99) * 1e3)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", help="a model file (.npz) to load; default: a synthetic lie-tower fit")
+    parser.add_argument("--inputs", choices=("linear", "bilinear"), default="linear", help="synthetic model inputs")
+    parser.add_argument("--steps", type=int, default=600, help="closed-loop steps")
+    parser.add_argument("--horizon", type=int, default=20, help="MPC horizon H")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    model = KoopmanEDMDc.load(args.model) if args.model else synthetic_model(args.inputs)
+    settings = LMPCSettings(horizon=args.horizon)
+    eight = make_maneuver("eight", {"tau": 0.6, "laps": 3.0})
+    target = lift_state(simulate(KinematicBicyclePlant(), eight, duration_s=(args.steps + 1) / 30).states)
+    KoopmanLMPC(model, settings).step(lift_state(np.zeros(6)), target[1 : 1 + args.horizon, :4])  # warm caches
+    plain = closed_loop(KoopmanLMPC(model, settings), target)
+    parts = instrumented_parts(model, settings, target)
+    scs = cvxpy_scs(model, settings, target, plain["inputs"])
+    report = {
+        "model": args.model or f"synthetic lie-tower ({args.inputs})",
+        "N": int(model.A_.shape[0]),
+        "inputs": model.inputs,
+        "horizon": args.horizon,
+        "steps": len(plain["total"]),
+        "lmpc_step": stats(plain["total"]),
+        "lmpc_parts": {key: stats(value) for key, value in parts.items()},
+        "osqp_iterations": {"median": float(np.median(plain["iterations"])), "max": int(plain["iterations"].max())},
+        "lmpc_solved": int(plain["solved"].sum()),
+        "tracking_rms_m": float(np.sqrt(np.mean(plain["error"] ** 2))),
+        "cvxpy_scs_solve": stats(scs["per_solve"]),
+        "cvxpy_construction_and_first_solve_ms": scs["construction_and_first_solve_s"] * 1e3,
+        "cvxpy_optimal": scs["optimal"],
+        "input_gap_osqp_vs_scs": {
+            "u0_median": float(np.median(scs["input_gap"][:, :2].max(axis=1))),
+            "u0_max": float(scs["input_gap"][:, :2].max()),
+            "plan_max": float(scs["input_gap"].max()),
+        },
+        "speedup_median": float(np.median(scs["per_solve"]) / np.median(plain["total"])),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    n = report["steps"]
+    print(f"model {report['model']}: N = {report['N']}, inputs {report['inputs']}, H = {args.horizon}, {n} steps")
+    print(f"{'':34s}{'median ms':>11s}{'p99 ms':>10s}")
+    rows = [("LMPC step (lift+update+solve)", report["lmpc_step"])]
+    rows += [(f"  {key}", value) for key, value in report["lmpc_parts"].items()]
+    rows += [("CVXPY+SCS solve (params set)", report["cvxpy_scs_solve"])]
+    for label, value in rows:
+        print(f"{label:34s}{value['median_ms']:11.3f}{value['p99_ms']:10.3f}")
+    print(f"CVXPY construction + first solve: {report['cvxpy_construction_and_first_solve_ms']:.1f} ms")
+    print(f"speedup (median CVXPY+SCS / median LMPC): {report['speedup_median']:.0f}x")
+    iters = report["osqp_iterations"]
+    print(f"OSQP iterations median {iters['median']:.0f}, max {iters['max']}; solved {report['lmpc_solved']}/{n}")
+    gap = report["input_gap_osqp_vs_scs"]
+    print(f"SCS optimal {report['cvxpy_optimal']}/{n}; |u_osqp - u_scs| (eps {settings.eps_abs:g} for both):")
+    print(
+        f"  applied input median {gap['u0_median']:.1e}, max {gap['u0_max']:.1e}; whole plan max {gap['plan_max']:.1e}"
+    )
+    print(f"tracking RMS position error {report['tracking_rms_m'] * 1e3:.2f} mm")
+
+
+if __name__ == "__main__":
+    main()
