@@ -176,8 +176,12 @@ def tracking_figure(runs: dict[str, dict[str, pd.DataFrame]], path: str | Path, 
     """
     if not runs:
         raise DataError(f"{path}: no tracking runs to plot")
-    colours = {"koopman": "tab:blue", "bicycle": "tab:orange"}
-    labels = {"koopman": "Koopman + linear MPC", "bicycle": "kinematic bicycle + NMPC"}
+    colours = {"koopman": "tab:blue", "koopman-linear": "tab:green", "bicycle": "tab:orange"}
+    labels = {
+        "koopman": "Koopman (bilinear) + LTV-MPC",
+        "koopman-linear": "Koopman (linear, eq. 18) + MPC",
+        "bicycle": "kinematic bicycle + NMPC",
+    }
     figure = Figure(figsize=(15.0, 4.0 * len(runs)), layout="constrained")
     axes = figure.subplots(len(runs), 3, squeeze=False)
     for row, (maneuver, by_controller) in enumerate(runs.items()):

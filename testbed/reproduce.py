@@ -3,11 +3,13 @@
 Stages, each reused when its output is already there (so an interrupted reproduction resumes):
 
 1. the campaign (``table1``, or ``quick``) into ``OUT/campaign`` (the campaign runner's own resume);
-2. the split by run (seeded, stratified by maneuver) and the Koopman EDMDc fit on the training runs
-   (the derived ``lie`` dictionary with linear inputs, the paper's model form), ``OUT/models/koopman.npz``;
-   the kinematic bicycle's tau -> v map and speed lag from the training runs' straight runs;
+2. the split by run (seeded, stratified by maneuver) and two Koopman EDMDc fits of the derived ``lie``
+   dictionary on the training runs: with bilinear inputs (``OUT/models/koopman.npz``, the LMPC then
+   linearizes the input map about its previous plan: an LTV-MPC) and with the paper's linear inputs
+   (``OUT/models/koopman-linear.npz``, eq. 18 as printed); the kinematic bicycle's tau -> v map and
+   speed lag from the training runs' straight runs;
 3. tracking: ``references_per_maneuver`` held-out skidpad, slalom and eight runs, each tracked on the
-   MuJoCo plant by the Koopman LMPC and by the bicycle NMPC, ``OUT/tracking/<controller>/<run>.parquet``
+   MuJoCo plant by both Koopman LMPCs and by the bicycle NMPC, ``OUT/tracking/<controller>/<run>.parquet``
    with a ``.json`` of its metrics and an ``.rrd`` recording;
 4. Table 2 (mean MSE over the references per maneuver and controller, beside the paper's numbers) as
    ``OUT/table2.json``, ``table2.md``, ``table2.csv``, and the Figure-2-style ``OUT/figure2.png``.
@@ -35,7 +37,9 @@ from testbed.plant import make_plant
 from testbed.trajectory import Trajectory, write_atomic
 
 TRACKED = ("skidpad", "slalom", "eight")
-CONTROLLERS = ("koopman", "bicycle")
+CONTROLLERS = ("koopman", "koopman-linear", "bicycle")
+"""Table 2's controllers: LMPC on the bilinear-input Koopman model, LMPC on the paper's linear-input one,
+and the kinematic-bicycle NMPC."""
 PAPER_TABLE2 = {
     ("skidpad", "koopman"): (1.7e-4, 1.9e-3, 1.09e-6),
     ("skidpad", "bicycle"): (4.9e-4, 2.8e-4, 0.08),
@@ -44,6 +48,8 @@ PAPER_TABLE2 = {
     ("eight", "koopman"): (0.0024, 0.0093, 0.039),
     ("eight", "bicycle"): (1e-4, 9.0e-4, 1e-4),
 }
+for _maneuver in ("skidpad", "slalom", "eight"):
+    PAPER_TABLE2[(_maneuver, "koopman-linear")] = PAPER_TABLE2[(_maneuver, "koopman")]
 """Table 2 of the paper: (x-MSE m², y-MSE m², theta-MSE rad²) per (maneuver, controller)."""
 
 
@@ -93,8 +99,13 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     dataset = load_dataset(out / "campaign")
     train, test = dataset.split(test_fraction=0.2, seed=settings.seed)
 
-    say(f"[2/4] Koopman fit ({settings.lifting}, linear inputs) on {len(train)} runs -> {out / 'models'}")
-    model = _fit_or_reuse(out / "models" / "koopman.npz", settings.lifting, train, settings.seed)
+    say(f"[2/4] Koopman fits ({settings.lifting}, bilinear and linear inputs) on {len(train)} runs -> {out / 'models'}")
+    models = {
+        "koopman": _fit_or_reuse(out / "models" / "koopman.npz", settings.lifting, "bilinear", train, settings.seed),
+        "koopman-linear": _fit_or_reuse(
+            out / "models" / "koopman-linear.npz", settings.lifting, "linear", train, settings.seed
+        ),
+    }
     bicycle = identify_bicycle(train)
 
     references = _references(test, per_maneuver)
@@ -105,6 +116,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
         maneuver = reference.meta["maneuver"]
         for controller_name in CONTROLLERS:
             path = out / "tracking" / controller_name / f"{reference.run_id}.parquet"
+            model = models.get(controller_name)
             metrics = _track_or_reuse(path, controller_name, model, bicycle, reference, settings.rrd)
             results.setdefault((maneuver, controller_name), []).append((reference.run_id, metrics))
             if controller_name not in examples.setdefault(maneuver, {}):  # the first reference of each maneuver
@@ -127,7 +139,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
         "table2": rows,
         "outputs": {
             "campaign": str(out / "campaign"),
-            "model": str(out / "models" / "koopman.npz"),
+            "models": str(out / "models"),
             "tracking": str(out / "tracking"),
             "table2": str(out / "table2.md"),
             "figure2": str(figure),
@@ -135,12 +147,13 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     }
 
 
-def _fit_or_reuse(path: Path, lifting: str, train: Dataset, seed: int) -> KoopmanEDMDc:
+def _fit_or_reuse(path: Path, lifting: str, inputs: str, train: Dataset, seed: int) -> KoopmanEDMDc:
     if path.exists():
         model = KoopmanEDMDc.load(path)
-        if sorted(model.train_runs_) == sorted(train.run_ids) and model.meta()["dictionary"]["name"] == lifting:
+        same = model.meta()["dictionary"]["name"] == lifting and model.inputs == inputs
+        if same and sorted(model.train_runs_) == sorted(train.run_ids):
             return model
-    model = KoopmanEDMDc(make_dictionary(lifting), ridge="cv", seed=seed).fit(train)
+    model = KoopmanEDMDc(make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs).fit(train)
     model.save(path)
     return model
 
@@ -163,9 +176,9 @@ def make_controller(name: str, model: KoopmanEDMDc | None, bicycle: Any) -> Any:
     Raises:
         ConfigError: unknown controller, or "koopman" without a model.
     """
-    if name == "koopman":
+    if name in ("koopman", "koopman-linear"):
         if model is None:
-            raise ConfigError("--controller koopman needs --model MODEL.npz")
+            raise ConfigError(f"--controller {name} needs --model MODEL.npz")
         from testbed.mpc import KoopmanLMPC
 
         return KoopmanLMPC(model)
@@ -251,7 +264,11 @@ def table2_rows(results: dict[tuple[str, str], list[tuple[str, dict]]]) -> list[
 
 
 def table2_markdown(rows: list[dict[str, Any]]) -> str:
-    names = {"koopman": "Koopman model + linear MPC", "bicycle": "Kinematic model + NMPC"}
+    names = {
+        "koopman": "Koopman model (bilinear inputs) + LTV-MPC",
+        "koopman-linear": "Koopman model (linear inputs, eq. 18) + linear MPC",
+        "bicycle": "Kinematic model + NMPC",
+    }
     lines = [
         "| maneuver | controller | x-MSE [m²] (paper) | y-MSE [m²] (paper) | θ-MSE [rad²] (paper) | refs | fallbacks |"
         " median step [ms] |",
