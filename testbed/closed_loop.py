@@ -2,8 +2,9 @@
 
 The tracking experiment of DESIGN.md §7: a held-out run is the reference; the plant starts at its
 initial state (pose, speed, steering angle) and runs for its duration; at each step the controller sees
-the measured state and the reference over its horizon (padded with the last reference row past the
-end). Scores are Table 2's: MSE of x, y and wrapped theta (and v) against the reference at the same times.
+the measured state and the reference over its horizon (continued past the run's end along the arc the
+car was on: its last speed and yaw rate held). Scores are Table 2's: MSE of x, y and wrapped theta
+(and v) against the reference at the same times.
 """
 
 from __future__ import annotations
@@ -97,6 +98,20 @@ class ClosedLoopResult:
         return path
 
 
+def extrapolate(last: np.ndarray, dt: float, steps: int) -> np.ndarray:
+    """(x, y, theta, v) for ``steps`` steps after a run's last state (x, y, theta, v, omega, delta), moving
+    on with its speed and yaw rate held (a circular arc), shape ``(steps, 4)``."""
+    x, y, theta, v, omega, _ = (float(c) for c in last)
+    t = dt * np.arange(1, steps + 1)
+    heading = theta + omega * t
+    if abs(omega) > 1e-9:
+        px = x + v / omega * (np.sin(heading) - math.sin(theta))
+        py = y - v / omega * (np.cos(heading) - math.cos(theta))
+    else:
+        px, py = x + v * t * math.cos(theta), y + v * t * math.sin(theta)
+    return np.column_stack([px, py, heading, np.full(steps, v)])
+
+
 def check_reference(reference: Trajectory, dt: float, source: str) -> None:
     """A reference must be a run at the controller's rate with at least two rows.
 
@@ -131,7 +146,7 @@ def run_closed_loop(
     n = len(reference.t)
     horizon = controller.horizon
     ref = reference.states[:, _REFERENCE_COLUMNS]
-    padded = np.vstack([ref, np.repeat(ref[-1:], horizon, axis=0)])
+    padded = np.vstack([ref, extrapolate(reference.states[-1], reference.dt, horizon)])
     x0, y0, theta0, v0, _, delta0 = reference.states[0]
     state = plant.reset(x=x0, y=y0, theta=theta0, v=v0, delta=delta0)
     controller.reset(np.array([x0, y0, theta0, v0, delta0]), reference.inputs[0])
