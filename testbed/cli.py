@@ -220,10 +220,6 @@ def _cmd_track(args: argparse.Namespace) -> int:
         raise ConfigError("--controller koopman needs --model MODEL.npz")
     reference = Trajectory.from_parquet(args.reference)
     check_reference(reference, 1.0 / 30.0, args.reference)
-    if model is not None and tuple(model.meta()["state_names"]) != ("x", "y", "theta", "v", "delta"):
-        raise ConfigError(
-            f"{args.model}: state names {model.meta()['state_names']} do not match the plant's (x, y, theta, v, delta)"
-        )
     bicycle = identify_bicycle([]) if not args.bicycle_data else _bicycle_from(args.bicycle_data)
     out = Path(args.out)
     run_id = reference.run_id or Path(args.reference).stem

@@ -884,6 +884,10 @@ def _read_model_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]
         arrays[name] = value
     a, b, c = arrays["A"], arrays["B"], arrays["C"]
     n_state, n_inputs = _names(path, meta, "state_names"), _names(path, meta, "input_names")
+    if list(meta["state_names"]) != list(STATE_NAMES):
+        raise DataError(
+            f"{path}: state names {meta['state_names']} do not match the plant's ({', '.join(STATE_NAMES)})"
+        )
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
         raise DataError(f"{path}: A must be square (N, N), got shape {a.shape}")
     n = a.shape[0]
