@@ -149,6 +149,27 @@ def cvxpy_scs(model: Any, settings: LMPCSettings, target: np.ndarray, osqp_input
     }
 
 
+def nmpc_and_tracking(model: Any, target: np.ndarray) -> dict[str, Any]:
+    """The bicycle NMPC's per-step time on the same loop, and a 30 s LMPC tracking run of a MuJoCo eight on
+    the MuJoCo plant, recorded to an .rrd, as a real-time factor (simulated s per wall s)."""
+    import tempfile
+    from pathlib import Path
+
+    from testbed import MujocoPlant
+    from testbed.closed_loop import run_closed_loop
+    from testbed.nmpc import BicycleNMPC
+    from testbed.recording import RunRecorder
+
+    nmpc = closed_loop(BicycleNMPC(), target)
+    reference = simulate(MujocoPlant(), make_maneuver("eight", {"tau": 0.8}), duration_s=30.0, seed=1)
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        with RunRecorder(Path(folder) / "track.rrd", run_id="bench", reference_xy=reference.states[:, :2]) as rec:
+            run_closed_loop(MujocoPlant(), KoopmanLMPC(model), reference, recorder=rec)
+        wall = time.perf_counter() - start
+    return {"nmpc_step": stats(nmpc["total"]), "tracking_30s_realtime_factor": 30.0 / wall}
+
+
 def stats(values: np.ndarray) -> dict[str, float]:
     return {"median_ms": float(np.median(values) * 1e3), "p99_ms": float(np.percentile(values, 99) * 1e3)}
 
@@ -189,6 +210,7 @@ def main() -> None:
             "plan_max": float(scs["input_gap"].max()),
         },
         "speedup_median": float(np.median(scs["per_solve"]) / np.median(plain["total"])),
+        **nmpc_and_tracking(model, target),
     }
     if args.json:
         print(json.dumps(report, indent=2))
@@ -211,6 +233,12 @@ def main() -> None:
         f"  applied input median {gap['u0_median']:.1e}, max {gap['u0_max']:.1e}; whole plan max {gap['plan_max']:.1e}"
     )
     print(f"tracking RMS position error {report['tracking_rms_m'] * 1e3:.2f} mm")
+    nmpc = report["nmpc_step"]
+    print(f"NMPC step (SQP to convergence): median {nmpc['median_ms']:.3f} ms, p99 {nmpc['p99_ms']:.3f} ms (<= 3 ms)")
+    print(
+        f"30 s tracking on the MuJoCo plant with recording: {report['tracking_30s_realtime_factor']:.1f}x real time"
+        " (>= 20x)"
+    )
 
 
 if __name__ == "__main__":
