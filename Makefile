@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench koopman clean
+.PHONY: run test lint bench koopman docs clean
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
 BILINEAR := lie lie-paper lie-tower dubins
@@ -19,9 +19,9 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-## run: the main job on the embedded default (MuJoCo Nigel plant, local runner)
+## run: the main job on the embedded default (MuJoCo Nigel plant, local runner): the paper end to end
 run: $(STAMP)
-	$(BIN)/testbed calibrate
+	$(BIN)/testbed reproduce --out runs/reproduce
 
 ## test: lint, then the whole test suite
 test: $(STAMP)
@@ -31,6 +31,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/plant_speed.py
+	$(BIN)/python benchmarks/campaign_speed.py
+	$(BIN)/python benchmarks/edmd_fit.py --max-samples 1e6
+	$(BIN)/python benchmarks/mpc_speed.py
 
 ## koopman: table1 campaign, a model per dictionary, the prediction table and figure (docs/)
 koopman: $(STAMP)
@@ -44,6 +47,11 @@ koopman: $(STAMP)
 	cp runs/koopman/evaluation.md docs/koopman_evaluation.md
 	cp runs/koopman/prediction.png docs/koopman_prediction.png
 	cp runs/table1/overview.png docs/table1_overview.png
+
+## docs: regenerate every figure and table the README shows (docs/)
+docs: koopman run
+	cp runs/reproduce/figure2.png docs/figure2.png
+	cp runs/reproduce/table2.md docs/table2.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info
