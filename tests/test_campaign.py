@@ -228,7 +228,7 @@ def test_missing_campaign_file_exit_2_from_the_console(tmp_path: Path) -> None:
         [sys.executable, "-m", "testbed.cli", "campaign", str(tmp_path / "nope.toml")], capture_output=True, text=True
     )
     assert out.returncode == 2
-    assert "no such file, and not a built-in campaign (table1)" in out.stderr
+    assert "no such file, and not a built-in campaign (quick, table1)" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
 
 
