@@ -4,6 +4,7 @@ equality with the plant it wraps."""
 from __future__ import annotations
 
 import math
+import unittest
 
 import numpy as np
 import pytest
@@ -20,9 +21,6 @@ class CruiseEnvironmentContract(test_utils.EnvironmentTestMixin):
 
 
 # pytest collects unittest.TestCase subclasses; the mixin needs one.
-import unittest  # noqa: E402
-
-
 class TestCruiseContract(CruiseEnvironmentContract, unittest.TestCase):
     pass
 
