@@ -207,7 +207,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from testbed.closed_loop import check_reference
     from testbed.edmd import KoopmanEDMDc
     from testbed.evaluate import identify_bicycle
     from testbed.reproduce import CONTROLLERS, track
@@ -219,7 +218,6 @@ def _cmd_track(args: argparse.Namespace) -> int:
     if args.controller == "koopman" and model is None:
         raise ConfigError("--controller koopman needs --model MODEL.npz")
     reference = Trajectory.from_parquet(args.reference)
-    check_reference(reference, 1.0 / 30.0, args.reference)
     bicycle = identify_bicycle([]) if not args.bicycle_data else _bicycle_from(args.bicycle_data)
     out = Path(args.out)
     run_id = reference.run_id or Path(args.reference).stem

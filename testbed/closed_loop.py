@@ -142,7 +142,7 @@ def run_closed_loop(
     Raises:
         PhysicsDivergenceError: the plant diverged (a controller that loses the car entirely).
     """
-    check_reference(reference, plant.control_period, reference.run_id or "reference")
+    check_reference(reference, plant.control_period, f"reference {reference.run_id or '(unnamed)'}")
     n = len(reference.t)
     horizon = controller.horizon
     ref = reference.states[:, _REFERENCE_COLUMNS]

@@ -128,6 +128,10 @@ def test_bad_track_input_exits_2(quick: Path, tmp_path: Path) -> None:
         "column 'v': non-finite value nan at row 5",
     )
     _one_line_error([*base, "--controller", "pid", "--reference", str(good)], "unknown controller 'pid'")
+    _one_line_error(
+        [*base, "--controller", "bicycle", "--reference", str(good), "--set", "control_rate_hz=60"],
+        "sample period 0.0333333 s, the controller runs at 0.0166667 s",
+    )
     _one_line_error([*base, "--controller", "koopman", "--reference", str(good)], "needs --model")
     arrays = dict(np.load(model, allow_pickle=False))
     meta = json.loads(str(arrays["meta"]))
