@@ -83,9 +83,12 @@ class Plant(abc.ABC):
 
     name: ClassVar[str]
     settings_type: ClassVar[type]
+    preset: str
+    """The registered name it was built by (``make_plant``); the type's name otherwise."""
 
     def __init__(self, settings: Any):
         self.settings = settings
+        self.preset = self.name
         self.control_period = 1.0 / settings.control_rate_hz
         self._state = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._last_input = (0.0, 0.0)
@@ -172,7 +175,7 @@ class Plant(abc.ABC):
 
     def describe(self) -> dict[str, Any]:
         """Plant name and settings, JSON-ready (for run metadata)."""
-        return {"plant": self.name, "settings": dataclasses.asdict(self.settings)}
+        return {"plant": self.name, "preset": self.preset, "settings": dataclasses.asdict(self.settings)}
 
 
 class MujocoPlant(Plant):
@@ -265,23 +268,47 @@ def validate_reset(**values: float) -> None:
         raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {values['delta']}")
 
 
-def plant_types() -> dict[str, type[Plant]]:
-    """Registered plants by name."""
-    from testbed.analytic import KinematicBicyclePlant
+PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "nigel": ("nigel", {}, "the calibrated Nigel car in MuJoCo"),
+    "nigel-mu0.2": ("nigel", {"mu": 0.2}, "tire and floor friction 0.2"),
+    "nigel-mu1.0": ("nigel", {"mu": 1.0}, "tire and floor friction 1.0"),
+    "nigel-dt1ms": ("nigel", {"timestep": 0.001}, "physics timestep 1 ms (33 substeps of 1.0101 ms)"),
+    "nigel-dt2ms": ("nigel", {"timestep": 0.002}, "physics timestep 2 ms (17 substeps of 1.96 ms)"),
+    "nigel-dt5ms": ("nigel", {"timestep": 0.005}, "physics timestep 5 ms (7 substeps of 4.76 ms)"),
+    "nigel-cylinder": ("nigel", {"tire": "cylinder"}, "cylinder tires instead of ellipsoids"),
+    "nigel-light": ("nigel", {"mass_kg": 0.8 * vehicle.MASS_KG}, "mass -20 %"),
+    "nigel-heavy": ("nigel", {"mass_kg": 1.2 * vehicle.MASS_KG}, "mass +20 %"),
+    "nigel-fast": (
+        "nigel",
+        {"motor_gain": 11.0 * 0.2406},
+        "a motor 11x stronger: about 2.9 m/s at full throttle, where the tires saturate in turns",
+    ),
+    "kinematic-bicycle": ("kinematic-bicycle", {}, "kinematic bicycle, tau -> v map, first-order speed lag"),
+    "dynamic-bicycle": ("dynamic-bicycle", {}, "dynamic bicycle with linear tires (22.48 N/rad per axle)"),
+}
+"""Registered plants by name: (plant type, preset settings, description). Settings given to
+``make_plant`` are applied on top of the preset."""
 
-    return {MujocoPlant.name: MujocoPlant, KinematicBicyclePlant.name: KinematicBicyclePlant}
+
+def plant_types() -> dict[str, type[Plant]]:
+    """The plant types by name (each preset of ``PRESETS`` builds one of these)."""
+    from testbed.analytic import KinematicBicyclePlant
+    from testbed.dynamic import DynamicBicyclePlant
+
+    return {cls.name: cls for cls in (MujocoPlant, KinematicBicyclePlant, DynamicBicyclePlant)}
 
 
 def parse_settings(plant: str, pairs: Mapping[str, Any]) -> Any:
-    """Settings of plant ``plant`` from ``{field: value}``; string values are converted to the field's type.
+    """Settings of registered plant ``plant`` (a ``PRESETS`` name) with ``pairs`` applied over its preset;
+    string values are converted to the field's type.
 
     Raises:
         ConfigError: unknown plant, unknown field, or a value of the wrong type or range.
     """
-    types = plant_types()
-    if plant not in types:
-        raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(sorted(types))}")
-    return from_mapping(types[plant].settings_type, pairs, f"plant {plant}")
+    if plant not in PRESETS:
+        raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(PRESETS)}")
+    kind, preset, _ = PRESETS[plant]
+    return from_mapping(plant_types()[kind].settings_type, {**preset, **pairs}, f"plant {plant}")
 
 
 def make_plant(name: str = "nigel", settings: Mapping[str, Any] | None = None) -> Plant:
@@ -291,4 +318,6 @@ def make_plant(name: str = "nigel", settings: Mapping[str, Any] | None = None) -
         ConfigError: unknown plant or invalid settings.
     """
     parsed = parse_settings(name, dict(settings or {}))
-    return plant_types()[name](parsed)
+    plant = plant_types()[PRESETS[name][0]](parsed)
+    plant.preset = name
+    return plant
