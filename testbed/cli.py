@@ -269,6 +269,41 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fidelity(args: argparse.Namespace) -> int:
+    from testbed.campaign import load_spec, run_campaign
+    from testbed.dataset import load_dataset
+    from testbed.fidelity import DEFAULT_PLANTS, markdown, open_loop_study, record_overlay
+    from testbed.figures import fidelity_figure
+    from testbed.trajectory import write_atomic
+
+    out = Path(args.out)
+    say = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
+    name = "quick" if args.quick else "table1"
+    say(f"[1/3] campaign {name} -> {out / 'campaign'}")
+    run_campaign(load_spec(name), out / "campaign", workers=args.workers)
+    _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=0)
+    plants = (*DEFAULT_PLANTS[:4], "kinematic-bicycle", "dynamic-bicycle") if args.quick else DEFAULT_PLANTS
+    say(f"[2/3] open loop: {len(test)} held-out runs replayed on {len(plants)} plants")
+    table, paths = open_loop_study(list(test), plants=plants, reference_plant="nigel", progress=say)
+    say(f"[3/3] table, figure and recordings -> {out}")
+    rows = [d.to_dict() for d in table]
+    write_atomic(out / "fidelity.json", lambda tmp: Path(tmp).write_text(json.dumps({"open_loop": rows})))
+    write_atomic(out / "fidelity.md", lambda tmp: Path(tmp).write_text(markdown(table, "nigel")))
+    shown = {}
+    for run, maneuver in zip(test, test.maneuvers, strict=True):
+        shown.setdefault(maneuver, run)
+    figure = fidelity_figure(shown, paths, out / "fidelity.png")
+    (out / "rrd").mkdir(parents=True, exist_ok=True)
+    for run in test:
+        record_overlay(out / "rrd" / f"{run.run_id}.rrd", run, paths[run.run_id])
+    if args.json:
+        print(json.dumps({"out": str(out), "open_loop": rows}))
+    else:
+        print(markdown(table, "nigel"), end="")
+        print(f"wrote {out / 'fidelity.md'}, {out / 'fidelity.json'}, {figure}, {out / 'rrd'}/<run_id>.rrd")
+    return 0
+
+
 def _figure_models(evaluation: Any) -> set[str]:
     """The models worth drawing: the paper's (lie-paper), the best with linear inputs, the best overall
     (by position RMSE at the middle horizon); all of them if there are at most three."""
@@ -505,6 +540,13 @@ def build_parser() -> argparse.ArgumentParser:
     repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
     repro.add_argument("--json", action="store_true", help="print one JSON object; no progress")
     repro.set_defaults(handler=_cmd_reproduce)
+
+    fidelity = commands.add_parser("fidelity", help="the same inputs on plants of different fidelity (open loop)")
+    fidelity.add_argument("--out", default="runs/fidelity", metavar="DIR", help="output folder (default runs/fidelity)")
+    fidelity.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
+    fidelity.add_argument("--workers", type=int, default=2, help="campaign worker processes (default 2)")
+    fidelity.add_argument("--json", action="store_true", help="print one JSON object; no progress")
+    fidelity.set_defaults(handler=_cmd_fidelity)
 
     lifting = commands.add_parser("lifting", help="list the lifting dictionaries, or derive the Lie-bracket one")
     lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")

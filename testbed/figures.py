@@ -206,3 +206,36 @@ def tracking_figure(runs: dict[str, dict[str, pd.DataFrame]], path: str | Path, 
     out = Path(path)
     write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
     return out
+
+
+def fidelity_figure(
+    runs: dict[str, Trajectory], paths: dict[str, dict[str, np.ndarray]], path: str | Path, *, dpi: int = 110
+) -> Path:
+    """Every plant's path under the same inputs: one panel per maneuver (``runs``: maneuver -> one run).
+
+    Args:
+        runs: maneuver -> the run shown for it.
+        paths: run id -> plant -> states ``(n, 6)``.
+        path: output file.
+    """
+    if not runs:
+        raise DataError(f"{path}: no runs to plot")
+    columns = min(3, len(runs))
+    rows = -(-len(runs) // columns)
+    figure = Figure(figsize=(5.2 * columns, 4.6 * rows), layout="constrained")
+    colours = colormaps["tab10"]
+    for i, (maneuver, run) in enumerate(runs.items()):
+        ax = figure.add_subplot(rows, columns, i + 1)
+        for j, (plant, states) in enumerate(paths[run.run_id].items()):
+            ax.plot(states[:, 0], states[:, 1], color=colours(j % 10), lw=1.0, label=plant)
+        ax.set_title(f"{maneuver}: {run.run_id}", fontsize=9)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+        if i == 0:
+            ax.legend(fontsize=7, loc="best")
+    figure.suptitle("the same inputs on every plant")
+    out = Path(path)
+    write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
+    return out
