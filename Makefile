@@ -52,6 +52,9 @@ koopman: $(STAMP)
 docs: koopman run
 	cp runs/reproduce/figure2.png docs/figure2.png
 	cp runs/reproduce/table2.md docs/table2.md
+	$(BIN)/testbed fidelity --out runs/fidelity
+	cp runs/fidelity/fidelity.png docs/fidelity.png
+	cp runs/fidelity/fidelity.md docs/fidelity.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info
