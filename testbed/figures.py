@@ -153,13 +153,7 @@ def prediction_figure(
                     window[:, 0], window[:, 1], color=colours(j % 10), lw=1.0, alpha=0.9, label=name if k == 0 else None
                 )
                 ax.plot(window[0, 0], window[0, 1], "o", color="black", ms=2.5)
-        ax.set_title(f"{run.meta.get('maneuver', '?')}: {run.run_id}", fontsize=9)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(True, alpha=0.3)
-        if i == 0:
-            ax.legend(fontsize=8, loc="best")
+        _finish_map_panel(ax, f"{run.meta.get('maneuver', '?')}: {run.run_id}", legend=i == 0)
     figure.suptitle(f"open-loop predictions over {horizon_s:g} s windows (dots: window starts) against the true path")
     out = Path(path)
     write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
@@ -228,14 +222,19 @@ def fidelity_figure(
         ax = figure.add_subplot(rows, columns, i + 1)
         for j, (plant, states) in enumerate(paths[run.run_id].items()):
             ax.plot(states[:, 0], states[:, 1], color=colours(j % 10), lw=1.0, label=plant)
-        ax.set_title(f"{maneuver}: {run.run_id}", fontsize=9)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(True, alpha=0.3)
-        if i == 0:
-            ax.legend(fontsize=7, loc="best")
+        _finish_map_panel(ax, f"{maneuver}: {run.run_id}", legend=i == 0)
     figure.suptitle("the same inputs on every plant")
     out = Path(path)
     write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
     return out
+
+
+def _finish_map_panel(ax: Axes, title: str, *, legend: bool) -> None:
+    """Title, x/y labels in metres, equal aspect and a light grid; a legend on the first panel."""
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    if legend:
+        ax.legend(fontsize=7, loc="best")
