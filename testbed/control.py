@@ -9,9 +9,12 @@ the shifted previous plan itself and says so (``fallback``); the closed loop rec
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
+import math
+from typing import Any, Protocol
 
 import numpy as np
+
+from testbed.errors import ConfigError
 
 REFERENCE_NAMES = ("x", "y", "theta", "v")
 """Columns of a tracking reference, ``[m, m, rad (unwrapped), m/s]``."""
@@ -54,3 +57,26 @@ class Controller(Protocol):
         """Plan from the measured state ``x`` = (x, y, theta, v, delta) ``(5,)`` for the reference at steps
         1 .. H, shape ``(H, 4)`` (``REFERENCE_NAMES``; theta unwrapped like the state)."""
         ...
+
+
+def is_real(value: Any) -> bool:
+    """A finite int or float (not a bool)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_solver_fields(owner: str, settings: Any, *, tolerances: tuple[str, ...], flags: tuple[str, ...]) -> None:
+    """The checks every controller's settings share: ``tolerances`` finite and >= 0, OSQP's ``eps_abs`` and
+    ``eps_rel`` not both 0, ``flags`` bools.
+
+    Raises:
+        ConfigError: ``"<owner>: <field> ..."`` for the first field that is wrong.
+    """
+    for name in tolerances:
+        value = getattr(settings, name)
+        if not (is_real(value) and value >= 0):
+            raise ConfigError(f"{owner}: {name} must be a finite number >= 0, got {value!r}")
+    if settings.eps_abs == 0 and settings.eps_rel == 0:
+        raise ConfigError(f"{owner}: eps_abs and eps_rel must not both be 0 (OSQP would never stop)")
+    for name in flags:
+        if not isinstance(getattr(settings, name), bool):
+            raise ConfigError(f"{owner}: {name} must be a bool, got {getattr(settings, name)!r}")

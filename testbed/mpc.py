@@ -42,7 +42,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
-from testbed.control import Plan
+from testbed.control import Plan, check_solver_fields, is_real
 from testbed.edmd import input_names
 from testbed.errors import ConfigError, InputError
 from testbed.vehicle import STEER_MAX_RAD, THROTTLE_MAX, WHEELBASE_M
@@ -104,21 +104,15 @@ class LMPCSettings:
                 raise ConfigError(f"LMPCSettings: {name} must be an integer >= {low}, got {value!r}")
         for name, size in (("q", N_TRACKED), ("p", N_INPUTS), ("u_min", N_INPUTS), ("u_max", N_INPUTS)):
             value = getattr(self, name)
-            if not (isinstance(value, tuple) and len(value) == size and all(_is_real(v) for v in value)):
+            if not (isinstance(value, tuple) and len(value) == size and all(is_real(v) for v in value)):
                 raise ConfigError(f"LMPCSettings: {name} must be a tuple of {size} finite numbers, got {value!r}")
             if name in ("q", "p") and min(value) < 0:
                 raise ConfigError(f"LMPCSettings: {name} weights must be >= 0, got {value!r}")
         if not all(lo < hi for lo, hi in zip(self.u_min, self.u_max, strict=True)):
             raise ConfigError(f"LMPCSettings: u_min must be below u_max, got u_min={self.u_min}, u_max={self.u_max}")
-        for name in ("eps_abs", "eps_rel"):
-            value = getattr(self, name)
-            if not (_is_real(value) and value >= 0):
-                raise ConfigError(f"LMPCSettings: {name} must be a finite number >= 0, got {value!r}")
-        if self.eps_abs == 0 and self.eps_rel == 0:
-            raise ConfigError("LMPCSettings: eps_abs and eps_rel must not both be 0 (OSQP would never stop)")
-        for name in ("polish", "verbose", "warm_start"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"LMPCSettings: {name} must be a bool, got {getattr(self, name)!r}")
+        check_solver_fields(
+            "LMPCSettings", self, tolerances=("eps_abs", "eps_rel"), flags=("polish", "verbose", "warm_start")
+        )
 
     def osqp_settings(self) -> dict[str, Any]:
         """The keyword settings passed to ``osqp.OSQP.setup``."""
@@ -419,10 +413,6 @@ def _check_model(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float,
     if not (np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(c).all()):
         raise ConfigError("KoopmanLMPC: the model's A_, B_ or C_ has non-finite entries")
     dt = model.dt_
-    if not (_is_real(dt) and dt > 0):
+    if not (is_real(dt) and dt > 0):
         raise ConfigError(f"KoopmanLMPC: model dt_ must be a positive number of seconds, got {dt!r}")
     return a, b, c, float(dt), inputs == "bilinear"
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)

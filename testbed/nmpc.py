@@ -58,7 +58,7 @@ import osqp
 import scipy.sparse as sparse
 
 from testbed import vehicle
-from testbed.control import Plan
+from testbed.control import Plan, check_solver_fields, is_real
 from testbed.errors import ConfigError, InputError
 
 N_STATES = 4
@@ -143,23 +143,20 @@ class NMPCSettings:
                 raise ConfigError(f"NMPCSettings: {name} must be an integer {bound}, got {value!r}")
         for name in ("dt", "wheelbase", "speed_lag_s"):
             value = getattr(self, name)
-            if not (_is_real(value) and value > 0):
+            if not (is_real(value) and value > 0):
                 raise ConfigError(f"NMPCSettings: {name} must be a positive finite number, got {value!r}")
-        if not (_is_real(self.steer_max) and 0 < self.steer_max < math.pi / 2):
+        if not (is_real(self.steer_max) and 0 < self.steer_max < math.pi / 2):
             raise ConfigError(f"NMPCSettings: steer_max must be in (0, pi/2) rad, got {self.steer_max!r}")
         for name, size in (("q", N_STATES), ("r", N_INPUTS)):
             value = getattr(self, name)
-            if not (isinstance(value, tuple) and len(value) == size and all(_is_real(v) and v >= 0 for v in value)):
+            if not (isinstance(value, tuple) and len(value) == size and all(is_real(v) and v >= 0 for v in value)):
                 raise ConfigError(f"NMPCSettings: {name} must be a tuple of {size} finite weights >= 0, got {value!r}")
-        for name in ("step_tolerance", "eps_abs", "eps_rel"):
-            value = getattr(self, name)
-            if not (_is_real(value) and value >= 0):
-                raise ConfigError(f"NMPCSettings: {name} must be a finite number >= 0, got {value!r}")
-        if self.eps_abs == 0 and self.eps_rel == 0:
-            raise ConfigError("NMPCSettings: eps_abs and eps_rel must not both be 0 (OSQP would never stop)")
-        for name in ("real_time", "polish", "verbose"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"NMPCSettings: {name} must be a bool, got {getattr(self, name)!r}")
+        check_solver_fields(
+            "NMPCSettings",
+            self,
+            tolerances=("step_tolerance", "eps_abs", "eps_rel"),
+            flags=("real_time", "polish", "verbose"),
+        )
         try:
             self.speed_map()
         except ValueError as error:
@@ -538,7 +535,3 @@ class BicycleNMPC:
                 status = SOLVED
         self._dual = dual
         return inputs, states, status, total
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
