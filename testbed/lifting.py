@@ -198,8 +198,19 @@ class _Expressions(Dictionary):
         return self._compiled[1](X)
 
 
-def _check_wheelbase(wheelbase: float) -> None:
-    _check("wheelbase", math.isfinite(wheelbase) and wheelbase > 0, "a positive length in m", wheelbase)
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class _CarExpressions(_Expressions):
+    """Expressions in the car's wheelbase L (a setting, in m)."""
+
+    wheelbase: float = vehicle.WHEELBASE_M
+
+    def __post_init__(self) -> None:
+        _check(
+            "wheelbase", math.isfinite(self.wheelbase) and self.wheelbase > 0, "a positive length in m", self.wheelbase
+        )
+
+    def _parameters(self) -> dict[sp.Symbol, float]:
+        return {lie.L: self.wheelbase}
 
 
 @functools.cache
@@ -209,7 +220,7 @@ def _car_candidates() -> tuple[lie.Candidate, ...]:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LieFeatures(_Expressions):
+class LieFeatures(_CarExpressions):
     """Candidates of the corrected Lie-bracket derivation of the Ackermann car (DESIGN.md §6), N = 14.
 
     ``lie.derive(lie.ackermann_car())`` gives g1 = (0, 0, 0, 1), g2 = (cos theta, sin theta, tan(delta)/L,
@@ -225,20 +236,13 @@ class LieFeatures(_Expressions):
     """
 
     name = "lie"
-    wheelbase: float = vehicle.WHEELBASE_M
-
-    def __post_init__(self) -> None:
-        _check_wheelbase(self.wheelbase)
 
     def _expressions(self) -> list[sp.Expr]:
         return [c.expression for c in _car_candidates()]
 
-    def _parameters(self) -> dict[sp.Symbol, float]:
-        return {lie.L: self.wheelbase}
-
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LiePaper(_Expressions):
+class LiePaper(_CarExpressions):
     """The paper's eq. (17) as printed, cos^2(theta) guarded by ``eps``, N = 11.
 
     Eq. (17) is [x, y, v, delta, v cos theta, v sin theta, tan(delta)/l, 1/(l cos^2 theta),
@@ -258,11 +262,10 @@ class LiePaper(_Expressions):
     """
 
     name = "lie-paper"
-    wheelbase: float = vehicle.WHEELBASE_M
     eps: float = 0.01
 
     def __post_init__(self) -> None:
-        _check_wheelbase(self.wheelbase)
+        super().__post_init__()
         _check("eps", math.isfinite(self.eps) and 0 < self.eps <= 1, "in (0, 1]", self.eps)
 
     def _expressions(self) -> list[sp.Expr]:
@@ -278,11 +281,11 @@ class LiePaper(_Expressions):
         ]
 
     def _parameters(self) -> dict[sp.Symbol, float]:
-        return {lie.L: self.wheelbase, EPS: self.eps}
+        return {**super()._parameters(), EPS: self.eps}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LieTower(_Expressions):
+class LieTower(_CarExpressions):
     """The Lie-bracket features closed one step further under the car's own flow, N = 17.
 
     ``lie`` holds the velocities v cos(theta), v sin(theta) and the yaw rate w = v tan(delta)/L, but their
@@ -297,19 +300,12 @@ class LieTower(_Expressions):
     """
 
     name = "lie-tower"
-    wheelbase: float = vehicle.WHEELBASE_M
-
-    def __post_init__(self) -> None:
-        _check_wheelbase(self.wheelbase)
 
     def _expressions(self) -> list[sp.Expr]:
         theta, delta, v, length = lie.THETA, lie.DELTA, lie.V, lie.L
         c, s, kappa = sp.cos(theta), sp.sin(theta), sp.tan(delta) / length
         w = v * kappa
         return [c, s, kappa, w, v * c, v * s, w * v * c, w * v * s, w**2 * v * c, w**2 * v * s, kappa * c, kappa * s]
-
-    def _parameters(self) -> dict[sp.Symbol, float]:
-        return {lie.L: self.wheelbase}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
