@@ -183,11 +183,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         examples += list(test.select(maneuvers=maneuver))[:2]
     figure = None
     if examples:
-        from testbed.evaluate import BicyclePredictor, identify_bicycle
-
-        training = dataset.select(run_ids=[r for r in dataset.run_ids if r in set(train_runs)])
         predictors = {name: model for name, _, model in named if name in _figure_models(evaluation)}
-        predictors["kinematic bicycle"] = BicyclePredictor(identify_bicycle(training if len(training) else dataset))
+        predictors["kinematic bicycle"] = evaluation.bicycle_predictor
         horizon = max(horizons)
         figure = prediction_figure(
             examples,
@@ -207,8 +204,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
+    from testbed.analytic import BicycleSettings
     from testbed.edmd import KoopmanEDMDc
-    from testbed.evaluate import identify_bicycle
     from testbed.reproduce import CONTROLLERS, track
     from testbed.trajectory import Trajectory, write_atomic
 
@@ -218,7 +215,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
     if args.controller == "koopman" and model is None:
         raise ConfigError("--controller koopman needs --model MODEL.npz")
     reference = Trajectory.from_parquet(args.reference)
-    bicycle = identify_bicycle([]) if not args.bicycle_data else _bicycle_from(args.bicycle_data)
+    bicycle = _bicycle_from(args.bicycle_data) if args.bicycle_data else BicycleSettings()
     out = Path(args.out)
     run_id = reference.run_id or Path(args.reference).stem
     closed = track(

@@ -127,8 +127,7 @@ def score(
         batch = prediction_windows(runs, horizon=steps, stride=stride)
         if len(batch.x0) == 0:
             raise ConfigError(f"horizon {horizon} s is longer than every evaluation run")
-        errors = [predictor.predict_batch(batch.x0, batch.u)[:, -1] - batch.truth[:, -1]]
-        e = np.concatenate(errors)
+        e = predictor.predict_batch(batch.x0, batch.u)[:, -1] - batch.truth[:, -1]
         heading = np.remainder(e[:, 2] + math.pi, 2 * math.pi) - math.pi
         out[float(horizon)] = HorizonScore(
             horizon_s=float(horizon),
@@ -189,6 +188,8 @@ class Evaluation:
     bicycle: ModelScores
     test_runs: list[str]
     horizons_s: tuple[float, ...]
+    bicycle_predictor: BicyclePredictor
+    """The reference bicycle, its tau -> v map identified from the training runs."""
 
     def to_dict(self) -> dict[str, Any]:
         """DESIGN.md §8's keys for the first model (``model``, ``horizons``, ``bicycle``), then ``models``."""
@@ -290,6 +291,7 @@ def evaluate_models(
         bicycle=scored("kinematic bicycle", "identified tau->v map", bicycle),
         test_runs=list(test.run_ids),
         horizons_s=horizons,
+        bicycle_predictor=bicycle,
     )
 
 
