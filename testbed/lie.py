@@ -440,7 +440,9 @@ def compile_functions(
 
     Returns:
         ``f(values)``: ``values`` shape ``(rows, m)`` -> shape ``(rows, k)``, float64; constant expressions
-        are broadcast over the rows.
+        are broadcast over the rows. One row is evaluated on floats with ``math`` (a controller lifts one
+        state per step; numpy's per-call overhead would be 15x the arithmetic), which may differ from the
+        numpy path in the last bit.
 
     Raises:
         ConfigError: an expression has a free symbol that is neither in ``symbols`` nor in ``parameters``.
@@ -454,6 +456,7 @@ def compile_functions(
         raise ConfigError(f"expressions use unbound symbols {sorted(map(str, unknown))}; pass their values")
     names = tuple(parameters)
     function = sp.lambdify(symbols + names, exprs, modules="numpy", cse=True)
+    scalar = sp.lambdify(symbols + names, exprs, modules="math", cse=True)  # one row: 15x faster
     values = tuple(float(parameters[p]) for p in names)
     m = len(symbols)
 
@@ -462,6 +465,11 @@ def compile_functions(
         if points.ndim != 2 or points.shape[1] != m:
             raise ConfigError(f"values must have shape (rows, {m}), got {points.shape}")
         rows = points.shape[0]
+        if rows == 1 and exprs:  # a controller's step: plain floats, no array per subexpression
+            try:
+                return np.array([scalar(*points[0].tolist(), *values)], dtype=float)
+            except (ArithmeticError, ValueError):  # math raises where numpy returns inf or nan
+                pass
         out = np.empty((rows, len(exprs)))
         if exprs:
             for k, column in enumerate(function(*points.T, *values)):

@@ -248,16 +248,15 @@ class KoopmanLMPC:
         if self.settings.warm_start:
             solver.warm_start(x=plan, y=self._dual.take(self._shift))
         try:
-            result = solver.solve(raise_error=False)
-            status, iterations = str(result.info.status), int(result.info.iter)
+            status, iterations, primal, dual = osqp_solve(solver)
         except osqp.OSQPException as error:
-            result, status, iterations = None, f"error: {error}", 0
+            status, iterations, primal, dual = f"error: {error}", 0, None, None
         fallback = status != SOLVED
         if fallback:
             self.failures += 1
             self._dual = np.zeros(self.horizon * N_INPUTS)
         else:  # OSQP meets the bounds to its tolerance; the plan meets them exactly
-            plan, self._dual = np.minimum(np.maximum(result.x, self._bounds[0]), self._bounds[1]), result.y
+            plan, self._dual = np.minimum(np.maximum(primal, self._bounds[0]), self._bounds[1]), dual
         self._plan, self._u_prev = plan, plan[:N_INPUTS]
         states = (s_aff + s_u @ plan).reshape(self.horizon + 1, N_TRACKED)
         inputs = plan.reshape(self.horizon, N_INPUTS).copy()
@@ -355,6 +354,26 @@ class KoopmanLMPC:
     def _hessian(self, values: np.ndarray) -> sparse.csc_matrix:
         size = self.horizon * N_INPUTS
         return sparse.csc_matrix((values, self._triu[0], self._indptr), shape=(size, size))
+
+
+def osqp_solve(solver: osqp.OSQP) -> tuple[str, int, np.ndarray, np.ndarray]:
+    """Solve a set-up OSQP problem: (status text, iterations, primal x, dual y), x and y fresh arrays.
+
+    ``OSQP.solve`` copies every field of the solver's info into a new namespace on each call, about 7 us
+    of a 60 us solve of our QP; this reads the four fields a controller needs from the solver object that
+    ``osqp`` (1.x, pinned in requirements.lock) keeps as ``_solver``, and falls back to ``solve`` where
+    that object is missing. ``tests/test_mpc.py`` checks that both give the same answer.
+
+    Raises:
+        osqp.OSQPException: as ``OSQP.solve(raise_error=False)`` (errors other than a failed solve).
+    """
+    core = getattr(solver, "_solver", None)
+    if core is None or not callable(getattr(core, "solve", None)):
+        result = solver.solve(raise_error=False)
+        return str(result.info.status), int(result.info.iter), result.x, result.y
+    core.solve()
+    info, solution = core.info, core.solution
+    return str(info.status), int(info.iter), solution.x, solution.y
 
 
 def phi_jacobians(theta: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -139,8 +139,20 @@ def test_compiled_fields_and_candidates_equal_sympy_evaluation(car: lie.Derivati
     for row, point in zip(got, points, strict=True):
         values = dict(zip(symbols, point, strict=True)) | {L: vehicle.WHEELBASE_M}
         np.testing.assert_allclose(row, [float(e.subs(values).evalf()) for e in exprs], rtol=1e-13)
+    compiled = lie.compile_functions(exprs, symbols, {L: vehicle.WHEELBASE_M})
+    one_at_a_time = np.vstack([compiled(point[None]) for point in points])  # the one-row (math) path
+    np.testing.assert_allclose(one_at_a_time, got, rtol=1e-14, atol=1e-15)
     with pytest.raises(ConfigError, match=r"unbound symbols \['L'\]"):
         lie.compile_functions(exprs, symbols)
+
+
+def test_one_row_falls_back_to_numpy_where_math_raises() -> None:
+    x = sp.Symbol("x")
+    reciprocal = lie.compile_functions([1 / x, sp.log(x)], [x])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.testing.assert_array_equal(reciprocal(np.array([[0.0]])), [[np.inf, -np.inf]])
+        assert np.isnan(reciprocal(np.array([[-1.0]]))[0, 1])
+    np.testing.assert_allclose(reciprocal(np.array([[2.0]])), [[0.5, np.log(2.0)]], rtol=1e-15)
 
 
 def test_car_candidates_are_the_distinct_components_and_the_velocities(car: lie.Derivation) -> None:

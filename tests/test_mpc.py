@@ -12,12 +12,13 @@ import numpy as np
 import osqp
 import pytest
 import scipy.linalg
+import scipy.sparse
 
-from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed import KinematicBicyclePlant, make_maneuver, mpc, simulate
 from testbed.edmd import KoopmanEDMDc, lift_inputs, lift_state
 from testbed.errors import ConfigError, InputError
 from testbed.lifting import make_dictionary
-from testbed.mpc import SOLVED, KoopmanLMPC, LMPCSettings, phi_jacobians
+from testbed.mpc import SOLVED, KoopmanLMPC, LMPCSettings, osqp_solve, phi_jacobians
 
 DT = 0.1
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "polish": True}
@@ -233,15 +234,44 @@ def test_an_osqp_exception_falls_back_and_is_counted(monkeypatch: pytest.MonkeyP
     reference = np.ones((5, 4))
     controller.reset(np.zeros(5), np.array([0.3, -0.1]))
 
-    def broken(raise_error: bool | None = None) -> None:
+    def broken(solver: osqp.OSQP) -> None:
         raise osqp.OSQPException("workspace corrupted")
 
-    monkeypatch.setattr(controller.solver, "solve", broken)
+    monkeypatch.setattr(mpc, "osqp_solve", broken)
     plan = controller.step(np.zeros(5), reference)
     assert plan.fallback and plan.status.startswith("error") and controller.failures == 1
     np.testing.assert_array_equal(plan.inputs, np.tile([0.3, -0.1], (5, 1)))  # the plan after reset: hold u0
     monkeypatch.undo()
     assert controller.step(np.zeros(5), reference).status == SOLVED
+
+
+def test_osqp_solve_reads_what_the_public_solve_returns() -> None:
+    """``osqp_solve`` (the solver core's fields) and ``OSQP.solve`` agree on a solved and a failed problem,
+    and a solver without the core object takes the public path."""
+    rng = np.random.default_rng(3)
+    root = rng.normal(size=(6, 6))
+    hessian, gradient = sparse_upper(root @ root.T + np.eye(6)), rng.normal(size=6)
+    box = scipy.sparse.eye(6, format="csc")
+    for max_iter in (4000, 1):
+        solver = osqp.OSQP()
+        solver.setup(hessian, gradient, box, -0.1 * np.ones(6), 0.1 * np.ones(6), verbose=False, max_iter=max_iter)
+        status, iterations, x, y = osqp_solve(solver)
+        solver.warm_start(x=np.zeros(6), y=np.zeros(6))
+        public = solver.solve(raise_error=False)
+        assert (status, iterations) == (public.info.status, public.info.iter)
+        np.testing.assert_array_equal(x, public.x)
+        np.testing.assert_array_equal(y, public.y)
+        assert (status == SOLVED) == (max_iter == 4000)
+
+    class PublicOnly:
+        def solve(self, raise_error: bool = False) -> Any:
+            return public
+
+    assert osqp_solve(PublicOnly())[:2] == (public.info.status, public.info.iter)
+
+
+def sparse_upper(matrix: np.ndarray) -> scipy.sparse.csc_matrix:
+    return scipy.sparse.csc_matrix(np.triu(matrix))
 
 
 def test_every_step_fails_with_one_iteration_allowed() -> None:
