@@ -9,15 +9,20 @@ It prints, over the steps (median and p99, ms):
   - the LMPC step (``Plan.solve_time_s``: lift + QP data + OSQP update + solve), from an uninstrumented run;
   - its parts, from a second, instrumented run (wrappers add ~1 us each): the lift, the QP data (gradient,
     and for a bilinear model the linearization and Hessian), the OSQP update and warm start, the solve;
-  - the same QPs (recorded from a third run) posed once in CVXPY with Parameters (1/2 |L U|^2 + g'U,
+  - the same QPs (recorded from a first run) posed once in CVXPY with Parameters (1/2 |L U|^2 + g'U,
     box bounds; L the Hessian's Cholesky factor, a Parameter when the Hessian changes) and solved by SCS
-    with the same tolerances and warm starts: per solve, parameter updates included; and once the time
-    of building the problem plus its first solve. The ratio CVXPY+SCS / LMPC is of the medians; the
-    differences between their inputs say they solved the same problem (to tolerance: at 1e-5 the weakly
-    penalized late-horizon inputs stay loose, so the plan's largest gap exceeds the applied input's).
+    with the same tolerances and warm starts: per solve, parameter updates included (the lift and the
+    gradient are handed to it, so the comparison favours CVXPY); and once the time of building the
+    problem plus its first solve. The differences between their inputs say they solved the same problem
+    (to tolerance: at 1e-5 the weakly penalized late-horizon inputs stay loose, so the plan's largest gap
+    exceeds the applied input's).
+The LMPC loop and the CVXPY+SCS solves alternate over ``--rounds`` rounds, so that a busy spell of this
+shared machine slows both; the ratio CVXPY+SCS / LMPC is of the medians over all rounds, and each
+round's ratio is printed too.
 Targets (issue): LMPC median <= 0.5 ms, and >= 20x faster than CVXPY+SCS.
 
-    python benchmarks/mpc_speed.py [--model runs/koopman/lie-tower.npz] [--inputs linear] [--steps 600] [--json]
+    python benchmarks/mpc_speed.py [--model runs/koopman/lie-tower.npz] [--inputs linear] [--steps 600]
+        [--rounds 5] [--json]
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed import KinematicBicyclePlant, make_maneuver, mpc, simulate
 from testbed.edmd import KoopmanEDMDc, lift_state
 from testbed.lifting import make_dictionary
 from testbed.mpc import SOLVED, KoopmanLMPC, LMPCSettings
@@ -90,21 +95,26 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
             calls[method].append(time.perf_counter() - start)
             return result
 
-        setattr(obj, method, wrapper)  # on the instance: each step calls each method once
+        setattr(obj, method, wrapper)  # on the instance (or module): each step calls each once
 
     timed(controller.model, "lift")
-    for method in ("update", "warm_start", "solve"):
+    for method in ("update", "warm_start"):
         timed(controller.solver, method)
-    total = closed_loop(controller, target)["total"]
+    original_solve = mpc.osqp_solve
+    timed(mpc, "osqp_solve")
+    try:
+        total = closed_loop(controller, target)["total"]
+    finally:
+        mpc.osqp_solve = original_solve
     parts = {"lift": np.array(calls["lift"]), "update": np.add(calls["update"], calls["warm_start"])}
-    parts["solve"] = np.array(calls["solve"])
+    parts["solve"] = np.array(calls["osqp_solve"])
     parts["qp data"] = total - parts["lift"] - parts["update"] - parts["solve"]
     return parts
 
 
-def cvxpy_scs(model: Any, settings: LMPCSettings, target: np.ndarray, osqp_inputs: np.ndarray) -> dict[str, Any]:
-    """The recorded QPs solved by CVXPY + SCS (Parameters set per step, warm-started)."""
-    recorded: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+def record_qps(model: Any, settings: LMPCSettings, target: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+    """(Hessian, gradient, lower, upper) of every step's QP, from a closed loop of the LMPC."""
+    recorded: list[tuple[np.ndarray, ...]] = []
 
     def record(controller: KoopmanLMPC, x: np.ndarray, window: np.ndarray) -> None:
         qp = controller.qp(x, window)
@@ -112,41 +122,47 @@ def cvxpy_scs(model: Any, settings: LMPCSettings, target: np.ndarray, osqp_input
         recorded.append((upper + np.triu(upper, 1).T, qp.q, qp.lower, qp.upper))
 
     closed_loop(KoopmanLMPC(model, settings), target, record)
-    size = len(recorded[0][1])
-    changing = not all(np.array_equal(r[0], recorded[0][0]) for r in recorded)
+    return recorded
 
+
+class CvxpyScs:
+    """The recorded QPs posed once in CVXPY with Parameters and solved by SCS (warm-started)."""
+
+    def __init__(self, recorded: list[tuple[np.ndarray, ...]], settings: LMPCSettings) -> None:
+        start = time.perf_counter()
+        self.recorded, size = recorded, len(recorded[0][1])
+        self.changing = not all(np.array_equal(r[0], recorded[0][0]) for r in recorded)
+        self.u, self.g = cp.Variable(size), cp.Parameter(size)
+        self.chol = cp.Parameter((size, size)) if self.changing else self.factor(recorded[0][0])
+        bounds = [self.u >= recorded[0][2], self.u <= recorded[0][3]]
+        self.problem = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(self.chol @ self.u) + self.g @ self.u), bounds)
+        self.options = {"solver": cp.SCS, "warm_start": True, "eps_abs": settings.eps_abs, "eps_rel": settings.eps_rel}
+        self.solve(0)
+        self.construction_s = time.perf_counter() - start
+
+    @staticmethod
     def factor(hessian: np.ndarray) -> np.ndarray:
         return scipy.linalg.cholesky(hessian)  # upper triangular R, R'R = P
 
-    start = time.perf_counter()
-    u = cp.Variable(size)
-    g = cp.Parameter(size)
-    chol = cp.Parameter((size, size)) if changing else factor(recorded[0][0])
-    problem = cp.Problem(
-        cp.Minimize(0.5 * cp.sum_squares(chol @ u) + g @ u), [u >= recorded[0][2], u <= recorded[0][3]]
-    )
-    options = {"solver": cp.SCS, "warm_start": True, "eps_abs": settings.eps_abs, "eps_rel": settings.eps_rel}
-    times, statuses, gaps = [], [], []
-    for k, (hessian, gradient, _, _) in enumerate(recorded):
-        t0 = time.perf_counter()
-        g.value = gradient
-        if changing:
-            chol.value = factor(hessian)
-        problem.solve(**options)
-        elapsed = time.perf_counter() - t0
-        if k == 0:
-            construction = time.perf_counter() - start
-        else:
+    def solve(self, k: int) -> tuple[float, str, np.ndarray | None]:
+        """Solve recorded QP ``k``: (seconds, parameter updates included; status; solution)."""
+        hessian, gradient = self.recorded[k][:2]
+        start = time.perf_counter()
+        self.g.value = gradient
+        if self.changing:
+            self.chol.value = self.factor(hessian)
+        self.problem.solve(**self.options)
+        return time.perf_counter() - start, self.problem.status, self.u.value
+
+    def run(self, osqp_inputs: np.ndarray) -> dict[str, Any]:
+        """Every recorded QP in order: per-solve times, optimal count, |u_scs - u_osqp|."""
+        times, optimal, gaps = [], 0, []
+        for k in range(len(self.recorded)):
+            elapsed, status, u = self.solve(k)
             times.append(elapsed)
-        statuses.append(problem.status)
-        gaps.append(np.abs(u.value - osqp_inputs[k]) if u.value is not None else np.full(size, np.inf))
-    return {
-        "per_solve": np.array(times),
-        "construction_and_first_solve_s": construction,
-        "optimal": sum(s == cp.OPTIMAL for s in statuses),
-        "input_gap": np.array(gaps),
-        "hessian_changes": changing,
-    }
+            optimal += status == cp.OPTIMAL
+            gaps.append(np.abs(u - osqp_inputs[k]) if u is not None else np.full(len(osqp_inputs[k]), np.inf))
+        return {"per_solve": np.array(times), "optimal": optimal, "input_gap": np.array(gaps)}
 
 
 def nmpc_and_tracking(model: Any, target: np.ndarray) -> dict[str, Any]:
@@ -180,6 +196,7 @@ def main() -> None:
     parser.add_argument("--inputs", choices=("linear", "bilinear"), default="linear", help="synthetic model inputs")
     parser.add_argument("--steps", type=int, default=600, help="closed-loop steps")
     parser.add_argument("--horizon", type=int, default=20, help="MPC horizon H")
+    parser.add_argument("--rounds", type=int, default=5, help="alternated LMPC / CVXPY+SCS measurement rounds")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     model = KoopmanEDMDc.load(args.model) if args.model else synthetic_model(args.inputs)
@@ -187,36 +204,48 @@ def main() -> None:
     eight = make_maneuver("eight", {"tau": 0.6, "laps": 3.0})
     target = lift_state(simulate(KinematicBicyclePlant(), eight, duration_s=(args.steps + 1) / 30).states)
     KoopmanLMPC(model, settings).step(lift_state(np.zeros(6)), target[1 : 1 + args.horizon, :4])  # warm caches
-    plain = closed_loop(KoopmanLMPC(model, settings), target)
+    scs = CvxpyScs(record_qps(model, settings, target), settings)
+    rounds, lmpc_steps, scs_solves = [], [], []
+    for _ in range(args.rounds):  # alternated, so that a busy spell of the machine slows both
+        plain = closed_loop(KoopmanLMPC(model, settings), target)
+        scs_run = scs.run(plain["inputs"])
+        lmpc_steps.append(plain["total"])
+        scs_solves.append(scs_run["per_solve"])
+        rounds.append(float(np.median(scs_run["per_solve"]) / np.median(plain["total"])))
     parts = instrumented_parts(model, settings, target)
-    scs = cvxpy_scs(model, settings, target, plain["inputs"])
+    lmpc, per_solve = np.concatenate(lmpc_steps), np.concatenate(scs_solves)
     report = {
         "model": args.model or f"synthetic lie-tower ({args.inputs})",
         "N": int(model.A_.shape[0]),
         "inputs": model.inputs,
         "horizon": args.horizon,
         "steps": len(plain["total"]),
-        "lmpc_step": stats(plain["total"]),
+        "rounds": args.rounds,
+        "lmpc_step": stats(lmpc),
         "lmpc_parts": {key: stats(value) for key, value in parts.items()},
         "osqp_iterations": {"median": float(np.median(plain["iterations"])), "max": int(plain["iterations"].max())},
         "lmpc_solved": int(plain["solved"].sum()),
         "tracking_rms_m": float(np.sqrt(np.mean(plain["error"] ** 2))),
-        "cvxpy_scs_solve": stats(scs["per_solve"]),
-        "cvxpy_construction_and_first_solve_ms": scs["construction_and_first_solve_s"] * 1e3,
-        "cvxpy_optimal": scs["optimal"],
+        "cvxpy_scs_solve": stats(per_solve),
+        "cvxpy_construction_and_first_solve_ms": scs.construction_s * 1e3,
+        "cvxpy_optimal": scs_run["optimal"],
         "input_gap_osqp_vs_scs": {
-            "u0_median": float(np.median(scs["input_gap"][:, :2].max(axis=1))),
-            "u0_max": float(scs["input_gap"][:, :2].max()),
-            "plan_max": float(scs["input_gap"].max()),
+            "u0_median": float(np.median(scs_run["input_gap"][:, :2].max(axis=1))),
+            "u0_max": float(scs_run["input_gap"][:, :2].max()),
+            "plan_max": float(scs_run["input_gap"].max()),
         },
-        "speedup_median": float(np.median(scs["per_solve"]) / np.median(plain["total"])),
+        "speedup_median": float(np.median(per_solve) / np.median(lmpc)),
+        "speedup_per_round": rounds,
         **nmpc_and_tracking(model, target),
     }
     if args.json:
         print(json.dumps(report, indent=2))
         return
     n = report["steps"]
-    print(f"model {report['model']}: N = {report['N']}, inputs {report['inputs']}, H = {args.horizon}, {n} steps")
+    print(
+        f"model {report['model']}: N = {report['N']}, inputs {report['inputs']}, H = {args.horizon}, {n} steps, "
+        f"{args.rounds} rounds"
+    )
     print(f"{'':34s}{'median ms':>11s}{'p99 ms':>10s}")
     rows = [("LMPC step (lift+update+solve)", report["lmpc_step"])]
     rows += [(f"  {key}", value) for key, value in report["lmpc_parts"].items()]
@@ -224,7 +253,9 @@ def main() -> None:
     for label, value in rows:
         print(f"{label:34s}{value['median_ms']:11.3f}{value['p99_ms']:10.3f}")
     print(f"CVXPY construction + first solve: {report['cvxpy_construction_and_first_solve_ms']:.1f} ms")
-    print(f"speedup (median CVXPY+SCS / median LMPC): {report['speedup_median']:.0f}x")
+    per_round = ", ".join(f"{r:.1f}" for r in report["speedup_per_round"])
+    print(f"speedup (median CVXPY+SCS / median LMPC, all rounds): {report['speedup_median']:.1f}x (>= 20x)")
+    print(f"  per round: {per_round}")
     iters = report["osqp_iterations"]
     print(f"OSQP iterations median {iters['median']:.0f}, max {iters['max']}; solved {report['lmpc_solved']}/{n}")
     gap = report["input_gap_osqp_vs_scs"]
