@@ -278,6 +278,11 @@ PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
     "nigel-cylinder": ("nigel", {"tire": "cylinder"}, "cylinder tires instead of ellipsoids"),
     "nigel-light": ("nigel", {"mass_kg": 0.8 * vehicle.MASS_KG}, "mass -20 %"),
     "nigel-heavy": ("nigel", {"mass_kg": 1.2 * vehicle.MASS_KG}, "mass +20 %"),
+    "nigel-suspended": (
+        "nigel",
+        {"suspension_hz": 4.0, "suspension_damping_ratio": 0.5},
+        "sprung chassis on heave, roll and pitch springs: 4 Hz, damping ratio 0.5, +-10 mm travel (1:14 RC)",
+    ),
     "nigel-fast": (
         "nigel",
         {"motor_gain": 11.0 * 0.2406},
