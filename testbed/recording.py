@@ -168,6 +168,8 @@ class RunRecorder:
         self.flush_every = flush_every
         self.min_flush_interval_s = float(min_flush_interval_s)
         self._rows: list[tuple[float, ...]] = []
+        self._plans: list[tuple[float, np.ndarray, float]] = []
+        self._plans_styled = False
         self._last_xy: np.ndarray | None = None
         self._steps = 0
         self._closed = False
@@ -228,15 +230,19 @@ class RunRecorder:
                 self._stream.flush(timeout_sec=0.0)  # start writing; do not wait for the disk
 
     def log_plan(self, t: float, predicted_xy: np.ndarray, solve_ms: float) -> None:
-        """Log a controller step at ``t``: its predicted path (shape ``(H + 1, 2)``, m, world frame) and
-        its time, ms. Written at once (a closed loop runs near real time, so there is nothing to batch)."""
+        """Buffer a controller step at ``t``: its predicted path (shape ``(H + 1, 2)``, m, world frame) and
+        its time, ms. Sent with the buffered steps (one chunk per entity per write; logging each plan as
+        an archetype took about 0.8 ms, as long as the plant's step)."""
         if self._closed:
             raise ConfigError(f"RunRecorder {self.run_id}: log_plan after close")
-        xy = np.asarray(predicted_xy, dtype=float)
-        self._stream.set_time(TIMELINE, duration=float(t))
-        self._stream.log(PATHS.plan, rr.LineStrips2D([xy], colors=[_PLAN_COLOR], radii=0.004))
-        self._stream.log(PATHS.plan_car, rr.Points2D([xy[0]], colors=[_CAR_COLOR], radii=0.01))
-        self._stream.log(PATHS.solve_ms, rr.Scalars([float(solve_ms)]))
+        xy = np.asarray(predicted_xy, dtype=np.float32)
+        if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 1:
+            raise ConfigError(f"RunRecorder.log_plan: predicted_xy must have shape (H + 1, 2), got {xy.shape}")
+        if not self._plans_styled:  # colours and radii once, static; the paths themselves over time
+            self._plans_styled = True
+            self._stream.log(PATHS.plan, rr.LineStrips2D.from_fields(colors=[_PLAN_COLOR], radii=0.004), static=True)
+            self._stream.log(PATHS.plan_car, rr.Points2D.from_fields(colors=[_CAR_COLOR], radii=0.01), static=True)
+        self._plans.append((float(t), xy, float(solve_ms)))
 
     def log_rows(self, rows: np.ndarray) -> None:
         """Log many steps at once (after any buffered ones) and flush them.
@@ -281,6 +287,23 @@ class RunRecorder:
             rows = np.array(self._rows, dtype=float)
             self._rows.clear()
             self._send(rows)
+        if self._plans:
+            plans, self._plans = self._plans, []
+            self._send_plans(plans)
+
+    def _send_plans(self, plans: list[tuple[float, np.ndarray, float]]) -> None:
+        """Send buffered plans as one chunk per entity: the predicted paths, their first points, the times."""
+        n = len(plans)
+        nanos = np.rint(np.array([p[0] for p in plans]) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        times = [rr.TimeColumn(TIMELINE, duration=nanos)]
+        offsets = np.arange(n + 1, dtype=np.int32)
+        build, send = self._columns, self._stream.send_columns
+        paths = [p[1] for p in plans]
+        lengths = np.concatenate([[0], np.cumsum([len(xy) for xy in paths])]).astype(np.int32)
+        send(PATHS.plan, times, build.strips(np.concatenate(paths), lengths, offsets), strict=True)
+        send(PATHS.plan_car, times, build.points(np.array([xy[0] for xy in paths]), offsets), strict=True)
+        solve_ms = np.array([p[2] for p in plans], dtype=float)
+        send(PATHS.solve_ms, times, build.scalars(solve_ms, offsets), strict=True)
 
     def _send(self, rows: np.ndarray) -> None:
         """Send rows, shape ``(n, 9)``, as one chunk per entity."""
@@ -321,21 +344,25 @@ class _ComponentColumns:
     translation: rr.ComponentDescriptor
     quaternion: rr.ComponentDescriptor
     strip: rr.ComponentDescriptor
+    position: rr.ComponentDescriptor
     vec3_type: pa.DataType
     vec4_type: pa.DataType
     strip_type: pa.DataType
+    position_type: pa.DataType
 
     @classmethod
     def create(cls) -> _ComponentColumns:
         (scalar,) = rr.Scalars.columns(scalars=[0.0])
         translation, quaternion = rr.Transform3D.columns(translation=[[0.0] * 3], quaternion=[[0.0, 0.0, 0.0, 1.0]])
         (strip,) = rr.LineStrips2D.columns(strips=[[[0.0, 0.0], [1.0, 0.0]]])
+        (position,) = rr.Points2D.columns(positions=[[0.0, 0.0]])
         components = rr.components
         return cls(
-            *(column.component_descriptor() for column in (scalar, translation, quaternion, strip)),
+            *(column.component_descriptor() for column in (scalar, translation, quaternion, strip, position)),
             vec3_type=components.Translation3DBatch([[0.0] * 3]).as_arrow_array().type,
             vec4_type=components.RotationQuatBatch([[0.0, 0.0, 0.0, 1.0]]).as_arrow_array().type,
             strip_type=components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 0.0]]]).as_arrow_array().type,
+            position_type=components.Position2DBatch([[0.0, 0.0]]).as_arrow_array().type,
         )
 
     def pose(self, pose: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
@@ -349,9 +376,21 @@ class _ComponentColumns:
 
     def segments(self, segments: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
         """``LineStrips2D:strips``, one two-point strip per row, from float32 ``(n, 2, 2)``."""
-        points = pa.FixedSizeListArray.from_arrays(pa.array(segments.ravel()), type=self.strip_type.value_type)
-        strips = pa.ListArray.from_arrays(pa.array(2 * offsets), points, type=self.strip_type)
+        return self.strips(segments.reshape(-1, 2), 2 * offsets, offsets)
+
+    def strips(self, points: np.ndarray, lengths: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
+        """``LineStrips2D:strips``, one strip per row: float32 points ``(m, 2)``, strip k spanning
+        ``points[lengths[k]:lengths[k + 1]]``."""
+        flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel())
+        points = pa.FixedSizeListArray.from_arrays(flat, type=self.strip_type.value_type)
+        strips = pa.ListArray.from_arrays(pa.array(lengths), points, type=self.strip_type)
         return [rr.ComponentColumn(self.strip, rr.components.LineStrip2DBatch(strips), offsets=offsets)]
+
+    def points(self, points: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
+        """``Points2D:positions``, one point per row, from float32 ``(n, 2)``."""
+        flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel())
+        positions = pa.FixedSizeListArray.from_arrays(flat, type=self.position_type)
+        return [rr.ComponentColumn(self.position, rr.components.Position2DBatch(positions), offsets=offsets)]
 
     def scalars(self, values: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
         """``Scalars:scalars`` from float64 ``(n,)``."""

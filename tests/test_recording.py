@@ -125,6 +125,34 @@ def test_trail_is_one_segment_per_step_joining_up_across_flushes(streamed: Path,
     np.testing.assert_array_equal(segments[0, 0], xy[0])
 
 
+def test_plans_of_any_length_read_back_at_their_times_across_flushes(tmp_path: Path) -> None:
+    """Buffered plans (paths of varying length, their first points, solve times) come back exactly, one
+    row per plan at its step's time, with their colours logged once as static data."""
+    rng = np.random.default_rng(5)
+    plans = [(0.1 * k, rng.normal(size=(3 + k % 4, 2)).astype(np.float32), float(k)) for k in range(25)]
+    path = tmp_path / "plans.rrd"
+    with RunRecorder(path, run_id="plans", reference_xy=figure_eight(), flush_every=7, min_flush_interval_s=0) as r:
+        for t, xy, solve_ms in plans:
+            r.log_step(t, *xy[0], 0.0, 0.2, 0.0, 0.0, 0.5, 0.0)
+            r.log_plan(t, xy, solve_ms)
+    verify_rrd(path)
+    data = columns(path)
+    expected_ns = np.rint(np.array([p[0] for p in plans]) * 1e9).astype(np.int64)
+    times, strips = data[(PATHS.plan, "LineStrips2D:strips")]
+    np.testing.assert_array_equal(times, expected_ns)
+    for (_, xy, _), strip in zip(plans, strips, strict=True):
+        np.testing.assert_array_equal(np.array(strip[0], dtype=np.float32), xy)
+    _, first = data[(PATHS.plan_car, "Points2D:positions")]
+    np.testing.assert_array_equal(np.array(first)[:, 0], np.array([p[1][0] for p in plans]))
+    _, solve_ms = data[(PATHS.solve_ms, "Scalars:scalars")]
+    np.testing.assert_array_equal(np.array(solve_ms)[:, 0], [p[2] for p in plans])
+    static = {c.entity_path.removeprefix("/") for c in read_chunks(path) if c.is_static}
+    assert {PATHS.plan, PATHS.plan_car} <= static
+    with RunRecorder(tmp_path / "bad.rrd", run_id="bad") as bad:
+        with pytest.raises(ConfigError, match=r"predicted_xy must have shape \(H \+ 1, 2\)"):
+            bad.log_plan(0.0, np.zeros((4, 3)), 1.0)
+
+
 def test_the_file_carries_the_blueprint(streamed: Path) -> None:
     reader = RrdReader(streamed)
     assert [entry.recording_id for entry in reader.recordings()] == ["circle"]
