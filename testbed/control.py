@@ -18,6 +18,14 @@ from testbed.errors import ConfigError
 
 REFERENCE_NAMES = ("x", "y", "theta", "v")
 """Columns of a tracking reference, ``[m, m, rad (unwrapped), m/s]``."""
+TRACKING_WEIGHTS = (1e4, 1e4, 100.0, 10.0)
+"""Default weights Q of both MPCs on the errors of (x, y, theta, v), ``[1/m^2, 1/m^2, 1/rad^2, s^2/m^2]``:
+Bryson's rule, 1 / (acceptable error)^2, for 1 cm, 0.1 rad (5.7 deg) and 0.32 m/s. On the held-out
+references of ``testbed reproduce``, 10 on theta let both controllers' heading drift while they held
+position to a fraction of a millimetre (skidpad theta-MSE 1.9e-6 rad^2 for the LTV-MPC); 100 halves that at
+no cost in position. 300 cuts it further but makes recovering from a large heading offset slow (a 0.2 rad
+start error takes 8 s instead of 5 s to fall below 1 mrad): the heading must leave the reference's to
+close a lateral gap."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

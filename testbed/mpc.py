@@ -42,7 +42,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
-from testbed.control import Plan, check_solver_fields, is_real
+from testbed.control import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real
 from testbed.edmd import input_names
 from testbed.errors import ConfigError, InputError
 from testbed.vehicle import STEER_MAX_RAD, THROTTLE_MAX, WHEELBASE_M
@@ -63,8 +63,8 @@ _NOMINAL_INPUT = (0.5, 0.0)
 class LMPCSettings:
     """Settings of ``KoopmanLMPC`` (paper eq. 19) and of its OSQP solver.
 
-    The default weights track the held-out maneuvers of the MuJoCo car (speeds up to 0.27 m/s, so position
-    errors are millimetres: hence 1e4 per m^2) with a bilinear model; the rate weights only damp chatter.
+    The default weights are ``testbed.control.TRACKING_WEIGHTS`` (Bryson's rule; the NMPC uses the same);
+    the rate weights only damp chatter.
 
     Attributes:
         horizon: prediction and control horizon H, steps.
@@ -84,7 +84,7 @@ class LMPCSettings:
     """
 
     horizon: int = 20
-    q: tuple[float, ...] = (1e4, 1e4, 10.0, 10.0)
+    q: tuple[float, ...] = TRACKING_WEIGHTS
     p: tuple[float, ...] = (1e-3, 1e-3)
     u_min: tuple[float, ...] = (-THROTTLE_MAX, -STEER_MAX_RAD)
     u_max: tuple[float, ...] = (THROTTLE_MAX, STEER_MAX_RAD)

@@ -58,7 +58,7 @@ import osqp
 import scipy.sparse as sparse
 
 from testbed import vehicle
-from testbed.control import Plan, check_solver_fields, is_real
+from testbed.control import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real
 from testbed.errors import ConfigError, InputError
 
 N_STATES = 4
@@ -87,7 +87,8 @@ class NMPCSettings:
         speed_map_tau: throttle points of the tau -> v_ss map, [-].
         speed_map_mps: steady-state speeds at ``speed_map_tau``, m/s.
         speed_lag_s: time constant T_v of the first-order speed response, s.
-        q: weights Q on the errors of (x, y, theta, v), ``[1/m^2, 1/m^2, 1/rad^2, s^2/m^2]``, each >= 0.
+        q: weights Q on the errors of (x, y, theta, v), ``[1/m^2, 1/m^2, 1/rad^2, s^2/m^2]``, each >= 0;
+            default ``testbed.control.TRACKING_WEIGHTS``, as the Koopman MPC's.
         r: weights R on the input rates of (v_cmd, delta), ``[s^4/m^2, s^2/rad^2]``, each >= 0.
         steer_max: steering bound, |delta| <= steer_max, rad, in (0, pi/2).
         quadrature_nodes: Gauss-Legendre nodes of the position quadrature over one period, 1..10.
@@ -110,7 +111,7 @@ class NMPCSettings:
     speed_map_tau: tuple[float, ...] = tuple(vehicle.SPEED_TABLE_TAU.tolist())
     speed_map_mps: tuple[float, ...] = tuple(vehicle.SPEED_TABLE_MPS.tolist())
     speed_lag_s: float = 0.1
-    q: tuple[float, ...] = (1e4, 1e4, 10.0, 10.0)
+    q: tuple[float, ...] = TRACKING_WEIGHTS
     r: tuple[float, ...] = (1e-2, 1e-3)
     steer_max: float = vehicle.STEER_MAX_RAD
     quadrature_nodes: int = 4

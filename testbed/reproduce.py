@@ -18,6 +18,7 @@ Stages, each reused when its output is already there (so an interrupted reproduc
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -200,15 +201,33 @@ def make_controller(name: str, model: KoopmanEDMDc | None, bicycle: Any) -> Any:
 def _track_or_reuse(
     path: Path, controller_name: str, model: KoopmanEDMDc, bicycle: Any, reference: Trajectory, rrd: bool
 ) -> dict[str, Any]:
-    """The tracking run's metrics, from ``path``'s ``.json`` if an earlier reproduction wrote it."""
+    """The tracking run's metrics, from ``path``'s ``.json`` if an earlier reproduction wrote it with the
+    same inputs (``tracking_key``: controller settings, model, reference, plant); else tracked anew."""
     summary = path.with_suffix(".json")
+    key = tracking_key(make_controller(controller_name, model, bicycle), model, reference, "nigel")
     if summary.exists() and path.exists() and (not rrd or path.with_suffix(".rrd").exists()):
-        return json.loads(summary.read_text())
+        metrics = json.loads(summary.read_text())
+        if metrics.get("key") == key:
+            return metrics
     closed = track(controller_name, model, bicycle, reference, rrd_path=path.with_suffix(".rrd") if rrd else None)
     closed.to_parquet(path)
-    metrics = closed.metrics()
+    metrics = {**closed.metrics(), "key": key}
     write_atomic(summary, lambda tmp: Path(tmp).write_text(json.dumps(metrics)))
     return metrics
+
+
+def tracking_key(controller: Any, model: KoopmanEDMDc | None, reference: Trajectory, plant: str) -> str:
+    """SHA-256 of what a tracking run depends on: the controller's type and settings, the model's matrices
+    (if any), the reference's samples and the plant's name; a stored result with another key is stale."""
+    digest = hashlib.sha256()
+    settings = dataclasses.asdict(controller.settings)
+    digest.update(json.dumps([type(controller).__name__, settings, plant], sort_keys=True, default=str).encode())
+    if model is not None:
+        for array in (model.A_, model.B_, model.C_):
+            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(reference.states, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(reference.inputs, dtype=np.float64).tobytes())
+    return digest.hexdigest()
 
 
 def track(

@@ -15,8 +15,10 @@ import pytest
 
 from testbed import KinematicBicyclePlant, Trajectory, cli, make_maneuver, simulate
 from testbed.closed_loop import extrapolate
+from testbed.edmd import KoopmanEDMDc
+from testbed.mpc import KoopmanLMPC, LMPCSettings
 from testbed.recording import read_recording, verify_rrd
-from testbed.reproduce import CONTROLLERS
+from testbed.reproduce import CONTROLLERS, tracking_key
 
 
 @pytest.fixture(scope="module")
@@ -60,10 +62,31 @@ def test_the_koopman_ltv_mpc_and_the_nmpc_track_closely(quick: Path) -> None:
             assert row["x_mse"] < 1e-6 and row["y_mse"] < 1e-6, row
 
 
-def test_reproduce_reuses_what_is_done(quick: Path) -> None:
+def test_reproduce_reuses_what_is_done_and_redoes_what_is_stale(quick: Path) -> None:
     before = {p: p.stat().st_mtime_ns for p in (quick / "tracking").rglob("*.json")}
     assert cli.main(["reproduce", "--quick", "--out", str(quick), "--json"]) == 0
     assert {p: p.stat().st_mtime_ns for p in (quick / "tracking").rglob("*.json")} == before
+    stale = sorted(before)[0]  # as if tracked with other settings (or another model or reference)
+    metrics = json.loads(stale.read_text())
+    stale.write_text(json.dumps({**metrics, "key": "0" * 64}))
+    assert cli.main(["reproduce", "--quick", "--out", str(quick), "--json"]) == 0
+    after = {p: p.stat().st_mtime_ns for p in (quick / "tracking").rglob("*.json")}
+    assert [p for p in before if after[p] != before[p]] == [stale]
+    assert json.loads(stale.read_text()) == metrics | {"solve_ms": json.loads(stale.read_text())["solve_ms"]}
+
+
+def test_tracking_key_follows_settings_model_reference_and_plant(quick: Path) -> None:
+    model = KoopmanEDMDc.load(quick / "models" / "koopman.npz")
+    reference = Trajectory.from_parquet(_reference(quick, "slalom"))
+    base = tracking_key(KoopmanLMPC(model), model, reference, "nigel")
+    assert tracking_key(KoopmanLMPC(model), model, reference, "nigel") == base
+    assert tracking_key(KoopmanLMPC(model, LMPCSettings(horizon=19)), model, reference, "nigel") != base
+    assert tracking_key(KoopmanLMPC(model), model, reference, "nigel-mu0.2") != base
+    other = KoopmanEDMDc.load(quick / "models" / "koopman.npz")
+    other.A_[0, 0] += 1e-12
+    assert tracking_key(KoopmanLMPC(other), other, reference, "nigel") != base
+    shorter = Trajectory(reference.t[:30], reference.states[:30], reference.inputs[:30], reference.meta)
+    assert tracking_key(KoopmanLMPC(model), model, shorter, "nigel") != base
 
 
 def _reference(quick: Path, maneuver: str) -> Path:

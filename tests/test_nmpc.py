@@ -17,7 +17,11 @@ from testbed.nmpc import BicycleNMPC, NMPCSettings, bicycle_jacobians, bicycle_p
 SETTINGS = NMPCSettings()
 # Tight solver settings for comparisons against an independent optimizer: OSQP's polishing makes each
 # QP step exact on its active set, so the SQP converges to the NLP's KKT point, not to OSQP's tolerance.
-TIGHT = NMPCSettings(max_iterations=100, step_tolerance=1e-10, eps_abs=1e-7, eps_rel=1e-7, polish=True)
+# The sampled problems were drawn for heading weight 10 (the steering bound is active in exactly the cases
+# marked so); the comparison holds for any weights.
+TIGHT = NMPCSettings(
+    max_iterations=100, step_tolerance=1e-10, eps_abs=1e-7, eps_rel=1e-7, polish=True, q=(1e4, 1e4, 10.0, 10.0)
+)
 
 
 def _random_states_inputs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -215,11 +219,11 @@ def test_tracks_a_reference_the_model_can_follow(real_time: bool) -> None:
 
 @pytest.mark.parametrize("real_time", [False, True])
 def test_recovers_from_an_offset_start(real_time: bool) -> None:
-    reference, inputs = _model_reference(6.0)
+    reference, inputs = _model_reference(8.0)
     start = reference[0] + np.array([0.0, 0.03, 0.2, 0.0, 0.0])
     errors = _track(BicycleNMPC(NMPCSettings(real_time=real_time)), reference, inputs[0], start)
     assert np.abs(errors[:3, 1]).max() > 0.02  # it did start off
-    assert np.abs(errors[-60:, :3]).max() < 1e-3  # and is on the reference after 4 s
+    assert np.abs(errors[-60:, :3]).max() < 1e-3  # and is on the reference after 6 s
 
 
 # --- bounds, failures, heading, interface ------------------------------------------------------------------
