@@ -267,37 +267,20 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_fidelity(args: argparse.Namespace) -> int:
-    from testbed.campaign import load_spec, run_campaign
-    from testbed.dataset import load_dataset
-    from testbed.fidelity import DEFAULT_PLANTS, markdown, open_loop_study, record_overlay
-    from testbed.figures import fidelity_figure
-    from testbed.trajectory import write_atomic
+    from testbed.fidelity import FidelitySettings, run_fidelity
 
-    out = Path(args.out)
-    say = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
-    name = "quick" if args.quick else "table1"
-    say(f"[1/3] campaign {name} -> {out / 'campaign'}")
-    run_campaign(load_spec(name), out / "campaign", workers=args.workers)
-    _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=0)
-    plants = (*DEFAULT_PLANTS[:4], "kinematic-bicycle", "dynamic-bicycle") if args.quick else DEFAULT_PLANTS
-    say(f"[2/3] open loop: {len(test)} held-out runs replayed on {len(plants)} plants")
-    table, paths = open_loop_study(list(test), plants=plants, reference_plant="nigel", progress=say)
-    say(f"[3/3] table, figure and recordings -> {out}")
-    rows = [d.to_dict() for d in table]
-    write_atomic(out / "fidelity.json", lambda tmp: Path(tmp).write_text(json.dumps({"open_loop": rows})))
-    write_atomic(out / "fidelity.md", lambda tmp: Path(tmp).write_text(markdown(table, "nigel")))
-    shown = {}
-    for run, maneuver in zip(test, test.maneuvers, strict=True):
-        shown.setdefault(maneuver, run)
-    figure = fidelity_figure(shown, paths, out / "fidelity.png")
-    (out / "rrd").mkdir(parents=True, exist_ok=True)
-    for run in test:
-        record_overlay(out / "rrd" / f"{run.run_id}.rrd", run, paths[run.run_id])
+    plants = tuple(p.strip() for p in args.plants.split(",")) if args.plants is not None else None
+    settings = FidelitySettings(out=Path(args.out), quick=args.quick, plants=plants, workers=args.workers)
+    say = None if args.json else (lambda message: print(message, file=sys.stderr, flush=True))
+    result = run_fidelity(settings, progress=say)
+    outputs = result.pop("outputs")
     if args.json:
-        print(json.dumps({"out": str(out), "open_loop": rows}))
+        print(json.dumps({"out": str(args.out), **result}))
     else:
-        print(markdown(table, "nigel"), end="")
-        print(f"wrote {out / 'fidelity.md'}, {out / 'fidelity.json'}, {figure}, {out / 'rrd'}/<run_id>.rrd")
+        print(Path(outputs["markdown"]).read_text(), end="")
+        for name, path in outputs.items():
+            print(f"  {name:22s} {path}")
+        print(f"  open a recording with: rerun {outputs['closed_loop_recordings']}/<run_id>.rrd")
     return 0
 
 
@@ -538,10 +521,21 @@ def build_parser() -> argparse.ArgumentParser:
     repro.add_argument("--json", action="store_true", help="print one JSON object; no progress")
     repro.set_defaults(handler=_cmd_reproduce)
 
-    fidelity = commands.add_parser("fidelity", help="the same inputs on plants of different fidelity (open loop)")
+    fidelity = commands.add_parser(
+        "fidelity", help="the same inputs and the same controllers on plants of different fidelity"
+    )
     fidelity.add_argument("--out", default="runs/fidelity", metavar="DIR", help="output folder (default runs/fidelity)")
     fidelity.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
-    fidelity.add_argument("--workers", type=int, default=2, help="campaign worker processes (default 2)")
+    fidelity.add_argument(
+        "--plants",
+        default=None,
+        metavar="A,B,...",
+        help="plants of the closed-loop matrix, comma-separated (default: nigel, nigel-mu0.2, nigel-cylinder, "
+        "kinematic-bicycle, dynamic-bicycle; --quick: nigel and the two bicycles)",
+    )
+    fidelity.add_argument(
+        "--workers", type=int, default=2, help="worker processes for campaigns, replays and tracking (default 2)"
+    )
     fidelity.add_argument("--json", action="store_true", help="print one JSON object; no progress")
     fidelity.set_defaults(handler=_cmd_fidelity)
 

@@ -7,6 +7,7 @@ atomically (temporary file, then rename) and returns the path. The format follow
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +16,10 @@ from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.cm import ScalarMappable
 from matplotlib.collections import LineCollection
-from matplotlib.colors import Normalize
+from matplotlib.colors import LogNorm, Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
 
 from testbed.dataset import Dataset
 from testbed.errors import DataError
@@ -238,3 +240,63 @@ def _finish_map_panel(ax: Axes, title: str, *, legend: bool) -> None:
     ax.grid(True, alpha=0.3)
     if legend:
         ax.legend(fontsize=7, loc="best")
+
+
+def closed_loop_figure(
+    metrics: dict[str, dict[str, np.ndarray]],
+    controllers: Sequence[str],
+    plants: Sequence[str],
+    path: str | Path,
+    *,
+    outlined: Sequence[tuple[int, int]] = (),
+    title: str = "",
+    dpi: int = 110,
+) -> Path:
+    """Heatmaps of a controller x plant matrix: one row of panels per metric, one panel per maneuver, each
+    cell annotated with its value; a logarithmic colour scale per metric with its colour bar.
+
+    Args:
+        metrics: colour-bar label (with units) -> maneuver -> values, shape ``(len(controllers), len(plants))``,
+            > 0; NaN: no result ("failed").
+        controllers: row labels. plants: column labels.
+        path: output file.
+        outlined: (row, column) cells to draw a box around (the diagonal: identified on the plant driven).
+        title: the figure's title.
+    """
+    if not metrics or not any(metrics.values()):
+        raise DataError(f"{path}: no matrix to plot")
+    columns = max(len(panels) for panels in metrics.values())
+    width = max(3.0, 0.85 * len(plants) + 1.6)
+    height = 0.42 * len(controllers) + 1.9
+    figure = Figure(figsize=(width * columns + 1.2, height * len(metrics) + 0.5), layout="constrained")
+    axes = figure.subplots(len(metrics), columns, squeeze=False)
+    cmap = colormaps["viridis"].with_extremes(bad="0.85")
+    for row, (label, panels) in zip(axes, metrics.items(), strict=True):
+        finite = np.concatenate([m[np.isfinite(m) & (m > 0)] for m in panels.values()])
+        low, high = (finite.min(), finite.max()) if finite.size else (1e-9, 1.0)
+        norm = LogNorm(low, high if high > low else low * 10.0)
+        for ax, (maneuver, values) in zip(row, panels.items(), strict=False):
+            ax.imshow(np.where(values > 0, values, np.nan), cmap=cmap, norm=norm, aspect="auto")
+            for (i, j), v in np.ndenumerate(values):
+                if np.isfinite(v) and v > 0:
+                    shade = cmap(norm(v))
+                    dark = 0.299 * shade[0] + 0.587 * shade[1] + 0.114 * shade[2] < 0.5
+                    ax.text(j, i, f"{v:.1e}", ha="center", va="center", fontsize=7, color="white" if dark else "black")
+                else:
+                    ax.text(j, i, "failed", ha="center", va="center", fontsize=7, color="tab:red")
+            for i, j in outlined:
+                ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="tab:red", lw=1.8))
+            ax.set_xticks(range(len(plants)), plants, rotation=35, ha="right", fontsize=8)
+            ax.set_yticks(range(len(controllers)), controllers if ax is row[0] else [], fontsize=8)
+            ax.set_title(f"{maneuver}: {label.split(' [')[0]}", fontsize=9)
+            ax.set_xlabel("driven plant")
+            if ax is row[0]:
+                ax.set_ylabel("controller (identified on)")
+        for ax in row[len(panels) :]:
+            ax.set_visible(False)
+        figure.colorbar(ScalarMappable(norm, cmap), ax=list(row), label=label, fraction=0.03, pad=0.01)
+    if title:
+        figure.suptitle(title, fontsize=10)
+    out = Path(path)
+    write_atomic(out, lambda tmp: figure.savefig(tmp, dpi=dpi, format=(out.suffix[1:] or "png")))
+    return out

@@ -1,31 +1,292 @@
-"""`testbed fidelity --quick`: the open-loop study writes its table, figure and overlay recordings, and its
-numbers mean what they say."""
+"""`testbed fidelity --quick`: the open-loop study (replays) and the closed-loop study (controllers identified on
+each plant tracking the same references on every plant) write their tables, figures and recordings, and
+their numbers mean what they say; the matrix, the summary and the Markdown are checked on made-up numbers."""
 
 from __future__ import annotations
 
 import json
+import math
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from testbed import cli, make_maneuver, simulate
-from testbed.fidelity import divergence, replay
+from testbed.dataset import load_dataset
+from testbed.edmd import KoopmanEDMDc
+from testbed.evaluate import identify_bicycle
+from testbed.fidelity import Divergence, _spearman, divergence, replay, summarize
+from testbed.fidelity_closed_loop import (
+    ALL,
+    QUICK_CLOSED_LOOP_PLANTS,
+    Cell,
+    closed_loop_study,
+    matrix_markdown,
+    matrix_rows,
+)
 from testbed.plant import MujocoPlant
 from testbed.recording import read_recording
+from testbed.reproduce import TRACKED, track
+
+CONTROLLERS = [*(f"koopman@{p}" for p in QUICK_CLOSED_LOOP_PLANTS), "bicycle@nigel"]
 
 
-def test_fidelity_quick_writes_table_figure_and_recordings(tmp_path: Path, capsys) -> None:
-    assert cli.main(["fidelity", "--quick", "--out", str(tmp_path), "--json"]) == 0
-    rows = {r["plant"]: r for r in json.loads(capsys.readouterr().out)["open_loop"]}
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("fidelity") / "quick"
+    printed = _run_cli(["fidelity", "--quick", "--out", str(out), "--json"])
+    return out, printed
+
+
+def _run_cli(argv: list[str]) -> dict:
+    import contextlib
+    import io
+
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert cli.main(argv) == 0
+    return json.loads(stdout.getvalue())
+
+
+def _overall(document: dict) -> dict[tuple[str, str], dict]:
+    return {(r["controller"], r["plant"]): r for r in document["closed_loop"]["rows"] if r["maneuver"] == ALL}
+
+
+def test_fidelity_quick_writes_table_figure_and_recordings(quick: tuple[Path, dict]) -> None:
+    out, printed = quick
+    rows = {r["plant"]: r for r in printed["open_loop"]}
     assert rows["nigel"]["pos_error_end_m"] == 0.0, "the reference plant replays the recorded runs exactly"
     assert rows["nigel-dt1ms"]["pos_error_end_m"] < rows["kinematic-bicycle"]["pos_error_end_m"]
     assert rows["nigel-mu0.2"]["pos_error_end_m"] > rows["nigel-mu1.0"]["pos_error_end_m"]
-    assert (tmp_path / "fidelity.md").read_text().count("\n| ") == len(rows) + 1
-    assert (tmp_path / "fidelity.png").stat().st_size > 50_000
-    recordings = sorted((tmp_path / "rrd").glob("*.rrd"))
+    open_section = (out / "fidelity.md").read_text().split("## Open loop")[1].split("## Closed loop")[0]
+    assert open_section.count("\n| ") == len(rows) + 1
+    assert (out / "fidelity.png").stat().st_size > 50_000
+    recordings = sorted((out / "rrd").glob("*.rrd"))
     assert recordings
     paths = set(read_recording(recordings[0]))
     assert {f"map/plants/{p}" for p in rows} <= paths
+
+
+def test_closed_loop_matrix_has_every_cell_and_its_diagonal_tracks(quick: tuple[Path, dict]) -> None:
+    out, printed = quick
+    closed = printed["closed_loop"]
+    assert closed["plants"] == list(QUICK_CLOSED_LOOP_PLANTS)
+    assert [c["name"] for c in closed["controllers"]] == CONTROLLERS
+    assert [r["maneuver"] for r in closed["references"]] == list(TRACKED)
+    assert len(closed["rows"]) == len(CONTROLLERS) * len(QUICK_CLOSED_LOOP_PLANTS) * (len(TRACKED) + 1)
+    overall = _overall(printed)
+    for (controller, plant), row in overall.items():
+        assert row["n_references"] == len(TRACKED) and row["failed"] == 0, (controller, plant)
+        assert row["pos_mse"] == pytest.approx(row["x_mse"] + row["y_mse"])
+        assert row["diagonal"] == (controller.split("@")[1] == plant)
+    own = overall[("koopman@nigel", "nigel")]
+    assert own["pos_mse"] < 1e-6 and own["theta_mse"] < 1e-4, "identified on the plant it drives: under 1 mm RMS"
+    assert own["max_pos_error_m"] < 0.01
+    cells = sorted((out / "closed_loop" / "cells").rglob("*.json"))
+    assert len(cells) == len(CONTROLLERS) * len(QUICK_CLOSED_LOOP_PLANTS) * len(TRACKED)
+    assert printed["summary"] and all(s.endswith(".") for s in printed["summary"])
+
+
+def test_a_cell_is_the_tracking_run_it_names(quick: tuple[Path, dict]) -> None:
+    out, printed = quick
+    train, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=0)
+    run_id = printed["closed_loop"]["references"][1]["run_id"]
+    cell = json.loads(
+        (out / "closed_loop" / "cells" / "koopman@nigel" / "dynamic-bicycle" / f"{run_id}.json").read_text()
+    )
+    model = KoopmanEDMDc.load(out / "closed_loop" / "nigel" / "koopman.npz")
+    assert sorted(model.train_runs_) == sorted(train.run_ids)
+    metrics = track("koopman", model, identify_bicycle(train), test[run_id], plant_name="dynamic-bicycle").metrics()
+    assert (cell["x_mse"], cell["y_mse"], cell["theta_mse"]) == (
+        metrics["x_mse"],
+        metrics["y_mse"],
+        metrics["theta_mse"],
+    )
+
+
+def test_json_markdown_and_figure_agree(quick: tuple[Path, dict]) -> None:
+    out, printed = quick
+    stored = json.loads((out / "fidelity.json").read_text())
+    assert stored["closed_loop"]["rows"] == printed["closed_loop"]["rows"]
+    assert stored["summary"] == printed["summary"]
+    text = (out / "fidelity.md").read_text()
+    table = text.split("Position MSE (x-MSE + y-MSE) [m²], mean over all references:")[1].split("\n\n")[1]
+    header, _, *lines = table.strip().splitlines()
+    plants = [c.strip() for c in header.strip("|").split("|")][1:]
+    assert plants == list(QUICK_CLOSED_LOOP_PLANTS)
+    overall = _overall(printed)
+    for line in lines:
+        controller, *cells = (c.strip() for c in line.strip("|").split("|"))
+        for plant, cell in zip(plants, cells, strict=True):
+            row = overall[(controller, plant)]
+            expected = f"{row['pos_mse']:.2e}"
+            assert cell == (f"**{expected}**" if row["diagonal"] else expected), (controller, plant)
+    assert len(lines) == len(CONTROLLERS)
+    for sentence in printed["summary"]:
+        assert f"- {sentence}" in text
+    assert (out / "fidelity_closed_loop.png").stat().st_size > 50_000
+    recording = read_recording(out / "closed_loop" / "rrd" / f"{printed['closed_loop']['references'][0]['run_id']}.rrd")
+    drawn = {path.replace("\\", "") for path in recording}
+    assert "map/reference" in drawn
+    assert {f"map/closed_loop/{p}/{c}" for p in QUICK_CLOSED_LOOP_PLANTS for c in CONTROLLERS} <= drawn
+
+
+def test_closed_loop_resumes_with_identical_numbers(quick: tuple[Path, dict]) -> None:
+    out, printed = quick
+    folder = out / "closed_loop" / "cells"
+    run_id = printed["closed_loop"]["references"][0]["run_id"]
+    deleted = folder / "koopman@kinematic-bicycle" / "nigel" / f"{run_id}.json"  # killed before it finished
+    deleted.unlink()
+    no_parquet = folder / "bicycle@nigel" / "dynamic-bicycle" / f"{run_id}.json"
+    no_parquet.with_suffix(".parquet").unlink()
+    stale = folder / "koopman@nigel" / "nigel" / f"{run_id}.json"
+    values = json.loads(stale.read_text())
+    stale.write_text(json.dumps({**values, "fingerprint": "0" * 64, "x_mse": 1.0}))
+    redone = {deleted, no_parquet, stale}
+    before = {p: p.stat().st_mtime_ns for p in folder.rglob("*.json") if p not in redone}
+    study = closed_loop_study(
+        out / "campaign",
+        out / "closed_loop",
+        campaign="quick",
+        plants=QUICK_CLOSED_LOOP_PLANTS,
+        references_per_maneuver=1,
+    )
+    assert study.rows == printed["closed_loop"]["rows"], "reused and recomputed cells give the same numbers"
+    assert study.to_pandas().shape[0] == len(study.rows)
+    assert {p: p.stat().st_mtime_ns for p in before} == before, "finished cells are reused, not rerun"
+    assert all(p.exists() and json.loads(p.read_text())["fingerprint"] != "0" * 64 for p in redone)
+
+
+def _cell(controller: str, plant: str, maneuver: str, pos: float, theta: float = 1e-6, **changes) -> Cell:
+    values = {
+        "controller": controller,
+        "plant": plant,
+        "reference": f"{maneuver}_{pos}",
+        "maneuver": maneuver,
+        "status": "ok",
+        "error": None,
+        "x_mse": pos / 2,
+        "y_mse": pos / 2,
+        "theta_mse": theta,
+        "v_mse": 0.0,
+        "max_pos_error_m": math.sqrt(pos),
+        "steps": 100,
+        "fallbacks": 0,
+        "solve_ms_median": 0.5,
+        "fingerprint": "f",
+    }
+    return Cell(**{**values, **changes})
+
+
+def _divergence(plant: str, end_m: float) -> Divergence:
+    zero = dict.fromkeys(("pos_error_1s_m", "pos_error_5s_m", "theta_rmse_rad", "v_rmse_mps"), 0.0)
+    return Divergence(plant=plant, pos_error_end_m=end_m, runs=1, **zero)
+
+
+FIT = {"koopman@a": "a", "koopman@b": "b", "bicycle@a": "a"}
+
+
+def _made_up() -> list[Cell]:
+    """koopman@a: 1e-8 on a, 1e-6 on b; koopman@b: 4e-8 on b, 2e-8 on a; the NMPC 3e-8 on a, 1e-8 on b."""
+    cells = []
+    for controller, plant, pos in (
+        ("koopman@a", "a", 1e-8),
+        ("koopman@a", "b", 1e-6),
+        ("koopman@b", "a", 2e-8),
+        ("koopman@b", "b", 4e-8),
+        ("bicycle@a", "a", 3e-8),
+        ("bicycle@a", "b", 1e-8),
+    ):
+        cells += [_cell(controller, plant, "skidpad", pos), _cell(controller, plant, "slalom", pos)]
+    return cells
+
+
+def test_matrix_rows_average_per_maneuver_and_overall_and_skip_failures() -> None:
+    cells = [
+        _cell("koopman@a", "a", "skidpad", 1e-8),
+        _cell("koopman@a", "a", "skidpad", 3e-8, fallbacks=4),
+        _cell("koopman@a", "a", "slalom", 5e-8, max_pos_error_m=0.5),
+        _cell("koopman@a", "b", "slalom", math.nan, status="failed", error="PhysicsDivergenceError: x"),
+    ]
+    rows = {
+        (r["plant"], r["maneuver"]): r for r in matrix_rows(cells, fit_plants={"koopman@a": "a"}, plants=["a", "b"])
+    }
+    assert set(rows) == {(p, m) for p in "ab" for m in ("skidpad", "slalom", ALL)}
+    assert rows[("a", "skidpad")]["pos_mse"] == pytest.approx(2e-8)
+    assert rows[("a", "skidpad")]["fallbacks"] == 4 and rows[("a", "skidpad")]["n_references"] == 2
+    assert rows[("a", ALL)]["pos_mse"] == pytest.approx(3e-8) and rows[("a", ALL)]["lost"] == 1
+    assert rows[("a", ALL)]["diagonal"] and not rows[("b", ALL)]["diagonal"]
+    assert rows[("b", "slalom")]["pos_mse"] is None and rows[("b", "slalom")]["failed"] == 1
+    assert rows[("b", "skidpad")]["n_references"] == 0
+
+
+def test_summary_names_the_largest_gap_the_nmpc_and_the_failures() -> None:
+    rows = matrix_rows(_made_up(), fit_plants=FIT, plants=["a", "b"])
+    open_loop = [
+        Divergence(
+            plant=p, pos_error_1s_m=0, pos_error_5s_m=0, pos_error_end_m=e, theta_rmse_rad=0, v_rmse_mps=0, runs=1
+        )
+        for p, e in (("a", 0.0), ("b", 0.05))
+    ]
+    said = summarize(open_loop, rows, reference_plant="a", spread={"a": 0.0, "b": 0.031})
+    text = " ".join(said)
+    assert "take b furthest from a (50 mm" in text
+    assert "1.0e-08 (a) to 4.0e-08 m² (b)" in text
+    assert "koopman@a driving b tracks to 1.0e-06 m², ×25 the 4.0e-08 m² of b's own model" in text
+    assert "koopman@a tracks to 1.0e-08 m² on a and to 1.0e-06 m² on the other plants, worst on b (×100 its" in text
+    assert "beats the driven plant's own Koopman model on 1 of 2 plants (b)" in text
+    assert "at most 3.1 % (b)" in text
+    assert "None of the 12 tracking runs failed" in text
+    failed = [*_made_up()[:-1], _cell("bicycle@a", "b", "slalom", math.nan, status="failed", error="x")]
+    said = summarize(open_loop, matrix_rows(failed, fit_plants=FIT, plants=["a", "b"]), reference_plant="a")
+    assert "1 of 12 tracking runs failed and 0 lost the car" in " ".join(said) and "bicycle@a on b" in said[-1]
+
+
+def test_summary_says_whether_open_and_closed_loop_rank_the_plants_alike() -> None:
+    plants = ["ref", "p", "q", "r"]
+    cells = [_cell("koopman@ref", p, "skidpad", pos) for p, pos in zip(plants, (1e-8, 2e-8, 3e-8, 4e-8), strict=True)]
+    rows = matrix_rows(cells, fit_plants={"koopman@ref": "ref"}, plants=plants)
+
+    def divergences(ends: tuple[float, ...]) -> list[Divergence]:
+        return [
+            Divergence(
+                plant=p, pos_error_1s_m=0, pos_error_5s_m=0, pos_error_end_m=e, theta_rmse_rad=0, v_rmse_mps=0, runs=1
+            )
+            for p, e in zip(plants, (0.0, *ends), strict=True)
+        ]
+
+    alike = " ".join(summarize(divergences((0.01, 0.02, 0.03)), rows, reference_plant="ref"))
+    assert "agree on how the 3 other plants rank (Spearman rho = 1.00" in alike
+    assert "(r, 30 mm) is also where the loop loses most (r)" in alike
+    opposite = " ".join(summarize(divergences((0.03, 0.02, 0.01)), rows, reference_plant="ref"))
+    assert "do not agree" in opposite and "rho = -1.00" in opposite and "(p, 30 mm) is not where" in opposite
+    assert _spearman([1.0, 5.0, 2.0], [10.0, 30.0, 20.0]) == pytest.approx(1.0)
+
+
+def test_matrix_markdown_has_every_cell_bold_diagonal_and_failures() -> None:
+    cells = [*_made_up()[:-1], _cell("bicycle@a", "b", "slalom", math.nan, status="failed", error="x")]
+    text = matrix_markdown(
+        matrix_rows(cells, fit_plants=FIT, plants=["a", "b"]),
+        controllers=list(FIT),
+        plants=["a", "b"],
+        references=[("skidpad_1", "skidpad"), ("slalom_1", "slalom")],
+    )
+    assert "| koopman@a | **1.00e-08** | 1.00e-06 |" in text
+    assert "| koopman@b | 2.00e-08 | **4.00e-08** |" in text
+    assert "| bicycle@a | **3.00e-08** | 1.00e-08 † |" in text, "the overall mean of the references that ran"
+    slalom = text.split("Position MSE [m²], slalom:")[1]
+    assert "| bicycle@a | **3.00e-08** | failed |" in slalom
+    assert "- bicycle@a on b: 1 of 2 failed" in text
+
+
+def test_bad_plants_and_workers_are_one_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["fidelity", "--quick", "--out", str(tmp_path), "--plants", "nigel,nigel-wet"]) == 2
+    message = capsys.readouterr().err
+    assert "unknown plant 'nigel-wet'" in message and "nigel-mu0.2" in message and message.count("\n") == 1
+    assert cli.main(["fidelity", "--quick", "--out", str(tmp_path), "--workers", "0"]) == 2
+    assert "'workers' must be an integer >= 1, got 0" in capsys.readouterr().err
+    assert not os.listdir(tmp_path), "nothing is written before the arguments are checked"
 
 
 def test_replay_on_the_recording_plant_is_exact_and_divergence_is_zero() -> None:
