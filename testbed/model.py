@@ -2,7 +2,7 @@
 
 ``models/nigel.xml`` is the car, ``models/scene.xml`` the car on a floor. Variants (friction, mass,
 timestep, tire shape, motor constants, a suspended chassis) are made by editing an ``mujoco.MjSpec`` of
-the scene, never by copying XML. ``CarReadout`` resolves the sensor addresses once, so nothing outside
+the scene, never by copying XML. ``CarRig`` resolves the sensor addresses once, so nothing outside
 this module and ``plant.py`` indexes ``sensordata`` or ``qpos``.
 """
 
