@@ -54,6 +54,7 @@ docs: koopman run
 	cp runs/reproduce/table2.md docs/table2.md
 	$(BIN)/testbed fidelity --out runs/fidelity
 	cp runs/fidelity/fidelity.png docs/fidelity.png
+	cp runs/fidelity/fidelity_closed_loop.png docs/fidelity_closed_loop.png
 	cp runs/fidelity/fidelity.md docs/fidelity.md
 
 clean:

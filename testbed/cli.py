@@ -531,7 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="A,B,...",
         help="plants of the closed-loop matrix, comma-separated (default: nigel, nigel-mu0.2, nigel-cylinder, "
-        "kinematic-bicycle, dynamic-bicycle; --quick: nigel and the two bicycles)",
+        "kinematic-bicycle; --quick: nigel and the two bicycles)",
     )
     fidelity.add_argument(
         "--workers", type=int, default=2, help="worker processes for campaigns, replays and tracking (default 2)"

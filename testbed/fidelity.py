@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import multiprocessing
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,10 @@ DEFAULT_PLANTS = (
     "nigel-heavy",
     "kinematic-bicycle",
     "dynamic-bicycle",
+    "nigel-suspended",
 )
+"""The open loop's plants. ``fidelity_figure`` cycles ten colours, so the eleventh plant shares the reference's:
+nigel-suspended, last, whose path stays within a few millimetres of nigel's."""
 
 
 def replay(plant_name: str, run: Trajectory) -> np.ndarray:
@@ -106,7 +110,7 @@ def open_loop_study(
     if executor is None:
         results: Any = ((run, replay_all(every, run)) for run in runs)
     else:
-        futures = {executor.submit(replay_all, every, run): run for run in runs}
+        futures = {executor.submit(replay_all, every, run): run for run in sorted(runs, key=lambda r: -len(r.t))}
         results = ((futures[f], f.result()) for f in concurrent.futures.as_completed(futures))
     paths: dict[str, dict[str, np.ndarray]] = {}
     for i, (run, replayed) in enumerate(results):
@@ -241,7 +245,12 @@ def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] 
     from testbed.dataset import load_dataset
     from testbed.fidelity_closed_loop import campaign_progress, closed_loop_study
 
-    say = progress or (lambda message: None)
+    start = time.perf_counter()
+
+    def say(message: str) -> None:
+        if progress:
+            progress(message if not message.startswith("[") else f"{message} (at {time.perf_counter() - start:.0f} s)")
+
     out = Path(settings.out)
     campaign = "quick" if settings.quick else "table1"
     plants = settings.open_loop_plants()
@@ -353,9 +362,11 @@ def summarize(
     reference_plant: str,
     spread: dict[str, float] | None = None,
 ) -> list[str]:
-    """Sentences computed from the numbers: the open loop's extremes; the Koopman models on and off their own
-    plant; the largest sim-to-sim gap; the NMPC against the Koopman models; whether open-loop divergence and
-    closed-loop loss rank the plants alike; failures. A sentence whose numbers are missing is left out.
+    """Sentences computed from the numbers: the open loop's extremes; the Koopman models on their own plant, how
+    much the driven plant matters, the loss of a model identified elsewhere against the driven plant's own model,
+    the reference plant's model on and off its plant; the largest sim-to-sim gap; the NMPC against the Koopman
+    models; whether open-loop divergence and closed-loop loss rank the plants alike; failures. A sentence whose
+    numbers are missing is left out.
 
     Args:
         open_loop: each plant's divergence from ``reference_plant``.
@@ -390,31 +401,50 @@ def summarize(
             f"{own[best]:.1e} ({best}) to {own[worst]:.1e} m² ({worst}), {_rms_mm(own[best])} to "
             f"{_rms_mm(own[worst])} mm RMS."
         )
-    off = [(v / own[p], p, q) for p in own for q in plants if q != p and (v := value(koopman[p], q)) is not None]
+    # Against the driven plant's own model (the column's diagonal): the plants differ in how hard they are to
+    # track, so a ratio to the row's diagonal would mostly measure the plant, not the model.
+    columns = {q: {p: v for p in koopman if (v := value(koopman[p], q)) is not None} for q in own}
+    if len(columns) > 1 and all(len(c) > 1 for c in columns.values()):
+        best = {q: min(c.values()) for q, c in columns.items()}
+        spreads = [max(c.values()) / min(c.values()) for c in columns.values()]
+        easy, hard = min(best, key=best.__getitem__), max(best, key=best.__getitem__)
+        lead = (
+            "The driven plant matters more than where the model was identified"
+            if best[hard] / best[easy] > float(np.median(spreads))
+            else "Where the model was identified matters more than the driven plant"
+        )
+        said.append(
+            f"{lead}: the best Koopman model on each plant tracks to "
+            f"{best[easy]:.1e} m² ({easy}) to {best[hard]:.1e} m² ({hard}), {_times(best[hard] / best[easy])}, "
+            f"while on one plant the Koopman models differ by {_times(float(np.median(spreads)))} "
+            f"(median over the plants; at most {_times(max(spreads))})."
+        )
+    off = [(v / own[q], p, q) for q in own for p, v in columns[q].items() if p != q]
     if off:
         ratios = [r for r, _, _ in off]
         said.append(
-            f"Off its own plant a Koopman model's position MSE is {_times(float(np.median(ratios)))} its on-plant "
-            f"value (median over the {len(off)} off-diagonal cells; {_times(min(ratios))} to {_times(max(ratios))})."
+            f"Against the driven plant's own model, a Koopman model identified on another plant tracks to "
+            f"{_times(float(np.median(ratios)))} its position MSE (median over the {len(off)} off-diagonal cells; "
+            f"{_times(min(ratios))} to {_times(max(ratios))})."
         )
-        mine = [o for o in off if o[1] == reference_plant]
-        if mine:
-            r, _, q = max(mine)
-            values = [value(koopman[reference_plant], q) for _, _, q in mine]
-            span = f"{values[0]:.1e}" if len(values) == 1 else f"{min(values):.1e} to {max(values):.1e}"
-            said.append(
-                f"koopman@{reference_plant} tracks to {own[reference_plant]:.1e} m² on {reference_plant} and to "
-                f"{span} m² on the other plants, worst on {q} ({_times(r)} its on-plant value)."
-            )
+    mine = {q: v for q in plants if q != reference_plant and (v := value(koopman.get(reference_plant, ""), q))}
+    if mine and reference_plant in own:
+        base, low, high = own[reference_plant], min(mine.values()), max(mine.values())
+        where = f"{low:.1e} m² on {next(iter(mine))}" if len(mine) == 1 else f"{low:.1e} to {high:.1e} m² on the others"
+        times = _times(low / base) if len(mine) == 1 else f"{_times(low / base)} to {_times(high / base)}"
+        span = ", ".join(f"{_times(v / own[q])} on {q}" for q, v in mine.items() if q in own)
+        said.append(
+            f"koopman@{reference_plant} tracks to {base:.1e} m² on {reference_plant} and to {where} ({times} its "
+            f"value on {reference_plant}); against each plant's own model that is {span}."
+        )
     for key, unit, label in (("pos_mse", "m²", "position"), ("theta_mse", "rad²", "heading")):
-        gaps = []
-        for q in own:
-            base = value(koopman[q], q, key)
-            gaps += [
-                (v / base, p, q, v, base)
-                for p in koopman
-                if p != q and base and (v := value(koopman[p], q, key)) is not None
-            ]
+        gaps = [
+            (v / base, p, q, v, base)
+            for q in own
+            if (base := value(koopman[q], q, key))
+            for p in koopman
+            if p != q and (v := value(koopman[p], q, key)) is not None
+        ]
         if gaps:
             r, p, q, v, base = max(gaps)
             said.append(

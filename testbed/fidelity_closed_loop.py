@@ -43,9 +43,10 @@ from testbed.plant import parse_settings
 from testbed.reproduce import TRACKED, _fit_or_reuse, _references, make_controller, track
 from testbed.trajectory import Trajectory, write_atomic
 
-CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle", "dynamic-bicycle")
-"""The full study's plants: the car, low friction, the cylinder tires (the largest open-loop divergence
-of the MuJoCo variants) and the two analytic bicycles."""
+CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle")
+"""The full study's plants: the car, low friction, the cylinder tires (the largest open-loop divergence) and
+the kinematic bicycle (the NMPC's own model). The dynamic bicycle (``--plants``) drifts from nigel much as the
+kinematic one does, open loop, and would add a third to the study's time."""
 QUICK_CLOSED_LOOP_PLANTS = ("nigel", "kinematic-bicycle", "dynamic-bicycle")
 ALL = "all"
 """The maneuver key of the mean over every reference."""

@@ -4,6 +4,7 @@ their numbers mean what they say; the matrix, the summary and the Markdown are c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -234,10 +235,22 @@ def test_summary_names_the_largest_gap_the_nmpc_and_the_failures() -> None:
     assert "take b furthest from a (50 mm" in text
     assert "1.0e-08 (a) to 4.0e-08 m² (b)" in text
     assert "koopman@a driving b tracks to 1.0e-06 m², ×25 the 4.0e-08 m² of b's own model" in text
-    assert "koopman@a tracks to 1.0e-08 m² on a and to 1.0e-06 m² on the other plants, worst on b (×100 its" in text
+    assert "Where the model was identified matters more than the driven plant: the best Koopman model on each " in text
+    assert "plant tracks to 1.0e-08 m² (a) to 4.0e-08 m² (b), ×4," in text
+    assert "the Koopman models differ by ×14 (median over the plants; at most ×25)" in text
+    assert "another plant tracks to ×14 its position MSE (median over the 2 off-diagonal cells; ×2 to ×25)" in text
+    assert "koopman@a tracks to 1.0e-08 m² on a and to 1.0e-06 m² on b (×100 its value on a); against" in text
+    assert "against each plant's own model that is ×25 on b." in text
     assert "beats the driven plant's own Koopman model on 1 of 2 plants (b)" in text
     assert "at most 3.1 % (b)" in text
     assert "None of the 12 tracking runs failed" in text
+    moved = ("koopman@a", "b")  # now 5e-8 on b: near b's own 4e-8, while b stays 4x harder than a
+    closer = [
+        dataclasses.replace(c, x_mse=2.5e-8, y_mse=2.5e-8) if (c.controller, c.plant) == moved else c
+        for c in _made_up()
+    ]
+    said = summarize(open_loop, matrix_rows(closer, fit_plants=FIT, plants=["a", "b"]), reference_plant="a")
+    assert "The driven plant matters more than where the model was identified: " in " ".join(said)
     failed = [*_made_up()[:-1], _cell("bicycle@a", "b", "slalom", math.nan, status="failed", error="x")]
     said = summarize(open_loop, matrix_rows(failed, fit_plants=FIT, plants=["a", "b"]), reference_plant="a")
     assert "1 of 12 tracking runs failed and 0 lost the car" in " ".join(said) and "bicycle@a on b" in said[-1]
