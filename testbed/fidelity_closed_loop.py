@@ -453,10 +453,13 @@ def _track_all(
     else:
         futures = [executor.submit(track_cell, c, p, r, str(folder)) for c, p, r in todo]
         results = (future.result() for future in concurrent.futures.as_completed(futures))
-    start, pairs = time.perf_counter(), len(controllers) * len(plants)
-    for values in results:
+    start, pairs, tenths = time.perf_counter(), len(controllers) * len(plants), 0
+    for done, values in enumerate(results, 1):
         cell = Cell.from_dict(values)
         cells[(cell.controller, cell.plant, cell.reference)] = cell
+        if 10 * done // len(todo) > tenths and done < len(todo):
+            tenths = 10 * done // len(todo)
+            say(f"        {done}/{len(todo)} tracking runs, {time.perf_counter() - start:.0f} s")
         pair = (cell.controller, cell.plant)
         left[pair] -= 1
         if not left[pair]:
