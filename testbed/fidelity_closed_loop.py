@@ -46,7 +46,7 @@ from testbed.trajectory import Trajectory, write_atomic
 CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle")
 """The full study's plants: the car, low friction, the cylinder tires (the largest open-loop divergence) and
 the kinematic bicycle (the NMPC's own model). The dynamic bicycle (``--plants``) drifts from nigel much as the
-kinematic one does, open loop, and would add a third to the study's time."""
+kinematic one does, open loop; with it the full study took 8 min 7 s instead of 5 min 45 s here."""
 QUICK_CLOSED_LOOP_PLANTS = ("nigel", "kinematic-bicycle", "dynamic-bicycle")
 ALL = "all"
 """The maneuver key of the mean over every reference."""
