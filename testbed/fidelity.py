@@ -36,12 +36,11 @@ DEFAULT_PLANTS = (
     "nigel-cylinder",
     "nigel-light",
     "nigel-heavy",
+    "nigel-suspended",
     "kinematic-bicycle",
     "dynamic-bicycle",
-    "nigel-suspended",
 )
-"""The open loop's plants. ``fidelity_figure`` cycles ten colours, so the eleventh plant shares the reference's:
-nigel-suspended, last, whose path stays within a few millimetres of nigel's."""
+"""The open loop's plants (the reference plant first)."""
 
 
 def replay(plant_name: str, run: Trajectory) -> np.ndarray:
@@ -146,20 +145,6 @@ def markdown(table: Sequence[Divergence], reference_plant: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-_COLOURS = (
-    (31, 119, 180),
-    (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
-    (148, 103, 189),
-    (140, 86, 75),
-    (227, 119, 194),
-    (127, 127, 127),
-    (188, 189, 34),
-    (23, 190, 207),
-)
-
-
 def record_overlay(
     path: Path, run: Trajectory, states: dict[str, np.ndarray], *, group: str = "plants", reference: bool = False
 ) -> Path:
@@ -175,9 +160,12 @@ def record_overlay(
     stream.log(PATHS.map, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
     if reference:
         stream.log(PATHS.reference, rr.LineStrips2D([run.states[:, :2]], colors=[(0, 0, 0)], radii=0.006), static=True)
+    from testbed.figures import plant_colours
+
     last = list(dict.fromkeys(name.split("/")[-1] for name in states))
+    palette = np.round(plant_colours(len(last))[:, :3] * 255).astype(np.uint8)
     for name, xy in states.items():
-        colour = _COLOURS[last.index(name.split("/")[-1]) % len(_COLOURS)]
+        colour = palette[last.index(name.split("/")[-1])]
         strip = rr.LineStrips2D([xy[:, :2]], colors=[colour], radii=0.003)
         stream.log([PATHS.map, group, *name.split("/")], strip, static=True)
     stream.flush()
@@ -311,7 +299,8 @@ def _write_report(
             *(f"- {s}" for s in sentences),
         ]
     )
-    write_atomic(out / "fidelity.json", lambda tmp: Path(tmp).write_text(json.dumps(document, indent=1)))
+    strict = _null_nan(document)  # NaN (e.g. the 5 s error of a shorter run) as null: the file stays JSON
+    write_atomic(out / "fidelity.json", lambda tmp: Path(tmp).write_text(json.dumps(strict, indent=1, allow_nan=False)))
     write_atomic(out / "fidelity.md", lambda tmp: Path(tmp).write_text(text + "\n"))
     shown: dict[str, Trajectory] = {}
     for run, maneuver in zip(test, test.maneuvers, strict=True):
@@ -343,7 +332,7 @@ def _write_report(
         overlay.parent.mkdir(parents=True, exist_ok=True)
         record_overlay(overlay, test[run_id], xy, group="closed_loop", reference=True)
     return {
-        **document,
+        **strict,
         "outputs": {
             "json": str(out / "fidelity.json"),
             "markdown": str(out / "fidelity.md"),
@@ -520,3 +509,14 @@ def _spearman(a: Sequence[float], b: Sequence[float]) -> float:
     ra = np.argsort(np.argsort(a, kind="stable"), kind="stable").astype(float)
     rb = np.argsort(np.argsort(b, kind="stable"), kind="stable").astype(float)
     return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _null_nan(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON null), recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _null_nan(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_null_nan(v) for v in value]
+    return value

@@ -40,7 +40,7 @@ from testbed.edmd import KoopmanEDMDc
 from testbed.errors import InputError, PhysicsDivergenceError, SolverError
 from testbed.evaluate import identify_bicycle
 from testbed.plant import parse_settings
-from testbed.reproduce import TRACKED, _fit_or_reuse, _references, make_controller, track
+from testbed.reproduce import TRACKED, fit_or_reuse, held_out_references, make_controller, track
 from testbed.trajectory import Trajectory, write_atomic
 
 CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle")
@@ -358,7 +358,7 @@ def closed_loop_study(
     bicycle = identify_bicycle(splits[reference_plant][0])
     controllers.append(_bicycle(reference_plant, bicycle))
     spread = {plant: _speed_map_spread(identify_bicycle(splits[plant][0]), bicycle) for plant in plants}
-    references = _references(splits[reference_plant][1], references_per_maneuver)
+    references = held_out_references(splits[reference_plant][1], references_per_maneuver)
 
     cells = _track_all(controllers, plants, references, out / "cells", executor, say)
     rows = matrix_rows(cells, fit_plants={c.name: c.fit_plant for c in controllers}, plants=plants)
@@ -391,7 +391,7 @@ def campaign_progress(say: Progress) -> Callable[[int, int, int, float], None]:
 
 def _koopman(plant: str, out: Path, train: Dataset, seed: int) -> TrackingController:
     path = out / plant / "koopman.npz"
-    model = _fit_or_reuse(path, LIFTING, "bilinear", train, seed)
+    model = fit_or_reuse(path, LIFTING, "bilinear", train, seed)
     settings = make_controller("koopman", model, None).settings
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     return TrackingController(

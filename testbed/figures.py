@@ -119,6 +119,13 @@ def _colours(n: int) -> np.ndarray:
     return colormaps["tab10"](np.arange(n)) if n <= 10 else colormaps["viridis"](np.linspace(0.0, 0.9, n))
 
 
+def plant_colours(n: int) -> np.ndarray:
+    """Distinct colours for ``n`` plants, RGBA in [0, 1], shape ``(n, 4)``: tab20's ten strong shades
+    first (tab10's), then its ten light ones, then repeating."""
+    k = np.arange(n) % 20
+    return colormaps["tab20"](np.where(k < 10, 2 * k, 2 * (k - 10) + 1))
+
+
 def _short(run_id: str, width: int = 28) -> str:
     return run_id if len(run_id) <= width else run_id[: width - 1] + "…"
 
@@ -211,7 +218,7 @@ def fidelity_figure(
 
     Args:
         runs: maneuver -> the run shown for it.
-        paths: run id -> plant -> states ``(n, 6)``.
+        paths: run id -> plant -> states ``(n, 6)``; the first plant is the reference (drawn in black).
         path: output file.
     """
     if not runs:
@@ -219,11 +226,12 @@ def fidelity_figure(
     columns = min(3, len(runs))
     rows = -(-len(runs) // columns)
     figure = Figure(figsize=(5.2 * columns, 4.6 * rows), layout="constrained")
-    colours = colormaps["tab10"]
     for i, (maneuver, run) in enumerate(runs.items()):
         ax = figure.add_subplot(rows, columns, i + 1)
-        for j, (plant, states) in enumerate(paths[run.run_id].items()):
-            ax.plot(states[:, 0], states[:, 1], color=colours(j % 10), lw=1.0, label=plant)
+        (reference, first), *others = paths[run.run_id].items()
+        ax.plot(first[:, 0], first[:, 1], color="black", lw=2.2, alpha=0.5, label=f"{reference} (reference)")
+        for (plant, states), colour in zip(others, plant_colours(len(others)), strict=True):
+            ax.plot(states[:, 0], states[:, 1], color=colour, lw=1.0, label=plant)
         _finish_map_panel(ax, f"{maneuver}: {run.run_id}", legend=i == 0)
     figure.suptitle("the same inputs on every plant")
     out = Path(path)

@@ -102,14 +102,14 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
 
     say(f"[2/4] Koopman fits ({settings.lifting}, bilinear and linear inputs) on {len(train)} runs -> {out / 'models'}")
     models = {
-        "koopman": _fit_or_reuse(out / "models" / "koopman.npz", settings.lifting, "bilinear", train, settings.seed),
-        "koopman-linear": _fit_or_reuse(
+        "koopman": fit_or_reuse(out / "models" / "koopman.npz", settings.lifting, "bilinear", train, settings.seed),
+        "koopman-linear": fit_or_reuse(
             out / "models" / "koopman-linear.npz", settings.lifting, "linear", train, settings.seed
         ),
     }
     bicycle = identify_bicycle(train)
 
-    references = _references(test, per_maneuver)
+    references = held_out_references(test, per_maneuver)
     say(f"[3/4] tracking {len(references)} held-out references with {' and '.join(CONTROLLERS)}")
     results: dict[tuple[str, str], list[tuple[str, dict]]] = {}
     examples: dict[str, dict[str, pd.DataFrame]] = {}
@@ -148,7 +148,9 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     }
 
 
-def _fit_or_reuse(path: Path, lifting: str, inputs: str, train: Dataset, seed: int) -> KoopmanEDMDc:
+def fit_or_reuse(path: Path, lifting: str, inputs: str, train: Dataset, seed: int) -> KoopmanEDMDc:
+    """The model at ``path`` if it has this dictionary and inputs and was fit on exactly ``train``'s runs;
+    else a new fit (ridge by cross-validation, ``seed``), saved to ``path``."""
     if path.exists():
         model = KoopmanEDMDc.load(path)
         same = model.meta()["dictionary"]["name"] == lifting and model.inputs == inputs
@@ -159,7 +161,12 @@ def _fit_or_reuse(path: Path, lifting: str, inputs: str, train: Dataset, seed: i
     return model
 
 
-def _references(test: Dataset, per_maneuver: int) -> list[Trajectory]:
+def held_out_references(test: Dataset, per_maneuver: int) -> list[Trajectory]:
+    """Up to ``per_maneuver`` runs of each tracked maneuver (``TRACKED``), spread evenly over the run ids.
+
+    Raises:
+        ConfigError: a tracked maneuver has no run in ``test``.
+    """
     chosen = []
     for maneuver in TRACKED:
         runs = sorted(test.select(maneuvers=maneuver), key=lambda r: r.run_id)

@@ -108,7 +108,12 @@ def test_a_cell_is_the_tracking_run_it_names(quick: tuple[Path, dict]) -> None:
 
 def test_json_markdown_and_figure_agree(quick: tuple[Path, dict]) -> None:
     out, printed = quick
-    stored = json.loads((out / "fidelity.json").read_text())
+
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"fidelity.json holds {constant}, which is not JSON")
+
+    stored = json.loads((out / "fidelity.json").read_text(), parse_constant=refuse)
+    assert stored == {k: v for k, v in printed.items() if k != "out"}
     assert stored["closed_loop"]["rows"] == printed["closed_loop"]["rows"]
     assert stored["summary"] == printed["summary"]
     text = (out / "fidelity.md").read_text()
