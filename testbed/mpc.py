@@ -78,6 +78,9 @@ class LMPCSettings:
         check_termination: OSQP checks convergence every this many iterations (0: only at ``max_iter``).
         adaptive_rho_interval: OSQP adapts its step size rho every this many iterations (0 lets OSQP pick
             the interval from its setup time, which makes iteration counts vary from run to run).
+        alpha: OSQP's ADMM relaxation parameter, in (0, 2). 1.4 rather than OSQP's 1.6: on the tracking
+            QPs of ``benchmarks/mpc_speed.py`` it takes 25 iterations in the median instead of 30, and at
+            most 55 instead of 105.
         polish: OSQP solution polishing.
         verbose: OSQP printing.
         warm_start: start each solve from the shifted previous plan (else OSQP starts cold).
@@ -93,6 +96,7 @@ class LMPCSettings:
     max_iter: int = 4000
     check_termination: int = 5
     adaptive_rho_interval: int = 25
+    alpha: float = 1.4
     polish: bool = False
     verbose: bool = False
     warm_start: bool = True
@@ -113,6 +117,8 @@ class LMPCSettings:
         check_solver_fields(
             "LMPCSettings", self, tolerances=("eps_abs", "eps_rel"), flags=("polish", "verbose", "warm_start")
         )
+        if not (is_real(self.alpha) and 0.0 < self.alpha < 2.0):
+            raise ConfigError(f"LMPCSettings: alpha must be a number in (0, 2), got {self.alpha!r}")
 
     def osqp_settings(self) -> dict[str, Any]:
         """The keyword settings passed to ``osqp.OSQP.setup``."""
@@ -125,6 +131,7 @@ class LMPCSettings:
             "polishing": self.polish,
             "verbose": self.verbose,
             "warm_starting": self.warm_start,
+            "alpha": float(self.alpha),
         }
 
 

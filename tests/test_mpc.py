@@ -386,6 +386,8 @@ def test_bilinear_ltv_mpc_tracks_a_skidpad_on_the_kinematic_bicycle() -> None:
         ({"eps_abs": 0.0, "eps_rel": 0.0}, "eps_abs"),
         ({"max_iter": 0}, "max_iter"),
         ({"polish": 1}, "polish"),
+        ({"alpha": 2.0}, "alpha"),
+        ({"alpha": True}, "alpha"),
     ],
 )
 def test_bad_settings_name_the_field(options: dict[str, Any], field: str) -> None:
