@@ -97,7 +97,7 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
 
         setattr(obj, method, wrapper)  # on the instance (or module): each step calls each once
 
-    timed(controller.model, "lift")
+    timed(controller, "_lift")  # the controller's lift of the measured state (the model's lift_one)
     for method in ("update", "warm_start"):
         timed(controller.solver, method)
     original_solve = mpc.osqp_solve
@@ -106,7 +106,7 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
         total = closed_loop(controller, target)["total"]
     finally:
         mpc.osqp_solve = original_solve
-    parts = {"lift": np.array(calls["lift"]), "update": np.add(calls["update"], calls["warm_start"])}
+    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["update"], calls["warm_start"])}
     parts["solve"] = np.array(calls["osqp_solve"])
     parts["qp data"] = total - parts["lift"] - parts["update"] - parts["solve"]
     return parts

@@ -322,6 +322,17 @@ class KoopmanEDMDc:
             raise InputError(f"KoopmanEDMDc.lift: x must have shape (n, 5), got {x.shape}")
         return np.asarray(self.dictionary_.transform(x), dtype=np.float64)
 
+    def lift_one(self, x: np.ndarray) -> np.ndarray:
+        """psi(x) of one state, shape ``(5,)`` -> ``(N,)``: ``lift(x[None])[0]``, on the dictionary's
+        one-state path (a controller lifts one measured state per step)."""
+        self._check_fitted("lift_one")
+        if np.shape(x) != (len(STATE_NAMES),):
+            raise InputError(f"KoopmanEDMDc.lift_one: x must have shape (5,), got {np.shape(x)}")
+        one = getattr(self.dictionary_, "transform_one", None)  # a dictionary of our own kind has it
+        if one is None:
+            return self.lift(np.reshape(x, (1, -1)))[0]
+        return np.asarray(one(x), dtype=np.float64)
+
     def predict(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Open-loop prediction x_k = C A^k psi(x0) + ..., from one state under an input sequence.
 

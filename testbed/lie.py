@@ -323,7 +323,8 @@ def compile_functions(
         ``f(values)``: ``values`` shape ``(rows, m)`` -> shape ``(rows, k)``, float64; constant expressions
         are broadcast over the rows. One row is evaluated on floats with ``math`` (a controller lifts one
         state per step; numpy's per-call overhead would be 15x the arithmetic), which may differ from the
-        numpy path in the last bit.
+        numpy path in the last bit; ``f.one(point)`` is that evaluation, a list of ``m`` floats in and of
+        ``k`` floats out.
 
     Raises:
         ConfigError: an expression has a free symbol that is neither in ``symbols`` nor in ``parameters``.
@@ -341,6 +342,11 @@ def compile_functions(
     values = tuple(float(parameters[p]) for p in names)
     m = len(symbols)
 
+    def one(row: Sequence[float]) -> list[float]:
+        """The expressions at one point given as ``m`` floats; ArithmeticError or ValueError where
+        ``math`` raises (a pole, a logarithm of a negative number) and numpy would return inf or nan."""
+        return list(scalar(*row, *values)) if exprs else []
+
     def evaluate(points: np.ndarray) -> np.ndarray:
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != m:
@@ -348,8 +354,8 @@ def compile_functions(
         rows = points.shape[0]
         if rows == 1 and exprs:  # a controller's step: plain floats, no array per subexpression
             try:
-                return np.array([scalar(*points[0].tolist(), *values)], dtype=float)
-            except (ArithmeticError, ValueError):  # math raises where numpy returns inf or nan
+                return np.array([one(points[0].tolist())], dtype=float)
+            except (ArithmeticError, ValueError):
                 pass
         out = np.empty((rows, len(exprs)))
         if exprs:
@@ -357,6 +363,7 @@ def compile_functions(
                 out[:, k] = column
         return out
 
+    evaluate.one = one  # type: ignore[attr-defined]
     return evaluate
 
 

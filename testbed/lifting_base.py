@@ -92,6 +92,14 @@ class Dictionary:
         out[:, N_STATE:] = self._extras(X)
         return out
 
+    def transform_one(self, x: Any) -> np.ndarray:
+        """The lifted state of one state ``x``, shape ``(5,)`` -> ``(N,)``: ``transform(x[None])[0]``.
+
+        Raises:
+            DataError, NotFittedError: as ``transform``.
+        """
+        return self.transform(np.reshape(np.asarray(x, dtype=float), (1, -1)))[0]
+
     def fit_transform(self, X: Any, y: Any = None) -> np.ndarray:
         """``fit(X).transform(X)``."""
         return self.fit(X).transform(X)

@@ -61,6 +61,16 @@ class _Expressions(Dictionary):
     def _extras(self, X: np.ndarray) -> np.ndarray:
         return self._compiled[1](X)
 
+    def transform_one(self, x: Any) -> np.ndarray:
+        """``transform`` of one state on plain floats (about 2 us instead of 6: a controller's step)."""
+        row = np.asarray(x, dtype=float).tolist() if np.shape(x) == (N_STATE,) else None
+        if row is not None and all(map(math.isfinite, row)):
+            try:
+                return np.array(row + self._compiled[1].one(row))
+            except (ArithmeticError, ValueError):
+                pass
+        return super().transform_one(x)  # the array path: its checks, its inf and nan
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class _CarExpressions(_Expressions):

@@ -13,7 +13,8 @@ Eq. 19 over steps 1 .. H, with D the first-difference operator and u_-1 the inpu
 is the QP  min 1/2 U' H U + g' U,  l <= I U <= u,  with H = Gamma' Qb Gamma + D' Pb D / dt^2 and
 g = Gamma' Qb (Phi z_0 - R) - [P u_-1 / dt^2, 0, ...] (eq. 19 halved). Its size (2H variables, 2H box rows)
 does not depend on the lifted dimension N. H is constant: it and the constraints are built, and OSQP set
-up, once; each step computes g with two matrix-vector products, updates only g (``update(q=)``) and
+up, once; each step computes g (and the predicted outputs' free response) with one matrix-vector
+product, updates only g (``update(q=)``) and
 warm-starts from the shifted previous plan.
 
 Bilinear model (``inputs="bilinear"``): z_k+1 = A z_k + B phi(C z_k, u_k) is not linear in u, so each step
@@ -156,8 +157,8 @@ class KoopmanLMPC:
     Args:
         model: a fitted lifted model with ``A_`` (N, N), ``B_`` (N, m), ``C_`` (n >= 4, N) whose first four
             rows give (x, y, theta, v), ``dt_`` (s), ``inputs`` (``"linear"``, m = 2, or ``"bilinear"``,
-            m = 7, see ``testbed.edmd.lift_inputs``; missing means linear) and ``lift(x (n, 5)) -> (n, N)``:
-            a ``KoopmanEDMDc``.
+            m = 7, see ``testbed.edmd.lift_inputs``; missing means linear) and ``lift(x (n, 5)) -> (n, N)``
+            (and, if it has one, ``lift_one(x (5,)) -> (N,)``, used instead): a ``KoopmanEDMDc``.
         settings: controller and solver settings; defaults if None.
 
     Attributes:
@@ -178,6 +179,8 @@ class KoopmanLMPC:
         self.settings = settings = settings or LMPCSettings()
         a, b, c, self.dt, self.bilinear = _check_model(model)
         self.model, self.horizon, self.failures = model, settings.horizon, 0
+        one = getattr(model, "lift_one", None)  # KoopmanEDMDc's one-state path, else lift of one row
+        self._lift = one if callable(one) else (lambda x: np.asarray(model.lift(x[None]), dtype=float)[0])
         h, m = settings.horizon, N_INPUTS
         self._a, self._b, self._c, self._cr = a, b, c, np.ascontiguousarray(c[:N_TRACKED])
         self._ab = np.ascontiguousarray(np.hstack([a, b]))  # z+ = [A B] (z, phi)
@@ -203,9 +206,10 @@ class KoopmanLMPC:
             gamma = _gamma(powers[:h] @ b)
             wg = self._weights[:, None] * gamma
             px = self._hessian_values(gamma, wg)
-            self._g_z = np.ascontiguousarray(wg.T @ powers[1:].reshape(h * N_TRACKED, -1))  # g = G_z z0 - G_r r
-            self._g_r = np.ascontiguousarray(wg.T)
-            self._s_z = np.ascontiguousarray(powers.reshape((h + 1) * N_TRACKED, -1))  # states = S_z z0 + S_u U
+            g_z = wg.T @ powers[1:].reshape(h * N_TRACKED, -1)  # g = G_z z0 - G_r r
+            s_z = powers.reshape((h + 1) * N_TRACKED, -1)  # states = S_z z0 + S_u U
+            # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
+            self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * N_TRACKED))]])
             self._s_u = np.vstack([self._zeros, gamma])
         self._px = px
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
@@ -303,11 +307,12 @@ class KoopmanLMPC:
                 f"KoopmanLMPC.step: x must have shape (5,) and reference ({h}, 4), got {x.shape} and "
                 f"{np.shape(reference)}"
             )
-        z0 = self.model.lift(x[None])[0]
-        ref = np.array(reference, dtype=float)
+        z0 = self._lift(x)
+        ref = np.asarray(reference, dtype=float)
         gap = x[2] - ref[0, 2]
         turns = round(gap / _TWO_PI) if math.isfinite(gap) else 0
         if turns:
+            ref = ref.copy()
             ref[:, 2] += turns * _TWO_PI
         if self.bilinear:
             if not np.isfinite(z0).all():
@@ -317,7 +322,8 @@ class KoopmanLMPC:
             s_aff, s_u = np.concatenate([self._cr @ z0, y_aff]), np.vstack([self._zeros, gamma])
         else:
             px, s_u = None, self._s_u
-            g, s_aff = self._g_z @ z0 - self._g_r @ ref.reshape(-1), self._s_z @ z0
+            both = self._affine @ np.concatenate([z0, ref.reshape(-1)])
+            g, s_aff = both[: h * N_INPUTS], both[h * N_INPUTS :]
         g[:N_INPUTS] -= self._rate * self._u_prev
         if not np.isfinite(g).all():
             raise InputError(

@@ -28,6 +28,7 @@ from testbed.edmd import (
     snapshot_pairs,
 )
 from testbed.errors import ConfigError, DataError, InputError
+from testbed.lifting import make_dictionary
 from testbed.trajectory import Trajectory
 
 DT = 1.0 / 30.0
@@ -123,6 +124,20 @@ def test_lift_state_selects_x_y_theta_v_delta() -> None:
     np.testing.assert_array_equal(lift_state(states[0]), states[0, [0, 1, 2, 3, 5]])
     with pytest.raises(InputError, match="shape"):
         lift_state(np.zeros((3, 5)))
+
+
+def test_lift_one_is_lift_of_one_row() -> None:
+    a, b = stable_system()
+    runs = linear_runs(a, b)
+    states = lift_state(runs[0].states[:20])
+    for dictionary in (make_dictionary("lie-tower"), Identity()):  # with and without a transform_one
+        model = KoopmanEDMDc(dictionary, ridge=1e-6).fit(runs)
+        one = np.array([model.lift_one(x) for x in states])
+        np.testing.assert_allclose(one, model.lift(states), rtol=1e-13, atol=1e-13)
+    with pytest.raises(InputError, match=r"lift_one: x must have shape \(5,\)"):
+        model.lift_one(states[:2])
+    with pytest.raises(NotFittedError):
+        KoopmanEDMDc(Identity()).lift_one(states[0])
 
 
 @pytest.mark.parametrize("chunk_size", [None, 7, 10_000])

@@ -137,6 +137,19 @@ def test_bad_states_are_refused(make) -> None:
         dictionary.transform(bad)
 
 
+def test_one_state_lift_equals_the_batch_lift(make) -> None:
+    """``transform_one`` (floats and ``math`` for the expression dictionaries) gives each row of
+    ``transform`` to rounding, and refuses what ``transform`` refuses."""
+    dictionary = make().fit(X)
+    batch = dictionary.transform(X)
+    one = np.array([dictionary.transform_one(row) for row in X])
+    np.testing.assert_allclose(one, batch, rtol=1e-13, atol=1e-13)
+    with pytest.raises(DataError, match="column 'v' row 0"):
+        dictionary.transform_one(np.array([0.0, 0.0, 0.0, np.inf, 0.0]))
+    with pytest.raises(DataError, match=r"shape \(n, 5\)"):
+        dictionary.transform_one(np.zeros(4))
+
+
 # Each dictionary's own features.
 
 
