@@ -22,7 +22,6 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
-import hashlib
 import json
 import math
 import time
@@ -40,7 +39,15 @@ from testbed.edmd import KoopmanEDMDc
 from testbed.errors import InputError, PhysicsDivergenceError, SolverError
 from testbed.evaluate import identify_bicycle
 from testbed.plant import parse_settings
-from testbed.reproduce import TRACKED, fit_or_reuse, held_out_references, make_controller, track
+from testbed.reproduce import (
+    TRACKED,
+    controller_key,
+    fit_or_reuse,
+    held_out_references,
+    make_controller,
+    run_key,
+    track,
+)
 from testbed.trajectory import Trajectory, write_atomic
 
 CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle")
@@ -65,7 +72,8 @@ class TrackingController:
         fit_plant: the plant whose data identified it.
         model_path: the Koopman model's ``.npz`` (None for the NMPC).
         bicycle: the NMPC's identified bicycle (tau -> v map, speed lag).
-        fingerprint: SHA-256 of the model file or bicycle and the controller's settings.
+        fingerprint: ``reproduce.controller_key``: the controller's type and settings (the NMPC's hold the
+            identified bicycle) and the model's matrices.
     """
 
     name: str
@@ -120,16 +128,10 @@ class Cell:
         return cls(**{k: (math.nan if k in floats and v is None else v) for k, v in values.items()})
 
 
-def _digest(value: Any) -> str:
-    return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()
-
-
 def cell_fingerprint(controller: TrackingController, plant: str, reference: Trajectory) -> str:
-    """SHA-256 of the controller's fingerprint, the plant's name and settings, and the reference's samples."""
-    arrays = (reference.t, reference.states, reference.inputs)
-    samples = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()
-    settings = dataclasses.asdict(parse_settings(plant, {}))
-    return _digest([controller.fingerprint, plant, settings, reference.run_id, samples])
+    """``reproduce.run_key`` of the controller's key, the plant and the reference (as ``reproduce`` keys
+    Table 2's tracking runs)."""
+    return run_key(controller.fingerprint, reference, plant)
 
 
 def track_cell(controller: TrackingController, plant: str, reference: Trajectory, folder: str) -> dict[str, Any]:
@@ -392,27 +394,24 @@ def campaign_progress(say: Progress) -> Callable[[int, int, int, float], None]:
 def _koopman(plant: str, out: Path, train: Dataset, seed: int) -> TrackingController:
     path = out / plant / "koopman.npz"
     model = fit_or_reuse(path, LIFTING, "bilinear", train, seed)
-    settings = make_controller("koopman", model, None).settings
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
     return TrackingController(
         name=f"koopman@{plant}",
         kind="koopman",
         fit_plant=plant,
         model_path=str(path),
         bicycle=BicycleSettings(),
-        fingerprint=_digest(["koopman", digest, dataclasses.asdict(settings)]),
+        fingerprint=controller_key(make_controller("koopman", model, None), model),
     )
 
 
 def _bicycle(plant: str, bicycle: BicycleSettings) -> TrackingController:
-    settings = make_controller("bicycle", None, bicycle).settings
     return TrackingController(
         name=f"bicycle@{plant}",
         kind="bicycle",
         fit_plant=plant,
         model_path=None,
         bicycle=bicycle,
-        fingerprint=_digest(["bicycle", dataclasses.asdict(bicycle), dataclasses.asdict(settings)]),
+        fingerprint=controller_key(make_controller("bicycle", None, bicycle), None),
     )
 
 

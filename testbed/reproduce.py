@@ -34,7 +34,7 @@ from testbed.edmd import KoopmanEDMDc
 from testbed.errors import ConfigError
 from testbed.evaluate import identify_bicycle
 from testbed.lifting import make_dictionary
-from testbed.plant import make_plant
+from testbed.plant import make_plant, parse_settings
 from testbed.trajectory import Trajectory, write_atomic
 
 TRACKED = ("skidpad", "slalom", "eight")
@@ -209,7 +209,8 @@ def _track_or_reuse(
     path: Path, controller_name: str, model: KoopmanEDMDc, bicycle: Any, reference: Trajectory, rrd: bool
 ) -> dict[str, Any]:
     """The tracking run's metrics, from ``path``'s ``.json`` if an earlier reproduction wrote it with the
-    same inputs (``tracking_key``: controller settings, model, reference, plant); else tracked anew."""
+    same inputs (``tracking_key``: controller settings, model, reference, plant and its settings); else tracked
+    anew."""
     summary = path.with_suffix(".json")
     key = tracking_key(make_controller(controller_name, model, bicycle), model, reference, "nigel")
     if summary.exists() and path.exists() and (not rrd or path.with_suffix(".rrd").exists()):
@@ -224,16 +225,29 @@ def _track_or_reuse(
 
 
 def tracking_key(controller: Any, model: KoopmanEDMDc | None, reference: Trajectory, plant: str) -> str:
-    """SHA-256 of what a tracking run depends on: the controller's type and settings, the model's matrices
-    (if any), the reference's samples and the plant's name; a stored result with another key is stale."""
+    """SHA-256 of what a tracking run depends on: ``run_key(controller_key(controller, model), reference,
+    plant)``; a stored result with another key is stale."""
+    return run_key(controller_key(controller, model), reference, plant)
+
+
+def controller_key(controller: Any, model: KoopmanEDMDc | None) -> str:
+    """SHA-256 of a controller's type and settings and its model's matrices (if any)."""
     digest = hashlib.sha256()
     settings = dataclasses.asdict(controller.settings)
-    digest.update(json.dumps([type(controller).__name__, settings, plant], sort_keys=True, default=str).encode())
+    digest.update(json.dumps([type(controller).__name__, settings], sort_keys=True, default=str).encode())
     if model is not None:
         for array in (model.A_, model.B_, model.C_):
             digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    digest.update(np.ascontiguousarray(reference.states, dtype=np.float64).tobytes())
-    digest.update(np.ascontiguousarray(reference.inputs, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def run_key(controller: str, reference: Trajectory, plant: str) -> str:
+    """SHA-256 of a ``controller_key``, the plant's name and settings and the reference's samples."""
+    digest = hashlib.sha256()
+    settings = dataclasses.asdict(parse_settings(plant, {}))
+    digest.update(json.dumps([controller, plant, settings], sort_keys=True, default=str).encode())
+    for array in (reference.t, reference.states, reference.inputs):
+        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
     return digest.hexdigest()
 
 
