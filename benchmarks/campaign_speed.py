@@ -26,10 +26,12 @@ from pathlib import Path
 
 import mujoco
 
-from testbed.campaign import CampaignSpec, load_spec, run_campaign
-from testbed.maneuvers import make_maneuver
-from testbed.plant import make_plant
-from testbed.simulate import simulate
+from testbed.driving.campaign import run_campaign
+from testbed.driving.maneuvers import make_maneuver
+from testbed.driving.simulate import simulate
+from testbed.driving.spec import CampaignSpec, load_spec
+from testbed.outputs.recording import recording
+from testbed.plants.registry import make_plant
 
 
 def subset(spec: CampaignSpec, fraction: float) -> CampaignSpec:
@@ -62,7 +64,7 @@ def bare_mj_step_rate(spec: CampaignSpec) -> float:
 
 def campaign_rate(spec: CampaignSpec, workers: int, rrd: bool) -> float:
     with tempfile.TemporaryDirectory() as folder:
-        result = run_campaign(spec, Path(folder) / "out", workers=workers, rrd=rrd, overview=False)
+        result = run_campaign(spec, Path(folder) / "out", workers=workers, recorder=recording if rrd else None)
         if result.failed:
             raise RuntimeError(f"{result.failed} runs failed")
         return result.simulated_s / result.wall_s

@@ -29,8 +29,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from testbed.edmd import KoopmanEDMDc
-from testbed.trajectory import Trajectory
+from testbed.data.trajectory import Trajectory
+from testbed.koopman.edmd import KoopmanEDMDc
 
 SIZES = (10_000, 100_000, 1_000_000, 10_000_000)
 POOL_RUNS = 64

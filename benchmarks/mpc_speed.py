@@ -39,10 +39,12 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from testbed import KinematicBicyclePlant, make_maneuver, mpc, simulate
-from testbed.edmd import KoopmanEDMDc, lift_state
-from testbed.lifting import make_dictionary
-from testbed.mpc import SOLVED, KoopmanLMPC, LMPCSettings
+from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed.control import lmpc as mpc
+from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.snapshots import lift_state
 
 TRAINING = (
     ("skidpad", {"delta": 0.2, "tau": 0.4}),
@@ -172,9 +174,9 @@ def nmpc_and_tracking(model: Any, target: np.ndarray) -> dict[str, Any]:
     from pathlib import Path
 
     from testbed import MujocoPlant
-    from testbed.closed_loop import run_closed_loop
-    from testbed.nmpc import BicycleNMPC
-    from testbed.recording import RunRecorder
+    from testbed.control.closed_loop import run_closed_loop
+    from testbed.control.nmpc import BicycleNMPC
+    from testbed.outputs.recording import RunRecorder
 
     nmpc = closed_loop(BicycleNMPC(), target)
     reference = simulate(MujocoPlant(), make_maneuver("eight", {"tau": 0.8}), duration_s=30.0, seed=1)

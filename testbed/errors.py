@@ -28,3 +28,9 @@ class SolverError(RuntimeError):
 
 class NotFittedError(ValueError, AttributeError):
     """An estimator (lifting dictionary, Koopman model) is used before ``fit`` or ``load``, as in scikit-learn."""
+
+
+def first_line(error: BaseException) -> str:
+    """The first line of an exception's message (its type's name if it has none), for one-line reports."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__

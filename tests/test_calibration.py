@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from testbed import cli, vehicle
+from testbed.car import vehicle
+from testbed.cli import main as cli
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed import cli
-from testbed.campaign import derive_seed, load_spec, run_campaign
-from testbed.trajectory import Trajectory
+from testbed.cli import main as cli
+from testbed.data.trajectory import Trajectory
+from testbed.driving.campaign import run_campaign
+from testbed.driving.spec import derive_seed, load_spec
+from testbed.outputs.recording import recording
+from testbed.outputs.rrd_files import read_recording, verify_rrd
 
 SMALL = """
 name = "small"
@@ -62,11 +65,11 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "out"
 
 
-def test_campaign_writes_data_manifest_and_overview(reference: Path) -> None:
+def test_campaign_writes_data_and_manifest(reference: Path) -> None:
     manifest = json.loads((reference / "manifest.json").read_text())
     assert manifest["format"] == "testbed-campaign/1"
     assert {r["status"] for r in manifest["runs"]} == {"done"}
-    expected = {f"data/{r['run_id']}.parquet" for r in manifest["runs"]} | {"manifest.json", "overview.png"}
+    expected = {f"data/{r['run_id']}.parquet" for r in manifest["runs"]} | {"manifest.json"}
     assert _files(reference) == expected
     eights = [r for r in manifest["runs"] if r["maneuver"] == "eight"]
     assert [r["seed"] for r in eights] == [derive_seed(11, r["run_id"]) for r in eights]
@@ -75,7 +78,7 @@ def test_campaign_writes_data_manifest_and_overview(reference: Path) -> None:
 
 def test_same_seed_gives_bit_identical_parquet(reference: Path, tmp_path: Path) -> None:
     spec = load_spec(_write(tmp_path, SMALL))
-    run_campaign(spec, tmp_path / "again", workers=1, overview=False)
+    run_campaign(spec, tmp_path / "again", workers=1)
     assert _hashes(tmp_path / "again") == _hashes(reference)
     for name in _hashes(reference):
         assert (tmp_path / "again" / "data" / f"{name}.parquet").read_bytes() == (
@@ -87,7 +90,7 @@ def test_another_root_seed_changes_the_eights_only(reference: Path, tmp_path: Pa
     """Only the eight's driver draws random numbers; open-loop runs are the same data (their files
     differ only by the seed in the metadata)."""
     spec = load_spec(_write(tmp_path, SMALL.replace("root_seed = 11", "root_seed = 12")))
-    run_campaign(spec, tmp_path / "other", workers=2, overview=False)
+    run_campaign(spec, tmp_path / "other", workers=2)
     for run_id in _hashes(reference):
         ours = Trajectory.from_parquet(tmp_path / "other" / "data" / f"{run_id}.parquet")
         theirs = Trajectory.from_parquet(reference / "data" / f"{run_id}.parquet")
@@ -111,6 +114,7 @@ def test_dask_local_scheduler_gives_the_same_data(reference: Path, tmp_path: Pat
     )
     assert status == 0
     assert _hashes(tmp_path / "dask") == _hashes(reference)
+    assert _files(tmp_path / "dask") == _files(reference) | {"overview.png"}  # the command draws the overview
 
 
 @pytest.mark.slow
@@ -147,12 +151,12 @@ def test_sigkill_part_way_then_rerun_gives_exactly_the_uninterrupted_data(refere
 def test_rerun_verifies_and_repairs_what_is_there(reference: Path, tmp_path: Path) -> None:
     spec_path = _write(tmp_path, SMALL)
     out = tmp_path / "repair"
-    run_campaign(load_spec(spec_path), out, workers=2, overview=False)
+    run_campaign(load_spec(spec_path), out, workers=2)
     damaged = out / "data" / "eight_tau1_r0.parquet"
     damaged.write_bytes(damaged.read_bytes()[:100])  # truncated
     (out / "data" / "slalom_tau0.4.parquet").unlink()  # lost
     (out / "data" / ".tmp-stray.parquet.abc").write_text("half")  # a killed writer's leftover
-    result = run_campaign(load_spec(spec_path), out, workers=1, overview=False)
+    result = run_campaign(load_spec(spec_path), out, workers=1)
     assert result.succeeded == 8
     assert _hashes(out) == _hashes(reference)
     assert not list((out / "data").glob(".tmp-*"))
@@ -233,10 +237,8 @@ def test_missing_campaign_file_exit_2_from_the_console(tmp_path: Path) -> None:
 
 
 def test_rrd_campaign_writes_a_verified_recording_per_run(reference: Path, tmp_path: Path) -> None:
-    from testbed.recording import read_recording, verify_rrd
-
     out = tmp_path / "rrd"
-    result = run_campaign(load_spec(_write(tmp_path, SMALL)), out, workers=2, rrd=True, overview=False)
+    result = run_campaign(load_spec(_write(tmp_path, SMALL)), out, workers=2, recorder=recording)
     assert result.succeeded == 8
     assert _hashes(out) == _hashes(reference), "recording does not change the data"
     manifest = json.loads((out / "manifest.json").read_text())

@@ -13,7 +13,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from testbed import Trajectory, cli
+from testbed import Trajectory
+from testbed.cli import main as cli
 
 
 def _run(*argv: str) -> subprocess.CompletedProcess:

@@ -13,12 +13,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from testbed import KinematicBicyclePlant, Trajectory, cli, make_maneuver, simulate
-from testbed.closed_loop import extrapolate
-from testbed.edmd import KoopmanEDMDc
-from testbed.mpc import KoopmanLMPC, LMPCSettings
-from testbed.recording import read_recording, verify_rrd
-from testbed.reproduce import CONTROLLERS, tracking_key
+from testbed import KinematicBicyclePlant, Trajectory, make_maneuver, simulate
+from testbed.cli import main as cli
+from testbed.control.closed_loop import extrapolate
+from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
+from testbed.control.registry import CONTROLLERS
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.outputs.rrd_files import read_recording, verify_rrd
+from testbed.studies.common import tracking_key
 
 
 @pytest.fixture(scope="module")

@@ -21,10 +21,10 @@ import pyarrow.parquet as pq
 import pytest
 from matplotlib import image
 
-from testbed.dataset import Dataset, load_dataset, split
+from testbed.data.dataset import Dataset, load_dataset, split
+from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import ConfigError, DataError
-from testbed.figures import campaign_overview
-from testbed.trajectory import COLUMNS, Trajectory
+from testbed.outputs.figures import campaign_overview
 
 RATE_HZ = 30.0
 
@@ -452,8 +452,8 @@ def test_campaign_overview_with_many_runs_and_one_throttle(tmp_path: Path) -> No
 
 def test_campaign_overview_leaves_no_pyplot_state(tmp_path: Path) -> None:
     script = (
-        "import sys; import numpy as np; from testbed.figures import campaign_overview; "
-        "from testbed.dataset import Dataset; from testbed.trajectory import Trajectory; "
+        "import sys; import numpy as np; from testbed.outputs.figures import campaign_overview; "
+        "from testbed.data.dataset import Dataset; from testbed.data.trajectory import Trajectory; "
         "t = np.arange(30) / 30; run = Trajectory(t, np.outer(t, np.ones(6)), np.zeros((30, 2)), {'run_id': 'a'}); "
         f"campaign_overview(Dataset((run,)), {str(tmp_path / 'a.png')!r}); "
         "assert 'matplotlib.pyplot' not in sys.modules, 'pyplot imported'"

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from dm_env import test_utils
 
-from testbed import InputError, MujocoPlant, dmc
+from testbed import InputError, MujocoPlant
+from testbed.plants import dmc
 
 
 class CruiseEnvironmentContract(test_utils.EnvironmentTestMixin):

@@ -14,22 +14,14 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 
-from testbed.dataset import Dataset
-from testbed.edmd import (
-    INPUT_NAMES,
-    STATE_COLUMNS,
-    STATE_NAMES,
-    KoopmanEDMDc,
-    NotFittedError,
-    input_names,
-    lift_inputs,
-    lift_state,
-    prediction_windows,
-    snapshot_pairs,
-)
-from testbed.errors import ConfigError, DataError, InputError
-from testbed.lifting import make_dictionary
-from testbed.trajectory import Trajectory
+from testbed.data.dataset import Dataset
+from testbed.data.trajectory import Trajectory
+from testbed.errors import ConfigError, DataError, InputError, NotFittedError
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.koopman.inputs import INPUT_NAMES, input_names, lift_inputs
+from testbed.koopman.lifting.base import STATE_NAMES
+from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.snapshots import STATE_COLUMNS, lift_state, prediction_windows, snapshot_pairs
 
 DT = 1.0 / 30.0
 

@@ -13,22 +13,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed import cli, make_maneuver, simulate
-from testbed.dataset import load_dataset
-from testbed.edmd import KoopmanEDMDc
-from testbed.evaluate import identify_bicycle
-from testbed.fidelity import Divergence, _spearman, divergence, replay, summarize
-from testbed.fidelity_closed_loop import (
-    ALL,
-    QUICK_CLOSED_LOOP_PLANTS,
-    Cell,
-    closed_loop_study,
-    matrix_markdown,
-    matrix_rows,
-)
-from testbed.plant import MujocoPlant
-from testbed.recording import read_recording
-from testbed.reproduce import TRACKED, track
+from testbed import make_maneuver, simulate
+from testbed.cli import main as cli
+from testbed.control.registry import track
+from testbed.data.dataset import load_dataset
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.outputs.rrd_files import read_recording
+from testbed.plants.kinematic import identify_bicycle
+from testbed.plants.mujoco import MujocoPlant
+from testbed.studies.common import TRACKED
+from testbed.studies.fidelity.cells import ALL, Cell, matrix_rows
+from testbed.studies.fidelity.closed_loop import QUICK_CLOSED_LOOP_PLANTS, closed_loop_study
+from testbed.studies.fidelity.open_loop import Divergence, divergence, replay
+from testbed.studies.fidelity.report import matrix_markdown, summarize
 
 CONTROLLERS = [*(f"koopman@{p}" for p in QUICK_CLOSED_LOOP_PLANTS), "bicycle@nigel"]
 
@@ -279,7 +276,6 @@ def test_summary_says_whether_open_and_closed_loop_rank_the_plants_alike() -> No
     assert "(r, 30 mm) is also where the loop loses most (r)" in alike
     opposite = " ".join(summarize(divergences((0.03, 0.02, 0.01)), rows, reference_plant="ref"))
     assert "do not agree" in opposite and "rho = -1.00" in opposite and "(p, 30 mm) is not where" in opposite
-    assert _spearman([1.0, 5.0, 2.0], [10.0, 30.0, 20.0]) == pytest.approx(1.0)
 
 
 def test_matrix_markdown_has_every_cell_bold_diagonal_and_failures() -> None:

@@ -12,8 +12,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from testbed import cli, load_spec, run_campaign
-from testbed.edmd import KoopmanEDMDc
+from testbed import load_spec, run_campaign
+from testbed.cli import main as cli
+from testbed.koopman.edmd import KoopmanEDMDc
 
 SPEC = """
 name = "koopman-small"
@@ -37,7 +38,7 @@ duration_s = 6
 def campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("koopman")
     (root / "spec.toml").write_text(SPEC)
-    run_campaign(load_spec(root / "spec.toml"), root / "data", workers=2, overview=False)
+    run_campaign(load_spec(root / "spec.toml"), root / "data", workers=2)
     return root / "data"
 
 

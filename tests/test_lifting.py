@@ -11,17 +11,10 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from testbed import vehicle
-from testbed.errors import ConfigError, DataError
-from testbed.lifting import (
-    DICTIONARIES,
-    STATE_NAMES,
-    Dictionary,
-    NotFittedError,
-    describe_dictionaries,
-    dictionary_from_dict,
-    make_dictionary,
-)
+from testbed.car import vehicle
+from testbed.errors import ConfigError, DataError, NotFittedError
+from testbed.koopman.lifting.base import STATE_NAMES, Dictionary
+from testbed.koopman.lifting.registry import DICTIONARIES, describe_dictionaries, dictionary_from_dict, make_dictionary
 
 LOW = np.array([-5.0, -5.0, -40.0, -0.3, -vehicle.STEER_MAX_RAD])
 HIGH = -LOW

@@ -9,9 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from testbed import ConfigError, InputError, KinematicBicyclePlant, MujocoPlant, vehicle
-from testbed.maneuvers import MANEUVERS, Eight, make_maneuver
-from testbed.simulate import simulate
+from testbed import ConfigError, InputError, KinematicBicyclePlant, MujocoPlant
+from testbed.car import vehicle
+from testbed.driving.maneuvers import MANEUVERS, Eight, make_maneuver
+from testbed.driving.simulate import simulate
 
 TABLE1_TAU = (0.2, 0.4, 0.6, 0.8, 1.0)
 

@@ -6,8 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from testbed import ConfigError, NigelVariant, load_model, vehicle
-from testbed.model import SCENE_XML, TIRE_GEOMS
+from testbed import ConfigError, NigelVariant, load_model
+from testbed.car import vehicle
+from testbed.car.variant import SCENE_XML, TIRE_GEOMS, model_hash, wheel_assembly_mass
 
 VARIANTS = [
     NigelVariant(),
@@ -160,3 +161,26 @@ def test_timestep_is_rounded_to_a_divisor_of_the_control_period() -> None:
     variant = NigelVariant(timestep=0.001)
     assert variant.substeps == 33
     assert variant.physics_timestep * variant.substeps == pytest.approx(1 / 30, abs=1e-15)
+
+
+def test_model_hash_follows_the_compiled_model_not_the_file_text(tmp_path) -> None:
+    """A comment or a re-indentation of the XML leaves the hash as it was; a changed number changes it."""
+    car = (SCENE_XML.parent / "nigel.xml").read_text()
+    (tmp_path / "scene.xml").write_text(SCENE_XML.read_text())
+
+    def hashed(text: str) -> str:
+        (tmp_path / "nigel.xml").write_text(text)
+        return model_hash(mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml")))
+
+    original = hashed(car)
+    assert original == model_hash(mujoco.MjModel.from_xml_path(str(SCENE_XML)))
+    assert hashed("<!-- a new comment -->\n" + car.replace("  <tendon>", "\n\n  <tendon>")) == original
+    assert hashed(car.replace('mass="2.499"', 'mass="2.5"')) != original
+    assert model_hash(load_model(NigelVariant(mu=0.5))) != model_hash(load_model(NigelVariant()))
+
+
+def test_wheel_assembly_mass_is_read_from_the_model() -> None:
+    """Everything but the chassis body: four 40 g wheels, two 10 g knuckles and the 1 g steering link."""
+    assert wheel_assembly_mass() == pytest.approx(4 * 0.04 + 2 * 0.01 + 0.001, abs=1e-12)
+    with pytest.raises(ConfigError, match="mass_kg"):
+        NigelVariant(mass_kg=0.9 * wheel_assembly_mass())

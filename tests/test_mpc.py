@@ -14,11 +14,14 @@ import pytest
 import scipy.linalg
 import scipy.sparse
 
-from testbed import KinematicBicyclePlant, make_maneuver, mpc, simulate
-from testbed.edmd import KoopmanEDMDc, lift_inputs, lift_state
+from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed.control import lmpc as mpc
+from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings, osqp_solve
 from testbed.errors import ConfigError, InputError
-from testbed.lifting import make_dictionary
-from testbed.mpc import SOLVED, KoopmanLMPC, LMPCSettings, osqp_solve, phi_jacobians
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.koopman.inputs import lift_inputs, phi_jacobians
+from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.snapshots import lift_state
 
 DT = 0.1
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "polish": True}

@@ -10,11 +10,16 @@ import pytest
 import scipy.integrate
 import scipy.optimize
 
-from testbed import ConfigError, InputError, KinematicBicyclePlant, vehicle
-from testbed.analytic import bicycle_rollout
-from testbed.nmpc import BicycleNMPC, NMPCSettings, bicycle_jacobians, bicycle_predict, bicycle_step
+from testbed import ConfigError, InputError, KinematicBicyclePlant
+from testbed.car import vehicle
+from testbed.control.bicycle import bicycle_jacobians, bicycle_predict, bicycle_step
+from testbed.control.nmpc import BicycleNMPC, NMPCSettings
+from testbed.plants.kinematic import BicycleSettings, bicycle_rollout
 
 SETTINGS = NMPCSettings()
+BICYCLE = BicycleSettings()
+DT = 1.0 / BICYCLE.control_rate_hz
+V_MAX = float(BICYCLE.speed_map().speed(1.0))
 # Tight solver settings for comparisons against an independent optimizer: OSQP's polishing makes each
 # QP step exact on its active set, so the SQP converges to the NLP's KKT point, not to OSQP's tolerance.
 # The sampled problems were drawn for heading weight 10 (the steering bound is active in exactly the cases
@@ -30,7 +35,7 @@ def _random_states_inputs(rng: np.random.Generator, n: int) -> tuple[np.ndarray,
     return s, u
 
 
-def _ode_step(s: np.ndarray, u: np.ndarray, settings: NMPCSettings) -> np.ndarray:
+def _ode_step(s: np.ndarray, u: np.ndarray, bicycle: BicycleSettings) -> np.ndarray:
     """One period of x' = v cos th, y' = v sin th, th' = v tan(delta) / L, v' = (v_cmd - v) / T_v."""
     v_cmd, delta = u
 
@@ -38,20 +43,22 @@ def _ode_step(s: np.ndarray, u: np.ndarray, settings: NMPCSettings) -> np.ndarra
         return [
             z[3] * math.cos(z[2]),
             z[3] * math.sin(z[2]),
-            z[3] * math.tan(delta) / settings.wheelbase,
-            (v_cmd - z[3]) / settings.speed_lag_s,
+            z[3] * math.tan(delta) / bicycle.wheelbase_m,
+            (v_cmd - z[3]) / bicycle.speed_lag_s,
         ]
 
-    solution = scipy.integrate.solve_ivp(rhs, (0.0, settings.dt), s, method="DOP853", rtol=1e-13, atol=1e-14)
+    solution = scipy.integrate.solve_ivp(
+        rhs, (0.0, 1.0 / bicycle.control_rate_hz), s, method="DOP853", rtol=1e-13, atol=1e-14
+    )
     return solution.y[:, -1]
 
 
 def test_step_matches_a_fine_ode_integration() -> None:
     s, u = _random_states_inputs(np.random.default_rng(0), 20)
-    expected = np.array([_ode_step(si, ui, SETTINGS) for si, ui in zip(s, u, strict=True)])
+    expected = np.array([_ode_step(si, ui, BICYCLE) for si, ui in zip(s, u, strict=True)])
     np.testing.assert_allclose(bicycle_step(s, u), expected, rtol=0, atol=1e-12)
     # a single Gauss-Legendre node (the midpoint rule) is visibly worse: the comparison can tell
-    coarse = bicycle_step(s, u, NMPCSettings(quadrature_nodes=1))
+    coarse = bicycle_step(s, u, quadrature_nodes=1)
     assert np.abs(coarse - expected).max() > 1e-8
 
 
@@ -112,20 +119,20 @@ def _nlp_cost(commands: np.ndarray, x0: np.ndarray, u_prev: np.ndarray, referenc
     """The NMPC's cost written out by hand: rollout, tracking and rate terms."""
     states = [x0[:4]]
     for u in commands:
-        states.append(bicycle_step(states[-1], u, TIGHT))
+        states.append(bicycle_step(states[-1], u))
     error = np.array(states[1:]) - reference
-    rates = np.diff(commands, axis=0, prepend=u_prev[None]) / TIGHT.dt
+    rates = np.diff(commands, axis=0, prepend=u_prev[None]) / DT
     return float((np.array(TIGHT.q) * error**2).sum() + (np.array(TIGHT.r) * rates**2).sum())
 
 
 def _scipy_optimum(x0: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, float]:
     """min over the inputs with the dynamics rolled out, by L-BFGS-B with an adjoint gradient."""
-    h, q, r = TIGHT.horizon, np.array(TIGHT.q), np.array(TIGHT.r) / TIGHT.dt**2
+    h, q, r = TIGHT.horizon, np.array(TIGHT.q), np.array(TIGHT.r) / DT**2
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
         commands = z.reshape(h, 2)
-        states = bicycle_predict(x0[:4], commands, TIGHT)
-        _, a, b = bicycle_jacobians(states[:-1], commands, TIGHT)
+        states = bicycle_predict(x0[:4], commands)
+        _, a, b = bicycle_jacobians(states[:-1], commands)
         error = states[1:] - reference
         rates = np.diff(commands, axis=0, prepend=u_prev[None])
         gradient = 2 * r * rates
@@ -136,8 +143,8 @@ def _scipy_optimum(x0: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) ->
             gradient[k] += b[k].T @ costate
         return float((q * error**2).sum() + (r * rates**2).sum()), gradient.ravel()
 
-    bounds = [(-TIGHT.v_max, TIGHT.v_max), (-TIGHT.steer_max, TIGHT.steer_max)] * h
-    start = np.tile(np.clip(u_prev, -np.array([TIGHT.v_max, TIGHT.steer_max]), [TIGHT.v_max, TIGHT.steer_max]), h)
+    bounds = [(-V_MAX, V_MAX), (-TIGHT.steer_max, TIGHT.steer_max)] * h
+    start = np.tile(np.clip(u_prev, -np.array([V_MAX, TIGHT.steer_max]), [V_MAX, TIGHT.steer_max]), h)
     result = scipy.optimize.minimize(
         objective, start, jac=True, method="L-BFGS-B", bounds=bounds,
         options={"maxiter": 20000, "ftol": 1e-16, "gtol": 1e-12, "maxcor": 50},
@@ -161,7 +168,7 @@ def test_sqp_reaches_the_optimum_scipy_finds(
     seed: int, steer: float, scale: float, steering_bound_active: bool
 ) -> None:
     reference, x0, u0 = _arc_problem(np.random.default_rng(seed), steer, scale)
-    controller = BicycleNMPC(TIGHT)
+    controller = BicycleNMPC(settings=TIGHT)
     controller.reset(x0, u0)
     plan = controller.step(x0, reference)
     assert plan.status == "solved" and not plan.fallback
@@ -171,7 +178,7 @@ def test_sqp_reaches_the_optimum_scipy_finds(
     cost = _nlp_cost(commands, x0, u_prev, reference)
     assert cost == pytest.approx(expected_cost, rel=1e-8)
     np.testing.assert_allclose(commands, expected, rtol=0, atol=1e-4)
-    np.testing.assert_allclose(plan.states, bicycle_predict(x0[:4], commands, TIGHT), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(plan.states, bicycle_predict(x0[:4], commands), rtol=0, atol=1e-12)
     at_bound = np.abs(np.abs(expected[:, 1]) - TIGHT.steer_max) < 1e-9
     assert at_bound.any() == steering_bound_active
 
@@ -207,7 +214,7 @@ def _track(controller: BicycleNMPC, reference: np.ndarray, u0: np.ndarray, x0: n
 @pytest.mark.parametrize("real_time", [False, True])
 def test_tracks_a_reference_the_model_can_follow(real_time: bool) -> None:
     reference, inputs = _model_reference(6.0)
-    controller = BicycleNMPC(NMPCSettings(real_time=real_time))
+    controller = BicycleNMPC(settings=NMPCSettings(real_time=real_time))
     errors = _track(controller, reference, inputs[0], reference[0])
     rms = np.sqrt((errors**2).mean(axis=0))
     assert rms[0] < 1e-4 and rms[1] < 1e-4 and rms[2] < 1e-3, rms  # m, m, rad
@@ -221,7 +228,7 @@ def test_tracks_a_reference_the_model_can_follow(real_time: bool) -> None:
 def test_recovers_from_an_offset_start(real_time: bool) -> None:
     reference, inputs = _model_reference(8.0)
     start = reference[0] + np.array([0.0, 0.03, 0.2, 0.0, 0.0])
-    errors = _track(BicycleNMPC(NMPCSettings(real_time=real_time)), reference, inputs[0], start)
+    errors = _track(BicycleNMPC(settings=NMPCSettings(real_time=real_time)), reference, inputs[0], start)
     assert np.abs(errors[:3, 1]).max() > 0.02  # it did start off
     assert np.abs(errors[-60:, :3]).max() < 1e-3  # and is on the reference after 6 s
 
@@ -243,7 +250,7 @@ def test_inputs_stay_within_the_bounds() -> None:
 
 
 def test_a_failed_first_solve_holds_the_previous_input() -> None:
-    controller = BicycleNMPC(NMPCSettings(osqp_max_iter=1, eps_abs=1e-12, eps_rel=1e-12))
+    controller = BicycleNMPC(settings=NMPCSettings(osqp_max_iter=1, eps_abs=1e-12, eps_rel=1e-12))
     reference, _ = _model_reference(2.0)
     u0 = np.array([0.4, 0.1])
     controller.reset(reference[0], u0)
@@ -295,7 +302,7 @@ def test_heading_is_compared_wrapped(turns: int) -> None:
 
 def test_plan_has_the_controller_shapes() -> None:
     reference, inputs = _model_reference(2.0)
-    controller = BicycleNMPC(NMPCSettings(horizon=7))
+    controller = BicycleNMPC(settings=NMPCSettings(horizon=7))
     assert controller.name == "bicycle" and controller.horizon == 7
     controller.reset(reference[0], inputs[0])
     plan = controller.step(reference[0], reference[1:8, :4])
@@ -319,23 +326,28 @@ def test_bad_calls_raise_input_error() -> None:
     ("field", "value"),
     [
         ("horizon", 0),
-        ("dt", 0.0),
-        ("wheelbase", -1.0),
-        ("speed_lag_s", math.inf),
         ("q", (1.0, 1.0, 1.0)),
         ("r", (1.0, -1.0)),
         ("steer_max", 2.0),
         ("quadrature_nodes", 11),
         ("real_time", 1),
         ("eps_abs", -1e-3),
-        ("speed_map_mps", (0.2, 0.1)),
     ],
 )
 def test_bad_settings_are_refused_by_name(field: str, value: object) -> None:
-    with pytest.raises(ConfigError, match=field.split("_mps")[0]):
+    with pytest.raises(ConfigError, match=field):
         NMPCSettings(**{field: value})
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("control_rate_hz", 0.0), ("wheelbase_m", -1.0), ("speed_lag_s", math.inf), ("speed_map_mps", (0.2, 0.1))],
+)
+def test_bad_model_settings_are_refused_by_name(field: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=field.split("_mps")[0]):
+        BicycleSettings(**{field: value})
+
+
 def test_speed_bound_is_the_maps_full_throttle_speed() -> None:
-    assert SETTINGS.v_max == pytest.approx(vehicle.SPEED_TABLE_MPS[-1])
-    assert NMPCSettings(speed_map_tau=(0.5,), speed_map_mps=(0.1,)).v_max == pytest.approx(0.2)
+    assert BicycleNMPC().v_max == pytest.approx(vehicle.SPEED_TABLE_MPS[-1])
+    assert BicycleNMPC(BicycleSettings(speed_map_tau=(0.5,), speed_map_mps=(0.1,))).v_max == pytest.approx(0.2)

@@ -9,16 +9,9 @@ import numpy as np
 import pytest
 from conftest import constant, drive
 
-from testbed import (
-    InputError,
-    KinematicBicyclePlant,
-    MujocoPlant,
-    NigelVariant,
-    PhysicsDivergenceError,
-    make_plant,
-    vehicle,
-)
-from testbed.calibration import fit_circle
+from testbed import InputError, KinematicBicyclePlant, MujocoPlant, NigelVariant, PhysicsDivergenceError, make_plant
+from testbed.car import vehicle
+from testbed.plants.calibration import fit_circle
 
 
 def test_zero_steer_drives_straight(nigel: MujocoPlant) -> None:

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from conftest import constant, drive
 
-from testbed import InputError, make_plant, vehicle
-from testbed.calibration import fit_circle
-from testbed.plant import PRESETS
+from testbed import InputError, make_plant
+from testbed.car import vehicle
+from testbed.plants.calibration import fit_circle
+from testbed.plants.registry import PRESETS
 
 
 @pytest.mark.parametrize("name", list(PRESETS))

@@ -17,17 +17,10 @@ import pytest
 from rerun.chunk import RrdReader
 
 from testbed import ConfigError, DataError, MujocoPlant
-from testbed.recording import (
-    PATHS,
-    SIGNALS,
-    TIMELINE,
-    RunRecorder,
-    read_chunks,
-    read_recording,
-    record_trajectory,
-    verify_rrd,
-)
-from testbed.trajectory import COLUMNS, Trajectory
+from testbed.data.trajectory import COLUMNS, Trajectory
+from testbed.outputs.layout import PATHS, SIGNALS
+from testbed.outputs.recording import RunRecorder, record_trajectory
+from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
 
 STEPS = 300
 FLUSH_EVERY = 30
@@ -207,7 +200,7 @@ def test_closing_after_an_exception_keeps_the_steps(tmp_path: Path) -> None:
 _KILLED_CHILD = """
 import sys
 from testbed import MujocoPlant
-from testbed.recording import RunRecorder
+from testbed.outputs.recording import RunRecorder
 
 plant = MujocoPlant()
 state = plant.reset()

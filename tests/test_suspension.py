@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 from conftest import constant, drive
 
-from testbed import ConfigError, MujocoPlant, NigelVariant, load_model, make_plant, vehicle
-from testbed.model import SCENE_XML, SPRUNG_BODY, SUSPENSION_JOINTS, CarRig, build_spec, model_hash
+from testbed import ConfigError, MujocoPlant, NigelVariant, load_model, make_plant
+from testbed.car import vehicle
+from testbed.car.rig import CarRig
+from testbed.car.variant import SCENE_XML, SPRUNG_BODY, SUSPENSION_JOINTS, build_spec, model_hash
 
 HZ = 4.0
 ZETA = 0.5
@@ -227,7 +229,7 @@ def test_rigid_default_is_the_model_file_exactly() -> None:
     model compiled straight from models/scene.xml (at the variant's exact divisor of the control period,
     which the file rounds to 17 digits), and its model hash is the default car's."""
     rigid = NigelVariant(suspension_hz=0.0, suspension_damping_ratio=0.9, suspension_travel_m=0.02)
-    assert model_hash(rigid) == model_hash(NigelVariant())
+    assert model_hash(load_model(rigid)) == model_hash(load_model(NigelVariant()))
     from_file = mujoco.MjModel.from_xml_path(str(SCENE_XML))
     from_file.opt.timestep = rigid.physics_timestep
     inputs = np.vstack([constant(0.8, 0.25, 1.0), constant(0.3, -0.4, 1.0)])

@@ -1,0 +1,342 @@
+"""The ``testbed`` subcommands: each reads its parsed arguments, calls the stage that does the work, and prints.
+
+Every handler returns the exit status; bad input raises ``ConfigError``, ``InputError`` or ``DataError``,
+which ``testbed.cli.main`` turns into one line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from testbed.control.registry import MODEL_INPUTS, check_controller, controller_settings, track
+from testbed.data.dataset import load_dataset
+from testbed.data.trajectory import Trajectory
+from testbed.driving.campaign import run_campaign
+from testbed.driving.executors import dask_executor
+from testbed.driving.maneuvers import make_maneuver
+from testbed.driving.simulate import simulate
+from testbed.driving.spec import load_spec
+from testbed.errors import ConfigError
+from testbed.files import write_text_atomic
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.koopman.evaluate import evaluate_models, example_predictions
+from testbed.koopman.lie.derive import derivation_report, derive
+from testbed.koopman.lie.systems import SYSTEMS
+from testbed.koopman.lifting.registry import describe_dictionaries, make_dictionary
+from testbed.outputs.figures import campaign_overview, prediction_figure
+from testbed.outputs.recording import recording
+from testbed.plants.calibration import calibrate_plant
+from testbed.plants.kinematic import BicycleSettings, identify_bicycle
+from testbed.plants.registry import make_plant
+from testbed.studies.fidelity.study import FidelitySettings, run_fidelity
+from testbed.studies.reproduce import ReproduceSettings, reproduce
+
+
+def parse_assignments(pairs: Sequence[str], option: str = "--set") -> dict[str, str]:
+    """``["K=V", ...]`` to ``{K: V}``.
+
+    Raises:
+        ConfigError: if an item has no ``=`` or an empty key.
+    """
+    out: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"{option} expects KEY=VALUE, got {pair!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _say(args: argparse.Namespace) -> Any:
+    """Progress lines on stderr, or None under ``--json``."""
+    return None if args.json else (lambda message: print(message, file=sys.stderr, flush=True))
+
+
+def calibrate(args: argparse.Namespace) -> int:
+    report = calibrate_plant(args.plant, parse_assignments(args.set))
+    print(json.dumps(report.to_dict()) if args.json else report.to_text())
+    return 0
+
+
+def simulate_run(args: argparse.Namespace) -> int:
+    if args.inputs is not None:
+        if args.param:
+            raise ConfigError("--param applies to --maneuver, not to --inputs")
+        maneuver = make_maneuver("replay", {"path": args.inputs})
+    else:
+        maneuver = make_maneuver(args.maneuver, parse_assignments(args.param, "--param"))
+    plant = make_plant(args.plant, parse_assignments(args.set))
+    out = Path(args.out)
+    if out.suffix != ".parquet":
+        raise ConfigError(f"--out must name a .parquet file, got {args.out!r}")
+    if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
+        raise ConfigError(f"--rrd must name a .rrd file, got {args.rrd!r}")
+    run_id = out.stem
+    options = {"duration_s": args.duration, "seed": args.seed, "run_id": run_id}
+    if args.rrd is not None:
+        track_xy = maneuver.track().xy if hasattr(maneuver, "track") else None
+        with recording(Path(args.rrd), run_id=run_id, track_xy=track_xy) as recorder:
+            trajectory = simulate(plant, maneuver, sink=recorder, **options)
+    else:
+        trajectory = simulate(plant, maneuver, **options)
+    trajectory.to_parquet(out)
+    result = {"out": str(out), "steps": len(trajectory.t), "duration_s": trajectory.meta["duration_s"]}
+    if args.rrd is not None:
+        result["rrd"] = args.rrd
+    if args.json:
+        print(json.dumps(result))
+    else:
+        also = f" and {args.rrd}" if args.rrd else ""
+        print(f"wrote {out} ({result['steps']} steps, {result['duration_s']:.2f} s){also}")
+    return 0
+
+
+def dataset(args: argparse.Namespace) -> int:
+    data = load_dataset(*args.sources)
+    summary = data.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['runs']} runs, {summary['rows']} rows, dt {data.dt * 1e3:.3f} ms; all files valid")
+        for m, row in summary["maneuvers"].items():
+            print(f"  {m:12s} {row['runs']:4d} runs  {row['simulated_s']:8.1f} s")
+    return 0
+
+
+def fit(args: argparse.Namespace) -> int:
+    dictionary = make_dictionary(args.lifting, **parse_assignments(args.param, "--param"))
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out must name a .npz file, got {args.out!r}")
+    ridge: float | str = args.ridge
+    if ridge != "cv":
+        try:
+            ridge = float(ridge)
+        except ValueError:
+            raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
+    train, test = load_dataset(*args.data).split(test_fraction=args.test_fraction, seed=args.seed)
+    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed, inputs=args.inputs).fit(train)
+    model.save(out)
+    result = {
+        "out": str(out),
+        "lifting": args.lifting,
+        "inputs": args.inputs,
+        "n_observables": int(model.A_.shape[0]),
+        "ridge": model.ridge_,
+        "train_runs": len(train),
+        "test_runs": len(test),
+        "spectral_radius": model.spectral_radius(),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"fitted {args.lifting} ({result['n_observables']} observables, ridge {model.ridge_:g}) on "
+            f"{len(train)} runs, {len(test)} held out; spectral radius {result['spectral_radius']:.5f}; wrote {out}"
+        )
+    return 0
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    *model_paths, data = args.paths
+    if not model_paths:
+        raise ConfigError("evaluate needs MODEL [MODEL...] DATA")
+    models = [(KoopmanEDMDc.load(p), p) for p in model_paths]
+    runs = load_dataset(data)
+    train_runs = sorted({r for model, _ in models for r in model.train_runs_})
+    horizons = args.horizon or [0.5, 1.0, 3.0]
+    named = [
+        (model.meta()["dictionary"]["name"] + ("+bilinear" if model.inputs == "bilinear" else ""), path, model)
+        for model, path in models
+    ]
+    evaluation = evaluate_models(named, runs, train_runs, horizons_s=horizons, stride=args.stride)
+    out = Path(args.out) if args.out else Path(model_paths[0]).parent
+    write_text_atomic(out / "evaluation.md", evaluation.to_markdown())
+    write_text_atomic(out / "evaluation.csv", evaluation.to_csv())
+    write_text_atomic(out / "evaluation.json", json.dumps(evaluation.to_dict()))
+    test = runs.select(run_ids=evaluation.test_runs)
+    examples = []
+    for maneuver in sorted(set(test.maneuvers)):
+        examples += list(test.select(maneuvers=maneuver))[:2]
+    figure = None
+    if examples:
+        shown = evaluation.figure_models()
+        predictors: dict[str, Any] = {name: model for name, _, model in named if name in shown}
+        predictors["kinematic bicycle"] = evaluation.bicycle_predictor
+        horizon = max(horizons)
+        predictions = example_predictions(predictors, examples, horizon_s=horizon)
+        figure = prediction_figure(examples, predictions, out / "prediction.png", horizon_s=horizon)
+    if args.json:
+        print(json.dumps(evaluation.to_dict()))
+    else:
+        print(evaluation.to_markdown(), end="")
+        written = [out / "evaluation.md", out / "evaluation.csv", out / "evaluation.json"]
+        print("wrote " + ", ".join(map(str, [*written, *([figure] if figure else [])])))
+    return 0
+
+
+def track_run(args: argparse.Namespace) -> int:
+    check_controller(args.controller)
+    settings = controller_settings(parse_assignments(args.controller_set, "--controller-set"), [args.controller])
+    model = KoopmanEDMDc.load(args.model) if args.model else None
+    if args.controller in MODEL_INPUTS and model is None:
+        raise ConfigError(f"--controller {args.controller} needs --model MODEL.npz")
+    reference = Trajectory.from_parquet(args.reference)
+    bicycle = identify_bicycle(load_dataset(*args.bicycle_data)) if args.bicycle_data else BicycleSettings()
+    out = Path(args.out)
+    run_id = reference.run_id or Path(args.reference).stem
+    name = f"{args.controller}-{run_id}"
+    options = {
+        "settings": settings[args.controller],
+        "plant_name": args.plant,
+        "plant_settings": parse_assignments(args.set),
+    }
+    with (
+        recording(out / f"{name}.rrd", run_id=name, reference_xy=reference.states[:, :2])
+        if args.rrd
+        else contextlib.nullcontext()
+    ) as recorder:
+        closed = track(args.controller, model, bicycle, reference, recorder=recorder, **options)
+    closed.to_parquet(out / f"{name}.parquet")
+    metrics = closed.metrics()
+    write_text_atomic(out / f"{name}.json", json.dumps(metrics))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        ms = metrics["solve_ms"]
+        print(
+            f"{args.controller} tracking {run_id}: x-MSE {metrics['x_mse']:.3e} m^2, y-MSE {metrics['y_mse']:.3e} "
+            f"m^2, theta-MSE {metrics['theta_mse']:.3e} rad^2, {metrics['failures']} fallbacks of "
+            f"{metrics['steps']} steps; step time median {ms['median']:.2f} ms, p99 {ms['p99']:.2f} ms; wrote {out}"
+        )
+    return 0
+
+
+def reproduce_paper(args: argparse.Namespace) -> int:
+    settings = ReproduceSettings(
+        out=Path(args.out),
+        quick=args.quick,
+        workers=args.workers,
+        rrd=not args.no_rrd,
+        controller_set=parse_assignments(args.controller_set, "--controller-set"),
+    )
+    result = reproduce(settings, progress=_say(args))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print((Path(args.out) / "table2.md").read_text(), end="")
+        for name, path in result["outputs"].items():
+            print(f"  {name:9s} {path}")
+        if settings.rrd:
+            print(f"  open a recording with: rerun {Path(args.out) / 'tracking' / 'koopman'}/<run_id>.rrd")
+    return 0
+
+
+def fidelity(args: argparse.Namespace) -> int:
+    plants = tuple(p.strip() for p in args.plants.split(",")) if args.plants is not None else None
+    settings = FidelitySettings(
+        out=Path(args.out),
+        quick=args.quick,
+        plants=plants,
+        workers=args.workers,
+        controller_set=parse_assignments(args.controller_set, "--controller-set"),
+    )
+    result = run_fidelity(settings, progress=_say(args))
+    outputs = result.pop("outputs")
+    if args.json:
+        print(json.dumps({"out": str(args.out), **result}))
+    else:
+        print(Path(outputs["markdown"]).read_text(), end="")
+        for name, path in outputs.items():
+            print(f"  {name:22s} {path}")
+        print(f"  open a recording with: rerun {outputs['closed_loop_recordings']}/<run_id>.rrd")
+    return 0
+
+
+def lifting(args: argparse.Namespace) -> int:
+    if args.derive:
+        if args.system not in SYSTEMS:
+            raise ConfigError(f"unknown system {args.system!r}; valid systems: {', '.join(SYSTEMS)}")
+        derivation = derive(SYSTEMS[args.system]())
+        print(json.dumps(derivation.to_dict(n_samples=200, seed=0)) if args.json else derivation_report(derivation))
+        return 0
+    dictionaries = describe_dictionaries()
+    if args.json:
+        print(json.dumps({"dictionaries": dictionaries}))
+        return 0
+    for d in dictionaries:
+        params = ", ".join(f"{k}={v['default']}" for k, v in d["parameters"].items()) or "no parameters"
+        size = d["n_features"] if d["n_features"] is not None else "depends"
+        print(f"{d['name']:10s} N={size!s:3s} ({params}) {d['summary']}")
+    return 0
+
+
+def campaign(args: argparse.Namespace) -> int:
+    spec = load_spec(args.config)
+    out = Path(args.out) if args.out else Path("runs") / spec.name
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    progress = None if args.json else ProgressBar(sys.stderr)
+    with dask_executor(args.scheduler, args.workers) if args.scheduler else contextlib.nullcontext() as executor:
+        result = run_campaign(
+            spec,
+            out,
+            executor=executor,
+            workers=args.workers,
+            recorder=recording if args.rrd else None,
+            progress=progress,
+        )
+    if progress:
+        progress.finish()
+    overview = campaign_overview(load_dataset(out), out / "overview.png") if result.succeeded else None
+    if args.json:
+        print(json.dumps({**result.to_dict(), "overview": str(overview) if overview else None}))
+    else:
+        print(
+            f"campaign {spec.name}: {result.succeeded}/{result.runs} runs succeeded, {result.failed} failed, "
+            f"{result.simulated_s:.0f} simulated s in {result.wall_s:.1f} s"
+        )
+        print(f"  manifest  {out / 'manifest.json'}")
+        print(f"  data      {out / 'data'}/")
+        if args.rrd:
+            print(f"  rrd       {out / 'rrd'}/   (open one with: rerun {out / 'rrd'}/<run_id>.rrd)")
+        if overview:
+            print(f"  overview  {overview}")
+    return 0 if result.failed == 0 else 1
+
+
+class ProgressBar:
+    """Runs done, failures and ETA on one line (redrawn on a terminal, a line per 10 % otherwise)."""
+
+    def __init__(self, stream: Any):
+        self._stream = stream
+        self._tty = stream.isatty()
+        self._last_decile = -1
+        self._start_done: int | None = None
+
+    def __call__(self, done: int, total: int, failed: int, elapsed: float) -> None:
+        fraction = done / total if total else 1.0
+        if self._start_done is None:
+            self._start_done = done
+        rate = (done - self._start_done) / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        bar = "#" * int(30 * fraction) + "." * (30 - int(30 * fraction))
+        eta_text = "--:--" if eta != eta else f"{int(eta) // 60}:{int(eta) % 60:02d}"
+        line = f"[{bar}] {done}/{total} runs, {failed} failed, ETA {eta_text}"
+        if self._tty:
+            self._stream.write("\r" + line)
+            self._stream.flush()
+        elif int(10 * fraction) > self._last_decile:
+            self._last_decile = int(10 * fraction)
+            self._stream.write(line + "\n")
+
+    def finish(self) -> None:
+        """End the bar's line on a terminal."""
+        if self._tty:
+            self._stream.write("\n")

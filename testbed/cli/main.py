@@ -1,0 +1,248 @@
+"""The ``testbed`` command line: a thin layer over the Python API (DESIGN.md §8).
+
+Exit status: 0 ok, 2 bad usage, configuration or input (a one-line message naming what is wrong),
+1 runtime failure (divergence, solver failure). ``--json`` prints one JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from testbed._version import __version__
+from testbed.cli import commands
+from testbed.control.registry import CONTROLLERS
+from testbed.driving.maneuvers import MANEUVERS
+from testbed.errors import ConfigError, DataError, InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"testbed: error: {message} (see `{self.prog} --help`)\n")
+
+
+def _parent(*options: tuple[tuple[str, ...], dict[str, Any]]) -> argparse.ArgumentParser:
+    """A parent parser (no help of its own) holding ``options``: (flags, ``add_argument`` keywords) pairs."""
+    parent = argparse.ArgumentParser(add_help=False)
+    for flags, keywords in options:
+        parent.add_argument(*flags, **keywords)
+    return parent
+
+
+JSON = _parent((("--json",), {"action": "store_true", "help": "print one JSON object; no progress"}))
+PLANT = _parent(
+    (("--plant",), {"default": "nigel", "help": "registered plant name (default: nigel)"}),
+    (
+        ("--set",),
+        {
+            "action": "append",
+            "default": [],
+            "metavar": "K=V",
+            "help": "plant setting, e.g. mu=0.2, mass_kg=3.0, tire=sphere (repeatable)",
+        },
+    ),
+)
+CONTROLLER_SET = _parent(
+    (
+        ("--controller-set",),
+        {
+            "action": "append",
+            "default": [],
+            "metavar": "[NAME.]K=V",
+            "help": "controller setting, e.g. horizon=12 or bicycle.r=0.01,0.001 (tuples as comma lists; "
+            "NAME. picks one controller; repeatable)",
+        },
+    ),
+)
+
+
+def _out(metavar: str, help: str, *, default: str | None = None, required: bool = False) -> argparse.ArgumentParser:
+    """A parent parser with the command's ``--out``."""
+    return _parent((("--out",), {"default": default, "required": required, "metavar": metavar, "help": help}))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    parser = _Parser(prog="testbed", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"testbed {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def command(name: str, handler: Any, help: str, *parents: argparse.ArgumentParser) -> argparse.ArgumentParser:
+        chosen = sub.add_parser(name, help=help, parents=list(parents))
+        chosen.set_defaults(handler=handler)
+        return chosen
+
+    command(
+        "calibrate",
+        commands.calibrate,
+        "drive a plant through the calibration experiments; print measured against target",
+        PLANT,
+        JSON,
+    )
+
+    simulate = command(
+        "simulate",
+        commands.simulate_run,
+        "drive one maneuver on a plant into a Parquet file",
+        PLANT,
+        _out("RUN.parquet", "output Parquet file", required=True),
+        JSON,
+    )
+    source = simulate.add_mutually_exclusive_group(required=True)
+    source.add_argument("--maneuver", choices=[m for m in MANEUVERS if m != "replay"], help="maneuver name")
+    source.add_argument("--inputs", metavar="FILE.csv", help="replay a CSV of t, tau, delta_cmd")
+    simulate.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="maneuver parameter, e.g. tau=0.6, delta=0.3142, direction=cw (repeatable)",
+    )
+    simulate.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="run length in s (default: the maneuver's own)"
+    )
+    simulate.add_argument("--seed", type=int, default=0, help="seed of the driver (default 0)")
+    simulate.add_argument("--rrd", default=None, metavar="RUN.rrd", help="also stream a Rerun recording here")
+
+    dataset = command(
+        "dataset", commands.dataset, "check a campaign directory or Parquet files and summarize them", JSON
+    )
+    dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
+
+    fit = command(
+        "fit",
+        commands.fit,
+        "fit a Koopman EDMDc model on a dataset, split by run",
+        _out("MODEL.npz", "output model file", required=True),
+        JSON,
+    )
+    fit.add_argument("data", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet files")
+    fit.add_argument("--lifting", required=True, metavar="NAME", help="lifting dictionary (see `testbed lifting`)")
+    fit.add_argument("--param", action="append", default=[], metavar="K=V", help="dictionary parameter (repeatable)")
+    fit.add_argument(
+        "--inputs",
+        default="linear",
+        choices=["linear", "bilinear"],
+        help="how inputs enter: linear, z+ = Az + Bu (the paper's EDMDc, default), or bilinear, "
+        "z+ = Az + B phi(x, u) with the state-input products of the car's kinematics",
+    )
+    fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
+    fit.add_argument("--test-fraction", type=float, default=0.2, help="share of runs held out per maneuver")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the split and the cross-validation folds")
+
+    evaluate = command(
+        "evaluate",
+        commands.evaluate,
+        "open-loop prediction errors of models on held-out runs",
+        _out("DIR", "where the table and figure go (default: the first model's folder)"),
+        JSON,
+    )
+    evaluate.add_argument("paths", nargs="+", metavar="MODEL... DATA", help="one or more model files, then DATA")
+    evaluate.add_argument(
+        "--horizon",
+        type=float,
+        action="append",
+        default=None,
+        metavar="S",
+        help="prediction horizon in s (repeatable; default 0.5, 1, 3)",
+    )
+    evaluate.add_argument("--stride", type=int, default=15, help="control steps between window starts")
+
+    track = command(
+        "track",
+        commands.track_run,
+        "track a reference run with a controller on a plant",
+        PLANT,
+        CONTROLLER_SET,
+        _out("DIR", "output folder", required=True),
+        JSON,
+    )
+    track.add_argument(
+        "--controller",
+        required=True,
+        help=f"{', '.join(CONTROLLERS)}: an LMPC on --model's Koopman model (bilinear or linear inputs) or the "
+        "kinematic-bicycle NMPC",
+    )
+    track.add_argument("--model", default=None, metavar="MODEL.npz", help="Koopman model (for the Koopman LMPCs)")
+    track.add_argument("--reference", required=True, metavar="RUN.parquet", help="the run to follow")
+    track.add_argument(
+        "--bicycle-data",
+        nargs="+",
+        default=None,
+        metavar="DATA",
+        help="identify the bicycle's tau -> v map from these runs' straight runs (default: the table)",
+    )
+    track.add_argument("--rrd", action="store_true", help="also write a Rerun recording")
+
+    repro = command(
+        "reproduce",
+        commands.reproduce_paper,
+        "the paper end to end: campaign, fit, tracking, Table 2, figures",
+        CONTROLLER_SET,
+        _out("DIR", "output folder (default runs/reproduce)", default="runs/reproduce"),
+        JSON,
+    )
+    repro.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
+    repro.add_argument("--workers", type=int, default=2, help="campaign worker processes (default 2)")
+    repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
+
+    fidelity = command(
+        "fidelity",
+        commands.fidelity,
+        "the same inputs and the same controllers on plants of different fidelity",
+        CONTROLLER_SET,
+        _out("DIR", "output folder (default runs/fidelity)", default="runs/fidelity"),
+        JSON,
+    )
+    fidelity.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
+    fidelity.add_argument(
+        "--plants",
+        default=None,
+        metavar="A,B,...",
+        help="plants of the closed-loop matrix, comma-separated (default: nigel, nigel-mu0.2, nigel-cylinder, "
+        "kinematic-bicycle; --quick: nigel and the two bicycles)",
+    )
+    fidelity.add_argument(
+        "--workers", type=int, default=2, help="worker processes for campaigns, replays and tracking (default 2)"
+    )
+
+    lifting = command("lifting", commands.lifting, "list the lifting dictionaries, or derive the Lie-bracket one", JSON)
+    lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")
+    lifting.add_argument("--system", default="ackermann", help="system to derive (ackermann, unicycle)")
+
+    campaign = command(
+        "campaign",
+        commands.campaign,
+        "run a campaign of maneuvers (TOML file or built-in name)",
+        _out("DIR", "campaign directory (default runs/<name>)"),
+        JSON,
+    )
+    campaign.add_argument("config", metavar="CONFIG", help="campaign TOML file, or a built-in name such as table1")
+    campaign.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    campaign.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS|local",
+        help="run on a Dask cluster at ADDRESS; 'local' starts a LocalCluster on loopback",
+    )
+    campaign.add_argument("--rrd", action="store_true", help="stream a Rerun recording of every run")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``testbed`` command line; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler: Any = args.handler
+    try:
+        return handler(args)
+    except (ConfigError, InputError, DataError) as error:
+        print(f"testbed {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except RuntimeError as error:
+        print(f"testbed {args.command}: failed: {error}", file=sys.stderr)
+        return 1

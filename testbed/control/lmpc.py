@@ -1,0 +1,427 @@
+"""Koopman MPC (paper eq. 18-19, DESIGN.md §7): a condensed QP in the inputs, solved by OSQP.
+
+Linear model (``KoopmanEDMDc`` with ``inputs="linear"``, the paper's eq. 18): z_k+1 = A z_k + B u_k. The
+tracked outputs y_k = (x, y, theta, v)_k = C_r z_k (C_r: the first four rows of C) follow from the lifted
+measured state z_0 = psi(x) and the inputs U = (u_0, ..., u_H-1) as
+
+    Y = Phi z_0 + Gamma U,   Phi = [C_r A; ...; C_r A^H],   Gamma[k, j] = C_r A^(k-j) B for j <= k (else 0).
+
+Eq. 19 over steps 1 .. H, with D the first-difference operator and u_-1 the input applied before the step,
+
+    min_U  (Y - R)' Qb (Y - R) + (D U - d)' Pb (D U - d) / dt^2   s.t.  u_min <= u_k <= u_max,
+
+is the QP  min 1/2 U' H U + g' U,  l <= I U <= u,  with H = Gamma' Qb Gamma + D' Pb D / dt^2 and
+g = Gamma' Qb (Phi z_0 - R) - [P u_-1 / dt^2, 0, ...] (eq. 19 halved). Its size (2H variables, 2H box rows)
+does not depend on the lifted dimension N. H is constant: it and the constraints are built, and OSQP set
+up, once; each step computes g (and the predicted outputs' free response) with one matrix-vector
+product, updates only g (``update(q=)``) and
+warm-starts from the shifted previous plan.
+
+Bilinear model (``inputs="bilinear"``): z_k+1 = A z_k + B phi(C z_k, u_k) is not linear in u, so each step
+linearizes it (LTV-MPC, one QP per step) about the shifted previous plan U_bar and its rollout z_bar from
+z_0: z_k+1 - z_bar_k+1 ~ A_k (z_k - z_bar_k) + B_k (u_k - u_bar_k) with A_k = A + B d(phi)/dx C and
+B_k = B d(phi)/du, whence Y = Y_bar + Gamma (U - U_bar) with Gamma[k, j] = C_r A_k ... A_j+1 B_j. H changes
+every step but keeps its (dense upper-triangular) sparsity, so OSQP is still set up once and only the
+values of P and the vector g are updated.
+
+Heading: the reference theta is unwrapped like the state; it is moved by the multiple of 2 pi that brings
+its first sample within pi of the measured theta, so the errors the cost sees are the wrapped ones.
+
+Failure policy (STYLE.md item 10): a solve whose status is not ``"solved"``, or that OSQP raises on,
+applies the shifted previous plan (its last input held once it runs out), says so in ``Plan.fallback``,
+counts it in ``failures`` and starts the next solve from that plan rather than from the failed iterate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+import osqp
+import scipy.sparse as sparse
+
+from testbed.angles import turns_between
+from testbed.car.vehicle import STEER_MAX_RAD, THROTTLE_MAX
+from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real
+from testbed.errors import ConfigError, InputError
+from testbed.files import json_ready
+from testbed.koopman.inputs import BILINEAR_NAMES, input_names, phi_jacobians, phi_one
+
+N_TRACKED = 4
+"""Tracked outputs (x, y, theta, v): the first four rows of the model's C."""
+N_INPUTS = 2
+"""Inputs (tau, delta_cmd)."""
+SOLVED = "solved"
+"""OSQP's status text of a successful solve."""
+_NOMINAL_STATE = (0.0, 0.0, 0.0, 0.15, 0.0)
+"""Where a bilinear model is linearized for OSQP's setup (its scaling), holding ``_NOMINAL_INPUT``."""
+_NOMINAL_INPUT = (0.5, 0.0)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LMPCSettings:
+    """Settings of ``KoopmanLMPC`` (paper eq. 19) and of its OSQP solver.
+
+    The default weights are ``testbed.control.TRACKING_WEIGHTS`` (Bryson's rule; the NMPC uses the same);
+    the rate weights only damp chatter.
+
+    Attributes:
+        horizon: prediction and control horizon H, steps.
+        q: weights Q on the errors of (x, y, theta, v), ``[1/m^2, 1/m^2, 1/rad^2, s^2/m^2]``, each >= 0.
+        p: weights P on the input rates ((u_k - u_k-1) / dt) of (tau, delta_cmd), ``[s^2, s^2/rad^2]``, >= 0.
+        u_min: lower input bounds (tau, delta_cmd), ``[-, rad]``; default the actuator range.
+        u_max: upper input bounds, ``[-, rad]``, each > the lower one.
+        eps_abs: OSQP absolute tolerance.
+        eps_rel: OSQP relative tolerance.
+        max_iter: OSQP iteration limit per solve.
+        check_termination: OSQP checks convergence every this many iterations (0: only at ``max_iter``).
+        adaptive_rho_interval: OSQP adapts its step size rho every this many iterations (0 lets OSQP pick
+            the interval from its setup time, which makes iteration counts vary from run to run).
+        alpha: OSQP's ADMM relaxation parameter, in (0, 2) (OSQP's own default is 1.6; why 1.4:
+            ``docs/notes.md``).
+        polish: OSQP solution polishing.
+        verbose: OSQP printing.
+        warm_start: start each solve from the shifted previous plan (else OSQP starts cold).
+    """
+
+    horizon: int = 20
+    q: tuple[float, ...] = TRACKING_WEIGHTS
+    p: tuple[float, ...] = (1e-3, 1e-3)
+    u_min: tuple[float, ...] = (-THROTTLE_MAX, -STEER_MAX_RAD)
+    u_max: tuple[float, ...] = (THROTTLE_MAX, STEER_MAX_RAD)
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
+    max_iter: int = 4000
+    check_termination: int = 5
+    adaptive_rho_interval: int = 25
+    alpha: float = 1.4
+    polish: bool = False
+    verbose: bool = False
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        for name, low in (("horizon", 1), ("max_iter", 1), ("check_termination", 0), ("adaptive_rho_interval", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ConfigError(f"LMPCSettings: {name} must be an integer >= {low}, got {value!r}")
+        for name, size in (("q", N_TRACKED), ("p", N_INPUTS), ("u_min", N_INPUTS), ("u_max", N_INPUTS)):
+            value = getattr(self, name)
+            if not (isinstance(value, tuple) and len(value) == size and all(is_real(v) for v in value)):
+                raise ConfigError(f"LMPCSettings: {name} must be a tuple of {size} finite numbers, got {value!r}")
+            if name in ("q", "p") and min(value) < 0:
+                raise ConfigError(f"LMPCSettings: {name} weights must be >= 0, got {value!r}")
+        if not all(lo < hi for lo, hi in zip(self.u_min, self.u_max, strict=True)):
+            raise ConfigError(f"LMPCSettings: u_min must be below u_max, got u_min={self.u_min}, u_max={self.u_max}")
+        check_solver_fields(
+            "LMPCSettings", self, tolerances=("eps_abs", "eps_rel"), flags=("polish", "verbose", "warm_start")
+        )
+        if not (is_real(self.alpha) and 0.0 < self.alpha < 2.0):
+            raise ConfigError(f"LMPCSettings: alpha must be a number in (0, 2), got {self.alpha!r}")
+
+    def osqp_settings(self) -> dict[str, Any]:
+        """The keyword settings passed to ``osqp.OSQP.setup``."""
+        return {
+            "eps_abs": float(self.eps_abs),
+            "eps_rel": float(self.eps_rel),
+            "max_iter": self.max_iter,
+            "check_termination": self.check_termination,
+            "adaptive_rho_interval": self.adaptive_rho_interval,
+            "polishing": self.polish,
+            "verbose": self.verbose,
+            "warm_starting": self.warm_start,
+            "alpha": float(self.alpha),
+        }
+
+
+class QP(NamedTuple):
+    """min 1/2 U' P U + q' U s.t. l <= A U <= u, in the stacked inputs U = (u_0, ..., u_H-1), shape ``(2H,)``.
+
+    Attributes:
+        P: the Hessian's upper triangle, sparse CSC ``(2H, 2H)``. q: ``(2H,)``. A: sparse CSC identity
+        ``(2H, 2H)``. lower, upper: the input bounds l, u, ``(2H,)``.
+    """
+
+    P: sparse.csc_matrix
+    q: np.ndarray
+    A: sparse.csc_matrix
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+class KoopmanLMPC:
+    """MPC on a lifted Koopman model, paper eq. 18-19 (module docstring); a ``testbed.control.Controller``.
+
+    Args:
+        model: a fitted lifted model with ``A_`` (N, N), ``B_`` (N, m), ``C_`` (n >= 4, N) whose first four
+            rows give (x, y, theta, v), ``dt_`` (s), ``inputs`` (``"linear"``, m = 2, or ``"bilinear"``,
+            m = 7, see ``testbed.koopman.inputs``; missing means linear) and ``lift(x (n, 5)) -> (n, N)``
+            (and, if it has one, ``lift_one(x (5,)) -> (N,)``, used instead): a ``KoopmanEDMDc``.
+        settings: controller and solver settings; defaults if None.
+
+    Attributes:
+        name: ``"koopman"``.
+        horizon: H, steps.
+        dt: the model's sample period, s.
+        failures: solves that did not return ``"solved"`` since construction (each one fell back).
+        solver: the OSQP problem, set up once (for inspection; ``step`` owns its data).
+
+    Raises:
+        ConfigError: a model that is not fitted, has inconsistent shapes or non-finite entries, or an
+            unknown ``inputs``.
+    """
+
+    name = "koopman"
+
+    def __init__(self, model: Any, settings: LMPCSettings | None = None) -> None:
+        self.settings = settings = settings or LMPCSettings()
+        a, b, c, self.dt, self.bilinear = _check_model(model)
+        self.model, self.horizon, self.failures = model, settings.horizon, 0
+        one = getattr(model, "lift_one", None)  # KoopmanEDMDc's one-state path, else lift of one row
+        self._lift = one if callable(one) else (lambda x: np.asarray(model.lift(x[None]), dtype=float)[0])
+        h, m = settings.horizon, N_INPUTS
+        self._a, self._b, self._c, self._cr = a, b, c, np.ascontiguousarray(c[:N_TRACKED])
+        self._ab = np.ascontiguousarray(np.hstack([a, b]))  # z+ = [A B] (z, phi)
+        self._c_selects = c.shape[1] >= 4 and np.array_equal(c[2:4], np.eye(2, c.shape[1], 2))  # theta, v = z[2:4]
+        self._weights = np.tile(np.asarray(settings.q, dtype=float), h)
+        self._rate = np.asarray(settings.p, dtype=float) / self.dt**2
+        diff = sparse.eye(h * m) - sparse.eye(h * m, k=-m)
+        self._rate_hessian = (diff.T @ sparse.diags(np.tile(self._rate, h)) @ diff).toarray()
+        self._shift = np.concatenate([np.arange(m, h * m), np.arange((h - 1) * m, h * m)])
+        self._zeros = np.zeros((N_TRACKED, h * m))
+        cols = np.repeat(np.arange(h * m), np.arange(1, h * m + 1))  # the full upper triangle, column-major
+        self._triu = (np.concatenate([np.arange(j + 1) for j in range(h * m)]), cols)
+        self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, h * m + 1))])
+        self.reset(np.zeros(5), np.zeros(m))
+        if self.bilinear:
+            z0 = np.asarray(model.lift(np.array([_NOMINAL_STATE])), dtype=float)[0]
+            px = self._linearize(z0, np.tile(_NOMINAL_INPUT, h))[0]
+        else:
+            powers = np.empty((h + 1, N_TRACKED, a.shape[0]))  # C_r A^k, k = 0..H
+            powers[0] = self._cr
+            for k in range(1, h + 1):
+                powers[k] = powers[k - 1] @ a
+            gamma = _gamma(powers[:h] @ b)
+            wg = self._weights[:, None] * gamma
+            px = self._hessian_values(gamma, wg)
+            g_z = wg.T @ powers[1:].reshape(h * N_TRACKED, -1)  # g = G_z z0 - G_r r
+            s_z = powers.reshape((h + 1) * N_TRACKED, -1)  # states = S_z z0 + S_u U
+            # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
+            self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * N_TRACKED))]])
+            self._s_u = np.vstack([self._zeros, gamma])
+        self._px = px
+        self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
+        self.solver = osqp.OSQP()
+        a_box = sparse.eye(h * m, format="csc")
+        self.solver.setup(self._hessian(px), np.zeros(h * m), a_box, *self._bounds, **settings.osqp_settings())
+
+    def describe(self) -> dict[str, Any]:
+        """The settings, JSON-ready (``dataclasses.asdict``, tuples as lists)."""
+        return json_ready(dataclasses.asdict(self.settings))
+
+    def reset(self, x0: np.ndarray, u0: np.ndarray) -> None:
+        """Forget the previous plan: plan to hold ``u0`` and use it as u_-1 of the first step's rate penalty.
+
+        Args:
+            x0: the initial state (x, y, theta, v, delta), shape ``(5,)`` (checked, otherwise unused).
+            u0: the input held before the first step (tau, delta_cmd), shape ``(2,)``, ``[-, rad]``.
+
+        Raises:
+            InputError: wrong shapes or non-finite values.
+        """
+        x0, u0 = np.asarray(x0, dtype=float), np.asarray(u0, dtype=float)
+        if x0.shape != (5,) or u0.shape != (N_INPUTS,) or not (np.isfinite(x0).all() and np.isfinite(u0).all()):
+            raise InputError(f"KoopmanLMPC.reset: x0 must be finite (5,) and u0 finite (2,), got {x0!r}, {u0!r}")
+        self._u_prev = u0.copy()
+        self._plan = np.tile(u0, self.horizon)
+        self._dual = np.zeros(self.horizon * N_INPUTS)
+
+    def step(self, x: np.ndarray, reference: np.ndarray) -> Plan:
+        """Solve eq. 19 from the measured state and return the plan (or the fallback plan).
+
+        Args:
+            x: measured state (x, y, theta, v, delta), shape ``(5,)``, ``[m, m, rad (unwrapped), m/s, rad]``.
+            reference: (x, y, theta, v) at steps 1 .. H, shape ``(H, 4)``, theta unwrapped; not modified.
+
+        Returns:
+            The ``Plan``. ``states`` are C_r z predicted under ``inputs`` (by the linearized model for a
+            bilinear one; a fallback plan's are its exact rollout).
+
+        Raises:
+            InputError: wrong shapes, or a non-finite state, reference or lifted state.
+        """
+        start = time.perf_counter()
+        plan = self._plan.take(self._shift)
+        px, g, s_aff, s_u = self._condense(x, reference, plan)
+        solver = self.solver
+        if px is None:
+            solver.update(q=g)
+        else:
+            solver.update(q=g, Px=px)
+        if self.settings.warm_start:
+            solver.warm_start(x=plan, y=self._dual.take(self._shift))
+        try:
+            status, iterations, primal, dual = osqp_solve(solver)
+        except osqp.OSQPException as error:
+            status, iterations, primal, dual = f"error: {error}", 0, None, None
+        fallback = status != SOLVED
+        if fallback:
+            self.failures += 1
+            self._dual = np.zeros(self.horizon * N_INPUTS)
+        else:  # OSQP meets the bounds to its tolerance; the plan meets them exactly
+            plan, self._dual = np.minimum(np.maximum(primal, self._bounds[0]), self._bounds[1]), dual
+        self._plan, self._u_prev = plan, plan[:N_INPUTS]
+        states = (s_aff + s_u @ plan).reshape(self.horizon + 1, N_TRACKED)
+        inputs = plan.reshape(self.horizon, N_INPUTS).copy()
+        elapsed = time.perf_counter() - start
+        return Plan(
+            u=inputs[0].copy(),
+            inputs=inputs,
+            states=states,
+            status=status,
+            iterations=iterations,
+            solve_time_s=elapsed,
+            fallback=fallback,
+        )
+
+    def qp(self, x: np.ndarray, reference: np.ndarray) -> QP:
+        """The QP that ``step(x, reference)`` would solve now (for inspection; changes nothing).
+
+        Args:
+            x: measured state, shape ``(5,)``. reference: shape ``(H, 4)`` (as for ``step``).
+
+        Raises:
+            InputError: as ``step``.
+        """
+        px, g, _, _ = self._condense(x, reference, self._plan.take(self._shift))
+        a = sparse.eye(self.horizon * N_INPUTS, format="csc")
+        return QP(self._hessian(self._px if px is None else px), g, a, *(bound.copy() for bound in self._bounds))
+
+    # ------------------------------------------------------------------------------------------ internals
+    def _condense(
+        self, x: np.ndarray, reference: np.ndarray, plan: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+        """(P values or None if constant, g, s_aff, s_u): predicted states = s_aff + s_u U, ``(4 (H + 1),)``."""
+        h = self.horizon
+        x = np.asarray(x, dtype=float)
+        if x.shape != (5,) or np.shape(reference) != (h, N_TRACKED):
+            raise InputError(
+                f"KoopmanLMPC.step: x must have shape (5,) and reference ({h}, 4), got {x.shape} and "
+                f"{np.shape(reference)}"
+            )
+        z0 = self._lift(x)
+        ref = np.asarray(reference, dtype=float)
+        turns = turns_between(x[2], ref[0, 2])
+        if turns:
+            ref = ref.copy()
+            ref[:, 2] += turns * math.tau
+        if self.bilinear:
+            if not np.isfinite(z0).all():
+                raise InputError(f"KoopmanLMPC.step: the state {x.tolist()} or its lift is not finite")
+            px, gamma, y_aff = self._linearize(z0, plan)
+            g = gamma.T @ (self._weights * (y_aff - ref.reshape(-1)))
+            s_aff, s_u = np.concatenate([self._cr @ z0, y_aff]), np.vstack([self._zeros, gamma])
+        else:
+            px, s_u = None, self._s_u
+            both = self._affine @ np.concatenate([z0, ref.reshape(-1)])
+            g, s_aff = both[: h * N_INPUTS], both[h * N_INPUTS :]
+        g[:N_INPUTS] -= self._rate * self._u_prev
+        if not np.isfinite(g).all():
+            raise InputError(
+                f"KoopmanLMPC.step: the state {x.tolist()}, its lift or the reference is not finite "
+                "(a controller cannot plan from it)"
+            )
+        return px, g, s_aff, s_u
+
+    def _linearize(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bilinear model about ``plan`` from ``z0``: (P values, Gamma ``(4H, 2H)``, Y_bar - Gamma U_bar ``(4H,)``)."""
+        h, n, a, b, c23 = self.horizon, len(z0), self._a, self._b, self._c[2:4]
+        u = plan.reshape(h, N_INPUTS)
+        taus, deltas = u[:, 0].tolist(), u[:, 1].tolist()
+        rows = np.empty((h + 1, n + len(BILINEAR_NAMES)))  # row k: (z_bar_k, phi_k)
+        rows[0, :n] = z0
+        theta_v = np.empty((h, 2))
+        for k in range(h):  # the rollout z_bar under the plan (x = C z; phi needs theta and v only)
+            row = rows[k]
+            theta, v = (float(row[2]), float(row[3])) if self._c_selects else (c23 @ row[:n]).tolist()
+            row[n:] = phi_one(taus[k], deltas[k], theta, v)
+            np.dot(self._ab, row, out=rows[k + 1, :n])
+            theta_v[k] = theta, v
+        jx, ju = phi_jacobians(theta_v[:, 0], theta_v[:, 1], u)
+        a_k = a + (b @ jx) @ c23  # (H, N, N); A_0 is not needed (z_0 is known)
+        b_k = b @ ju  # (H, N, 2)
+        sens = np.zeros((h, n, h * N_INPUTS))  # sens[k] = d z_k+1 / dU (zero for inputs after step k)
+        for k in range(h):
+            if k:
+                np.matmul(a_k[k], sens[k - 1], out=sens[k])
+            sens[k, :, 2 * k : 2 * k + 2] = b_k[k]
+        gamma = (self._cr @ sens).reshape(h * N_TRACKED, h * N_INPUTS)
+        y_aff = (rows[1:, :n] @ self._cr.T).reshape(-1) - gamma @ plan
+        return self._hessian_values(gamma, self._weights[:, None] * gamma), gamma, y_aff
+
+    def _hessian_values(self, gamma: np.ndarray, weighted_gamma: np.ndarray) -> np.ndarray:
+        """The upper triangle (column-major, the CSC data order) of Gamma' Qb Gamma + D' Pb D / dt^2."""
+        hessian = gamma.T @ weighted_gamma + self._rate_hessian
+        return hessian[self._triu]
+
+    def _hessian(self, values: np.ndarray) -> sparse.csc_matrix:
+        size = self.horizon * N_INPUTS
+        return sparse.csc_matrix((values, self._triu[0], self._indptr), shape=(size, size))
+
+
+def osqp_solve(solver: osqp.OSQP) -> tuple[str, int, np.ndarray, np.ndarray]:
+    """Solve a set-up OSQP problem: (status text, iterations, primal x, dual y), x and y fresh arrays.
+
+    Reads the four fields a controller needs from the solver object that ``osqp`` (1.x, pinned in
+    requirements.lock) keeps as ``_solver``, instead of ``OSQP.solve``'s copy of every info field into a
+    new namespace, and falls back to ``solve`` where that object is missing. ``tests/test_mpc.py`` checks
+    that both give the same answer.
+
+    Raises:
+        osqp.OSQPException: as ``OSQP.solve(raise_error=False)`` (errors other than a failed solve).
+    """
+    core = getattr(solver, "_solver", None)
+    if core is None or not callable(getattr(core, "solve", None)):
+        result = solver.solve(raise_error=False)
+        return str(result.info.status), int(result.info.iter), result.x, result.y
+    core.solve()
+    info, solution = core.info, core.solution
+    return str(info.status), int(info.iter), solution.x, solution.y
+
+
+def _gamma(impulse: np.ndarray) -> np.ndarray:
+    """Block lower-triangular Toeplitz Gamma ``(4H, 2H)`` from impulse responses C_r A^i B, shape ``(H, 4, 2)``."""
+    h = len(impulse)
+    gamma = np.zeros((h, N_TRACKED, h, N_INPUTS))
+    for k in range(h):
+        for j in range(k + 1):
+            gamma[k, :, j] = impulse[k - j]
+    return gamma.reshape(h * N_TRACKED, h * N_INPUTS)
+
+
+def _check_model(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool]:
+    """(A, B, C, dt, bilinear) of a lifted model, checked (``KoopmanLMPC``'s Raises)."""
+    missing = [name for name in ("A_", "B_", "C_", "dt_") if not hasattr(model, name)]
+    if missing or not callable(getattr(model, "lift", None)):
+        raise ConfigError(
+            f"KoopmanLMPC: model {type(model).__name__} lacks {', '.join(missing) or 'lift()'}; pass a fitted "
+            "(or loaded) KoopmanEDMDc"
+        )
+    inputs = getattr(model, "inputs", "linear")
+    if inputs not in ("linear", "bilinear"):
+        raise ConfigError(f"KoopmanLMPC: model inputs must be 'linear' or 'bilinear', got {inputs!r}")
+    a, b, c = (np.asarray(getattr(model, name), dtype=float) for name in ("A_", "B_", "C_"))
+    n, m = a.shape[0] if a.ndim == 2 else -1, len(input_names(inputs))
+    if a.shape != (n, n) or b.shape != (n, m) or c.ndim != 2 or c.shape[0] < N_TRACKED or c.shape[1] != n:
+        raise ConfigError(
+            f"KoopmanLMPC: a model with inputs={inputs!r} must have A (N, N), B (N, {m}), C (>= 4, N); got "
+            f"A {a.shape}, B {b.shape}, C {c.shape}"
+        )
+    if not (np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(c).all()):
+        raise ConfigError("KoopmanLMPC: the model's A_, B_ or C_ has non-finite entries")
+    dt = model.dt_
+    if not (is_real(dt) and dt > 0):
+        raise ConfigError(f"KoopmanLMPC: model dt_ must be a positive number of seconds, got {dt!r}")
+    return a, b, c, float(dt), inputs == "bilinear"

@@ -1,0 +1,118 @@
+"""The tracking controllers by name, their settings from ``KEY=VALUE`` pairs, and one tracking run (``track``).
+
+Controllers: ``koopman`` (the LMPC on a Koopman model with bilinear inputs: an LTV-MPC), ``koopman-linear``
+(the LMPC on the paper's linear-input model, eq. 18-19) and ``bicycle`` (the kinematic-bicycle NMPC on an
+identified ``BicycleSettings``). ``--controller-set`` pairs reach their settings dataclasses
+(``LMPCSettings``, ``NMPCSettings``): a plain ``KEY=VALUE`` sets the field on every controller of the run
+that has it, ``NAME.KEY=VALUE`` on controller ``NAME`` only; tuple fields take comma lists
+(``q=1e4,1e4,100,10``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from testbed.config import from_mapping, settable_fields
+from testbed.control.closed_loop import ClosedLoopResult, PlanSink, run_closed_loop
+from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
+from testbed.control.nmpc import BicycleNMPC, NMPCSettings
+from testbed.control.plan import Controller
+from testbed.data.trajectory import Trajectory
+from testbed.errors import ConfigError
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.plants.kinematic import BicycleSettings
+from testbed.plants.registry import make_plant
+
+CONTROLLERS = ("koopman", "koopman-linear", "bicycle")
+"""Table 2's controllers: LMPC on the bilinear-input Koopman model, LMPC on the paper's linear-input one,
+and the kinematic-bicycle NMPC."""
+SETTINGS_TYPES: Mapping[str, type] = {"koopman": LMPCSettings, "koopman-linear": LMPCSettings, "bicycle": NMPCSettings}
+"""The settings dataclass of each controller."""
+MODEL_INPUTS = {"koopman": "bilinear", "koopman-linear": "linear"}
+"""The input lifting of the Koopman model each Koopman controller is meant for."""
+
+
+def check_controller(name: str) -> None:
+    """Raise ``ConfigError`` naming the valid controllers unless ``name`` is one."""
+    if name not in CONTROLLERS:
+        raise ConfigError(f"unknown controller {name!r}; valid controllers: {', '.join(CONTROLLERS)}")
+
+
+def controller_settings(pairs: Mapping[str, Any], controllers: Sequence[str]) -> dict[str, Any]:
+    """Each controller's settings with ``pairs`` applied (``--controller-set``; see the module docstring).
+
+    Args:
+        pairs: ``KEY`` or ``NAME.KEY`` -> value (strings are converted; tuple fields take comma lists).
+        controllers: the controllers of the run, names of ``CONTROLLERS``.
+
+    Returns:
+        controller name -> its settings (``LMPCSettings`` or ``NMPCSettings``).
+
+    Raises:
+        ConfigError: ``"--controller-set: unknown key 'K'; valid keys: ..."`` for a key no controller of the
+            run has, an unknown ``NAME.``, or a value of the wrong type or range (naming the key).
+    """
+    for name in controllers:
+        check_controller(name)
+    chosen: dict[str, dict[str, Any]] = {name: {} for name in controllers}
+    for key, value in pairs.items():
+        target, dot, field = key.rpartition(".")
+        if dot and target not in chosen:
+            raise ConfigError(
+                f"--controller-set: {key!r}: {target!r} is not a controller of this run ({', '.join(controllers)})"
+            )
+        takers = [target] if dot else [name for name in controllers if field in settable_fields(SETTINGS_TYPES[name])]
+        valid = sorted({f for name in (takers if dot else controllers) for f in settable_fields(SETTINGS_TYPES[name])})
+        if not takers or field not in valid:
+            raise ConfigError(f"--controller-set: unknown key {key!r}; valid keys: {', '.join(valid)}")
+        for name in takers:
+            chosen[name][field] = value
+    return {
+        name: from_mapping(SETTINGS_TYPES[name], values, f"--controller-set ({name})")
+        for name, values in chosen.items()
+    }
+
+
+def make_controller(
+    name: str, model: KoopmanEDMDc | None, bicycle: BicycleSettings | None, settings: Any = None
+) -> Controller:
+    """The tracking controller ``name``: an LMPC on ``model`` (``koopman``, ``koopman-linear``) or the NMPC on
+    the identified ``bicycle`` (``bicycle``; the published table if None), with ``settings`` (defaults if None).
+
+    Raises:
+        ConfigError: unknown controller, a Koopman controller without a model, or settings of the wrong type.
+    """
+    check_controller(name)
+    expected = SETTINGS_TYPES[name]
+    if settings is not None and not isinstance(settings, expected):
+        raise ConfigError(f"controller {name}: settings must be {expected.__name__}, got {type(settings).__name__}")
+    if name == "bicycle":
+        return BicycleNMPC(bicycle, settings)
+    if model is None:
+        raise ConfigError(f"--controller {name} needs --model MODEL.npz")
+    return KoopmanLMPC(model, settings)
+
+
+def track(
+    controller_name: str,
+    model: KoopmanEDMDc | None,
+    bicycle: BicycleSettings | None,
+    reference: Trajectory,
+    *,
+    settings: Any = None,
+    plant_name: str = "nigel",
+    plant_settings: Mapping[str, Any] | None = None,
+    recorder: PlanSink | None = None,
+) -> ClosedLoopResult:
+    """Track ``reference`` with controller ``controller_name`` (``make_controller``) on the registered plant
+    ``plant_name`` with ``plant_settings``; ``recorder`` receives every step and plan.
+
+    Raises:
+        ConfigError: as ``make_controller`` and ``make_plant``.
+        DataError: a reference at another sample period than the plant's.
+        PhysicsDivergenceError: the plant diverged.
+    """
+    controller = make_controller(controller_name, model, bicycle, settings)
+    plant = make_plant(plant_name, plant_settings)
+    return run_closed_loop(plant, controller, reference, recorder=recorder)

@@ -1,0 +1,321 @@
+"""Datasets: the runs of one or more campaigns, loaded, checked and split by run (DESIGN.md §5).
+
+``load_dataset`` reads campaign directories (``manifest.json`` plus ``data/<run_id>.parquet``), folders of
+run files, or single run files into a ``Dataset``: an immutable, ordered collection of ``Trajectory``
+objects with one sample period. Every file goes through ``Trajectory.from_parquet``, so a damaged file
+fails with a one-line ``DataError`` naming the file, the column and the problem; a campaign's manifest is
+checked too (each "done" run's file exists and matches its recorded sha256 and row count).
+
+``split`` divides a dataset into train and test sets by run (never inside a run), stratified by maneuver
+and reproducible from a seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import zlib
+from collections import Counter
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from testbed.data.manifest import MANIFEST_NAME, read_manifest_runs
+from testbed.data.trajectory import COLUMNS, Trajectory
+from testbed.errors import ConfigError, DataError
+
+UNKNOWN_MANEUVER = "unknown"
+_DT_RTOL = 1e-6  # the relative tolerance validate_frame allows within a run
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Dataset:
+    """An immutable, ordered collection of runs that share one sample period.
+
+    Iterating yields the ``Trajectory`` objects; indexing takes a run id. The trajectories' arrays are
+    shared, not copied: treat them as read-only.
+
+    Attributes:
+        runs: the runs, in load order; each run's ``meta["run_id"]`` is unique and non-empty.
+        sources: where each run came from (its file, or ``"<memory>"``), same length as ``runs``; used
+            in error messages.
+
+    Raises:
+        DataError: a run without a run id, two runs with the same id, or two runs with different sample
+            periods (the message names both runs, their sources and periods).
+    """
+
+    runs: tuple[Trajectory, ...]
+    sources: tuple[str, ...] = dataclasses.field(default=(), kw_only=True)
+    _index: Mapping[str, int] = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        runs = tuple(self.runs)
+        sources = tuple(str(s) for s in self.sources) or ("<memory>",) * len(runs)
+        if len(sources) != len(runs):
+            raise DataError(f"dataset: {len(sources)} sources for {len(runs)} runs; pass one source per run")
+        index: dict[str, int] = {}
+        for k, (run, source) in enumerate(zip(runs, sources, strict=True)):
+            if not isinstance(run, Trajectory):
+                raise DataError(f"dataset: run {k} is a {type(run).__name__}, expected a Trajectory")
+            if not run.run_id:
+                raise DataError(f"{source}: run {k} has no 'run_id' in its metadata")
+            if run.run_id in index:
+                first = sources[index[run.run_id]]
+                where = f"{source} (given twice)" if first == source else f"{first} and in {source}"
+                raise DataError(f"duplicate run id {run.run_id!r}: in {where}")
+            index[run.run_id] = k
+        object.__setattr__(self, "runs", runs)
+        object.__setattr__(self, "sources", sources)
+        object.__setattr__(self, "_index", index)
+        _check_common_dt(runs, sources)
+
+    def __len__(self) -> int:
+        return len(self.runs)
+
+    def __iter__(self) -> Iterator[Trajectory]:
+        return iter(self.runs)
+
+    def __contains__(self, run_id: object) -> bool:
+        return isinstance(run_id, str) and run_id in self._index
+
+    def __getitem__(self, run_id: str) -> Trajectory:
+        """The run with this id.
+
+        Raises:
+            KeyError: no run has this id.
+        """
+        try:
+            return self.runs[self._index[run_id]]
+        except (KeyError, TypeError):
+            raise KeyError(f"no run {run_id!r} in the dataset ({len(self)} runs)") from None
+
+    def __repr__(self) -> str:
+        counts = ", ".join(f"{name}: {n}" for name, n in self.maneuver_counts().items())
+        return f"Dataset({len(self)} runs, dt={self.dt:.6g} s, {{{counts}}})"
+
+    @property
+    def run_ids(self) -> tuple[str, ...]:
+        """Each run's id, in order."""
+        return tuple(run.run_id for run in self.runs)
+
+    @property
+    def maneuvers(self) -> tuple[str, ...]:
+        """Each run's maneuver (``meta["maneuver"]``, ``"unknown"`` if absent), in order."""
+        return tuple(_maneuver(run) for run in self.runs)
+
+    @property
+    def dt(self) -> float:
+        """The common sample period, s (NaN for an empty dataset)."""
+        return self.runs[0].dt if self.runs else math.nan
+
+    def maneuver_counts(self) -> dict[str, int]:
+        """Number of runs per maneuver, maneuvers sorted by name."""
+        return dict(sorted(Counter(self.maneuvers).items()))
+
+    def select(
+        self, *, maneuvers: str | Iterable[str] | None = None, run_ids: str | Iterable[str] | None = None
+    ) -> Dataset:
+        """The runs whose maneuver is in ``maneuvers`` and whose id is in ``run_ids`` (None: no filter).
+
+        Order is kept; names that match no run are allowed (the result may be empty).
+        """
+        wanted_maneuvers = _name_set(maneuvers)
+        wanted_ids = _name_set(run_ids)
+        keep = [
+            k
+            for k, run in enumerate(self.runs)
+            if (wanted_maneuvers is None or _maneuver(run) in wanted_maneuvers)
+            and (wanted_ids is None or run.run_id in wanted_ids)
+        ]
+        return self._subset(keep)
+
+    def split(self, *, test_fraction: float = 0.2, seed: int) -> tuple[Dataset, Dataset]:
+        """(train, test) by run, stratified by maneuver; see ``split``."""
+        return split(self, test_fraction=test_fraction, seed=seed)
+
+    def summary(self) -> dict[str, Any]:
+        """Runs, rows, the sample period and, per maneuver, runs and simulated seconds; JSON-ready."""
+        counts = self.maneuver_counts()
+        seconds = dict.fromkeys(counts, 0.0)
+        for run, maneuver in zip(self.runs, self.maneuvers, strict=True):
+            seconds[maneuver] += len(run.t) * run.dt
+        return {
+            "runs": len(self),
+            "rows": int(sum(len(run.t) for run in self.runs)),
+            "dt_s": self.dt,
+            "maneuvers": {m: {"runs": counts[m], "simulated_s": seconds[m]} for m in sorted(counts)},
+        }
+
+    def to_pandas(self) -> pd.DataFrame:
+        """All runs in one long frame: columns ``run_id, maneuver`` then ``COLUMNS``, one row per step."""
+        lengths = [len(run.t) for run in self.runs]
+        values = (
+            np.concatenate([np.column_stack([run.t, run.states, run.inputs]) for run in self.runs])
+            if self.runs
+            else np.empty((0, len(COLUMNS)))
+        )
+        frame = pd.DataFrame(values, columns=list(COLUMNS))
+        frame.insert(0, "maneuver", np.repeat(np.array(self.maneuvers, dtype=object), lengths))
+        frame.insert(0, "run_id", np.repeat(np.array(self.run_ids, dtype=object), lengths))
+        return frame
+
+    def _subset(self, keep: Iterable[int]) -> Dataset:
+        keep = list(keep)
+        return Dataset(tuple(self.runs[k] for k in keep), sources=tuple(self.sources[k] for k in keep))
+
+
+def load_dataset(*sources: str | Path) -> Dataset:
+    """Load runs from campaign directories, folders of run files, or run files.
+
+    Args:
+        *sources: each one of
+            - a campaign directory (holding ``manifest.json``) or its ``manifest.json``: the runs whose
+              status is ``"done"``, in manifest order, each checked against its manifest entry;
+            - a folder of ``.parquet`` run files (not recursive), in file-name order;
+            - a run file.
+
+    Returns:
+        The runs of all sources, in order. A run whose metadata lacks ``run_id`` (or ``maneuver``) gets
+        it from its manifest entry, else ``run_id`` from the file name.
+
+    Raises:
+        DataError: a missing source; a damaged run file (``"<file>: column '<c>': <problem>"``); a
+            malformed manifest (naming the field); a "done" run whose file is missing or whose sha256 or
+            row count differs from the manifest; duplicate run ids; different sample periods; no runs.
+            Messages are one line.
+    """
+    if not sources:
+        raise DataError("load_dataset: no sources given; pass campaign directories, folders or .parquet files")
+    runs: list[Trajectory] = []
+    files: list[str] = []
+    for source in sources:
+        for run, path in _load_source(Path(source)):
+            runs.append(run)
+            files.append(str(path))
+    if not runs:
+        names = ", ".join(str(s) for s in sources)
+        raise DataError(f"no runs to load from {names} (no 'done' runs in the manifests, no .parquet files)")
+    return Dataset(tuple(runs), sources=tuple(files))
+
+
+def split(dataset: Dataset, *, test_fraction: float = 0.2, seed: int) -> tuple[Dataset, Dataset]:
+    """Split a dataset into train and test sets by run, stratified by maneuver.
+
+    For each maneuver with k >= 2 runs, round(test_fraction * k) runs, at least 1 and at most k - 1, go
+    to the test set, drawn with a generator seeded by (``seed``, maneuver name) from the maneuver's runs
+    sorted by id: the split of one maneuver depends only on the seed and that maneuver's run ids, not on
+    load order or on the other maneuvers. A maneuver with one run goes to the training set.
+
+    Args:
+        dataset: the runs to split.
+        test_fraction: share of each maneuver's runs to put in the test set, in (0, 1).
+        seed: non-negative integer seed.
+
+    Returns:
+        (train, test): disjoint, together all runs, each in the dataset's order.
+
+    Raises:
+        ConfigError: ``test_fraction`` outside (0, 1) or ``seed`` not a non-negative integer.
+    """
+    if not 0.0 < test_fraction < 1.0:
+        raise ConfigError(f"split: test_fraction must be in (0, 1), got {test_fraction!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"split: seed must be a non-negative integer, got {seed!r}")
+    by_maneuver: dict[str, list[str]] = {}
+    for run_id, maneuver in zip(dataset.run_ids, dataset.maneuvers, strict=True):
+        by_maneuver.setdefault(maneuver, []).append(run_id)
+    test_ids: set[str] = set()
+    for maneuver, run_ids in by_maneuver.items():
+        if len(run_ids) < 2:
+            continue
+        n_test = min(max(math.floor(test_fraction * len(run_ids) + 0.5), 1), len(run_ids) - 1)
+        rng = np.random.default_rng([int(seed), zlib.crc32(maneuver.encode())])
+        test_ids.update(rng.permutation(sorted(run_ids))[:n_test].tolist())
+    train = [k for k, run_id in enumerate(dataset.run_ids) if run_id not in test_ids]
+    test = [k for k, run_id in enumerate(dataset.run_ids) if run_id in test_ids]
+    return dataset._subset(train), dataset._subset(test)
+
+
+def _load_source(source: Path) -> list[tuple[Trajectory, Path]]:
+    if source.is_dir() and (source / MANIFEST_NAME).is_file():
+        return _load_campaign(source / MANIFEST_NAME)
+    if source.is_file() and source.suffix == ".json":
+        return _load_campaign(source)
+    if source.is_dir():
+        files = sorted(p for p in source.glob("*.parquet") if p.is_file() and not p.name.startswith("."))
+        if not files:
+            raise DataError(f"{source}: no {MANIFEST_NAME} and no .parquet files in this folder")
+        return [(_read_run(path), path) for path in files]
+    if source.is_file():
+        return [(_read_run(source), source)]
+    raise DataError(f"{source}: no such file or directory")
+
+
+def _load_campaign(manifest: Path) -> list[tuple[Trajectory, Path]]:
+    entries = read_manifest_runs(manifest)
+    loaded = []
+    for k, entry in enumerate(entries):
+        if entry["status"] != "done":
+            continue
+        field = f"runs[{k}]"
+        run_id = entry["run_id"]
+        path = manifest.parent / entry["file"]
+        if not path.is_file():
+            raise DataError(f"{manifest}: run {run_id!r} is done but its file {path} is missing")
+        expected = entry.get("sha256")
+        if expected is not None:
+            with path.open("rb") as f:
+                actual = hashlib.file_digest(f, "sha256").hexdigest()
+            if actual != expected.lower():
+                raise DataError(
+                    f"{manifest}: run {run_id!r}: file {path} has sha256 {actual[:16]}…, the manifest says "
+                    f"{expected[:16]}… (the file changed after the campaign wrote it; re-run the run)"
+                )
+        run = _read_run(path, defaults={"run_id": run_id, "maneuver": entry.get("maneuver")})
+        if run.run_id != run_id:
+            raise DataError(f"{manifest}: field '{field}.run_id' is {run_id!r} but {path} holds run {run.run_id!r}")
+        rows = entry.get("rows")
+        if rows is not None and rows != len(run.t):
+            raise DataError(f"{manifest}: field '{field}.rows' is {rows} but {path} has {len(run.t)} rows")
+        loaded.append((run, path))
+    return loaded
+
+
+def _read_run(path: Path, *, defaults: Mapping[str, Any] | None = None) -> Trajectory:
+    """``Trajectory.from_parquet``, with a metadata check; fills missing ``run_id`` and ``maneuver``."""
+    run = Trajectory.from_parquet(path)
+    if not isinstance(run.meta, dict):
+        raise DataError(f"{path}: metadata key 'testbed' must be a JSON object, got {type(run.meta).__name__}")
+    fill = {"run_id": path.stem, **{k: v for k, v in (defaults or {}).items() if v is not None}}
+    missing = {k: v for k, v in fill.items() if not run.meta.get(k)}
+    if missing:
+        run = dataclasses.replace(run, meta={**run.meta, **missing})
+    return run
+
+
+def _name_set(names: str | Iterable[str] | None) -> set[str] | None:
+    if names is None:
+        return None
+    return {names} if isinstance(names, str) else set(names)
+
+
+def _maneuver(run: Trajectory) -> str:
+    return str(run.meta.get("maneuver") or UNKNOWN_MANEUVER)
+
+
+def _check_common_dt(runs: tuple[Trajectory, ...], sources: tuple[str, ...]) -> None:
+    if not runs:
+        return
+    dt0 = runs[0].dt
+    for run, source in zip(runs[1:], sources[1:], strict=True):
+        if not abs(run.dt - dt0) <= _DT_RTOL * dt0:
+            raise DataError(
+                f"sample periods differ: run {runs[0].run_id!r} ({sources[0]}) has dt {dt0:.6g} s, run "
+                f"{run.run_id!r} ({source}) has dt {run.dt:.6g} s; all runs of a dataset must share one "
+                "period (load them separately or resample)"
+            )

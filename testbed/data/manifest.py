@@ -1,0 +1,101 @@
+"""The campaign manifest (DESIGN.md §5): its format, the checked reading of its runs, its atomic writing.
+
+``manifest.json`` in a campaign directory holds the format tag ``MANIFEST_FORMAT``, the campaign's name,
+the package version, its spec, and one entry per run (``run_id``, ``status``, ``file``, ``sha256``,
+``rows``, ...). ``read_manifest_runs`` reads the entries a dataset loader needs, checked field by field;
+``read_manifest`` reads the document as it is (for a campaign resuming); ``write_manifest`` writes it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from testbed.errors import DataError
+from testbed.files import write_text_atomic
+
+MANIFEST_NAME = "manifest.json"
+"""File name of a campaign's manifest."""
+MANIFEST_FORMAT = "testbed-campaign/1"
+"""The manifest's format tag (its ``format`` field)."""
+RUN_STATUSES = ("done", "failed", "pending")
+"""A run entry's possible ``status``."""
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """The manifest at ``path`` as written (not checked beyond being JSON).
+
+    Raises:
+        DataError: the file is not valid JSON.
+    """
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError:
+        raise DataError(f"{path}: not valid JSON; move it away to start the campaign afresh") from None
+
+
+def write_manifest(path: Path, manifest: dict[str, Any]) -> None:
+    """Write ``manifest`` (its ``runs`` a mapping run id -> entry, listed in order) atomically to ``path``."""
+    listed = {**manifest, "runs": list(manifest["runs"].values())}
+    write_text_atomic(Path(path), json.dumps(listed, indent=1, sort_keys=False))
+
+
+def read_manifest_runs(manifest: Path) -> list[dict[str, Any]]:
+    """The manifest's run entries, with the fields a dataset loader uses checked.
+
+    Raises:
+        DataError: unreadable or not JSON, wrong ``format``, ``runs`` not a list, or an entry's field of the
+            wrong type (``"<manifest>: field 'runs[k].<name>': expected ..., got ..."``), duplicate run ids.
+    """
+    try:
+        document = json.loads(manifest.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise DataError(f"{manifest}: cannot read the manifest ({error.strerror or error})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise DataError(f"{manifest}: not valid JSON ({error})") from None
+    if not isinstance(document, dict):
+        raise DataError(f"{manifest}: expected a JSON object, got {type(document).__name__}")
+    if document.get("format") != MANIFEST_FORMAT:
+        got = repr(document["format"]) if "format" in document else "missing"
+        raise DataError(f"{manifest}: field 'format' is {got}, expected {MANIFEST_FORMAT!r}")
+    entries = document.get("runs")
+    if not isinstance(entries, list):
+        got = type(entries).__name__ if "runs" in document else "missing"
+        raise DataError(f"{manifest}: field 'runs' must be a list of run entries, got {got}")
+    seen: dict[str, int] = {}
+    for k, entry in enumerate(entries):
+        _check_entry(manifest, k, entry)
+        if entry["run_id"] in seen:
+            raise DataError(
+                f"{manifest}: field 'runs[{k}].run_id': {entry['run_id']!r} is also runs[{seen[entry['run_id']]}]"
+            )
+        seen[entry["run_id"]] = k
+    return entries
+
+
+def _check_entry(manifest: Path, k: int, entry: Any) -> None:
+    field = f"runs[{k}]"
+
+    def bad(name: str, expected: str) -> DataError:
+        got = entry.get(name, "<missing>") if isinstance(entry, dict) else entry
+        return DataError(f"{manifest}: field '{field}.{name}': expected {expected}, got {got!r}")
+
+    if not isinstance(entry, dict):
+        raise DataError(f"{manifest}: field '{field}': expected a JSON object, got {type(entry).__name__}")
+    if not isinstance(entry.get("run_id"), str) or not entry["run_id"]:
+        raise bad("run_id", "a non-empty string")
+    if entry.get("status") not in RUN_STATUSES:
+        raise bad("status", "one of " + ", ".join(map(repr, RUN_STATUSES)))
+    if entry["status"] != "done":
+        return
+    file = entry.get("file")
+    if not isinstance(file, str) or not file or PurePosixPath(file).is_absolute() or ".." in PurePosixPath(file).parts:
+        raise bad("file", "a relative path inside the campaign directory")
+    if not (entry.get("sha256") is None or isinstance(entry["sha256"], str)):
+        raise bad("sha256", "a hex string or null")
+    rows = entry.get("rows")
+    if not (rows is None or (isinstance(rows, int) and not isinstance(rows, bool))):
+        raise bad("rows", "an integer or null")
+    if not (entry.get("maneuver") is None or isinstance(entry["maneuver"], str)):
+        raise bad("maneuver", "a string")

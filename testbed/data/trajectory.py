@@ -1,0 +1,177 @@
+"""One run's logged data, ``Trajectory``, and its Parquet file format (DESIGN.md §5).
+
+A run file has one row per control step with columns ``t, x, y, theta, v, omega, delta, tau,
+delta_cmd`` (float64, SI units): row k holds the state at t_k and the inputs applied over
+[t_k, t_k+1); ``tau`` is the throttle applied after saturation, ``delta_cmd`` the steering command
+(clipped to the range) before the slew limit, ``delta`` the actual angle. The run's metadata (run id,
+maneuver and parameters, seed, plant and variant, model hash, package version) is JSON in the Parquet
+schema metadata under the key ``testbed``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from testbed.errors import DataError, first_line
+from testbed.files import write_atomic
+
+COLUMNS = ("t", "x", "y", "theta", "v", "omega", "delta", "tau", "delta_cmd")
+"""Columns of a run file, in order."""
+STATE_COLUMNS = COLUMNS[1:7]
+INPUT_COLUMNS = COLUMNS[7:]
+METADATA_KEY = b"testbed"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A logged run.
+
+    Attributes:
+        t: times, shape ``(n,)``, s, strictly increasing with a constant step.
+        states: (x, y, theta, v, omega, delta), shape ``(n, 6)``, ``[m, m, rad, m/s, rad/s, rad]``.
+        inputs: (tau, delta_cmd), shape ``(n, 2)``, ``[-, rad]``; row k applied over [t_k, t_k+1).
+        meta: run metadata (JSON-serializable).
+    """
+
+    t: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.t)
+        if self.t.shape != (n,) or self.states.shape != (n, 6) or self.inputs.shape != (n, 2):
+            raise DataError(
+                f"trajectory: shapes must be t (n,), states (n, 6), inputs (n, 2); got "
+                f"{self.t.shape}, {self.states.shape}, {self.inputs.shape}"
+            )
+
+    @classmethod
+    def from_rows(cls, rows: np.ndarray, meta: dict[str, Any] | None = None) -> Trajectory:
+        """A trajectory from run rows, shape ``(n, 9)``, columns ``COLUMNS`` (the arrays are copied)."""
+        rows = np.asarray(rows, dtype=float)
+        if rows.ndim != 2 or rows.shape[1] != len(COLUMNS):
+            raise DataError(f"trajectory: rows must have shape (n, {len(COLUMNS)}), got {rows.shape}")
+        return cls(rows[:, 0].copy(), rows[:, 1:7].copy(), rows[:, 7:9].copy(), {} if meta is None else meta)
+
+    def rows(self) -> np.ndarray:
+        """The run's rows, shape ``(n, 9)``, columns ``COLUMNS`` (a new array)."""
+        return np.column_stack([self.t, self.states, self.inputs])
+
+    @property
+    def run_id(self) -> str:
+        """The run's id from its metadata ("" if none)."""
+        return str(self.meta.get("run_id", ""))
+
+    @property
+    def dt(self) -> float:
+        """Sample period, s."""
+        return float(self.t[1] - self.t[0]) if len(self.t) > 1 else float("nan")
+
+    def to_pandas(self) -> pd.DataFrame:
+        """One row per control step, columns ``COLUMNS``; metadata in ``DataFrame.attrs['testbed']``."""
+        frame = pd.DataFrame(self.rows(), columns=list(COLUMNS))
+        frame.attrs["testbed"] = self.meta
+        return frame
+
+    def to_parquet(self, path: str | Path) -> Path:
+        """Write the run file atomically (temporary file in the same folder, then rename)."""
+        return write_parquet(path, self.to_pandas(), self.meta)
+
+    @classmethod
+    def from_parquet(cls, path: str | Path) -> Trajectory:
+        """Read and validate a run file.
+
+        Raises:
+            DataError: naming the file, the column and the problem (missing column, wrong dtype, NaN,
+                non-increasing time, inconsistent sample rate, unreadable file).
+        """
+        path = Path(path)
+        try:
+            table = pq.read_table(path)
+        except FileNotFoundError:
+            raise DataError(f"{path}: no such file") from None
+        except (OSError, pa.ArrowException) as error:
+            raise DataError(f"{path}: not a readable Parquet file ({first_line(error)})") from None
+        raw = (table.schema.metadata or {}).get(METADATA_KEY)
+        try:
+            meta = json.loads(raw) if raw else {}
+        except json.JSONDecodeError:
+            raise DataError(f"{path}: metadata key 'testbed' is not valid JSON") from None
+        frame = table.to_pandas()
+        validate_frame(frame, str(path))
+        return cls.from_rows(frame[list(COLUMNS)].to_numpy(dtype=float), meta)
+
+
+def write_parquet(path: str | Path, frame: pd.DataFrame, meta: dict[str, Any]) -> Path:
+    """Write ``frame`` (without its index) atomically as a zstd-compressed Parquet file with ``meta`` as JSON
+    in the schema metadata under ``METADATA_KEY``; returns the path."""
+    path = Path(path)
+    table = pa.Table.from_pandas(frame, preserve_index=False)
+    metadata = dict(table.schema.metadata or {})
+    metadata.pop(b"pandas", None)
+    metadata[METADATA_KEY] = json.dumps(meta, sort_keys=True).encode()
+    table = table.replace_schema_metadata(metadata)
+    write_atomic(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+    return path
+
+
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """The ``METADATA_KEY`` JSON of a Parquet file written by ``write_parquet`` ({} if it has none).
+
+    Raises:
+        DataError: the file is missing or unreadable, or its metadata is not a JSON object.
+    """
+    path = Path(path)
+    try:
+        schema = pq.read_schema(path)
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such file") from None
+    except (OSError, pa.ArrowException) as error:
+        raise DataError(f"{path}: not a readable Parquet file ({first_line(error)})") from None
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    try:
+        meta = json.loads(raw) if raw else {}
+    except json.JSONDecodeError:
+        raise DataError(f"{path}: metadata key 'testbed' is not valid JSON") from None
+    if not isinstance(meta, dict):
+        raise DataError(f"{path}: metadata key 'testbed' must be a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def validate_frame(frame: pd.DataFrame, source: str) -> None:
+    """Check a run table's schema and values.
+
+    Raises:
+        DataError: ``"<source>: column '<c>': <problem>"`` for the first problem found.
+    """
+    for column in COLUMNS:
+        if column not in frame.columns:
+            raise DataError(f"{source}: column {column!r}: missing (expected columns {', '.join(COLUMNS)})")
+        if frame[column].dtype != np.float64:
+            raise DataError(f"{source}: column {column!r}: dtype {frame[column].dtype}, expected float64")
+        values = frame[column].to_numpy()
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise DataError(f"{source}: column {column!r}: non-finite value {values[row]} at row {row}")
+    if len(frame) < 2:
+        raise DataError(f"{source}: column 't': {len(frame)} rows, expected at least 2")
+    steps = np.diff(frame["t"].to_numpy())
+    if not np.all(steps > 0):
+        row = int(np.argmax(steps <= 0)) + 1
+        raise DataError(f"{source}: column 't': not strictly increasing at row {row}")
+    if np.abs(steps - steps[0]).max() > 1e-6 * steps[0]:
+        row = int(np.argmax(np.abs(steps - steps[0]) > 1e-6 * steps[0])) + 1
+        raise DataError(
+            f"{source}: column 't': inconsistent sample rate at row {row} "
+            f"(step {steps[row - 1]:.6g} s, expected {steps[0]:.6g} s)"
+        )

@@ -1,0 +1,391 @@
+"""Scripted maneuvers (DESIGN.md §4, Table 1 of the paper) and the drivers that perform them.
+
+A maneuver is a frozen, validated parameter set; ``driver(seed, control_period)`` returns a fresh
+``Driver`` whose ``command(k, state)`` gives the inputs (tau, delta_cmd) for control step k from the
+state at its start. Open-loop maneuvers ignore the state; the eight's driver closes the loop around a
+figure-eight track with human-like imperfections. Turn direction: ``"ccw"`` turns left (delta > 0) first,
+``"cw"`` right. ``MANEUVERS`` registers every maneuver by name; ``make_maneuver`` builds one from a
+mapping (CLI ``K=V`` pairs or a TOML table), refusing unknown keys and out-of-range values.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+import pandas as pd
+
+from testbed.car import vehicle
+from testbed.config import from_mapping
+from testbed.driving import tracks
+from testbed.errors import ConfigError, InputError, first_line
+from testbed.plants.base import State
+
+DIRECTIONS = ("ccw", "cw")
+
+
+class Driver(Protocol):
+    """Gives the inputs of each control step."""
+
+    def command(self, k: int, state: State) -> tuple[float, float]:
+        """(tau, delta_cmd) for control step ``k`` (time k * period), given the state at its start."""
+        ...
+
+
+class _OpenLoop:
+    """A driver that plays ``profile(t)``, t = k * period, whatever the state."""
+
+    def __init__(self, profile: Any, period: float):
+        self._profile = profile
+        self._period = period
+
+    def command(self, k: int, state: State) -> tuple[float, float]:
+        return self._profile(k * self._period)
+
+
+def _check_range(name: str, value: float, lo: float, hi: float, *, open_lo: bool = False) -> None:
+    ok = (lo < value if open_lo else lo <= value) and value <= hi
+    if not (math.isfinite(value) and ok):
+        bracket = "(" if open_lo else "["
+        raise ConfigError(f"{name!r} must be in {bracket}{lo}, {hi}], got {value}")
+
+
+def _check_direction(direction: str) -> float:
+    if direction not in DIRECTIONS:
+        raise ConfigError(f"'direction' must be one of {', '.join(DIRECTIONS)}, got {direction!r}")
+    return 1.0 if direction == "ccw" else -1.0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Maneuver:
+    """Base of every maneuver: a constant throttle and where the run starts."""
+
+    name: ClassVar[str]
+    tau: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_range("tau", self.tau, -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
+
+    def initial_pose(self) -> tuple[float, float, float]:
+        """(x, y, theta) the run starts at, at rest, [m, m, rad]."""
+        return 0.0, 0.0, 0.0
+
+    def default_duration(self) -> float:
+        """A duration that shows the maneuver's character, s."""
+        return 20.0
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        """A fresh driver for one run."""
+        raise NotImplementedError
+
+    def to_dict(self) -> dict[str, Any]:
+        """Parameters, JSON-ready."""
+        return dataclasses.asdict(self)
+
+    def _speed(self) -> float:
+        """Steady-state speed of the table at this throttle, m/s."""
+        return max(float(vehicle.SpeedMap().speed(abs(self.tau))), 1e-3)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Straight(Maneuver):
+    """Constant throttle, zero steer (gives the tau -> v map)."""
+
+    name = "straight"
+
+    def default_duration(self) -> float:
+        return 10.0
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        return _OpenLoop(lambda t: (self.tau, 0.0), control_period)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Skidpad(Maneuver):
+    """Constant throttle and steering: a circle of radius about L / tan(delta)."""
+
+    name = "skidpad"
+    delta: float = 0.3142
+    direction: str = "ccw"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD)
+        _check_direction(self.direction)
+
+    def default_duration(self) -> float:
+        """One full circle at the table speed plus 3 s to settle, at most 120 s."""
+        if self.delta == 0.0:
+            return 20.0
+        return min(120.0, 2 * math.pi * vehicle.kinematic_radius(self.delta) / self._speed() + 3.0)
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        delta = _check_direction(self.direction) * self.delta
+        return _OpenLoop(lambda t: (self.tau, delta), control_period)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Slalom(Maneuver):
+    """The paper's slalom: delta = delta_lim * sin(pi/2 + w t) after an optional straight lead-in."""
+
+    name = "slalom"
+    delta: float = 0.3142
+    direction: str = "ccw"
+    frequency_radps: float = 1.0
+    lead_in_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD)
+        _check_direction(self.direction)
+        _check_range("frequency_radps", self.frequency_radps, 0.0, 20.0, open_lo=True)
+        _check_range("lead_in_s", self.lead_in_s, 0.0, 600.0)
+
+    def default_duration(self) -> float:
+        """Four periods after the lead-in."""
+        return self.lead_in_s + 4 * 2 * math.pi / self.frequency_radps
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        amplitude = _check_direction(self.direction) * self.delta
+
+        def profile(t: float) -> tuple[float, float]:
+            if t < self.lead_in_s:
+                return self.tau, 0.0
+            return self.tau, amplitude * math.sin(math.pi / 2 + self.frequency_radps * (t - self.lead_in_s))
+
+        return _OpenLoop(profile, control_period)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RampSteer(Maneuver):
+    """AutoDRIVE's slow steer ramp: straight lead-in, then delta ramps at ``rate_radps`` to ``delta``, held."""
+
+    name = "ramp-steer"
+    delta: float = vehicle.STEER_MAX_RAD
+    direction: str = "ccw"
+    rate_radps: float = 0.006
+    lead_in_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD)
+        _check_direction(self.direction)
+        _check_range("rate_radps", self.rate_radps, 0.0, vehicle.STEER_SLEW_RADPS, open_lo=True)
+        _check_range("lead_in_s", self.lead_in_s, 0.0, 600.0)
+
+    def default_duration(self) -> float:
+        """Lead-in, the ramp, and 3 s at the final angle."""
+        return self.lead_in_s + self.delta / self.rate_radps + 3.0
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        sign = _check_direction(self.direction)
+
+        def profile(t: float) -> tuple[float, float]:
+            return self.tau, sign * min(self.delta, self.rate_radps * max(0.0, t - self.lead_in_s))
+
+        return _OpenLoop(profile, control_period)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Fishhook(Maneuver):
+    """NHTSA-shaped fishhook: lead-in, steer to +delta, dwell, counter-steer to -delta, hold."""
+
+    name = "fishhook"
+    delta: float = vehicle.STEER_MAX_RAD
+    direction: str = "ccw"
+    steer_rate_radps: float = 3.0
+    dwell_s: float = 0.25
+    lead_in_s: float = 2.0
+    hold_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD, open_lo=True)
+        _check_direction(self.direction)
+        _check_range("steer_rate_radps", self.steer_rate_radps, 0.0, 100.0, open_lo=True)
+        for name in ("dwell_s", "lead_in_s", "hold_s"):
+            _check_range(name, getattr(self, name), 0.0, 600.0)
+
+    def default_duration(self) -> float:
+        return self.lead_in_s + 3 * self.delta / self.steer_rate_radps + self.dwell_s + self.hold_s
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        sign = _check_direction(self.direction)
+        ramp = self.delta / self.steer_rate_radps
+        t1 = self.lead_in_s + ramp  # at +delta
+        t2 = t1 + self.dwell_s  # dwell ends
+        t3 = t2 + 2 * ramp  # at -delta
+
+        def profile(t: float) -> tuple[float, float]:
+            if t < self.lead_in_s:
+                angle = 0.0
+            elif t < t1:
+                angle = self.steer_rate_radps * (t - self.lead_in_s)
+            elif t < t2:
+                angle = self.delta
+            elif t < t3:
+                angle = self.delta - self.steer_rate_radps * (t - t2)
+            else:
+                angle = -self.delta
+            return self.tau, sign * angle
+
+        return _OpenLoop(profile, control_period)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Eight(Maneuver):
+    """A scripted human driving the figure-eight track (``tracks.figure_eight``) at constant throttle.
+
+    Steering: curvature feedforward atan(L kappa) plus feedback on the lateral and heading errors to
+    the track's nearest point (spatial natural frequency ``gain_per_m``, damping 0.8, the same at every
+    speed); the driver reacts ``reaction_s`` late and adds band-limited noise (first-order low-pass of
+    white noise, standard deviation ``noise_rad``, corner ``noise_hz``), seeded per run, so repeated laps
+    differ slightly but stay on the track.
+    """
+
+    name = "eight"
+    tau: float = 0.6
+    direction: str = "ccw"
+    lobe_m: float = 1.0
+    laps: float = 1.1
+    reaction_s: float = 0.15
+    noise_rad: float = 0.02
+    noise_hz: float = 0.5
+    gain_per_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
+        _check_direction(self.direction)
+        _check_range("lobe_m", self.lobe_m, 0.3, 20.0)
+        _check_range("laps", self.laps, 0.0, 100.0, open_lo=True)
+        _check_range("reaction_s", self.reaction_s, 0.0, 2.0)
+        _check_range("noise_rad", self.noise_rad, 0.0, 0.2)
+        _check_range("noise_hz", self.noise_hz, 0.0, 15.0, open_lo=True)
+        _check_range("gain_per_m", self.gain_per_m, 0.0, 50.0, open_lo=True)
+
+    def track(self) -> tracks.Track:
+        """The track this eight follows."""
+        return tracks.figure_eight(lobe_m=self.lobe_m, mirror=self.direction == "cw")
+
+    def initial_pose(self) -> tuple[float, float, float]:
+        return tracks.EIGHT_START
+
+    def default_duration(self) -> float:
+        """``laps`` laps at the table speed, plus the launch."""
+        return self.laps * 5.2441 * self.lobe_m / self._speed() + 1.0
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        return _EightDriver(self, np.random.default_rng(seed), control_period)
+
+
+class _EightDriver:
+    def __init__(self, eight: Eight, rng: np.random.Generator, period: float):
+        self._eight = eight
+        self._track = eight.track()
+        self._rng = rng
+        self._index = 0
+        self._k_y = vehicle.WHEELBASE_M * eight.gain_per_m**2
+        self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * vehicle.WHEELBASE_M)
+        self._decay = math.exp(-2 * math.pi * eight.noise_hz * period)
+        self._noise = 0.0
+        self._queue: collections.deque[float] = collections.deque([0.0] * round(eight.reaction_s / period))
+
+    def _nearest(self, x: float, y: float) -> int:
+        """Nearest track point, searched in a window ahead of the last one (the eight crosses itself)."""
+        n = len(self._track.xy)
+        window = (self._index + np.arange(-20, 400)) % n
+        d = ((self._track.xy[window] - (x, y)) ** 2).sum(axis=1)
+        self._index = int(window[np.argmin(d)])
+        return self._index
+
+    def command(self, k: int, state: State) -> tuple[float, float]:
+        track = self._track
+        i = self._nearest(state.x, state.y)
+        heading = track.heading[i]
+        dx, dy = state.x - track.xy[i, 0], state.y - track.xy[i, 1]
+        lateral = -math.sin(heading) * dx + math.cos(heading) * dy  # > 0: left of the track
+        heading_error = math.remainder(state.theta - heading, math.tau)
+        wanted = (
+            math.atan(vehicle.WHEELBASE_M * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
+        )
+        a = self._decay
+        self._noise = a * self._noise + math.sqrt(1 - a * a) * self._eight.noise_rad * self._rng.standard_normal()
+        limit = vehicle.STEER_MAX_RAD
+        self._queue.append(min(max(wanted + self._noise, -limit), limit))  # a hand stops at full lock
+        return self._eight.tau, self._queue.popleft()
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Replay(Maneuver):
+    """Any (t, tau, delta_cmd) sequence from a CSV file, held piecewise-constant and played open-loop."""
+
+    name = "replay"
+    path: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.path:
+            raise ConfigError("'path' must name a CSV file with columns t, tau, delta_cmd")
+        self.table()
+
+    def table(self) -> pd.DataFrame:
+        """The validated inputs table.
+
+        Raises:
+            InputError: missing file, missing column, non-numeric or non-finite value, non-increasing t.
+        """
+        path = Path(self.path)
+        try:
+            frame = pd.read_csv(path)
+        except FileNotFoundError:
+            raise InputError(f"inputs file {path}: no such file") from None
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
+            raise InputError(f"inputs file {path}: not a CSV table ({first_line(error)})") from None
+        for column in ("t", "tau", "delta_cmd"):
+            if column not in frame.columns:
+                raise InputError(f"inputs file {path}: column {column!r}: missing (expected t, tau, delta_cmd)")
+            values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
+            if not np.isfinite(values).all():
+                row = int(np.argmax(~np.isfinite(values)))
+                raise InputError(f"inputs file {path}: column {column!r}: non-numeric or non-finite value at row {row}")
+            frame[column] = values
+        if len(frame) < 1:
+            raise InputError(f"inputs file {path}: no rows")
+        if not (np.diff(frame["t"].to_numpy()) > 0).all() or frame["t"].iloc[0] < 0:
+            raise InputError(f"inputs file {path}: column 't': must start at >= 0 and increase strictly")
+        return frame
+
+    def default_duration(self) -> float:
+        t = self.table()["t"].to_numpy()
+        return float(t[-1] + (t[-1] - t[-2] if len(t) > 1 else 1.0 / 30.0))
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        frame = self.table()
+        times, tau, delta = (frame[c].to_numpy() for c in ("t", "tau", "delta_cmd"))
+
+        def profile(t: float) -> tuple[float, float]:
+            i = max(0, int(np.searchsorted(times, t + 1e-9, side="right")) - 1)
+            return float(tau[i]), float(delta[i])
+
+        return _OpenLoop(profile, control_period)
+
+
+MANEUVERS: Mapping[str, type[Maneuver]] = {
+    m.name: m for m in (Straight, Skidpad, Slalom, RampSteer, Fishhook, Eight, Replay)
+}
+"""Every registered maneuver by name."""
+
+
+def make_maneuver(name: str, params: Mapping[str, Any] | None = None) -> Maneuver:
+    """Build maneuver ``name`` with ``params``.
+
+    Raises:
+        ConfigError: unknown maneuver (the valid ones listed), unknown parameter, wrong type or range.
+    """
+    if name not in MANEUVERS:
+        raise ConfigError(f"unknown maneuver {name!r}; valid maneuvers: {', '.join(MANEUVERS)}")
+    return from_mapping(MANEUVERS[name], dict(params or {}), f"maneuver {name}")

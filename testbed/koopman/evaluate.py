@@ -1,0 +1,287 @@
+"""Open-loop prediction evaluation of identified models on held-out runs (DESIGN.md §6).
+
+From windows sliding over each held-out run (a start every ``stride`` steps), a model predicts the
+state ``h`` seconds ahead from the window's true initial state under the run's recorded inputs. The
+error at the horizon is scored: RMSE over windows of the position error (m), the wrapped heading error
+(rad) and the speed error (m/s). The kinematic bicycle with the tau -> v map and speed lag identified
+from the training runs' straight runs is the reference a user would pick instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from testbed.angles import wrap_angle
+from testbed.data.dataset import Dataset
+from testbed.data.trajectory import Trajectory
+from testbed.errors import ConfigError
+from testbed.koopman.snapshots import prediction_windows
+from testbed.plants.kinematic import BicycleSettings, bicycle_rollout, identify_bicycle
+
+DEFAULT_HORIZONS_S = (0.5, 1.0, 3.0)
+
+
+class Predictor(Protocol):
+    """Anything that predicts many windows at once."""
+
+    def predict_batch(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States (x, y, theta, v, delta), shape ``(w, h + 1, 5)``, from ``x0`` ``(w, 5)`` under ``u`` ``(w, h, 2)``."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True)
+class BicyclePredictor:
+    """The kinematic bicycle as a batch predictor."""
+
+    settings: BicycleSettings
+
+    def predict_batch(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return bicycle_rollout(x0, u, self.settings)
+
+
+@dataclasses.dataclass(frozen=True)
+class HorizonScore:
+    """Prediction errors at one horizon, over all windows."""
+
+    horizon_s: float
+    windows: int
+    pos_rmse_m: float
+    theta_rmse_rad: float
+    v_rmse_mps: float
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "pos_rmse_m": self.pos_rmse_m,
+            "theta_rmse_rad": self.theta_rmse_rad,
+            "v_rmse_mps": self.v_rmse_mps,
+            "windows": self.windows,
+        }
+
+
+def score(
+    predictor: Predictor,
+    runs: Dataset | Sequence[Trajectory],
+    *,
+    horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
+    stride: int = 15,
+) -> dict[float, HorizonScore]:
+    """Open-loop prediction RMSE of ``predictor`` at each horizon over the windows of ``runs``.
+
+    Raises:
+        ConfigError: a non-positive horizon, or one longer than every run.
+    """
+    runs = list(runs)
+    if not runs:
+        raise ConfigError("evaluation needs at least one run")
+    dt = runs[0].dt
+    out = {}
+    for horizon in horizons_s:
+        if not (math.isfinite(horizon) and horizon > 0):
+            raise ConfigError(f"--horizon must be a positive number of seconds, got {horizon}")
+        steps = max(1, round(horizon / dt))
+        batch = prediction_windows(runs, horizon=steps, stride=stride)
+        if len(batch.x0) == 0:
+            raise ConfigError(f"horizon {horizon} s is longer than every evaluation run")
+        e = predictor.predict_batch(batch.x0, batch.u)[:, -1] - batch.truth[:, -1]
+        heading = wrap_angle(e[:, 2])
+        out[float(horizon)] = HorizonScore(
+            horizon_s=float(horizon),
+            windows=len(e),
+            pos_rmse_m=float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))),
+            theta_rmse_rad=float(np.sqrt(np.mean(heading**2))),
+            v_rmse_mps=float(np.sqrt(np.mean(e[:, 3] ** 2))),
+        )
+    return out
+
+
+def score_by_maneuver(
+    predictor: Predictor, dataset: Dataset, *, horizons_s: Sequence[float] = DEFAULT_HORIZONS_S, stride: int = 15
+) -> dict[str, dict[float, HorizonScore]]:
+    """``score`` per maneuver of ``dataset`` (maneuvers whose runs are all shorter than a horizon are skipped)."""
+    out = {}
+    for maneuver in sorted(set(dataset.maneuvers)):
+        subset = dataset.select(maneuvers=maneuver)
+        longest = max(len(r.t) for r in subset) * dataset.dt
+        usable = [h for h in horizons_s if h < longest]
+        if usable:
+            out[maneuver] = score(predictor, subset, horizons_s=usable, stride=stride)
+    return out
+
+
+def horizon_key(horizon: float) -> str:
+    """JSON key of a horizon: ``"0.5"``, ``"1.0"``, ``"3.0"``."""
+    return f"{float(horizon)}"
+
+
+def scores_to_dict(scores: dict[float, HorizonScore]) -> dict[str, Any]:
+    return {horizon_key(h): s.to_dict() for h, s in scores.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelScores:
+    """One model's prediction errors on the held-out runs, overall and per maneuver."""
+
+    name: str
+    source: str
+    overall: dict[float, HorizonScore]
+    by_maneuver: dict[str, dict[float, HorizonScore]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "model": self.source,
+            "horizons": scores_to_dict(self.overall),
+            "by_maneuver": {m: scores_to_dict(s) for m, s in self.by_maneuver.items()},
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """Models and the kinematic-bicycle reference scored on the same held-out runs."""
+
+    models: list[ModelScores]
+    bicycle: ModelScores
+    test_runs: list[str]
+    horizons_s: tuple[float, ...]
+    bicycle_predictor: BicyclePredictor
+    """The reference bicycle, its tau -> v map identified from the training runs."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """DESIGN.md §8's keys for the first model (``model``, ``horizons``, ``bicycle``), then ``models``."""
+        first = self.models[0]
+        return {
+            "model": first.source,
+            "horizons": scores_to_dict(first.overall),
+            "bicycle": scores_to_dict(self.bicycle.overall),
+            "models": [m.to_dict() for m in self.models],
+            "bicycle_by_maneuver": {m: scores_to_dict(s) for m, s in self.bicycle.by_maneuver.items()},
+            "test_runs": self.test_runs,
+        }
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One row per model (bicycle last) and horizon: overall RMSE, JSON/CSV-ready."""
+        out = []
+        for m in [*self.models, self.bicycle]:
+            for h, s in m.overall.items():
+                out.append({"model": m.name, "horizon_s": h, **s.to_dict()})
+        return out
+
+    def to_pandas(self) -> pd.DataFrame:
+        """``rows()`` as a frame: columns ``model, horizon_s, pos_rmse_m, theta_rmse_rad, v_rmse_mps, windows``."""
+        columns = ["model", "horizon_s", "pos_rmse_m", "theta_rmse_rad", "v_rmse_mps", "windows"]
+        return pd.DataFrame(self.rows(), columns=columns)
+
+    def to_csv(self) -> str:
+        """``to_pandas()`` as CSV, numbers to 6 significant digits."""
+        return self.to_pandas().to_csv(index=False, float_format="%.6g", lineterminator="\n")
+
+    def figure_models(self) -> set[str]:
+        """The models worth drawing: the paper's (``lie-paper``), the best with linear inputs and the best
+        overall (by position RMSE at the middle horizon); all of them if there are at most three."""
+        if len(self.models) <= 3:
+            return {m.name for m in self.models}
+        horizon = sorted(self.horizons_s)[len(self.horizons_s) // 2]
+
+        def error(m: ModelScores) -> float:
+            return m.overall[horizon].pos_rmse_m
+
+        chosen = {min(self.models, key=error).name}
+        linear = [m for m in self.models if not m.name.endswith("+bilinear")]
+        if linear:
+            chosen.add(min(linear, key=error).name)
+        chosen |= {m.name for m in self.models if m.name == "lie-paper"}
+        return chosen
+
+    def to_markdown(self) -> str:
+        """Position RMSE (mm), heading RMSE (mrad) and speed RMSE (mm/s) per horizon, best position bold."""
+        hs = self.horizons_s
+        head = (
+            "| model | "
+            + " | ".join(f"pos {h:g} s [mm]" for h in hs)
+            + " | "
+            + " | ".join(f"θ {h:g} s [mrad]" for h in hs)
+            + " | "
+            + " | ".join(f"v {h:g} s [mm/s]" for h in hs)
+            + " |"
+        )
+        rule = "|---" * (1 + 3 * len(hs)) + "|"
+        entries = [*self.models, self.bicycle]
+        best = {h: min(m.overall[h].pos_rmse_m for m in entries) for h in hs}
+        lines = [head, rule]
+        for m in entries:
+            pos = [
+                f"**{m.overall[h].pos_rmse_m * 1e3:.2f}**"
+                if m.overall[h].pos_rmse_m == best[h]
+                else f"{m.overall[h].pos_rmse_m * 1e3:.2f}"
+                for h in hs
+            ]
+            theta = [f"{m.overall[h].theta_rmse_rad * 1e3:.1f}" for h in hs]
+            speed = [f"{m.overall[h].v_rmse_mps * 1e3:.2f}" for h in hs]
+            lines.append(f"| {m.name} | " + " | ".join(pos + theta + speed) + " |")
+        windows = {h: self.bicycle.overall[h].windows for h in hs}
+        lines.append("")
+        lines.append(
+            f"{len(self.test_runs)} held-out runs; windows per horizon: "
+            + ", ".join(f"{h:g} s: {n}" for h, n in windows.items())
+            + "."
+        )
+        return "\n".join(lines) + "\n"
+
+
+def evaluate_models(
+    models: Sequence[tuple[str, str, Predictor]],
+    dataset: Dataset,
+    train_runs: Sequence[str],
+    *,
+    horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
+    stride: int = 15,
+) -> Evaluation:
+    """Score ``models`` ((name, source, predictor)) and the identified bicycle on the runs of ``dataset``
+    not in ``train_runs``; the bicycle's tau -> v map comes from the training runs' straight runs.
+
+    Raises:
+        ConfigError: no held-out runs.
+    """
+    train = set(train_runs)
+    test = dataset.select(run_ids=[r for r in dataset.run_ids if r not in train])
+    if len(test) == 0:
+        raise ConfigError("no held-out runs: every run of DATA was used to fit the model")
+    training = dataset.select(run_ids=[r for r in dataset.run_ids if r in train])
+    bicycle = BicyclePredictor(identify_bicycle(training if len(training) else dataset))
+    horizons = tuple(float(h) for h in horizons_s)
+
+    def scored(name: str, source: str, predictor: Predictor) -> ModelScores:
+        return ModelScores(
+            name,
+            source,
+            score(predictor, test, horizons_s=horizons, stride=stride),
+            score_by_maneuver(predictor, test, horizons_s=horizons, stride=stride),
+        )
+
+    return Evaluation(
+        models=[scored(*m) for m in models],
+        bicycle=scored("kinematic bicycle", "identified tau->v map", bicycle),
+        test_runs=list(test.run_ids),
+        horizons_s=horizons,
+        bicycle_predictor=bicycle,
+    )
+
+
+def example_predictions(
+    predictors: dict[str, Predictor], runs: Sequence[Trajectory], *, horizon_s: float, windows_per_run: int = 4
+) -> dict[str, list[np.ndarray]]:
+    """Predicted (x, y) paths of a few evenly spaced windows per run, for ``figures.prediction_figure``."""
+    out: dict[str, list[np.ndarray]] = {name: [] for name in predictors}
+    for run in runs:
+        steps = max(1, round(horizon_s / run.dt))
+        stride = max(1, (len(run.t) - steps - 1) // windows_per_run)
+        batch = prediction_windows([run], horizon=steps, stride=stride)
+        for name, predictor in predictors.items():
+            out[name].append(predictor.predict_batch(batch.x0, batch.u)[:, :, :2])
+    return out

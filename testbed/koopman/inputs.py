@@ -1,0 +1,94 @@
+"""How the inputs enter a lifted model: as they are, or through the car's input map phi(x, u) (DESIGN.md §7).
+
+``"linear"``: z+ = A z + B u with u = (tau, delta_cmd) (eq. 7 of the paper). ``"bilinear"``:
+z+ = A z + B phi(x, u) with
+
+    phi(x, u) = (tau, delta_cmd, w, tau cos theta, tau sin theta, w v cos theta, w v sin theta),
+    w = v tan(delta_cmd) / L,
+
+the yaw rate the steering command asks for: the products of state and input through which the car's
+kinematics act, which no linear-in-u model can express. phi is defined once (``_phi``) and evaluated on
+arrays (``lift_inputs``, EDMD's fit) or on floats (``phi_one``, an MPC's rollout); ``phi_jacobians``
+gives its derivatives for the LTV-MPC's linearization.
+"""
+
+from __future__ import annotations
+
+import math
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from testbed.car.vehicle import WHEELBASE_M
+
+INPUT_NAMES = ("tau", "delta_cmd")
+"""The inputs u, ``[-, rad]``."""
+INPUT_LIFTINGS = ("linear", "bilinear")
+"""How the inputs enter: ``"linear"`` (u itself) or ``"bilinear"`` (phi(x, u))."""
+BILINEAR_NAMES = (
+    "tau",
+    "delta_cmd",
+    "w_cmd",
+    "tau*cos(theta)",
+    "tau*sin(theta)",
+    "w_cmd*v*cos(theta)",
+    "w_cmd*v*sin(theta)",
+)
+"""Names of the components of phi(x, u)."""
+
+
+def input_names(kind: str) -> tuple[str, ...]:
+    """Names of the (lifted) inputs of input lifting ``kind``."""
+    return INPUT_NAMES if kind == "linear" else BILINEAR_NAMES
+
+
+def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType) -> tuple[Any, ...]:
+    """phi's components from (tau, delta_cmd, theta, v), with ``lib``'s tan, cos and sin (numpy or math)."""
+    w = v * lib.tan(delta_cmd) / WHEELBASE_M
+    c, s = lib.cos(theta), lib.sin(theta)
+    return tau, delta_cmd, w, tau * c, tau * s, w * v * c, w * v * s
+
+
+def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The inputs as the model takes them: ``u`` itself, or phi(x, u).
+
+    Args:
+        kind: ``"linear"`` or ``"bilinear"``.
+        x: states (x, y, theta, v, delta), shape ``(..., 5)``.
+        u: inputs (tau, delta_cmd), shape ``(..., 2)``.
+
+    Returns:
+        shape ``(..., m)`` with m = len(input_names(kind)).
+    """
+    if kind == "linear":
+        return u
+    return np.stack(_phi(u[..., 0], u[..., 1], x[..., 2], x[..., 3], np), axis=-1)
+
+
+def phi_one(tau: float, delta_cmd: float, theta: float, v: float) -> tuple[float, ...]:
+    """phi(x, u) of one state and input, on floats: the 7 components of ``BILINEAR_NAMES``."""
+    return _phi(tau, delta_cmd, theta, v, math)
+
+
+def phi_jacobians(theta: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of phi(x, u) along a trajectory.
+
+    Args:
+        theta: headings, shape ``(H,)``, rad. v: speeds, shape ``(H,)``, m/s.
+        u: inputs (tau, delta_cmd), shape ``(H, 2)``, ``[-, rad]``.
+
+    Returns:
+        (d phi / d(theta, v), d phi / d(tau, delta_cmd)), each of shape ``(H, 7, 2)`` (phi depends on the
+        state through theta and v only).
+    """
+    tau, delta = u[:, 0], u[:, 1]
+    cos, sin = np.cos(theta), np.sin(theta)
+    kappa, dkappa = np.tan(delta) / WHEELBASE_M, 1.0 / (WHEELBASE_M * np.cos(delta) ** 2)
+    w = v * kappa
+    jx, ju = np.zeros((len(tau), 7, 2)), np.zeros((len(tau), 7, 2))
+    jx[:, 3, 0], jx[:, 4, 0], jx[:, 5, 0], jx[:, 6, 0] = -tau * sin, tau * cos, -w * v * sin, w * v * cos
+    jx[:, 2, 1], jx[:, 5, 1], jx[:, 6, 1] = kappa, 2 * w * cos, 2 * w * sin
+    ju[:, 0, 0], ju[:, 3, 0], ju[:, 4, 0] = 1.0, cos, sin
+    ju[:, 1, 1], ju[:, 2, 1], ju[:, 5, 1], ju[:, 6, 1] = 1.0, v * dkappa, v * v * dkappa * cos, v * v * dkappa * sin
+    return jx, ju

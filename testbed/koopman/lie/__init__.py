@@ -1,0 +1,1 @@
+"""Symbolic controllability (Lie brackets) of driftless systems, and the lifting functions it suggests."""

@@ -1,0 +1,1 @@
+"""Lifting dictionaries Psi: the base class, the concrete dictionaries and their registry."""

@@ -1,0 +1,1 @@
+"""Outputs: Rerun recordings (layout, writing, reading back, overlays) and figures."""

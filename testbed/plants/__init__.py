@@ -1,0 +1,1 @@
+"""Plants: the MuJoCo car and the analytic bicycles behind one interface, their registry and calibration."""

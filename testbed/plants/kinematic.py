@@ -1,0 +1,241 @@
+"""The kinematic bicycle behind the ``Plant`` interface, and its identification from straight runs.
+
+The kinematic bicycle (rear-axle reference point) is
+
+    x' = v cos(theta),  y' = v sin(theta),  theta' = v tan(delta) / L,
+    v' = (v_ss(tau) - v) / T_v                              (first-order speed lag),
+
+with v_ss the throttle-to-speed map (DESIGN.md §2 table by default, or one identified from straight
+runs) and delta the steering command, clipped to the steering range and slew-limited exactly as the
+servo does (the angle ramps at the slew rate until it reaches the command). Within a control period
+v(t) and delta(t) are known in closed form, so only (x, y, theta) are integrated, by RK4 substeps.
+``bicycle_rollout`` is the same integration for a batch of runs; ``identify_bicycle`` takes the
+tau -> v map and the speed lag from straight runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable
+from typing import Any, Protocol
+
+import numpy as np
+
+from testbed.car import vehicle
+from testbed.errors import ConfigError
+from testbed.plants.base import Plant, State, rk4_step, validate_reset
+
+RISE_FRACTION = 0.632
+"""The speed lag T_v is the time to this fraction (1 - 1/e) of the steady-state speed from rest."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BicycleSettings:
+    """Settings of the kinematic-bicycle plant.
+
+    Attributes:
+        wheelbase_m: wheelbase L, m.
+        speed_lag_s: time constant T_v of the first-order speed response, s.
+        control_rate_hz: control rate, Hz.
+        substeps: RK4 steps per control period.
+        speed_map_tau: throttle points of the tau -> v_ss map, [-].
+        speed_map_mps: steady-state speeds at ``speed_map_tau``, m/s.
+    """
+
+    wheelbase_m: float = vehicle.WHEELBASE_M
+    speed_lag_s: float = 0.1
+    control_rate_hz: float = 30.0
+    substeps: int = 10
+    speed_map_tau: tuple[float, ...] = tuple(vehicle.SPEED_TABLE_TAU.tolist())
+    speed_map_mps: tuple[float, ...] = tuple(vehicle.SPEED_TABLE_MPS.tolist())
+
+    def __post_init__(self) -> None:
+        for name in ("wheelbase_m", "speed_lag_s", "control_rate_hz"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"bicycle setting {name!r} must be a positive number, got {value!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ConfigError(f"bicycle setting 'substeps' must be an integer >= 1, got {self.substeps!r}")
+        try:
+            self.speed_map()
+        except ValueError as error:
+            raise ConfigError(f"bicycle setting speed_map: {error}") from None
+
+    def speed_map(self) -> vehicle.SpeedMap:
+        """The tau <-> v_ss map of ``speed_map_tau`` and ``speed_map_mps``."""
+        return vehicle.SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
+
+
+class KinematicBicyclePlant(Plant):
+    """The kinematic bicycle with the tau -> v map and a first-order speed lag (module docstring).
+
+    Args:
+        settings: plant settings; defaults if None.
+    """
+
+    name = "kinematic-bicycle"
+    settings_type = BicycleSettings
+
+    def __init__(self, settings: BicycleSettings | None = None):
+        settings = settings or BicycleSettings()
+        super().__init__(settings)
+        self.speed_map = settings.speed_map()
+        self._h = self.control_period / settings.substeps
+        self.reset()
+
+    def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
+        validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
+        self._last_input = (0.0, delta)
+        self._steps = 0
+        self._state = State(0.0, x, y, theta, v, v * math.tan(delta) / self.settings.wheelbase_m, delta)
+        return self._state
+
+    def _advance(self, tau: float, delta_cmd: float) -> State:
+        s = self._state
+        inv_l = 1.0 / self.settings.wheelbase_m
+        v_target = float(self.speed_map.speed(tau))
+        speed, steer = _closed_form(s.v, s.delta, v_target, delta_cmd, self.settings.speed_lag_s)
+
+        def rates(tau_s: float, pose: np.ndarray) -> np.ndarray:
+            v = speed(tau_s)
+            return np.array([v * math.cos(pose[2]), v * math.sin(pose[2]), v * math.tan(steer(tau_s)) * inv_l])
+
+        pose = np.array([s.x, s.y, s.theta])
+        h = self._h
+        for k in range(self.settings.substeps):
+            pose = rk4_step(rates, k * h, pose, h)
+        v, delta = speed(self.control_period), steer(self.control_period)
+        x, y, theta = pose.tolist()
+        return State(self._time(), x, y, theta, v, v * math.tan(delta) * inv_l, delta)
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "speed_map": self.speed_map.to_dict()}
+
+
+def _closed_form(v0: float, delta0: float, v_target: float, delta_cmd: float, lag: float) -> tuple[Any, Any]:
+    """(v(s), delta(s)) over one control period from its start (s in seconds): the first-order speed lag and
+    the steering angle ramping at the slew rate until it reaches the command."""
+    rate = math.copysign(vehicle.STEER_SLEW_RADPS, delta_cmd - delta0)
+    reach = abs(delta_cmd - delta0) / vehicle.STEER_SLEW_RADPS
+
+    def speed(s: float) -> float:
+        return v_target + (v0 - v_target) * math.exp(-s / lag)
+
+    def steer(s: float) -> float:
+        return delta_cmd if s >= reach else delta0 + rate * s
+
+    return speed, steer
+
+
+def bicycle_rollout(initial: np.ndarray, inputs: np.ndarray, settings: BicycleSettings | None = None) -> np.ndarray:
+    """The kinematic-bicycle plant's equations for many runs at once: the same integration as
+    ``KinematicBicyclePlant``, elementwise over the batch.
+
+    Args:
+        initial: initial states (x, y, theta, v, delta), shape ``(w, 5)``, ``[m, m, rad, m/s, rad]``.
+        inputs: (tau, delta_cmd) per control step, shape ``(w, h, 2)``, ``[-, rad]``; saturated here as
+            the plant does.
+        settings: plant settings (wheelbase, speed lag, speed map, rate, substeps); defaults if None.
+
+    Returns:
+        states (x, y, theta, v, delta), shape ``(w, h + 1, 5)``; ``[:, 0]`` is ``initial``.
+    """
+    settings = settings or BicycleSettings()
+    speed_map = settings.speed_map()
+    period = 1.0 / settings.control_rate_hz
+    h = period / settings.substeps
+    inv_l = 1.0 / settings.wheelbase_m
+    lag = settings.speed_lag_s
+    slew = vehicle.STEER_SLEW_RADPS
+    inputs = np.asarray(inputs, dtype=float)
+    tau = np.clip(inputs[..., 0], -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
+    command = np.clip(inputs[..., 1], -vehicle.STEER_MAX_RAD, vehicle.STEER_MAX_RAD)
+    v_targets = speed_map.speed(tau)
+    out = np.empty((inputs.shape[0], inputs.shape[1] + 1, 5))
+    out[:, 0] = initial
+    pose = np.array(initial[:, :3], dtype=float).T  # (3, w): x, y, theta
+    v0, d0 = (np.array(initial[:, i], dtype=float) for i in (3, 4))
+    for k in range(inputs.shape[1]):
+        v_target, d_cmd = v_targets[:, k], command[:, k]
+        rate = np.copysign(slew, d_cmd - d0)
+        reach = np.abs(d_cmd - d0) / slew
+
+        def rates(s: float, y: np.ndarray, v0=v0, d0=d0, v_target=v_target, d_cmd=d_cmd, rate=rate, reach=reach):
+            v = v_target + (v0 - v_target) * math.exp(-s / lag)
+            steer = np.where(s >= reach, d_cmd, d0 + rate * s)
+            return np.stack([v * np.cos(y[2]), v * np.sin(y[2]), v * np.tan(steer) * inv_l])
+
+        for j in range(settings.substeps):
+            pose = rk4_step(rates, j * h, pose, h)
+        v0 = v_target + (v0 - v_target) * math.exp(-period / lag)
+        d0 = np.where(period >= reach, d_cmd, d0 + rate * period)
+        out[:, k + 1] = np.column_stack([pose.T, v0, d0])
+    return out
+
+
+class Run(Protocol):
+    """What ``identify_bicycle`` reads of a logged run (``testbed.data.trajectory.Trajectory`` has it)."""
+
+    t: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
+    meta: dict[str, Any]
+
+    @property
+    def dt(self) -> float: ...
+
+
+def crossing_time(t: np.ndarray, values: np.ndarray, level: float) -> float:
+    """First time ``values`` reaches ``level``, linearly interpolated between samples, s (NaN if never)."""
+    above = np.nonzero(values >= level)[0]
+    if len(above) == 0:
+        return float("nan")
+    k = above[0]
+    if k == 0:
+        return float(t[0])
+    return float(t[k - 1] + (level - values[k - 1]) / (values[k] - values[k - 1]) * (t[k] - t[k - 1]))
+
+
+def identify_bicycle(runs: Iterable[Run], *, control_rate_hz: float | None = None) -> BicycleSettings:
+    """Kinematic-bicycle settings with the tau -> v map and speed lag identified from straight runs.
+
+    For each straight run (maneuver "straight", constant positive throttle, from rest): v_ss is the mean
+    speed over its last 20 %; the lag is the time to ``RISE_FRACTION`` of v_ss (the median over the runs).
+    With no straight runs, the published table and a 0.1 s lag are used.
+
+    Args:
+        runs: logged runs (a ``Dataset`` or trajectories); only the straight ones are used.
+        control_rate_hz: the settings' control rate; default the runs' sample rate.
+
+    Returns:
+        the settings; their ``speed_map_*`` hold the identified points.
+    """
+    points: dict[float, float] = {}
+    lags = []
+    dt = None
+    for run in runs:
+        dt = run.dt
+        if run.meta.get("maneuver") != "straight":
+            continue
+        tau = float(np.median(run.inputs[:, 0]))
+        if tau <= 0:
+            continue
+        v = run.states[:, 3]
+        v_ss = float(v[int(0.8 * len(v)) :].mean())
+        points[round(tau, 6)] = v_ss
+        lag = crossing_time(run.t, v, RISE_FRACTION * v_ss)
+        if math.isfinite(lag) and lag > run.t[0]:
+            lags.append(lag)
+    rate = control_rate_hz or (1.0 / dt if dt else 30.0)
+    if not points:
+        return BicycleSettings(control_rate_hz=rate)
+    taus = sorted(points)
+    speeds = np.maximum.accumulate([points[t] for t in taus])  # a map must increase
+    speeds = speeds + np.arange(len(speeds)) * 1e-9
+    return BicycleSettings(
+        control_rate_hz=rate,
+        speed_lag_s=float(np.median(lags)) if lags else 0.1,
+        speed_map_tau=tuple(taus),
+        speed_map_mps=tuple(float(s) for s in speeds),
+    )

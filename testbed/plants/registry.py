@@ -1,0 +1,76 @@
+"""Every registered plant by name, and ``make_plant`` that builds one with settings applied.
+
+``PRESETS`` names each plant: its type, the preset settings applied over the type's defaults, and a
+description. Settings given to ``make_plant`` (``K=V`` strings or values, as ``--set`` takes them) are
+applied on top of the preset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from testbed.car import vehicle
+from testbed.config import from_mapping
+from testbed.errors import ConfigError
+from testbed.plants.base import Plant
+from testbed.plants.dynamic import DynamicBicyclePlant
+from testbed.plants.kinematic import KinematicBicyclePlant
+from testbed.plants.mujoco import MujocoPlant
+
+PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "nigel": ("nigel", {}, "the calibrated Nigel car in MuJoCo"),
+    "nigel-mu0.2": ("nigel", {"mu": 0.2}, "tire and floor friction 0.2"),
+    "nigel-mu1.0": ("nigel", {"mu": 1.0}, "tire and floor friction 1.0"),
+    "nigel-dt1ms": ("nigel", {"timestep": 0.001}, "physics timestep 1 ms (33 substeps of 1.0101 ms)"),
+    "nigel-dt2ms": ("nigel", {"timestep": 0.002}, "physics timestep 2 ms (17 substeps of 1.96 ms)"),
+    "nigel-dt5ms": ("nigel", {"timestep": 0.005}, "physics timestep 5 ms (7 substeps of 4.76 ms)"),
+    "nigel-cylinder": ("nigel", {"tire": "cylinder"}, "cylinder tires instead of ellipsoids"),
+    "nigel-light": ("nigel", {"mass_kg": 0.8 * vehicle.MASS_KG}, "mass -20 %"),
+    "nigel-heavy": ("nigel", {"mass_kg": 1.2 * vehicle.MASS_KG}, "mass +20 %"),
+    "nigel-suspended": (
+        "nigel",
+        {"suspension_hz": 4.0, "suspension_damping_ratio": 0.5},
+        "sprung chassis on heave, roll and pitch springs: 4 Hz, damping ratio 0.5, +-10 mm travel (1:14 RC)",
+    ),
+    "nigel-fast": (
+        "nigel",
+        {"motor_gain": 11.0 * 0.2406},
+        "a motor 11x stronger: about 2.9 m/s at full throttle, where the tires saturate in turns",
+    ),
+    "kinematic-bicycle": ("kinematic-bicycle", {}, "kinematic bicycle, tau -> v map, first-order speed lag"),
+    "dynamic-bicycle": ("dynamic-bicycle", {}, "dynamic bicycle with linear tires (22.48 N/rad per axle)"),
+}
+"""Registered plants by name: (plant type, preset settings, description). Settings given to
+``make_plant`` are applied on top of the preset."""
+
+
+PLANT_TYPES: Mapping[str, type[Plant]] = {
+    cls.name: cls for cls in (MujocoPlant, KinematicBicyclePlant, DynamicBicyclePlant)
+}
+"""The plant types by name (each preset of ``PRESETS`` builds one of these)."""
+
+
+def parse_settings(plant: str, pairs: Mapping[str, Any]) -> Any:
+    """Settings of registered plant ``plant`` (a ``PRESETS`` name) with ``pairs`` applied over its preset;
+    string values are converted to the field's type.
+
+    Raises:
+        ConfigError: unknown plant, unknown field, or a value of the wrong type or range.
+    """
+    if plant not in PRESETS:
+        raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(PRESETS)}")
+    kind, preset, _ = PRESETS[plant]
+    return from_mapping(PLANT_TYPES[kind].settings_type, {**preset, **pairs}, f"plant {plant}")
+
+
+def make_plant(name: str = "nigel", settings: Mapping[str, Any] | None = None) -> Plant:
+    """Build the registered plant ``name`` with ``settings`` (field: value; strings are converted).
+
+    Raises:
+        ConfigError: unknown plant or invalid settings.
+    """
+    parsed = parse_settings(name, dict(settings or {}))
+    plant = PLANT_TYPES[PRESETS[name][0]](parsed)
+    plant.preset = name
+    return plant

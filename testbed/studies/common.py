@@ -1,0 +1,80 @@
+"""What the studies share: the tracked references, the Koopman fits they reuse, and the keys of tracking runs.
+
+A tracking run's result is reused only when its key still matches: the SHA-256 of the controller (its type,
+full settings and model matrices), the plant (name and settings) and the reference's samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from testbed.control.plan import Controller
+from testbed.data.dataset import Dataset
+from testbed.data.trajectory import Trajectory
+from testbed.errors import ConfigError
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.koopman.lifting.registry import make_dictionary
+from testbed.plants.registry import parse_settings
+
+TRACKED = ("skidpad", "slalom", "eight")
+"""The maneuvers whose held-out runs are tracked (Table 2's)."""
+
+
+def fit_or_reuse(path: Path, lifting: str, inputs: str, train: Dataset, seed: int) -> KoopmanEDMDc:
+    """The model at ``path`` if it has this dictionary and inputs and was fit on exactly ``train``'s runs;
+    else a new fit (ridge by cross-validation, ``seed``), saved to ``path``."""
+    if path.exists():
+        model = KoopmanEDMDc.load(path)
+        same = model.meta()["dictionary"]["name"] == lifting and model.inputs == inputs
+        if same and sorted(model.train_runs_) == sorted(train.run_ids):
+            return model
+    model = KoopmanEDMDc(make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs).fit(train)
+    model.save(path)
+    return model
+
+
+def held_out_references(test: Dataset, per_maneuver: int) -> list[Trajectory]:
+    """Up to ``per_maneuver`` runs of each tracked maneuver (``TRACKED``), spread evenly over the run ids.
+
+    Raises:
+        ConfigError: a tracked maneuver has no run in ``test``.
+    """
+    chosen = []
+    for maneuver in TRACKED:
+        runs = sorted(test.select(maneuvers=maneuver), key=lambda r: r.run_id)
+        if not runs:
+            raise ConfigError(f"no held-out {maneuver} run to track; the campaign needs more {maneuver} runs")
+        picks = np.linspace(0, len(runs) - 1, min(per_maneuver, len(runs))).round().astype(int)
+        chosen += [runs[i] for i in sorted(set(picks))]
+    return chosen
+
+
+def controller_key(controller: Controller, model: KoopmanEDMDc | None) -> str:
+    """SHA-256 of a controller's type and full settings (``describe()``) and its model's matrices (if any)."""
+    digest = hashlib.sha256()
+    digest.update(json.dumps([type(controller).__name__, controller.describe()], sort_keys=True, default=str).encode())
+    if model is not None:
+        for array in (model.A_, model.B_, model.C_):
+            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def run_key(controller: str, reference: Trajectory, plant: str) -> str:
+    """SHA-256 of a ``controller_key``, the plant's name and settings and the reference's samples."""
+    digest = hashlib.sha256()
+    settings = dataclasses.asdict(parse_settings(plant, {}))
+    digest.update(json.dumps([controller, plant, settings], sort_keys=True, default=str).encode())
+    for array in (reference.t, reference.states, reference.inputs):
+        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def tracking_key(controller: Controller, model: KoopmanEDMDc | None, reference: Trajectory, plant: str) -> str:
+    """``run_key(controller_key(controller, model), reference, plant)``: a stored result with another key is
+    stale."""
+    return run_key(controller_key(controller, model), reference, plant)

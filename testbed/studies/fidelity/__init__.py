@@ -1,0 +1,1 @@
+"""Plant fidelity: open loop, closed loop, and the report."""

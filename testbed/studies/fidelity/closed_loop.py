@@ -1,0 +1,368 @@
+"""Plant fidelity, closed loop: models identified on each plant track the same references on every plant.
+
+For every plant P of the set, the campaign (``table1``, or ``quick``) is run on P and the bilinear-input
+``lie`` Koopman EDMDc model is fit on its training split: controller ``koopman@P`` (the LTV-MPC on that
+model). The kinematic-bicycle NMPC is identified once, on the reference plant's training straight runs:
+``bicycle@nigel``. Every controller tracks the same held-out runs of the reference plant (skidpad, slalom
+and eight runs, chosen as ``reproduce`` chooses Table 2's) on every plant of the set.
+
+One tracking run is a *cell*, ``OUT/closed_loop/cells/<controller>/<plant>/<reference>.json`` (its metrics
+and a fingerprint of the controller, plant and reference it was computed from) beside its ``.parquet``; a
+cell whose fingerprint still matches is reused, so an interrupted study resumes. A tracking run whose
+plant diverges is a failed cell (status and error recorded), not a failure of the study.
+
+The matrix: rows are controllers, columns the driven plants, entries the mean over the references of the
+position MSE (x-MSE + y-MSE, m²) and of the wrapped-heading MSE (rad²), per maneuver and over all of them.
+On the diagonal a model drives the plant it was identified on; the off-diagonal loss is the sim-to-sim gap.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from testbed.control.registry import controller_settings, make_controller, track
+from testbed.data.dataset import Dataset, load_dataset
+from testbed.data.trajectory import Trajectory
+from testbed.driving.campaign import run_campaign
+from testbed.driving.spec import load_spec
+from testbed.errors import InputError, PhysicsDivergenceError, SolverError, first_line
+from testbed.files import write_text_atomic
+from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.plants.kinematic import BicycleSettings, identify_bicycle
+from testbed.plants.registry import parse_settings
+from testbed.studies.common import controller_key, fit_or_reuse, held_out_references, run_key
+from testbed.studies.fidelity.cells import Cell, matrix_rows
+
+CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle")
+"""The full study's plants: the car, low friction, the cylinder tires (the largest open-loop divergence) and
+the kinematic bicycle (the NMPC's own model); the dynamic bicycle, which drifts from nigel much as the
+kinematic one does open loop, is left to ``--plants``."""
+QUICK_CLOSED_LOOP_PLANTS = ("nigel", "kinematic-bicycle", "dynamic-bicycle")
+LIFTING = "lie"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrackingController:
+    """A controller of the matrix and what it is made of.
+
+    Attributes:
+        name: ``koopman@<plant>`` or ``bicycle@<plant>``.
+        kind: ``koopman`` (LTV-MPC on a Koopman model) or ``bicycle`` (kinematic-bicycle NMPC).
+        fit_plant: the plant whose data identified it.
+        model_path: the Koopman model's ``.npz`` (None for the NMPC).
+        bicycle: the NMPC's identified bicycle (tau -> v map, speed lag).
+        settings: the controller's settings (``LMPCSettings`` or ``NMPCSettings``).
+        fingerprint: ``testbed.studies.common.controller_key``: the controller's type and full settings (the
+            NMPC's include the identified bicycle) and the model's matrices.
+    """
+
+    name: str
+    kind: str
+    fit_plant: str
+    model_path: str | None
+    bicycle: BicycleSettings
+    settings: Any
+    fingerprint: str
+
+
+def cell_fingerprint(controller: TrackingController, plant: str, reference: Trajectory) -> str:
+    """``testbed.studies.common.run_key`` of the controller's key, the plant and the reference (as
+    ``reproduce`` keys Table 2's tracking runs)."""
+    return run_key(controller.fingerprint, reference, plant)
+
+
+def track_cell(controller: TrackingController, plant: str, reference: Trajectory, folder: str) -> dict[str, Any]:
+    """Worker: track ``reference`` with ``controller`` on ``plant``; writes the cell's ``.parquet`` and ``.json``
+    (last, so that a ``.json`` means a finished cell) under ``folder``; returns ``Cell.to_dict()``."""
+    start = time.perf_counter()
+    base = Path(folder) / controller.name / plant
+    model = KoopmanEDMDc.load(controller.model_path) if controller.model_path else None
+    common = {
+        "controller": controller.name,
+        "plant": plant,
+        "reference": reference.run_id,
+        "maneuver": reference.meta.get("maneuver", "unknown"),
+        "fingerprint": cell_fingerprint(controller, plant, reference),
+    }
+    try:
+        closed = track(
+            controller.kind, model, controller.bicycle, reference, settings=controller.settings, plant_name=plant
+        )
+    except (PhysicsDivergenceError, InputError, SolverError) as error:
+        nan = dict.fromkeys(("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "solve_ms_median"), math.nan)
+        reason = f"{type(error).__name__}: {first_line(error)}"
+        cell = Cell(**common, status="failed", error=reason, **nan, steps=0, fallbacks=0)
+    else:
+        closed.to_parquet(base / f"{reference.run_id}.parquet")
+        metrics, errors = closed.metrics(), closed.errors()
+        cell = Cell(
+            **common,
+            **{k: metrics[k] for k in ("x_mse", "y_mse", "theta_mse", "v_mse", "steps")},
+            status="ok",
+            error=None,
+            max_pos_error_m=float(np.hypot(errors[:, 0], errors[:, 1]).max()),
+            fallbacks=metrics["failures"],
+            solve_ms_median=metrics["solve_ms"]["median"],
+        )
+    settings = make_controller(controller.kind, model, controller.bicycle, controller.settings).describe()
+    values = {**cell.to_dict(), "controller_settings": settings, "wall_s": time.perf_counter() - start}
+    write_text_atomic(base / f"{reference.run_id}.json", json.dumps(values, indent=1))
+    return cell.to_dict()
+
+
+def _finished(path: Path, fingerprint: str) -> Cell | None:
+    """The cell stored at ``path`` (``.json``) if it was computed from ``fingerprint`` and is complete."""
+    if not path.exists():
+        return None
+    try:
+        values = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    if values.get("fingerprint") != fingerprint:
+        return None
+    if values.get("status") == "ok" and not path.with_suffix(".parquet").exists():
+        return None
+    values.pop("wall_s", None)
+    values.pop("controller_settings", None)
+    return Cell.from_dict(values)
+
+
+Progress = Callable[[str], None]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ClosedLoopStudy:
+    """What the closed-loop study did.
+
+    Attributes:
+        plants: driven plants (the matrix's columns); also the plants models were fit on.
+        reference_plant: where the references and the NMPC's identification come from.
+        controllers: the matrix's rows.
+        references: (run id, maneuver) of each reference.
+        campaigns: plant -> {"dir", "runs", "failed"} of its campaign.
+        speed_map_spread: plant -> the largest relative difference of the tau -> v map identified on that
+            plant's training runs from the reference plant's, [-].
+        cells: every tracking run. rows: ``matrix_rows(cells, ...)``.
+        wall_s: seconds this call took (campaigns, fits and tracking that were not reused).
+    """
+
+    plants: tuple[str, ...]
+    reference_plant: str
+    controllers: tuple[TrackingController, ...]
+    references: tuple[tuple[str, str], ...]
+    campaigns: dict[str, dict[str, Any]]
+    speed_map_spread: dict[str, float]
+    cells: tuple[Cell, ...]
+    rows: list[dict[str, Any]]
+    wall_s: float
+
+    def to_pandas(self) -> pd.DataFrame:
+        """The matrix in long form: one row per (controller, driven plant, maneuver), the keys of ``rows``."""
+        return pd.DataFrame(self.rows)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: everything but the cells (they are in ``OUT/closed_loop/cells``)."""
+        nmpc = next(c for c in self.controllers if c.kind == "bicycle")
+        return {
+            "plants": list(self.plants),
+            "reference_plant": self.reference_plant,
+            "controllers": [
+                {"name": c.name, "kind": c.kind, "fit_plant": c.fit_plant, "model": c.model_path}
+                for c in self.controllers
+            ],
+            "references": [{"run_id": r, "maneuver": m} for r, m in self.references],
+            "campaigns": self.campaigns,
+            "bicycle": {
+                "identified_on": nmpc.fit_plant,
+                "speed_map_tau": list(nmpc.bicycle.speed_map_tau),
+                "speed_map_mps": list(nmpc.bicycle.speed_map_mps),
+                "speed_lag_s": nmpc.bicycle.speed_lag_s,
+                "speed_map_spread": self.speed_map_spread,
+            },
+            "rows": self.rows,
+            "wall_s": self.wall_s,
+        }
+
+
+def closed_loop_study(
+    reference_data: Path,
+    out: Path,
+    *,
+    campaign: str,
+    plants: Sequence[str] = CLOSED_LOOP_PLANTS,
+    reference_plant: str = "nigel",
+    references_per_maneuver: int = 3,
+    seed: int = 0,
+    controller_set: Mapping[str, str] | None = None,
+    executor: concurrent.futures.Executor | None = None,
+    progress: Progress | None = None,
+) -> ClosedLoopStudy:
+    """Run (or resume) the closed-loop study into ``out`` (``OUT/closed_loop``).
+
+    Args:
+        reference_data: the reference plant's campaign directory (already run).
+        out: output folder.
+        campaign: the built-in campaign run on every other plant (``table1`` or ``quick``).
+        plants: the plants of the matrix.
+        reference_plant: the plant ``reference_data`` was recorded on.
+        references_per_maneuver: held-out runs tracked per maneuver.
+        seed: seed of the split and of the ridge cross-validation.
+        controller_set: ``--controller-set`` pairs for the controllers (``koopman``: every ``koopman@P``,
+            ``bicycle``: the NMPC; see ``testbed.control.registry.controller_settings``).
+        executor: where campaign runs and tracking runs execute; in this process if None.
+        progress: called with one line per stage, campaign and finished (controller, plant) pair.
+
+    Raises:
+        ConfigError: an unknown plant, or a campaign folder that holds another campaign.
+        RuntimeError: a plant's campaign left no run to fit on.
+    """
+    say = progress or (lambda message: None)
+    start = time.perf_counter()
+    out = Path(out)
+    for plant in (*plants, reference_plant):
+        parse_settings(plant, {})
+    configs = controller_settings(controller_set or {}, ("koopman", "bicycle"))
+    spec = load_spec(campaign)
+    datasets: dict[str, Dataset] = {}
+    campaigns: dict[str, dict[str, Any]] = {}
+    for i, plant in enumerate(dict.fromkeys([reference_plant, *plants])):
+        folder = reference_data if plant == reference_plant else out / plant / "campaign"
+        say(f"      campaign {campaign} on {plant} ({i + 1}/{len(set(plants) | {reference_plant})}) -> {folder}")
+        result = run_campaign(
+            dataclasses.replace(spec, plant=plant), folder, executor=executor, progress=campaign_progress(say)
+        )
+        if not result.succeeded:
+            raise RuntimeError(f"campaign {campaign} on {plant}: every run failed; see {folder / 'manifest.json'}")
+        campaigns[plant] = {"dir": str(folder), "runs": result.runs, "failed": result.failed}
+        datasets[plant] = load_dataset(folder)
+    splits = {plant: data.split(test_fraction=0.2, seed=seed) for plant, data in datasets.items()}
+
+    say(f"      fits: {LIFTING} (bilinear inputs) on each plant's training runs; NMPC on {reference_plant}'s")
+    controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"]) for plant in plants]
+    bicycle = identify_bicycle(splits[reference_plant][0])
+    controllers.append(_bicycle(reference_plant, bicycle, configs["bicycle"]))
+    spread = {plant: _speed_map_spread(identify_bicycle(splits[plant][0]), bicycle) for plant in plants}
+    references = held_out_references(splits[reference_plant][1], references_per_maneuver)
+
+    cells = _track_all(controllers, plants, references, out / "cells", executor, say)
+    rows = matrix_rows(cells, fit_plants={c.name: c.fit_plant for c in controllers}, plants=plants)
+    return ClosedLoopStudy(
+        plants=tuple(plants),
+        reference_plant=reference_plant,
+        controllers=tuple(controllers),
+        references=tuple((r.run_id, r.meta.get("maneuver", "unknown")) for r in references),
+        campaigns=campaigns,
+        speed_map_spread=spread,
+        cells=tuple(cells),
+        rows=rows,
+        wall_s=time.perf_counter() - start,
+    )
+
+
+def campaign_progress(say: Progress) -> Callable[[int, int, int, float], None]:
+    """A ``run_campaign`` progress callback saying, through ``say``, how far it is at every quarter (nothing for a
+    campaign that was already finished)."""
+    reported = {-1}
+
+    def report(done: int, total: int, failed: int, elapsed: float) -> None:
+        quarter = 4 * done // max(total, 1)
+        if elapsed > 0 and quarter not in reported:
+            reported.add(quarter)
+            say(f"        {done}/{total} runs, {failed} failed, {elapsed:.0f} s")
+
+    return report
+
+
+def _koopman(plant: str, out: Path, train: Dataset, seed: int, settings: Any) -> TrackingController:
+    path = out / plant / "koopman.npz"
+    model = fit_or_reuse(path, LIFTING, "bilinear", train, seed)
+    return TrackingController(
+        name=f"koopman@{plant}",
+        kind="koopman",
+        fit_plant=plant,
+        model_path=str(path),
+        bicycle=BicycleSettings(),
+        settings=settings,
+        fingerprint=controller_key(make_controller("koopman", model, None, settings), model),
+    )
+
+
+def _bicycle(plant: str, bicycle: BicycleSettings, settings: Any) -> TrackingController:
+    return TrackingController(
+        name=f"bicycle@{plant}",
+        kind="bicycle",
+        fit_plant=plant,
+        model_path=None,
+        bicycle=bicycle,
+        settings=settings,
+        fingerprint=controller_key(make_controller("bicycle", None, bicycle, settings), None),
+    )
+
+
+def _speed_map_spread(other: BicycleSettings, reference: BicycleSettings) -> float:
+    """The largest relative difference of ``other``'s tau -> v map from ``reference``'s, at its throttles."""
+    tau = np.asarray(reference.speed_map_tau)
+    mine = np.interp(tau, other.speed_map_tau, other.speed_map_mps)
+    return float(np.max(np.abs(mine / np.asarray(reference.speed_map_mps) - 1.0)))
+
+
+def _track_all(
+    controllers: Sequence[TrackingController],
+    plants: Sequence[str],
+    references: Sequence[Trajectory],
+    folder: Path,
+    executor: concurrent.futures.Executor | None,
+    say: Progress,
+) -> list[Cell]:
+    """Every cell, in matrix order: reused from ``folder`` where finished, else tracked (longest first); says
+    each (controller, plant) pair's mean when its last reference finishes."""
+    everything = [(c, p, r) for c in controllers for p in plants for r in references]
+    cells: dict[tuple[str, str, str], Cell] = {}
+    todo = []
+    for c, p, r in everything:
+        found = _finished(folder / c.name / p / f"{r.run_id}.json", cell_fingerprint(c, p, r))
+        if found is None:
+            todo.append((c, p, r))
+        else:
+            cells[(c.name, p, r.run_id)] = found
+    say(
+        f"      tracking: {len(controllers)} controllers x {len(plants)} plants x {len(references)} references "
+        f"({len(cells)} cells reused, {len(todo)} to run)"
+    )
+    todo.sort(key=lambda task: -len(task[2].t) * (2.0 if task[0].kind == "bicycle" else 1.0))
+    left = collections.Counter((c.name, p) for c, p, _ in todo)
+    if executor is None:
+        results: Any = (track_cell(c, p, r, str(folder)) for c, p, r in todo)
+    else:
+        futures = [executor.submit(track_cell, c, p, r, str(folder)) for c, p, r in todo]
+        results = (future.result() for future in concurrent.futures.as_completed(futures))
+    start, pairs, tenths = time.perf_counter(), len(controllers) * len(plants), 0
+    for done, values in enumerate(results, 1):
+        cell = Cell.from_dict(values)
+        cells[(cell.controller, cell.plant, cell.reference)] = cell
+        if 10 * done // len(todo) > tenths and done < len(todo):
+            tenths = 10 * done // len(todo)
+            say(f"        {done}/{len(todo)} tracking runs, {time.perf_counter() - start:.0f} s")
+        pair = (cell.controller, cell.plant)
+        left[pair] -= 1
+        if not left[pair]:
+            group = [x for x in cells.values() if (x.controller, x.plant) == pair]
+            ok = [x for x in group if x.status == "ok"]
+            means = f"{np.mean([x.pos_mse for x in ok]):.2e} m², {np.mean([x.theta_mse for x in ok]):.2e} rad²"
+            say(
+                f"        {cell.controller} on {cell.plant}: {means if ok else 'all failed'}"
+                f"{f', {len(group) - len(ok)} failed' if ok and len(ok) < len(group) else ''} "
+                f"[{pairs - sum(1 for n in left.values() if n)}/{pairs}, {time.perf_counter() - start:.0f} s]"
+            )
+    return [cells[(c.name, p, r.run_id)] for c, p, r in everything]

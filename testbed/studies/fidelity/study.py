@@ -1,0 +1,125 @@
+"""Plant fidelity (DESIGN.md §1): the same inputs and the same controllers on plants of different fidelity.
+
+Open loop (``testbed.studies.fidelity.open_loop``): each held-out run's inputs replayed on every plant.
+Closed loop (``closed_loop``): Koopman models identified on each plant, and the bicycle NMPC, track the same
+references on every plant. ``run_fidelity`` runs both and writes the report (``report``):
+``OUT/fidelity.json``, ``OUT/fidelity.md`` (tables and a summary computed from the numbers), the figures and
+the overlay recordings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from testbed.control.registry import controller_settings
+from testbed.data.dataset import load_dataset
+from testbed.driving.campaign import process_pool, run_campaign
+from testbed.driving.spec import load_spec
+from testbed.errors import ConfigError
+from testbed.plants.registry import PRESETS
+from testbed.studies.fidelity.closed_loop import (
+    CLOSED_LOOP_PLANTS,
+    QUICK_CLOSED_LOOP_PLANTS,
+    campaign_progress,
+    closed_loop_study,
+)
+from testbed.studies.fidelity.open_loop import DEFAULT_PLANTS, open_loop_study
+from testbed.studies.fidelity.report import write_report
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FidelitySettings:
+    """What ``run_fidelity`` does.
+
+    Attributes:
+        out: output folder.
+        quick: the small ``quick`` campaign on every plant, fewer plants, one reference per maneuver (the tests).
+        plants: the closed-loop plants (the matrix's columns and the plants models are fit on); None: the
+            default set, ``CLOSED_LOOP_PLANTS`` (quick: ``QUICK_CLOSED_LOOP_PLANTS``).
+        references_per_maneuver: held-out nigel runs tracked per maneuver (quick: 1).
+        seed: seed of the splits and of the ridge cross-validation.
+        workers: worker processes for campaign runs, replays and tracking runs.
+        controller_set: ``--controller-set`` pairs for the controllers (``koopman`` and ``bicycle``).
+    """
+
+    out: Path = Path("runs/fidelity")
+    quick: bool = False
+    plants: tuple[str, ...] | None = None
+    references_per_maneuver: int = 3
+    seed: int = 0
+    workers: int = 2
+    controller_set: Mapping[str, str] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "controller_set", dict(self.controller_set))
+        controller_settings(self.controller_set, ("koopman", "bicycle"))
+        if self.plants is not None:
+            if not self.plants or len(set(self.plants)) != len(self.plants):
+                raise ConfigError(f"'plants' must be distinct plant names, at least one, got {list(self.plants)}")
+            for plant in self.plants:
+                if plant not in PRESETS:
+                    raise ConfigError(f"'plants': unknown plant {plant!r}; valid plants: {', '.join(PRESETS)}")
+        for name in ("references_per_maneuver", "workers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name!r} must be an integer >= 1, got {value!r}")
+
+    def open_loop_plants(self) -> tuple[str, ...]:
+        """The plants of the open-loop comparison (the reference plant first)."""
+        return (*DEFAULT_PLANTS[:4], "kinematic-bicycle", "dynamic-bicycle") if self.quick else DEFAULT_PLANTS
+
+    def closed_loop_plants(self) -> tuple[str, ...]:
+        """The plants of the closed-loop matrix."""
+        return self.plants or (QUICK_CLOSED_LOOP_PLANTS if self.quick else CLOSED_LOOP_PLANTS)
+
+
+REFERENCE_PLANT = "nigel"
+
+
+def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run (or resume) both halves and write the report; returns the contents of ``OUT/fidelity.json``
+    (``open_loop``, ``closed_loop``, ``summary``) and ``outputs`` (name -> path).
+
+    Raises:
+        ConfigError: a folder under ``out`` holds another campaign.
+        RuntimeError: the reference plant's campaign had failed runs.
+    """
+    start = time.perf_counter()
+
+    def say(message: str) -> None:
+        if progress:
+            progress(message if not message.startswith("[") else f"{message} (at {time.perf_counter() - start:.0f} s)")
+
+    out = Path(settings.out)
+    campaign = "quick" if settings.quick else "table1"
+    plants = settings.open_loop_plants()
+    with process_pool(settings.workers) as pool:
+        say(f"[1/4] campaign {campaign} on {REFERENCE_PLANT} -> {out / 'campaign'}")
+        result = run_campaign(load_spec(campaign), out / "campaign", executor=pool, progress=campaign_progress(say))
+        if result.failed:
+            raise RuntimeError(f"campaign {campaign}: {result.failed} runs failed; see {out / 'campaign'}")
+        _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed)
+        say(f"[2/4] open loop: {len(test)} held-out runs replayed on {len(plants)} plants")
+        table, paths = open_loop_study(
+            list(test), plants=plants, reference_plant=REFERENCE_PLANT, executor=pool, progress=say
+        )
+        closed_plants = settings.closed_loop_plants()
+        say(f"[3/4] closed loop on {', '.join(closed_plants)}")
+        study = closed_loop_study(
+            out / "campaign",
+            out / "closed_loop",
+            campaign=campaign,
+            plants=closed_plants,
+            reference_plant=REFERENCE_PLANT,
+            references_per_maneuver=1 if settings.quick else settings.references_per_maneuver,
+            seed=settings.seed,
+            controller_set=settings.controller_set,
+            executor=pool,
+            progress=say,
+        )
+    say(f"[4/4] tables, figures and recordings -> {out}")
+    return write_report(out, table, paths, test, study)
