@@ -6,7 +6,7 @@
 
   The file holds the car only (no floor), so it can be included in any scene: models/scene.xml adds
   the floor and lights. Variants (friction, mass, timestep, tire shape, motor constants) are built in
-  code by testbed.model.build_spec, never by editing copies of this file.
+  code by testbed.car.variant.build_spec, never by editing copies of this file.
 
   Body frame: origin at the rear-axle centre, x forward, y left, z up; at rest the origin sits one
   wheel radius (0.0325 m) above the floor.
@@ -128,7 +128,7 @@
     <!-- Steering servo. ctrl is the commanded steering rate (rad/s), limited to the servo's slew
          rate 5.51 rad/s; the actuator state (act) integrates it into the servo's target angle,
          limited to the steering range 0.5236 rad; a PD servo (kp 20, critically damped with the
-         link's armature) holds the steering link on that target. testbed.model.CarRig turns a steering
+         link's armature) holds the steering link on that target. testbed.car.rig.CarRig turns a steering
          command delta_cmd into ctrl once per control step. -->
     <general name="steering_servo" joint="steer" ctrlrange="-5.51 5.51" dyntype="integrator"
              actlimited="true" actrange="-0.5236 0.5236" gaintype="fixed" gainprm="20"

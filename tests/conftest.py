@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from testbed import MujocoPlant, Plant
+from testbed.cli.main import main
 
 
 def drive(plant: Plant, inputs: np.ndarray) -> np.ndarray:
@@ -22,3 +27,30 @@ def constant(tau: float, delta: float, seconds: float, rate_hz: float = 30.0) ->
 def nigel() -> MujocoPlant:
     """The default MuJoCo plant (reset it before use)."""
     return MujocoPlant()
+
+
+ExitTwo = Callable[..., str]
+
+
+@pytest.fixture
+def exits_2(capsys: pytest.CaptureFixture[str]) -> ExitTwo:
+    """``exits_2(argv, *needles, cwd=None)``: run ``testbed ARGV`` (in this process, in folder ``cwd``) and check
+    that it exits with status 2 and one line on stderr that holds every needle, with nothing on stdout; returns
+    that line. An uncaught exception (what would be a traceback) fails the test."""
+
+    def check(argv: list[str], *needles: str, cwd: Path | None = None) -> str:
+        capsys.readouterr()
+        with contextlib.chdir(cwd) if cwd is not None else contextlib.nullcontext():
+            try:
+                status = main([str(a) for a in argv])
+            except SystemExit as exit:  # argparse's usage errors
+                status = exit.code
+        out, err = capsys.readouterr()
+        assert status == 2, f"exit status {status}; stderr: {err}"
+        assert len(err.strip().splitlines()) == 1, err
+        for needle in needles:
+            assert needle in err, err
+        assert out == "", out
+        return err.strip()
+
+    return check

@@ -70,9 +70,5 @@ def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixtu
         (["frobnicate"], "invalid choice: 'frobnicate'"),
     ],
 )
-def test_bad_input_exits_2_with_one_line(argv: list[str], needle: str) -> None:
-    out = subprocess.run([sys.executable, "-m", "testbed.cli", *argv], capture_output=True, text=True)
-    assert out.returncode == 2
-    assert needle in out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
-    assert "Traceback" not in out.stderr and out.stdout == ""
+def test_bad_input_exits_2_with_one_line(argv: list[str], needle: str, exits_2) -> None:
+    exits_2(argv, needle)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,16 +13,6 @@ import pytest
 
 from testbed import Trajectory
 from testbed.cli import main as cli
-
-
-def _run(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "testbed.cli", *argv], capture_output=True, text=True)
-
-
-def _one_line_error(out: subprocess.CompletedProcess, needle: str) -> None:
-    assert out.returncode == 2, out.stderr
-    assert needle in out.stderr, out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
 
 
 @pytest.fixture(scope="module")
@@ -97,11 +85,11 @@ def _damage(source: Path, folder: Path, how: str) -> Path:
         ("int-time", "column 't': dtype int64, expected float64"),
     ],
 )
-def test_damaged_parquet_exits_2_naming_file_and_column(run_file: Path, tmp_path: Path, how: str, needle: str) -> None:
+def test_damaged_parquet_exits_2_naming_file_and_column(
+    run_file: Path, tmp_path: Path, how: str, needle: str, exits_2
+) -> None:
     damaged = _damage(run_file, tmp_path, how)
-    out = _run("dataset", str(damaged))
-    _one_line_error(out, needle)
-    assert str(damaged) in out.stderr
+    exits_2(["dataset", damaged], needle, str(damaged))
 
 
 @pytest.mark.parametrize(
@@ -122,7 +110,7 @@ def test_damaged_parquet_exits_2_naming_file_and_column(run_file: Path, tmp_path
         (["dataset", "no/such/dir"], "no/such/dir"),
     ],
 )
-def test_bad_simulate_and_dataset_input_exits_2(argv: list[str], needle: str, tmp_path: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "testbed.cli", *argv], capture_output=True, text=True, cwd=tmp_path)
-    _one_line_error(out, needle)
+def test_bad_simulate_and_dataset_input_exits_2(argv: list[str], needle: str, tmp_path: Path, exits_2) -> None:
+    exits_2(argv, needle, cwd=tmp_path)
+    assert list(tmp_path.iterdir()) == [], "nothing written"
     assert not list(tmp_path.iterdir()), "nothing is written on bad input"

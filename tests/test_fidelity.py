@@ -25,7 +25,8 @@ from testbed.studies.common import TRACKED
 from testbed.studies.fidelity.cells import ALL, Cell, matrix_rows
 from testbed.studies.fidelity.closed_loop import QUICK_CLOSED_LOOP_PLANTS, closed_loop_study
 from testbed.studies.fidelity.open_loop import Divergence, divergence, replay
-from testbed.studies.fidelity.report import matrix_markdown, summarize
+from testbed.studies.fidelity.report import matrix_markdown
+from testbed.studies.fidelity.summary import findings, summarize
 
 CONTROLLERS = [*(f"koopman@{p}" for p in QUICK_CLOSED_LOOP_PLANTS), "bicycle@nigel"]
 
@@ -224,58 +225,63 @@ def test_matrix_rows_average_per_maneuver_and_overall_and_skip_failures() -> Non
     assert rows[("b", "skidpad")]["n_references"] == 0
 
 
-def test_summary_names_the_largest_gap_the_nmpc_and_the_failures() -> None:
+def _by_key(found: list) -> dict:
+    return {f.key: f.values for f in found}
+
+
+def test_findings_name_the_largest_gap_the_nmpc_and_the_failures() -> None:
     rows = matrix_rows(_made_up(), fit_plants=FIT, plants=["a", "b"])
-    open_loop = [
-        Divergence(
-            plant=p, pos_error_1s_m=0, pos_error_5s_m=0, pos_error_end_m=e, theta_rmse_rad=0, v_rmse_mps=0, runs=1
-        )
-        for p, e in (("a", 0.0), ("b", 0.05))
-    ]
-    said = summarize(open_loop, rows, reference_plant="a", spread={"a": 0.0, "b": 0.031})
-    text = " ".join(said)
-    assert "take b furthest from a (50 mm" in text
-    assert "1.0e-08 (a) to 4.0e-08 m² (b)" in text
-    assert "koopman@a driving b tracks to 1.0e-06 m², ×25 the 4.0e-08 m² of b's own model" in text
-    assert "Where the model was identified matters more than the driven plant: the best Koopman model on each " in text
-    assert "plant tracks to 1.0e-08 m² (a) to 4.0e-08 m² (b), ×4," in text
-    assert "the Koopman models differ by ×14 (median over the plants; at most ×25)" in text
-    assert "another plant tracks to ×14 its position MSE (median over the 2 off-diagonal cells; ×2 to ×25)" in text
-    assert "koopman@a tracks to 1.0e-08 m² on a and to 1.0e-06 m² on b (×100 its value on a); against" in text
-    assert "against each plant's own model that is ×25 on b." in text
-    assert "beats the driven plant's own Koopman model on 1 of 2 plants (b)" in text
-    assert "at most 3.1 % (b)" in text
-    assert "None of the 12 tracking runs failed" in text
+    open_loop = [_divergence("a", 0.0), _divergence("b", 0.05)]
+    found = findings(open_loop, rows, reference_plant="a", spread={"a": 0.0, "b": 0.031})
+    values = _by_key(found)
+    assert values["open_loop_extremes"]["furthest"] == "b" and values["open_loop_extremes"]["furthest_m"] == 0.05
+    assert (values["own_plant"]["best"], values["own_plant"]["worst"]) == ("a", "b")
+    assert values["own_plant"]["best_mse"] == pytest.approx(1e-8) and values["own_plant"]["worst_mse"] == pytest.approx(
+        4e-8
+    )
+    gap = values["largest_gap_pos_mse"]
+    assert (gap["model_of"], gap["driving"]) == ("a", "b") and gap["ratio"] == pytest.approx(25)
+    # the best model on b (4e-8) is 4x the best on a (1e-8); on one plant the models differ by x2 and x25: median x14
+    plant_or_model = values["plant_or_model"]
+    assert not plant_or_model["plant_matters_more"]
+    assert plant_or_model["plant_ratio"] == pytest.approx(4) and plant_or_model["model_ratio"] == pytest.approx(13.5)
+    off = values["off_diagonal"]
+    assert off["cells"] == 2 and (off["min_ratio"], off["max_ratio"]) == (pytest.approx(2), pytest.approx(25))
+    assert values["reference_model"]["against_own_models"] == {"b": pytest.approx(25)}
+    assert values["nmpc"]["beats_own_koopman_on"] == ["b"] and values["nmpc"]["compared"] == ["a", "b"]
+    assert values["nmpc_identification"] == {"largest_spread": 0.031, "plant": "b"}
+    assert values["failures"]["runs"] == 12 and values["failures"]["failed"] == 0
+    assert summarize(open_loop, rows, reference_plant="a", spread={"a": 0.0, "b": 0.031}) == [f.text for f in found]
+    for finding in found:  # each sentence states the names it rests on
+        names = [v for v in finding.values.values() if isinstance(v, str)]
+        assert all(name in finding.text for name in names), finding
     moved = ("koopman@a", "b")  # now 5e-8 on b: near b's own 4e-8, while b stays 4x harder than a
     closer = [
         dataclasses.replace(c, x_mse=2.5e-8, y_mse=2.5e-8) if (c.controller, c.plant) == moved else c
         for c in _made_up()
     ]
-    said = summarize(open_loop, matrix_rows(closer, fit_plants=FIT, plants=["a", "b"]), reference_plant="a")
-    assert "The driven plant matters more than where the model was identified: " in " ".join(said)
+    values = _by_key(findings(open_loop, matrix_rows(closer, fit_plants=FIT, plants=["a", "b"]), reference_plant="a"))
+    assert values["plant_or_model"]["plant_matters_more"]
     failed = [*_made_up()[:-1], _cell("bicycle@a", "b", "slalom", math.nan, status="failed", error="x")]
-    said = summarize(open_loop, matrix_rows(failed, fit_plants=FIT, plants=["a", "b"]), reference_plant="a")
-    assert "1 of 12 tracking runs failed and 0 lost the car" in " ".join(said) and "bicycle@a on b" in said[-1]
+    values = _by_key(findings(open_loop, matrix_rows(failed, fit_plants=FIT, plants=["a", "b"]), reference_plant="a"))
+    assert values["failures"] == {"runs": 12, "failed": 1, "lost": 0, "where": ["bicycle@a on b"]}
 
 
-def test_summary_says_whether_open_and_closed_loop_rank_the_plants_alike() -> None:
+def test_findings_say_whether_open_and_closed_loop_rank_the_plants_alike() -> None:
     plants = ["ref", "p", "q", "r"]
     cells = [_cell("koopman@ref", p, "skidpad", pos) for p, pos in zip(plants, (1e-8, 2e-8, 3e-8, 4e-8), strict=True)]
     rows = matrix_rows(cells, fit_plants={"koopman@ref": "ref"}, plants=plants)
 
-    def divergences(ends: tuple[float, ...]) -> list[Divergence]:
-        return [
-            Divergence(
-                plant=p, pos_error_1s_m=0, pos_error_5s_m=0, pos_error_end_m=e, theta_rmse_rad=0, v_rmse_mps=0, runs=1
-            )
-            for p, e in zip(plants, (0.0, *ends), strict=True)
-        ]
+    def ranks(ends: tuple[float, ...]) -> dict:
+        divergences = [_divergence(p, e) for p, e in zip(plants, (0.0, *ends), strict=True)]
+        return _by_key(findings(divergences, rows, reference_plant="ref"))["rank_agreement"]
 
-    alike = " ".join(summarize(divergences((0.01, 0.02, 0.03)), rows, reference_plant="ref"))
-    assert "agree on how the 3 other plants rank (Spearman rho = 1.00" in alike
-    assert "(r, 30 mm) is also where the loop loses most (r)" in alike
-    opposite = " ".join(summarize(divergences((0.03, 0.02, 0.01)), rows, reference_plant="ref"))
-    assert "do not agree" in opposite and "rho = -1.00" in opposite and "(p, 30 mm) is not where" in opposite
+    alike = ranks((0.01, 0.02, 0.03))
+    assert alike["rho"] == pytest.approx(1.0) and alike["plants"] == 3
+    assert alike["drifts_furthest"] == alike["loses_most"] == "r"
+    opposite = ranks((0.03, 0.02, 0.01))
+    assert opposite["rho"] == pytest.approx(-1.0)
+    assert (opposite["drifts_furthest"], opposite["loses_most"]) == ("p", "r")
 
 
 def test_matrix_markdown_has_every_cell_bold_diagonal_and_failures() -> None:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -102,37 +100,30 @@ def test_lifting_lists_and_derives(capsys) -> None:
     assert "det[g1 g2 g3 g4] = -1/(L**2*cos(delta)**4)" in text
 
 
-def _one_line_error(argv: list[str], needle: str, cwd: Path | None = None) -> None:
-    out = subprocess.run([sys.executable, "-m", "testbed.cli", *argv], capture_output=True, text=True, cwd=cwd)
-    assert out.returncode == 2, out.stderr
-    assert needle in out.stderr, out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
-
-
-def test_unknown_dictionary_lists_the_valid_ones(campaign: Path, tmp_path: Path) -> None:
-    _one_line_error(
+def test_unknown_dictionary_lists_the_valid_ones(campaign: Path, tmp_path: Path, exits_2) -> None:
+    exits_2(
         ["fit", str(campaign), "--lifting", "fourier", "--out", str(tmp_path / "m.npz")],
         "unknown lifting dictionary 'fourier'; valid dictionaries: identity, lie, lie-paper, lie-tower",
     )
     assert not (tmp_path / "m.npz").exists()
 
 
-def test_damaged_model_files_are_refused(campaign: Path, tmp_path: Path) -> None:
+def test_damaged_model_files_are_refused(campaign: Path, tmp_path: Path, exits_2) -> None:
     good = tmp_path / "good.npz"
     assert cli.main(["fit", str(campaign), "--lifting", "identity", "--ridge", "0", "--out", str(good)]) == 0
     arrays = dict(np.load(good, allow_pickle=False))
     missing = tmp_path / "missing.npz"
     np.savez(missing, **{k: v for k, v in arrays.items() if k != "B"})
-    _one_line_error(["evaluate", str(missing), str(campaign)], "missing array(s) B")
+    exits_2(["evaluate", str(missing), str(campaign)], "missing array(s) B")
     shaped = tmp_path / "shaped.npz"
     np.savez(shaped, **{**arrays, "A": arrays["A"][:, :3]})
-    _one_line_error(["evaluate", str(shaped), str(campaign)], str(shaped))
+    exits_2(["evaluate", str(shaped), str(campaign)], str(shaped))
     pickled = tmp_path / "pickled.npz"
     np.savez(pickled, **{**arrays, "B": np.array([object()], dtype=object)})
-    _one_line_error(["evaluate", str(pickled), str(campaign)], str(pickled))
+    exits_2(["evaluate", str(pickled), str(campaign)], str(pickled))
 
 
-def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Path) -> None:
+def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Path, exits_2) -> None:
     source = next((campaign / "data").glob("slalom*.parquet"))
     bad = tmp_path / "nan" / source.name
     bad.parent.mkdir()
@@ -140,7 +131,7 @@ def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Pat
     values = table.column("theta").to_numpy().copy()
     values[3] = np.nan
     pq.write_table(table.set_column(table.schema.get_field_index("theta"), "theta", pa.array(values)), bad)
-    _one_line_error(
+    exits_2(
         ["fit", str(bad.parent), "--lifting", "lie", "--out", str(tmp_path / "m.npz")],
         f"{bad}: column 'theta': non-finite value nan at row 3",
     )

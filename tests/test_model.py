@@ -8,6 +8,7 @@ import pytest
 
 from testbed import ConfigError, NigelVariant, load_model
 from testbed.car import vehicle
+from testbed.car.rig import CarRig
 from testbed.car.variant import SCENE_XML, TIRE_GEOMS, model_hash, wheel_assembly_mass
 
 VARIANTS = [
@@ -184,3 +185,16 @@ def test_wheel_assembly_mass_is_read_from_the_model() -> None:
     assert wheel_assembly_mass() == pytest.approx(4 * 0.04 + 2 * 0.01 + 0.001, abs=1e-12)
     with pytest.raises(ConfigError, match="mass_kg"):
         NigelVariant(mass_kg=0.9 * wheel_assembly_mass())
+
+
+def test_the_rig_reads_back_by_name_the_state_it_placed() -> None:
+    model = load_model()
+    data = mujoco.MjData(model)
+    rig = CarRig(model)
+    rig.place(model, data, x=0.3, y=-0.2, theta=0.4, v=0.1, delta=0.2)
+    read = rig.read(data)
+    assert (read.x, read.y, read.yaw, read.v, read.delta) == pytest.approx((0.3, -0.2, 0.4, 0.1, 0.2), abs=1e-6)
+    assert read.omega == pytest.approx(0.1 * np.tan(0.2) / vehicle.WHEELBASE_M, rel=1e-6)
+    assert read.v_lateral == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(TypeError):
+        iter(read)  # fields by name only: no positional unpacking
