@@ -1,4 +1,4 @@
-"""`testbed calibrate`: the issue's acceptance figures, the JSON keys of DESIGN.md §8, and bad input."""
+"""`testbed calibrate`: the acceptance figures, the JSON keys of DESIGN.md §8, and bad input."""
 
 from __future__ import annotations
 
@@ -52,9 +52,12 @@ def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixtu
     bicycle = json.loads(capsys.readouterr().out)
     assert bicycle["ackermann_max_error_rad"] is None
     assert bicycle["plant"]["plant"] == "kinematic-bicycle"
+    assert cli.main(["calibrate", "--set", "tire=sphere", "--set", "mu=1.0", "--json"]) == 0
+    sphere = json.loads(capsys.readouterr().out)
+    assert sphere["plant"]["settings"]["tire"] == "sphere" and sphere["plant"]["settings"]["mu"] == 1.0
     assert cli.main(["calibrate", "--set", "tire=sphere", "--set", "mu=1.0"]) == 0
-    text = capsys.readouterr().out
-    assert "calibration of plant nigel" in text and "steady-state speed" in text
+    text = capsys.readouterr().out  # the table prints every measured speed the JSON holds
+    assert all(f"{row['measured_mps']:.5f}" in text for row in sphere["v_ss"])
 
 
 @pytest.mark.parametrize(

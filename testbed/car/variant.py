@@ -226,7 +226,7 @@ def _suspend_chassis(spec: mujoco.MjSpec, variant: NigelVariant) -> None:
     body.inertia = sprung_inertia
 
     gravity = -float(spec.option.gravity[2])
-    w = 2 * math.pi * variant.suspension_hz
+    w = math.tau * variant.suspension_hz
     zeta = variant.suspension_damping_ratio
     travel = variant.suspension_travel_m
     pivot = [cg[0], 0.0, 0.0]  # roll and pitch axes: at axle height, below the sprung CG

@@ -122,7 +122,7 @@ class Skidpad(Maneuver):
         """One full circle at the table speed plus 3 s to settle, at most 120 s."""
         if self.delta == 0.0:
             return 20.0
-        return min(120.0, 2 * math.pi * vehicle.kinematic_radius(self.delta) / self._speed() + 3.0)
+        return min(120.0, math.tau * vehicle.kinematic_radius(self.delta) / self._speed() + 3.0)
 
     def driver(self, seed: int, control_period: float) -> Driver:
         delta = _check_direction(self.direction) * self.delta
@@ -148,7 +148,7 @@ class Slalom(Maneuver):
 
     def default_duration(self) -> float:
         """Four periods after the lead-in."""
-        return self.lead_in_s + 4 * 2 * math.pi / self.frequency_radps
+        return self.lead_in_s + 4 * math.tau / self.frequency_radps
 
     def driver(self, seed: int, control_period: float) -> Driver:
         amplitude = _check_direction(self.direction) * self.delta
@@ -291,7 +291,7 @@ class _EightDriver:
         self._index = 0
         self._k_y = vehicle.WHEELBASE_M * eight.gain_per_m**2
         self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * vehicle.WHEELBASE_M)
-        self._decay = math.exp(-2 * math.pi * eight.noise_hz * period)
+        self._decay = math.exp(-math.tau * eight.noise_hz * period)
         self._noise = 0.0
         self._queue: collections.deque[float] = collections.deque([0.0] * round(eight.reaction_s / period))
 

@@ -61,7 +61,7 @@ def figure_eight(
             start heading, whose first lobe turns right.
         n: number of polyline points.
     """
-    u = 1.5 * math.pi + np.arange(n) * (2 * math.pi / n)
+    u = 1.5 * math.pi + np.arange(n) * (math.tau / n)
     den = 1.0 + np.sin(u) ** 2
     x = lobe_m * np.cos(u) / den
     y = lobe_m * np.sin(u) * np.cos(u) / den
