@@ -9,37 +9,71 @@ with a dictionary from ``make_dictionary``), and controllers tracking held-out r
 
 from __future__ import annotations
 
+import importlib
 import os
+from typing import Any
 
 # dm_control's import picks an OpenGL backend and fails on a machine without a display unless
 # MUJOCO_GL is set; the testbed never renders, so it defaults to none (a user's setting wins).
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
 from testbed._version import __version__
-from testbed.car.variant import NigelVariant, load_model
-from testbed.control.closed_loop import ClosedLoopResult, run_closed_loop
-from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
-from testbed.control.nmpc import BicycleNMPC, NMPCSettings
-from testbed.control.registry import make_controller, track
-from testbed.data.dataset import Dataset, load_dataset, split
-from testbed.data.trajectory import Trajectory
-from testbed.driving.campaign import run_campaign
-from testbed.driving.maneuvers import MANEUVERS, Maneuver, make_maneuver
-from testbed.driving.simulate import simulate
-from testbed.driving.spec import CampaignSpec, load_spec
-from testbed.errors import (
-    ConfigError,
-    DataError,
-    InputError,
-    PhysicsDivergenceError,
-    SolverError,
-)
-from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.koopman.lifting.registry import make_dictionary
-from testbed.plants.base import Plant, State
-from testbed.plants.kinematic import BicycleSettings, KinematicBicyclePlant, identify_bicycle
-from testbed.plants.mujoco import MujocoPlant
-from testbed.plants.registry import PLANT_TYPES, PRESETS, make_plant
+
+_HOMES = {
+    "BicycleNMPC": "testbed.control.nmpc",
+    "ConfigError": "testbed.errors",
+    "DataError": "testbed.errors",
+    "InputError": "testbed.errors",
+    "PhysicsDivergenceError": "testbed.errors",
+    "SolverError": "testbed.errors",
+    "BicycleSettings": "testbed.plants.kinematic",
+    "CampaignSpec": "testbed.driving.spec",
+    "ClosedLoopResult": "testbed.control.closed_loop",
+    "Dataset": "testbed.data.dataset",
+    "KinematicBicyclePlant": "testbed.plants.kinematic",
+    "KoopmanEDMDc": "testbed.koopman.edmd",
+    "KoopmanLMPC": "testbed.control.lmpc",
+    "LMPCSettings": "testbed.control.lmpc",
+    "MANEUVERS": "testbed.driving.maneuvers",
+    "Maneuver": "testbed.driving.maneuvers",
+    "MujocoPlant": "testbed.plants.mujoco",
+    "NMPCSettings": "testbed.control.nmpc",
+    "NigelVariant": "testbed.car.variant",
+    "PLANT_TYPES": "testbed.plants.registry",
+    "PRESETS": "testbed.plants.registry",
+    "Plant": "testbed.plants.base",
+    "State": "testbed.plants.base",
+    "Trajectory": "testbed.data.trajectory",
+    "identify_bicycle": "testbed.plants.kinematic",
+    "load_dataset": "testbed.data.dataset",
+    "load_model": "testbed.car.variant",
+    "load_spec": "testbed.driving.spec",
+    "make_controller": "testbed.control.registry",
+    "make_dictionary": "testbed.koopman.lifting.registry",
+    "make_maneuver": "testbed.driving.maneuvers",
+    "make_plant": "testbed.plants.registry",
+    "run_campaign": "testbed.driving.campaign",
+    "run_closed_loop": "testbed.control.closed_loop",
+    "simulate": "testbed.driving.simulate",
+    "split": "testbed.data.dataset",
+    "track": "testbed.control.registry",
+}
+"""Where each name of the whole-flow API lives; it is imported from there on first use."""
+
+
+def __getattr__(name: str) -> Any:
+    """Import a name of the API from its home on first use, so that ``import testbed`` (and every worker process
+    that unpickles one stage's function) loads only the stages it uses."""
+    if name not in _HOMES:
+        raise AttributeError(f"module 'testbed' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOMES[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
 
 __all__ = [
     "MANEUVERS",

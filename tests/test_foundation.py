@@ -3,13 +3,17 @@ writes, settings from KEY=VALUE pairs (tuple fields included) and the controller
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import testbed
 from testbed.angles import turns_between, unwrap_next, wrap_angle
 from testbed.config import convert, from_mapping, settable_fields, type_name
 from testbed.control.lmpc import LMPCSettings
@@ -95,3 +99,19 @@ def test_controller_set_reaches_every_controller_with_the_field_or_the_one_named
         controller_settings({"alpha": "1.6"}, ("bicycle",))
     with pytest.raises(ConfigError, match="unknown controller 'pid'"):
         controller_settings({}, ("pid",))
+
+
+def test_the_package_namespace_resolves_every_name_from_its_home_on_first_use() -> None:
+    for name in testbed.__all__:
+        value = getattr(testbed, name)
+        if name != "__version__":
+            assert value is getattr(importlib.import_module(testbed._HOMES[name]), name), name
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        _ = testbed.nothing
+    loaded = subprocess.run(
+        [sys.executable, "-c", "import sys, testbed.driving.campaign; print(' '.join(sorted(sys.modules)))"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert "sympy" not in loaded and "osqp" not in loaded and "rerun" not in loaded, "a worker loads what it uses"
