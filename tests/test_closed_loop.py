@@ -65,11 +65,17 @@ def test_table2_is_the_mean_of_the_tracking_runs_it_lists(quick: Path) -> None:
             json.loads((quick / "tracking" / row["controller"] / f"{r}.json").read_text()) for r in row["references"]
         ]
         assert row["n_references"] == len(runs) == 1
+        scored = [m for m in runs if not m["failed"]]
+        assert row["n_failed"] == len(runs) - len(scored)
         for key in ("x_mse", "y_mse", "theta_mse", "v_mse"):
-            assert row[key] == pytest.approx(np.mean([m[key] for m in runs]), rel=1e-12)
-            assert line[key] == pytest.approx(row[key], rel=1e-12)
+            if scored:  # a failed run is counted, never scored
+                assert row[key] == pytest.approx(np.mean([m[key] for m in scored]), rel=1e-12)
+                assert line[key] == pytest.approx(row[key], rel=1e-12)
+            else:
+                assert row[key] is None and np.isnan(line[key])
         assert row["failures"] == sum(m["failures"] for m in runs)
-        assert f"{row['x_mse']:.2e} ({row['paper_x_mse']:.2g})" in markdown
+        shown = "failed" if row["x_mse"] is None else f"{row['x_mse']:.2e}"
+        assert f"{shown} ({row['paper_x_mse']:.2g})" in markdown
         assert row["controller_settings"] == runs[0]["controller_settings"]
 
 

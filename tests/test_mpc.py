@@ -1,4 +1,4 @@
-"""KoopmanLMPC (testbed.mpc): the condensed QP against dynamic programming and the LQR gain, incremental
+"""KoopmanLMPC (testbed.control.lmpc): the condensed QP against dynamic programming and the LQR gain, incremental
 updates against rebuilt QPs, bounds, the failure policy, heading wrap, the bilinear LTV linearization, and
 closed-loop tracking on the kinematic bicycle."""
 
@@ -16,7 +16,8 @@ import scipy.sparse
 
 from testbed import KinematicBicyclePlant, make_maneuver, simulate
 from testbed.control import lmpc as mpc
-from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings, osqp_solve
+from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
+from testbed.control.plan import osqp_solve
 from testbed.errors import ConfigError, InputError
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.inputs import lift_inputs, phi_jacobians

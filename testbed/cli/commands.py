@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,6 +35,7 @@ from testbed.outputs.recording import recording
 from testbed.plants.calibration import calibrate_plant
 from testbed.plants.kinematic import BicycleSettings, identify_bicycle
 from testbed.plants.registry import make_plant
+from testbed.realism.profile import load_profile
 from testbed.studies.fidelity.study import FidelitySettings, run_fidelity
 from testbed.studies.reproduce import ReproduceSettings, reproduce
 
@@ -51,6 +53,23 @@ def parse_assignments(pairs: Sequence[str], option: str = "--set") -> dict[str, 
             raise ConfigError(f"{option} expects KEY=VALUE, got {pair!r}")
         out[key.strip()] = value.strip()
     return out
+
+
+def _offset(text: str | None) -> tuple[float, float, float]:
+    """``--start-offset DX,DY,DTHETA`` as numbers ((0, 0, 0) if not given).
+
+    Raises:
+        ConfigError: not three numbers.
+    """
+    if text is None:
+        return 0.0, 0.0, 0.0
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"--start-offset expects DX,DY,DTHETA (three numbers, m, m, rad), got {text!r}")
+    return values  # type: ignore[return-value]
 
 
 def _say(args: argparse.Namespace) -> Any:
@@ -78,7 +97,8 @@ def simulate_run(args: argparse.Namespace) -> int:
     if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
         raise ConfigError(f"--rrd must name a .rrd file, got {args.rrd!r}")
     run_id = out.stem
-    options = {"duration_s": args.duration, "seed": args.seed, "run_id": run_id}
+    realism = load_profile(args.realism)
+    options = {"duration_s": args.duration, "seed": args.seed, "run_id": run_id, "realism": realism}
     if args.rrd is not None:
         track_xy = maneuver.track().xy if hasattr(maneuver, "track") else None
         with recording(Path(args.rrd), run_id=run_id, track_xy=track_xy) as recorder:
@@ -183,7 +203,10 @@ def evaluate(args: argparse.Namespace) -> int:
 
 def track_run(args: argparse.Namespace) -> int:
     check_controller(args.controller)
-    settings = controller_settings(parse_assignments(args.controller_set, "--controller-set"), [args.controller])
+    realism = load_profile(args.realism)
+    pairs = parse_assignments(args.controller_set, "--controller-set")
+    settings = controller_settings(pairs, [args.controller], realism=realism)
+    offset = _offset(args.start_offset)
     model = KoopmanEDMDc.load(args.model) if args.model else None
     if args.controller in MODEL_INPUTS and model is None:
         raise ConfigError(f"--controller {args.controller} needs --model MODEL.npz")
@@ -196,6 +219,9 @@ def track_run(args: argparse.Namespace) -> int:
         "settings": settings[args.controller],
         "plant_name": args.plant,
         "plant_settings": parse_assignments(args.set),
+        "realism": realism,
+        "seed": args.seed,
+        "start_offset": offset,
     }
     with (
         recording(out / f"{name}.rrd", run_id=name, reference_xy=reference.states[:, :2])
@@ -212,9 +238,12 @@ def track_run(args: argparse.Namespace) -> int:
         ms = metrics["solve_ms"]
         print(
             f"{args.controller} tracking {run_id}: x-MSE {metrics['x_mse']:.3e} m^2, y-MSE {metrics['y_mse']:.3e} "
-            f"m^2, theta-MSE {metrics['theta_mse']:.3e} rad^2, {metrics['failures']} fallbacks of "
+            f"m^2, theta-MSE {metrics['theta_mse']:.3e} rad^2 (true state), {metrics['failures']} fallbacks of "
             f"{metrics['steps']} steps; step time median {ms['median']:.2f} ms, p99 {ms['p99']:.2f} ms; wrote {out}"
         )
+    if metrics["failed"]:
+        print(f"testbed track: failed: {metrics['failure']}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -225,6 +254,8 @@ def reproduce_paper(args: argparse.Namespace) -> int:
         workers=args.workers,
         rrd=not args.no_rrd,
         controller_set=parse_assignments(args.controller_set, "--controller-set"),
+        realism=load_profile(args.realism),
+        start_offset=_offset(args.start_offset),
     )
     result = reproduce(settings, progress=_say(args))
     if args.json:
@@ -246,6 +277,7 @@ def fidelity(args: argparse.Namespace) -> int:
         plants=plants,
         workers=args.workers,
         controller_set=parse_assignments(args.controller_set, "--controller-set"),
+        realism=load_profile(args.realism),
     )
     result = run_fidelity(settings, progress=_say(args))
     outputs = result.pop("outputs")
@@ -278,7 +310,7 @@ def lifting(args: argparse.Namespace) -> int:
 
 
 def campaign(args: argparse.Namespace) -> int:
-    spec = load_spec(args.config)
+    spec = load_spec(args.config).with_realism(None if args.realism is None else load_profile(args.realism))
     out = Path(args.out) if args.out else Path("runs") / spec.name
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")

@@ -60,6 +60,29 @@ CONTROLLER_SET = _parent(
 )
 
 
+REALISM = _parent(
+    (
+        ("--realism",),
+        {
+            "default": None,
+            "metavar": "NAME|FILE.toml",
+            "help": "realism profile: sensors, latency, timing jitter, disturbances, estimator "
+            "(built-in: ideal, paper, harsh; default ideal)",
+        },
+    ),
+)
+OFFSET = _parent(
+    (
+        ("--start-offset",),
+        {
+            "default": None,
+            "metavar": "DX,DY,DTHETA",
+            "help": "start the car off the reference's first pose: forward and leftward [m], heading [rad]",
+        },
+    ),
+)
+
+
 def _out(metavar: str, help: str, *, default: str | None = None, required: bool = False) -> argparse.ArgumentParser:
     """A parent parser with the command's ``--out``."""
     return _parent((("--out",), {"default": default, "required": required, "metavar": metavar, "help": help}))
@@ -89,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
         commands.simulate_run,
         "drive one maneuver on a plant into a Parquet file",
         PLANT,
+        REALISM,
         _out("RUN.parquet", "output Parquet file", required=True),
         JSON,
     )
@@ -158,6 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
         "track a reference run with a controller on a plant",
         PLANT,
         CONTROLLER_SET,
+        REALISM,
+        OFFSET,
         _out("DIR", "output folder", required=True),
         JSON,
     )
@@ -177,12 +203,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="identify the bicycle's tau -> v map from these runs' straight runs (default: the table)",
     )
     track.add_argument("--rrd", action="store_true", help="also write a Rerun recording")
+    track.add_argument("--seed", type=int, default=0, help="seed of the realism profile's draws (default 0)")
 
     repro = command(
         "reproduce",
         commands.reproduce_paper,
         "the paper end to end: campaign, fit, tracking, Table 2, figures",
         CONTROLLER_SET,
+        REALISM,
+        OFFSET,
         _out("DIR", "output folder (default runs/reproduce)", default="runs/reproduce"),
         JSON,
     )
@@ -195,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
         commands.fidelity,
         "the same inputs and the same controllers on plants of different fidelity",
         CONTROLLER_SET,
+        REALISM,
         _out("DIR", "output folder (default runs/fidelity)", default="runs/fidelity"),
         JSON,
     )
@@ -218,6 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
         "campaign",
         commands.campaign,
         "run a campaign of maneuvers (TOML file or built-in name)",
+        REALISM,
         _out("DIR", "campaign directory (default runs/<name>)"),
         JSON,
     )

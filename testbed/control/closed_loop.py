@@ -1,10 +1,14 @@
 """Closed loop: a tracking controller and a plant at the control rate, against a reference run.
 
-The tracking experiment of DESIGN.md §7: a held-out run is the reference; the plant starts at its
-initial state (pose, speed, steering angle) and runs for its duration; at each step the controller sees
-the measured state and the reference over its horizon (continued past the run's end along the arc the
-car was on: its last speed and yaw rate held). Scores are Table 2's: MSE of x, y and wrapped theta
-(and v) against the reference at the same times.
+The tracking experiment of DESIGN.md §7: a held-out run is the reference; the car starts at its initial state
+(pose, speed, steering angle; optionally offset) and runs for its duration, under a realism profile
+(``testbed.realism``; ``ideal`` by default). At each step the controller sees what the profile lets it see (the
+measurement, or the estimate) and the reference's (x, y, theta, v) samples over its lookahead, taken on its own
+clock (continued past the run's end along the arc the car was on: its last speed and yaw rate held); nothing
+else of the reference, not its recorded inputs: it starts from a neutral input, the throttle the reference's
+first speed implies through the published tau -> v map and straight steering. Scores are Table 2's: MSE of the
+true x, y and wrapped theta (and v) against the reference at the same (true) times. A run whose steps mostly
+fell back to the previous plan, or that was ever more than ``LOST_M`` from the reference, failed.
 """
 
 from __future__ import annotations
@@ -18,18 +22,26 @@ import numpy as np
 import pandas as pd
 
 from testbed.angles import wrap_angle
+from testbed.car.vehicle import THROTTLE_MAX, SpeedMap
 from testbed.control.plan import Controller, Plan
 from testbed.data.trajectory import Trajectory, write_parquet
-from testbed.driving.simulate import RunLogger, StepSink
-from testbed.errors import DataError
+from testbed.driving.simulate import MeasurementSink, RunLogger
+from testbed.errors import ConfigError, DataError
 from testbed.plants.base import Plant
+from testbed.realism.loop import RealismLoop
+from testbed.realism.profile import RealismProfile
 
 _REFERENCE_COLUMNS = (0, 1, 2, 3)
 """Columns of ``Trajectory.states`` that form the reference: x, y, theta, v."""
+LOST_M = 0.3
+"""A tracking run that was ever this far from the reference (about a car length, m) lost the car."""
+MOSTLY = 0.5
+"""A tracking run in which more than this share of the steps fell back to the previous plan failed."""
 
 
-class PlanSink(StepSink, Protocol):
-    """Receives each step's row and the controller's plan (``testbed.outputs.recording.RunRecorder`` is one)."""
+class PlanSink(MeasurementSink, Protocol):
+    """Receives each step's row, the poses measured and estimated, and the controller's plan
+    (``testbed.outputs.recording.RunRecorder`` is one)."""
 
     def log_plan(self, t: float, predicted_xy: np.ndarray, solve_ms: float) -> None:
         """The plan made at ``t``: its predicted path, shape ``(H + 1, 2)``, m, and the controller's time, ms."""
@@ -43,7 +55,7 @@ class ClosedLoopResult:
     Attributes:
         controller: the controller's name.
         controller_settings: the controller's full settings (``Controller.describe()``), JSON-ready.
-        trajectory: what the plant did, a ``Trajectory`` (inputs are what the controller applied).
+        trajectory: the run as logged (under realism: measured states, commanded inputs, the truth beside).
         reference: the reference run.
         plan_states: each step's predicted (x, y, theta, v), shape ``(n, H + 1, 4)``.
         plan_inputs: each step's planned (tau, delta_cmd), shape ``(n, H, 2)``.
@@ -64,17 +76,37 @@ class ClosedLoopResult:
     solve_time_s: np.ndarray
     fallback: np.ndarray
 
+    def reference_states(self) -> np.ndarray:
+        """The reference's (x, y, theta, v) at each row's true time, shape ``(n, 4)``: its own samples when the
+        run kept the reference's clock, else interpolated in time (and continued past its end)."""
+        n = len(self.trajectory.t)
+        if self.trajectory.truth is None:
+            return self.reference.states[:n, list(_REFERENCE_COLUMNS)]
+        return reference_at(self.reference, self.trajectory.true_t)
+
     def errors(self) -> np.ndarray:
-        """(x, y, wrapped theta, v) errors against the reference at steps 1 .. n, shape ``(n, 4)``."""
-        e = self.trajectory.states[1:, :4] - self.reference.states[1 : len(self.trajectory.t), :4]
+        """(x, y, wrapped theta, v) errors of the true state against the reference at rows 1 .. n, shape ``(n, 4)``."""
+        e = self.trajectory.true_states[1:, :4] - self.reference_states()[1:]
         e[:, 2] = wrap_angle(e[:, 2])
         return e
 
+    def failure(self) -> str | None:
+        """Why the run failed (mostly fallbacks, or the car lost), or None."""
+        steps = len(self.status)
+        if steps and self.fallback.sum() > MOSTLY * steps:
+            return f"{int(self.fallback.sum())} of {steps} steps fell back to the previous plan"
+        e = self.errors()
+        worst = float(np.hypot(e[:, 0], e[:, 1]).max()) if len(e) else 0.0
+        if worst > LOST_M:
+            return f"lost the car: {worst:.3f} m from the reference (more than {LOST_M} m)"
+        return None
+
     def metrics(self) -> dict[str, Any]:
-        """Table 2's MSEs, the failure count, solve-time percentiles and the controller's settings; the keys
-        of ``track --json``."""
+        """Table 2's MSEs (of the true state), the failure count and verdict, solve-time percentiles and the
+        controller's settings; the keys of ``track --json``."""
         e = self.errors()
         ms = self.solve_time_s * 1e3
+        failure = self.failure()
         return {
             "controller": self.controller,
             "x_mse": float(np.mean(e[:, 0] ** 2)),
@@ -83,6 +115,9 @@ class ClosedLoopResult:
             "v_mse": float(np.mean(e[:, 3] ** 2)),
             "steps": len(self.status),
             "failures": int(self.fallback.sum()),
+            "failed": failure is not None,
+            "failure": failure,
+            "max_pos_error_m": float(np.hypot(e[:, 0], e[:, 1]).max()) if len(e) else 0.0,
             "solve_ms": {
                 "median": float(np.median(ms)),
                 "p95": float(np.percentile(ms, 95)),
@@ -93,11 +128,13 @@ class ClosedLoopResult:
         }
 
     def to_pandas(self) -> pd.DataFrame:
-        """One row per step: the run's columns, the reference (``ref_x``...), and solve statistics."""
+        """One row per step: the run's columns, the reference at the row's true time (``ref_x``...), and solve
+        statistics."""
         n = len(self.status)
         frame = self.trajectory.to_pandas().iloc[:n].copy()
+        reference = self.reference_states()
         for i, name in enumerate(("x", "y", "theta", "v")):
-            frame[f"ref_{name}"] = self.reference.states[:n, i]
+            frame[f"ref_{name}"] = reference[:n, i]
         frame["status"] = self.status
         frame["iterations"] = self.iterations
         frame["solve_ms"] = self.solve_time_s * 1e3
@@ -106,22 +143,38 @@ class ClosedLoopResult:
 
     def to_parquet(self, path: str | Path) -> Path:
         """Write ``to_pandas()`` atomically to a Parquet file, the run's metadata (reference, controller and its
-        settings, plant) in its schema as a run file's (``testbed.data.trajectory.write_parquet``)."""
+        settings, plant, realism) in its schema as a run file's (``testbed.data.trajectory.write_parquet``)."""
         return write_parquet(path, self.to_pandas(), self.trajectory.meta)
 
 
 def extrapolate(last: np.ndarray, dt: float, steps: int) -> np.ndarray:
     """(x, y, theta, v) for ``steps`` steps after a run's last state (x, y, theta, v, omega, delta), moving
     on with its speed and yaw rate held (a circular arc), shape ``(steps, 4)``."""
+    return _arc(last, dt * np.arange(1, steps + 1))
+
+
+def _arc(last: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(x, y, theta, v) at times ``t`` (s, shape ``(m,)``) after a state, its speed and yaw rate held."""
     x, y, theta, v, omega, _ = (float(c) for c in last)
-    t = dt * np.arange(1, steps + 1)
     heading = theta + omega * t
     if abs(omega) > 1e-9:
         px = x + v / omega * (np.sin(heading) - math.sin(theta))
         py = y - v / omega * (np.cos(heading) - math.cos(theta))
     else:
         px, py = x + v * t * math.cos(theta), y + v * t * math.sin(theta)
-    return np.column_stack([px, py, heading, np.full(steps, v)])
+    return np.column_stack([px, py, heading, np.full(len(t), v)])
+
+
+def reference_at(reference: Trajectory, times: np.ndarray) -> np.ndarray:
+    """The reference's (x, y, theta, v) at ``times`` (s, shape ``(m,)``): linear in time between its samples,
+    continued along its last arc after its end, shape ``(m, 4)``."""
+    times = np.asarray(times, dtype=float)
+    states = reference.states[:, list(_REFERENCE_COLUMNS)]
+    out = np.column_stack([np.interp(times, reference.t, states[:, i]) for i in range(4)])
+    after = times > reference.t[-1]
+    if after.any():
+        out[after] = _arc(reference.states[-1], times[after] - reference.t[-1])
+    return out
 
 
 def check_reference(reference: Trajectory, dt: float, source: str) -> None:
@@ -136,47 +189,97 @@ def check_reference(reference: Trajectory, dt: float, source: str) -> None:
         raise DataError(f"{source}: sample period {reference.dt:.6g} s, the controller runs at {dt:.6g} s")
 
 
+def neutral_input(v: float) -> np.ndarray:
+    """The input a controller starts from: the throttle the published tau -> v map gives for speed ``v``, and
+    straight steering, shape ``(2,)``."""
+    return np.array([float(np.clip(SpeedMap().throttle(v), -THROTTLE_MAX, THROTTLE_MAX)), 0.0])
+
+
+def check_offset(offset: tuple[float, float, float]) -> None:
+    """Raise ``ConfigError`` unless ``offset`` is three finite numbers (forward m, leftward m, heading rad)."""
+    ok = isinstance(offset, tuple | list) and len(offset) == 3
+    if not (ok and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in offset)):
+        raise ConfigError(f"start offset must be three finite numbers dx,dy,dtheta [m, m, rad], got {offset!r}")
+
+
+def start_pose(reference: Trajectory, offset: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The reference's first pose moved by ``offset``: (forward, leftward) in its own frame [m, m], and a
+    heading change [rad]."""
+    x0, y0, theta0 = (float(v) for v in reference.states[0, :3])
+    dx, dy, dtheta = offset
+    c, s = math.cos(theta0), math.sin(theta0)
+    return x0 + c * dx - s * dy, y0 + s * dx + c * dy, theta0 + dtheta
+
+
 def run_closed_loop(
     plant: Plant,
     controller: Controller,
     reference: Trajectory,
     *,
+    realism: RealismProfile | None = None,
+    seed: int = 0,
+    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
     recorder: PlanSink | None = None,
 ) -> ClosedLoopResult:
-    """Track ``reference`` with ``controller`` on ``plant`` from the reference's initial state.
+    """Track ``reference`` with ``controller`` on ``plant`` from the reference's initial state (module docstring).
 
     Args:
-        plant: the plant (reset here to the reference's first state).
-        controller: the tracking controller (reset here).
+        plant: the plant (reset here to the reference's first state, moved by ``start_offset``).
+        controller: the tracking controller (reset here, to the neutral input).
         reference: the run to follow; its states' (x, y, theta, v) are the reference.
-        recorder: receives every step and plan (a ``RunRecorder`` opened with the reference path), or None.
+        realism: the realism profile (``ideal`` if None), seeded by ``seed``.
+        seed: the run's seed (the realism's noise, timing and gusts).
+        start_offset: (forward, leftward, heading) offset of the start from the reference's first pose, [m, m, rad].
+        recorder: receives every step, measurement and plan (a ``RunRecorder`` opened with the reference path).
 
     Raises:
         PhysicsDivergenceError: the plant diverged (a controller that loses the car entirely).
     """
     check_reference(reference, plant.control_period, f"reference {reference.run_id or '(unnamed)'}")
-    n = len(reference.t)
-    horizon = controller.horizon
-    ref = reference.states[:, _REFERENCE_COLUMNS]
-    padded = np.vstack([ref, extrapolate(reference.states[-1], reference.dt, horizon)])
-    x0, y0, theta0, v0, _, delta0 = reference.states[0]
-    state = plant.reset(x=x0, y=y0, theta=theta0, v=v0, delta=delta0)
-    controller.reset(np.array([x0, y0, theta0, v0, delta0]), reference.inputs[0])
-    logger = RunLogger(n, plant.control_period, sink=recorder)
-    plan_states = np.empty((n, horizon + 1, 4))
-    plan_inputs = np.empty((n, horizon, 2))
-    status, iterations = np.empty(n, dtype=object), np.empty(n, dtype=int)
-    times, fallback = np.empty(n), np.empty(n, dtype=bool)
-    for k in range(n):
-        x = np.array([state.x, state.y, state.theta, state.v, state.delta])
-        plan: Plan = controller.step(x, padded[k + 1 : k + 1 + horizon])
-        next_state = plant.step(*plan.u)
-        t = logger.log(state, plant.last_input)
+    check_offset(start_offset)
+    profile = realism or RealismProfile()
+    loop = RealismLoop(plant, profile, seed=seed)
+    period = plant.control_period
+    ahead = controller.lookahead
+    x0, y0, theta0 = start_pose(reference, start_offset)
+    v0, delta0 = float(reference.states[0, 3]), float(reference.states[0, 5])
+    observation = loop.reset(x=x0, y=y0, theta=theta0, v=v0, delta=delta0)
+    controller.reset(observation.seen[[0, 1, 2, 3, 5]], neutral_input(v0))
+    jittered = profile.timing.rate_hz_range is not None
+    steps = len(reference.t)
+    rows = steps if not jittered else max(2, math.ceil(reference.t[-1] * profile.timing.rate_hz_range[1]) + 2)
+    padded = None
+    if not jittered:
+        ref = reference.states[:, list(_REFERENCE_COLUMNS)]
+        padded = np.vstack([ref, extrapolate(reference.states[-1], reference.dt, ahead)])
+    lookahead_times = period * np.arange(1, ahead + 1)
+    logger = RunLogger(rows, period, sink=recorder)
+    plan_states = np.empty((rows, controller.horizon + 1, 4))
+    plan_inputs = np.empty((rows, controller.horizon, 2))
+    status, iterations = np.empty(rows, dtype=object), np.empty(rows, dtype=int)
+    times, fallback = np.empty(rows), np.empty(rows, dtype=bool)
+    k = 0
+    while k < rows and (not jittered or k < 2 or observation.t <= reference.t[-1]):
+        seen = observation.seen
+        window = (
+            padded[k + 1 : k + 1 + ahead]
+            if padded is not None
+            else reference_at(reference, observation.t + lookahead_times)
+        )
+        plan: Plan = controller.step(np.array([seen[0], seen[1], seen[2], seen[3], seen[5]]), window)
+        if loop.ideal:
+            state = observation.truth
+            following = loop.step(*plan.u)
+            t = logger.log(state, loop.last_command)
+        else:
+            following = loop.step(*plan.u)
+            t = logger.log_observation(observation, loop.last_command)
         plan_states[k], plan_inputs[k] = plan.states, plan.inputs
         status[k], iterations[k], times[k], fallback[k] = plan.status, plan.iterations, plan.solve_time_s, plan.fallback
         if recorder is not None:
             recorder.log_plan(t, plan.states[:, :2], plan.solve_time_s * 1e3)
-        state = next_state
+        observation = following
+        k += 1
     settings = controller.describe()
     meta = {
         "run_id": f"{controller.name}-{reference.run_id}",
@@ -184,17 +287,20 @@ def run_closed_loop(
         "reference": reference.run_id,
         "controller": controller.name,
         "controller_settings": settings,
+        "start_offset": list(start_offset),
         **plant.describe(),
     }
+    if not loop.ideal:
+        meta |= {"realism": loop.describe(), "nominal_period_s": period}
     return ClosedLoopResult(
         controller=controller.name,
         controller_settings=settings,
         trajectory=logger.trajectory(meta),
         reference=reference,
-        plan_states=plan_states,
-        plan_inputs=plan_inputs,
-        status=status.astype(str),
-        iterations=iterations,
-        solve_time_s=times,
-        fallback=fallback,
+        plan_states=plan_states[:k],
+        plan_inputs=plan_inputs[:k],
+        status=status[:k].astype(str),
+        iterations=iterations[:k],
+        solve_time_s=times[:k],
+        fallback=fallback[:k],
     )

@@ -34,6 +34,7 @@ counts it in ``failures`` and starts the next solve from that plan rather than f
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -45,7 +46,7 @@ import scipy.sparse as sparse
 
 from testbed.angles import turns_between
 from testbed.car.vehicle import STEER_MAX_RAD, THROTTLE_MAX
-from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real
+from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real, osqp_solve
 from testbed.errors import ConfigError, InputError
 from testbed.files import json_ready
 from testbed.koopman.inputs import BILINEAR_NAMES, input_names, phi_jacobians, phi_one
@@ -85,6 +86,11 @@ class LMPCSettings:
         polish: OSQP solution polishing.
         verbose: OSQP printing.
         warm_start: start each solve from the shifted previous plan (else OSQP starts cold).
+        delay_s: the loop's known delay between a measurement and the moment a command computed from it
+            reaches the actuators, s (``testbed.realism``: the actuation latency, plus the sensing latency when
+            no estimator runs), compensated to the nearest model step.
+        compensate_delay: predict the measured state forward over ``delay_s`` with the model and the commands
+            already sent but not yet applied, and plan from there (``delay_s`` > 0 only).
     """
 
     horizon: int = 20
@@ -101,8 +107,14 @@ class LMPCSettings:
     polish: bool = False
     verbose: bool = False
     warm_start: bool = True
+    delay_s: float = 0.0
+    compensate_delay: bool = True
 
     def __post_init__(self) -> None:
+        if not (is_real(self.delay_s) and self.delay_s >= 0):
+            raise ConfigError(f"LMPCSettings: delay_s must be a finite number >= 0, got {self.delay_s!r}")
+        if not isinstance(self.compensate_delay, bool):
+            raise ConfigError(f"LMPCSettings: compensate_delay must be a bool, got {self.compensate_delay!r}")
         for name, low in (("horizon", 1), ("max_iter", 1), ("check_termination", 0), ("adaptive_rho_interval", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -179,6 +191,8 @@ class KoopmanLMPC:
         self.settings = settings = settings or LMPCSettings()
         a, b, c, self.dt, self.bilinear = _check_model(model)
         self.model, self.horizon, self.failures = model, settings.horizon, 0
+        self.delay_steps = round(settings.delay_s / self.dt) if settings.compensate_delay else 0
+        self.lookahead = self.horizon + self.delay_steps
         one = getattr(model, "lift_one", None)  # KoopmanEDMDc's one-state path, else lift of one row
         self._lift = one if callable(one) else (lambda x: np.asarray(model.lift(x[None]), dtype=float)[0])
         h, m = settings.horizon, N_INPUTS
@@ -235,6 +249,7 @@ class KoopmanLMPC:
         if x0.shape != (5,) or u0.shape != (N_INPUTS,) or not (np.isfinite(x0).all() and np.isfinite(u0).all()):
             raise InputError(f"KoopmanLMPC.reset: x0 must be finite (5,) and u0 finite (2,), got {x0!r}, {u0!r}")
         self._u_prev = u0.copy()
+        self._sent = collections.deque([u0.copy()] * self.delay_steps, maxlen=self.delay_steps or None)
         self._plan = np.tile(u0, self.horizon)
         self._dual = np.zeros(self.horizon * N_INPUTS)
 
@@ -243,7 +258,9 @@ class KoopmanLMPC:
 
         Args:
             x: measured state (x, y, theta, v, delta), shape ``(5,)``, ``[m, m, rad (unwrapped), m/s, rad]``.
-            reference: (x, y, theta, v) at steps 1 .. H, shape ``(H, 4)``, theta unwrapped; not modified.
+            reference: (x, y, theta, v) at steps 1 .. H + ``delay_steps`` (``lookahead`` rows), shape
+                ``(lookahead, 4)``, theta unwrapped; not modified. With delay compensation the plan starts
+                ``delay_steps`` ahead and follows the last H rows.
 
         Returns:
             The ``Plan``. ``states`` are C_r z predicted under ``inputs`` (by the linearized model for a
@@ -273,6 +290,8 @@ class KoopmanLMPC:
         else:  # OSQP meets the bounds to its tolerance; the plan meets them exactly
             plan, self._dual = np.minimum(np.maximum(primal, self._bounds[0]), self._bounds[1]), dual
         self._plan, self._u_prev = plan, plan[:N_INPUTS]
+        if self.delay_steps:
+            self._sent.append(plan[:N_INPUTS].copy())
         states = (s_aff + s_u @ plan).reshape(self.horizon + 1, N_TRACKED)
         inputs = plan.reshape(self.horizon, N_INPUTS).copy()
         elapsed = time.perf_counter() - start
@@ -306,13 +325,13 @@ class KoopmanLMPC:
         """(P values or None if constant, g, s_aff, s_u): predicted states = s_aff + s_u U, ``(4 (H + 1),)``."""
         h = self.horizon
         x = np.asarray(x, dtype=float)
-        if x.shape != (5,) or np.shape(reference) != (h, N_TRACKED):
+        if x.shape != (5,) or np.shape(reference) != (self.lookahead, N_TRACKED):
             raise InputError(
-                f"KoopmanLMPC.step: x must have shape (5,) and reference ({h}, 4), got {x.shape} and "
+                f"KoopmanLMPC.step: x must have shape (5,) and reference ({self.lookahead}, 4), got {x.shape} and "
                 f"{np.shape(reference)}"
             )
-        z0 = self._lift(x)
-        ref = np.asarray(reference, dtype=float)
+        z0 = self._ahead(self._lift(x))
+        ref = np.asarray(reference, dtype=float)[self.delay_steps :]
         turns = turns_between(x[2], ref[0, 2])
         if turns:
             ref = ref.copy()
@@ -334,6 +353,17 @@ class KoopmanLMPC:
                 "(a controller cannot plan from it)"
             )
         return px, g, s_aff, s_u
+
+    def _ahead(self, z: np.ndarray) -> np.ndarray:
+        """The lifted state ``delay_steps`` ahead under the commands sent but not yet applied (the model's own
+        prediction: z+ = A z + B u, or B phi(C z, u))."""
+        for u in self._sent if self.delay_steps else ():
+            if self.bilinear:
+                theta, v = (float(z[2]), float(z[3])) if self._c_selects else (self._c[2:4] @ z).tolist()
+                z = self._a @ z + self._b @ np.array(phi_one(float(u[0]), float(u[1]), theta, v))
+            else:
+                z = self._a @ z + self._b @ u
+        return z
 
     def _linearize(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bilinear model about ``plan`` from ``z0``: (P values, Gamma ``(4H, 2H)``, Y_bar - Gamma U_bar ``(4H,)``)."""
@@ -369,26 +399,6 @@ class KoopmanLMPC:
     def _hessian(self, values: np.ndarray) -> sparse.csc_matrix:
         size = self.horizon * N_INPUTS
         return sparse.csc_matrix((values, self._triu[0], self._indptr), shape=(size, size))
-
-
-def osqp_solve(solver: osqp.OSQP) -> tuple[str, int, np.ndarray, np.ndarray]:
-    """Solve a set-up OSQP problem: (status text, iterations, primal x, dual y), x and y fresh arrays.
-
-    Reads the four fields a controller needs from the solver object that ``osqp`` (1.x, pinned in
-    requirements.lock) keeps as ``_solver``, instead of ``OSQP.solve``'s copy of every info field into a
-    new namespace, and falls back to ``solve`` where that object is missing. ``tests/test_mpc.py`` checks
-    that both give the same answer.
-
-    Raises:
-        osqp.OSQPException: as ``OSQP.solve(raise_error=False)`` (errors other than a failed solve).
-    """
-    core = getattr(solver, "_solver", None)
-    if core is None or not callable(getattr(core, "solve", None)):
-        result = solver.solve(raise_error=False)
-        return str(result.info.status), int(result.info.iter), result.x, result.y
-    core.solve()
-    info, solution = core.info, core.solution
-    return str(info.status), int(info.iter), solution.x, solution.y
 
 
 def _gamma(impulse: np.ndarray) -> np.ndarray:

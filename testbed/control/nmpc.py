@@ -41,6 +41,7 @@ plan with zero duals.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -90,6 +91,10 @@ class NMPCSettings:
         adaptive_rho_interval: OSQP adapts rho every this many iterations (0: by setup time, not repeatable).
         polish: OSQP solution polishing.
         verbose: OSQP printing.
+        delay_s: the loop's known delay from a measurement to the moment its command reaches the actuators,
+            s, compensated to the nearest model step (as ``LMPCSettings.delay_s``).
+        compensate_delay: predict the measured state forward over ``delay_s`` with the model and the
+            commands sent but not yet applied, and plan from there.
     """
 
     horizon: int = 20
@@ -108,8 +113,12 @@ class NMPCSettings:
     adaptive_rho_interval: int = 25
     polish: bool = False
     verbose: bool = False
+    delay_s: float = 0.0
+    compensate_delay: bool = True
 
     def __post_init__(self) -> None:
+        if not (is_real(self.delay_s) and self.delay_s >= 0):
+            raise ConfigError(f"NMPCSettings: delay_s must be a finite number >= 0, got {self.delay_s!r}")
         integers = (
             ("horizon", 1, None),
             ("quadrature_nodes", 1, 10),
@@ -134,7 +143,7 @@ class NMPCSettings:
             "NMPCSettings",
             self,
             tolerances=("step_tolerance", "eps_abs", "eps_rel"),
-            flags=("real_time", "polish", "verbose"),
+            flags=("real_time", "polish", "verbose", "compensate_delay"),
         )
 
     def osqp_settings(self) -> dict[str, Any]:
@@ -178,6 +187,8 @@ class BicycleNMPC:
         self.bicycle = bicycle = bicycle or BicycleSettings()
         self.settings = settings = settings or NMPCSettings()
         self.horizon, self.dt = h, dt = settings.horizon, 1.0 / bicycle.control_rate_hz
+        self.delay_steps = round(settings.delay_s / dt) if settings.compensate_delay else 0
+        self.lookahead = h + self.delay_steps
         self.speed_map = bicycle.speed_map()
         self._model = Discretization(bicycle, settings.quadrature_nodes)
         self._q = np.asarray(settings.q, dtype=float)
@@ -240,6 +251,7 @@ class BicycleNMPC:
             raise InputError(f"BicycleNMPC.reset: x0 must be finite (5,) and u0 finite (2,), got {x0!r}, {u0!r}")
         command = np.array([float(self.speed_map.speed(u0[0])), u0[1]])
         self._u_prev = np.clip(command, -self._u_max, self._u_max)
+        self._sent = collections.deque([self._u_prev.copy()] * self.delay_steps, maxlen=self.delay_steps or None)
         self.failures = 0
         self._restart(np.tile(self._u_prev, (self.horizon, 1)))
 
@@ -253,7 +265,9 @@ class BicycleNMPC:
 
         Args:
             x: measured state (x, y, theta, v, delta), shape ``(5,)``, ``[m, m, rad (unwrapped), m/s, rad]``.
-            reference: (x, y, theta, v) at steps 1 .. H, shape ``(H, 4)``, theta unwrapped; not modified.
+            reference: (x, y, theta, v) at steps 1 .. H + ``delay_steps`` (``lookahead`` rows), shape
+                ``(lookahead, 4)``, theta unwrapped; not modified (with delay compensation the plan starts
+                ``delay_steps`` ahead and follows the last H rows).
 
         Returns:
             The ``Plan``: ``inputs`` (tau, delta_cmd); ``states`` the model's prediction under the planned
@@ -270,15 +284,17 @@ class BicycleNMPC:
         start = time.perf_counter()
         h = self.horizon
         x = np.asarray(x, dtype=float)
-        if x.shape != (5,) or np.shape(reference) != (h, N_STATES):
+        if x.shape != (5,) or np.shape(reference) != (self.lookahead, N_STATES):
             raise InputError(
-                f"BicycleNMPC.step: x must have shape (5,) and reference ({h}, 4), got {x.shape} and "
+                f"BicycleNMPC.step: x must have shape (5,) and reference ({self.lookahead}, 4), got {x.shape} and "
                 f"{np.shape(reference)}"
             )
-        ref = np.array(reference, dtype=float)
+        ref = np.array(reference, dtype=float)[self.delay_steps :]
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
             raise InputError(f"BicycleNMPC.step: the state {x.tolist()} or the reference is not finite")
         s0 = x[:N_STATES].copy()
+        for u in self._sent if self.delay_steps else ():  # the commands sent but not yet applied
+            s0 = self._model.step(s0, u)
         turns = turns_between(s0[2], ref[0, 2])
         if turns:
             ref[:, 2] += turns * math.tau
@@ -296,6 +312,8 @@ class BicycleNMPC:
         else:
             self._inputs = inputs
         self._u_prev = inputs[0].copy()
+        if self.delay_steps:
+            self._sent.append(inputs[0].copy())
         tau = np.clip(self.speed_map.throttle(inputs[:, 0]), -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
         applied = np.column_stack([tau, inputs[:, 1]])
         return Plan(

@@ -13,6 +13,7 @@ import math
 from typing import Any, Protocol
 
 import numpy as np
+import osqp
 
 from testbed.errors import ConfigError
 
@@ -52,6 +53,8 @@ class Controller(Protocol):
 
     name: str
     horizon: int
+    lookahead: int
+    """Reference rows each step needs: the horizon, plus the steps of delay it compensates."""
 
     def describe(self) -> dict[str, Any]:
         """The controller's full settings (every field ``--controller-set`` may set, and its model's
@@ -64,7 +67,7 @@ class Controller(Protocol):
 
     def step(self, x: np.ndarray, reference: np.ndarray) -> Plan:
         """Plan from the measured state ``x`` = (x, y, theta, v, delta) ``(5,)`` for the reference at steps
-        1 .. H, shape ``(H, 4)`` (``REFERENCE_NAMES``; theta unwrapped like the state)."""
+        1 .. ``lookahead``, shape ``(lookahead, 4)`` (``REFERENCE_NAMES``; theta unwrapped like the state)."""
         ...
 
 
@@ -89,3 +92,23 @@ def check_solver_fields(owner: str, settings: Any, *, tolerances: tuple[str, ...
     for name in flags:
         if not isinstance(getattr(settings, name), bool):
             raise ConfigError(f"{owner}: {name} must be a bool, got {getattr(settings, name)!r}")
+
+
+def osqp_solve(solver: osqp.OSQP) -> tuple[str, int, np.ndarray, np.ndarray]:
+    """Solve a set-up OSQP problem: (status text, iterations, primal x, dual y), x and y fresh arrays.
+
+    Reads the four fields a controller needs from the solver object that ``osqp`` (1.x, pinned in
+    requirements.lock) keeps as ``_solver``, instead of ``OSQP.solve``'s copy of every info field into a
+    new namespace, and falls back to ``solve`` where that object is missing. ``tests/test_mpc.py`` checks
+    that both give the same answer.
+
+    Raises:
+        osqp.OSQPException: as ``OSQP.solve(raise_error=False)`` (errors other than a failed solve).
+    """
+    core = getattr(solver, "_solver", None)
+    if core is None or not callable(getattr(core, "solve", None)):
+        result = solver.solve(raise_error=False)
+        return str(result.info.status), int(result.info.iter), result.x, result.y
+    core.solve()
+    info, solution = core.info, core.solution
+    return str(info.status), int(info.iter), solution.x, solution.y

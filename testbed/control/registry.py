@@ -23,6 +23,7 @@ from testbed.errors import ConfigError
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import make_plant
+from testbed.realism.profile import RealismProfile
 
 CONTROLLERS = ("koopman", "koopman-linear", "bicycle")
 """Table 2's controllers: LMPC on the bilinear-input Koopman model, LMPC on the paper's linear-input one,
@@ -39,12 +40,16 @@ def check_controller(name: str) -> None:
         raise ConfigError(f"unknown controller {name!r}; valid controllers: {', '.join(CONTROLLERS)}")
 
 
-def controller_settings(pairs: Mapping[str, Any], controllers: Sequence[str]) -> dict[str, Any]:
+def controller_settings(
+    pairs: Mapping[str, Any], controllers: Sequence[str], *, realism: RealismProfile | None = None
+) -> dict[str, Any]:
     """Each controller's settings with ``pairs`` applied (``--controller-set``; see the module docstring).
 
     Args:
         pairs: ``KEY`` or ``NAME.KEY`` -> value (strings are converted; tuple fields take comma lists).
         controllers: the controllers of the run, names of ``CONTROLLERS``.
+        realism: the profile the controllers will run under: their ``delay_s`` defaults to the delay it puts
+            between a measurement and its command's effect (``RealismProfile.controller_delay_s``).
 
     Returns:
         controller name -> its settings (``LMPCSettings`` or ``NMPCSettings``).
@@ -68,8 +73,9 @@ def controller_settings(pairs: Mapping[str, Any], controllers: Sequence[str]) ->
             raise ConfigError(f"--controller-set: unknown key {key!r}; valid keys: {', '.join(valid)}")
         for name in takers:
             chosen[name][field] = value
+    delay = realism.controller_delay_s() if realism is not None else 0.0
     return {
-        name: from_mapping(SETTINGS_TYPES[name], values, f"--controller-set ({name})")
+        name: from_mapping(SETTINGS_TYPES[name], {"delay_s": delay, **values}, f"--controller-set ({name})")
         for name, values in chosen.items()
     }
 
@@ -103,10 +109,14 @@ def track(
     settings: Any = None,
     plant_name: str = "nigel",
     plant_settings: Mapping[str, Any] | None = None,
+    realism: RealismProfile | None = None,
+    seed: int = 0,
+    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
     recorder: PlanSink | None = None,
 ) -> ClosedLoopResult:
     """Track ``reference`` with controller ``controller_name`` (``make_controller``) on the registered plant
-    ``plant_name`` with ``plant_settings``; ``recorder`` receives every step and plan.
+    ``plant_name`` with ``plant_settings``, under ``realism`` seeded by ``seed``, starting ``start_offset`` off
+    the reference's first pose (``run_closed_loop``); ``recorder`` receives every step and plan.
 
     Raises:
         ConfigError: as ``make_controller`` and ``make_plant``.
@@ -115,4 +125,6 @@ def track(
     """
     controller = make_controller(controller_name, model, bicycle, settings)
     plant = make_plant(plant_name, plant_settings)
-    return run_closed_loop(plant, controller, reference, recorder=recorder)
+    return run_closed_loop(
+        plant, controller, reference, realism=realism, seed=seed, start_offset=start_offset, recorder=recorder
+    )

@@ -6,6 +6,12 @@ delta_cmd`` (float64, SI units): row k holds the state at t_k and the inputs app
 (clipped to the range) before the slew limit, ``delta`` the actual angle. The run's metadata (run id,
 maneuver and parameters, seed, plant and variant, model hash, package version) is JSON in the Parquet
 schema metadata under the key ``testbed``.
+
+Under a realism profile other than ``ideal`` (DESIGN.md §10) the standard columns hold what the car's logger
+records: ``t`` the control instant's time stamp, the states as measured, the inputs as commanded; the ground
+truth is in ``true_t, true_x, ..., true_delta`` (``TRUE_COLUMNS``) and, when an estimator runs, its estimate in
+``est_x, ..., est_delta`` (``ESTIMATE_COLUMNS``). With timing jitter the time step varies within the
+profile's range; the metadata's ``nominal_period_s`` is the plant's control period.
 """
 
 from __future__ import annotations
@@ -27,6 +33,10 @@ COLUMNS = ("t", "x", "y", "theta", "v", "omega", "delta", "tau", "delta_cmd")
 """Columns of a run file, in order."""
 STATE_COLUMNS = COLUMNS[1:7]
 INPUT_COLUMNS = COLUMNS[7:]
+TRUE_COLUMNS = ("true_t", *(f"true_{c}" for c in STATE_COLUMNS))
+"""The ground truth of a run under realism: the true time and state at each row."""
+ESTIMATE_COLUMNS = tuple(f"est_{c}" for c in STATE_COLUMNS)
+"""The estimator's state at each row of a run under realism."""
 METADATA_KEY = b"testbed"
 
 
@@ -35,16 +45,20 @@ class Trajectory:
     """A logged run.
 
     Attributes:
-        t: times, shape ``(n,)``, s, strictly increasing with a constant step.
+        t: times, shape ``(n,)``, s, strictly increasing (with a constant step, but under timing jitter).
         states: (x, y, theta, v, omega, delta), shape ``(n, 6)``, ``[m, m, rad, m/s, rad/s, rad]``.
         inputs: (tau, delta_cmd), shape ``(n, 2)``, ``[-, rad]``; row k applied over [t_k, t_k+1).
         meta: run metadata (JSON-serializable).
+        truth: under realism, the true (t, x, y, theta, v, omega, delta), shape ``(n, 7)``; else None.
+        estimates: under realism with an estimator, its (x, y, theta, v, omega, delta), shape ``(n, 6)``.
     """
 
     t: np.ndarray
     states: np.ndarray
     inputs: np.ndarray
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    truth: np.ndarray | None = None
+    estimates: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t)
@@ -53,6 +67,21 @@ class Trajectory:
                 f"trajectory: shapes must be t (n,), states (n, 6), inputs (n, 2); got "
                 f"{self.t.shape}, {self.states.shape}, {self.inputs.shape}"
             )
+        for name, width in (("truth", 7), ("estimates", 6)):
+            value = getattr(self, name)
+            if value is not None and value.shape != (n, width):
+                raise DataError(f"trajectory: {name} must have shape ({n}, {width}), got {value.shape}")
+
+    @property
+    def true_states(self) -> np.ndarray:
+        """The true (x, y, theta, v, omega, delta), shape ``(n, 6)``: ``truth``'s, or ``states`` for a run
+        without realism (its states are true)."""
+        return self.states if self.truth is None else self.truth[:, 1:]
+
+    @property
+    def true_t(self) -> np.ndarray:
+        """The true times, shape ``(n,)``: ``truth``'s, or ``t``."""
+        return self.t if self.truth is None else self.truth[:, 0]
 
     @classmethod
     def from_rows(cls, rows: np.ndarray, meta: dict[str, Any] | None = None) -> Trajectory:
@@ -73,12 +102,20 @@ class Trajectory:
 
     @property
     def dt(self) -> float:
-        """Sample period, s."""
+        """Sample period, s: the metadata's ``nominal_period_s`` (a run under timing jitter), else t_1 - t_0."""
+        nominal = self.meta.get("nominal_period_s")
+        if isinstance(nominal, int | float) and not isinstance(nominal, bool):
+            return float(nominal)
         return float(self.t[1] - self.t[0]) if len(self.t) > 1 else float("nan")
 
     def to_pandas(self) -> pd.DataFrame:
-        """One row per control step, columns ``COLUMNS``; metadata in ``DataFrame.attrs['testbed']``."""
+        """One row per control step, columns ``COLUMNS`` (then ``TRUE_COLUMNS`` and ``ESTIMATE_COLUMNS`` where the
+        run has them); metadata in ``DataFrame.attrs['testbed']``."""
         frame = pd.DataFrame(self.rows(), columns=list(COLUMNS))
+        if self.truth is not None:
+            frame[list(TRUE_COLUMNS)] = self.truth
+        if self.estimates is not None:
+            frame[list(ESTIMATE_COLUMNS)] = self.estimates
         frame.attrs["testbed"] = self.meta
         return frame
 
@@ -107,8 +144,17 @@ class Trajectory:
         except json.JSONDecodeError:
             raise DataError(f"{path}: metadata key 'testbed' is not valid JSON") from None
         frame = table.to_pandas()
-        validate_frame(frame, str(path))
-        return cls.from_rows(frame[list(COLUMNS)].to_numpy(dtype=float), meta)
+        jitter = _period_range(meta)
+        validate_frame(frame, str(path), period_range=jitter)
+        truth = estimates = None
+        if TRUE_COLUMNS[0] in frame.columns:
+            validate_frame(frame, str(path), columns=TRUE_COLUMNS, period_range=jitter)
+            truth = frame[list(TRUE_COLUMNS)].to_numpy(dtype=float)
+        if ESTIMATE_COLUMNS[0] in frame.columns:
+            validate_frame(frame, str(path), columns=ESTIMATE_COLUMNS, period_range=jitter)
+            estimates = frame[list(ESTIMATE_COLUMNS)].to_numpy(dtype=float)
+        run = cls.from_rows(frame[list(COLUMNS)].to_numpy(dtype=float), meta)
+        return dataclasses.replace(run, truth=truth, estimates=estimates) if truth is not None else run
 
 
 def write_parquet(path: str | Path, frame: pd.DataFrame, meta: dict[str, Any]) -> Path:
@@ -147,15 +193,34 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return meta
 
 
-def validate_frame(frame: pd.DataFrame, source: str) -> None:
-    """Check a run table's schema and values.
+def _period_range(meta: Any) -> tuple[float, float] | None:
+    """The (shortest, longest) control period a run's realism profile allows, s; None for a fixed rate."""
+    if not isinstance(meta, dict):
+        return None
+    realism = meta.get("realism")
+    rates = realism.get("profile", {}).get("timing", {}).get("rate_hz_range") if isinstance(realism, dict) else None
+    if isinstance(rates, list) and len(rates) == 2 and all(isinstance(r, int | float) and r > 0 for r in rates):
+        return 1.0 / max(rates), 1.0 / min(rates)
+    return None
+
+
+def validate_frame(
+    frame: pd.DataFrame,
+    source: str,
+    *,
+    columns: tuple[str, ...] = COLUMNS,
+    period_range: tuple[float, float] | None = None,
+) -> None:
+    """Check a run table's schema and values: ``columns`` present, float64, finite; the time column (the first
+    of ``columns`` when it is a time) strictly increasing with a constant step, or, with ``period_range``, with
+    every step within it.
 
     Raises:
         DataError: ``"<source>: column '<c>': <problem>"`` for the first problem found.
     """
-    for column in COLUMNS:
+    for column in columns:
         if column not in frame.columns:
-            raise DataError(f"{source}: column {column!r}: missing (expected columns {', '.join(COLUMNS)})")
+            raise DataError(f"{source}: column {column!r}: missing (expected columns {', '.join(columns)})")
         if frame[column].dtype != np.float64:
             raise DataError(f"{source}: column {column!r}: dtype {frame[column].dtype}, expected float64")
         values = frame[column].to_numpy()
@@ -163,15 +228,28 @@ def validate_frame(frame: pd.DataFrame, source: str) -> None:
         if bad.any():
             row = int(np.argmax(bad))
             raise DataError(f"{source}: column {column!r}: non-finite value {values[row]} at row {row}")
+    time = columns[0]
+    if time not in ("t", "true_t"):
+        return
     if len(frame) < 2:
-        raise DataError(f"{source}: column 't': {len(frame)} rows, expected at least 2")
-    steps = np.diff(frame["t"].to_numpy())
+        raise DataError(f"{source}: column {time!r}: {len(frame)} rows, expected at least 2")
+    steps = np.diff(frame[time].to_numpy())
     if not np.all(steps > 0):
         row = int(np.argmax(steps <= 0)) + 1
-        raise DataError(f"{source}: column 't': not strictly increasing at row {row}")
+        raise DataError(f"{source}: column {time!r}: not strictly increasing at row {row}")
+    if period_range is not None:
+        low, high = period_range
+        outside = (steps < low * (1 - 1e-6)) | (steps > high * (1 + 1e-6))
+        if outside.any():
+            row = int(np.argmax(outside)) + 1
+            raise DataError(
+                f"{source}: column {time!r}: step {steps[row - 1]:.6g} s at row {row} is outside the profile's "
+                f"[{low:.6g}, {high:.6g}] s"
+            )
+        return
     if np.abs(steps - steps[0]).max() > 1e-6 * steps[0]:
         row = int(np.argmax(np.abs(steps - steps[0]) > 1e-6 * steps[0])) + 1
         raise DataError(
-            f"{source}: column 't': inconsistent sample rate at row {row} "
+            f"{source}: column {time!r}: inconsistent sample rate at row {row} "
             f"(step {steps[row - 1]:.6g} s, expected {steps[0]:.6g} s)"
         )

@@ -29,6 +29,7 @@ from testbed.driving.spec import CampaignSpec, RunSpec
 from testbed.errors import ConfigError, DataError, InputError, PhysicsDivergenceError, first_line
 from testbed.files import cleanup_temporaries
 from testbed.plants.registry import make_plant
+from testbed.realism.profile import RealismProfile
 
 
 class Recorder(Protocol):
@@ -68,7 +69,13 @@ def file_sha256(path: Path) -> str:
 
 
 def execute_run(
-    run: dict[str, Any], plant: str, variant: dict[str, Any], out: str, recorder: Recorder | None, campaign: str
+    run: dict[str, Any],
+    plant: str,
+    variant: dict[str, Any],
+    out: str,
+    recorder: Recorder | None,
+    campaign: str,
+    realism: RealismProfile | None = None,
 ) -> dict:
     """Worker: simulate one run, write its Parquet file (and, with ``recorder``, its .rrd), report its status.
 
@@ -93,6 +100,7 @@ def execute_run(
                 run_id=spec.run_id,
                 sink=sink,
                 meta=meta,
+                realism=realism,
             )
         trajectory.to_parquet(data_path)
     except (PhysicsDivergenceError, InputError, ConfigError) as error:
@@ -173,7 +181,9 @@ def run_campaign(
     pool = process_pool(workers) if own else executor
     try:
         futures = {
-            pool.submit(execute_run, r.to_dict(), spec.plant, spec.variant, str(out), recorder, spec.name): r
+            pool.submit(
+                execute_run, r.to_dict(), spec.plant, spec.variant, str(out), recorder, spec.name, spec.realism
+            ): r
             for r in todo
         }
         for future in concurrent.futures.as_completed(futures):

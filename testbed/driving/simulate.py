@@ -2,11 +2,14 @@
 
 ``RunLogger`` is the logger of every driven run (a maneuver here, a tracking controller in
 ``testbed.control.closed_loop``): row k holds the state at t_k = k * period and the inputs applied over
-[t_k, t_k+1), as saturated by the plant, the columns of ``testbed.data.trajectory.COLUMNS``.
+[t_k, t_k+1), as saturated by the plant, the columns of ``testbed.data.trajectory.COLUMNS``. Under a realism
+profile (``testbed.realism``) it logs what the car's logger records: the control instant's time stamp, the
+measured state and the commanded input, beside the truth and the estimate (``log_observation``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Protocol
 
@@ -17,6 +20,8 @@ from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.driving.maneuvers import Maneuver
 from testbed.errors import ConfigError
 from testbed.plants.base import Plant, State
+from testbed.realism.loop import Observation, RealismLoop
+from testbed.realism.profile import RealismProfile
 
 
 class StepSink(Protocol):
@@ -36,6 +41,14 @@ class StepSink(Protocol):
     ) -> None: ...
 
 
+class MeasurementSink(StepSink, Protocol):
+    """Also receives, under realism, the measured and estimated poses (``RunRecorder`` is one)."""
+
+    def log_measurement(self, t: float, measured: np.ndarray, estimate: np.ndarray | None) -> None:
+        """At ``t``: the measured (x, y, theta) and the estimate's (or None), each shape ``(3,)``."""
+        ...
+
+
 class RunLogger:
     """The rows of one run, logged one control step at a time into a preallocated array.
 
@@ -50,6 +63,8 @@ class RunLogger:
         self._period = period
         self._sink = sink
         self._k = 0
+        self._truth: np.ndarray | None = None
+        self._estimates: np.ndarray | None = None
 
     def log(self, state: State, applied: tuple[float, float]) -> float:
         """Log the state at the start of the next step and the inputs ``applied`` over it (tau, delta_cmd);
@@ -63,9 +78,41 @@ class RunLogger:
         self._k = k + 1
         return row[0]
 
+    def log_observation(self, observation: Observation, commanded: tuple[float, float]) -> float:
+        """Log a control instant under realism: its time stamp, the measured state and the ``commanded`` input
+        (tau, delta_cmd), beside the true time and state and the estimate; the sink gets the true row (the car
+        as it is) and, if it takes them, the measured and estimated poses. Returns the instant's time, s."""
+        k = self._k
+        n = len(self._rows)
+        if self._truth is None:
+            self._truth = np.empty((n, 7))
+        if observation.estimate is not None and self._estimates is None:
+            self._estimates = np.empty((n, 6))
+        t = observation.t
+        self._rows[k, 0] = t
+        self._rows[k, 1:7] = observation.measured
+        self._rows[k, 7:9] = commanded
+        truth = observation.truth
+        self._truth[k] = (t, truth.x, truth.y, truth.theta, truth.v, truth.omega, truth.delta)
+        if self._estimates is not None and observation.estimate is not None:
+            self._estimates[k] = observation.estimate
+        if self._sink is not None:
+            self._sink.log_step(t, *self._truth[k, 1:].tolist(), *commanded)
+            log_measurement = getattr(self._sink, "log_measurement", None)
+            if log_measurement is not None:
+                estimate = None if observation.estimate is None else observation.estimate[:3]
+                log_measurement(t, observation.measured[:3], estimate)
+        self._k = k + 1
+        return t
+
     def trajectory(self, meta: dict[str, Any]) -> Trajectory:
-        """The rows logged so far as a ``Trajectory`` with metadata ``meta``."""
-        return Trajectory.from_rows(self._rows[: self._k], meta)
+        """The rows logged so far as a ``Trajectory`` with metadata ``meta`` (and, under realism, the truth and
+        the estimates)."""
+        run = Trajectory.from_rows(self._rows[: self._k], meta)
+        if self._truth is None:
+            return run
+        estimates = None if self._estimates is None else self._estimates[: self._k].copy()
+        return dataclasses.replace(run, truth=self._truth[: self._k].copy(), estimates=estimates)
 
 
 def simulate(
@@ -77,11 +124,16 @@ def simulate(
     run_id: str = "",
     sink: StepSink | None = None,
     meta: dict[str, Any] | None = None,
+    realism: RealismProfile | None = None,
 ) -> Trajectory:
     """Drive ``maneuver`` on ``plant`` from rest at the maneuver's initial pose.
 
     Row k of the result holds the state at t_k = k * period and the inputs applied over [t_k, t_k+1),
-    as saturated by the plant; there are round(duration / period) rows (at least 2).
+    as saturated by the plant; there are round(duration / period) rows (at least 2). Under a ``realism``
+    profile other than ``ideal`` (seeded by ``seed``) the rows are what the car's logger records
+    (``RunLogger.log_observation``) and the maneuver's driver, a human watching the car, sees its true state;
+    with timing jitter the rows are the control instants before ``duration_s`` (at least 2). The driver's
+    ``k`` counts control steps; its time k * period is the nominal one.
 
     Args:
         plant: the plant (reset here).
@@ -91,6 +143,7 @@ def simulate(
         run_id: id stored in the metadata.
         sink: receives every row as it is logged (e.g. a Rerun recorder).
         meta: extra metadata to store.
+        realism: the realism profile (``ideal`` if None).
 
     Raises:
         ConfigError: non-positive duration.
@@ -102,22 +155,41 @@ def simulate(
     period = plant.control_period
     n = max(2, round(duration / period))
     x0, y0, theta0 = maneuver.initial_pose()
-    state = plant.reset(x=x0, y=y0, theta=theta0)
     driver = maneuver.driver(seed, period)
     logger = RunLogger(n, period, sink=sink)
-    for k in range(n):
-        tau, delta_cmd = driver.command(k, state)
-        next_state = plant.step(tau, delta_cmd)
-        logger.log(state, plant.last_input)
-        state = next_state
+    extra: dict[str, Any] = {}
+    seconds = n * period
+    if realism is None or realism.is_ideal:
+        state = plant.reset(x=x0, y=y0, theta=theta0)
+        for k in range(n):
+            tau, delta_cmd = driver.command(k, state)
+            next_state = plant.step(tau, delta_cmd)
+            logger.log(state, plant.last_input)
+            state = next_state
+    else:
+        rates = realism.timing.rate_hz_range
+        steps = n if rates is None else max(2, math.ceil(duration * rates[1]) + 1)
+        logger = RunLogger(steps, period, sink=sink)
+        loop = RealismLoop(plant, realism, seed=seed)
+        observation = loop.reset(x=x0, y=y0, theta=theta0)
+        for k in range(steps):
+            if rates is not None and k >= 2 and observation.t >= duration:
+                break
+            tau, delta_cmd = driver.command(k, observation.truth)
+            following = loop.step(tau, delta_cmd)
+            logger.log_observation(observation, loop.last_command)
+            observation = following
+        seconds = observation.t
+        extra = {"realism": loop.describe(), "nominal_period_s": period}
     info = {
         "run_id": run_id,
         "maneuver": maneuver.name,
         "params": maneuver.to_dict(),
         "seed": int(seed),
-        "duration_s": n * period,
+        "duration_s": seconds,
         **plant.describe(),
         "package_version": __version__,
+        **extra,
         **(meta or {}),
     }
     return logger.trajectory(info)

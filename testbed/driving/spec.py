@@ -13,6 +13,7 @@ A spec names a plant and variant, a root seed and groups of maneuvers with param
     params = { }                    # optional fixed parameters
     duration_s = "auto"             # or seconds; auto: the maneuver's own default
     repeats = 1                     # runs per grid point (different seeds)
+    realism = "paper"               # optional: a profile name or file, or an inline [realism] table
 
 Each run's seed derives from the root seed and its run id. The built-in specs are in
 ``testbed/driving/campaigns`` (``builtin_names``).
@@ -33,10 +34,11 @@ import numpy as np
 from testbed.driving.maneuvers import MANEUVERS, make_maneuver
 from testbed.errors import ConfigError, InputError
 from testbed.plants.registry import parse_settings
+from testbed.realism.profile import RealismProfile, load_profile
 
 BUILTIN_DIR = Path(__file__).resolve().parent / "campaigns"
 """Folder of the built-in campaign specs (``<name>.toml``)."""
-_TOP_KEYS = {"name", "root_seed", "plant", "variant", "maneuvers"}
+_TOP_KEYS = {"name", "root_seed", "plant", "variant", "maneuvers", "realism"}
 _GROUP_KEYS = {"maneuver", "grid", "params", "duration_s", "repeats"}
 
 
@@ -56,7 +58,12 @@ class RunSpec:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class CampaignSpec:
-    """A validated campaign: plant, variant, root seed and the expanded runs."""
+    """A validated campaign: plant, variant, root seed, the realism profile and the expanded runs.
+
+    Attributes:
+        realism: the profile every run is driven under; None is ``ideal`` (and leaves the spec as it was
+            written before profiles existed, so that older campaign directories resume).
+    """
 
     name: str
     root_seed: int
@@ -64,16 +71,25 @@ class CampaignSpec:
     variant: dict[str, Any]
     maneuvers: tuple[dict[str, Any], ...]
     runs: tuple[RunSpec, ...]
+    realism: RealismProfile | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """The spec as written (plant, variant, groups), JSON-ready; runs are listed in the manifest."""
-        return {
+        """The spec as written (plant, variant, groups, the profile unless ``ideal``), JSON-ready; runs are
+        listed in the manifest."""
+        data: dict[str, Any] = {
             "name": self.name,
             "root_seed": self.root_seed,
             "plant": self.plant,
             "variant": self.variant,
             "maneuvers": list(self.maneuvers),
         }
+        if self.realism is not None and not self.realism.is_ideal:
+            data["realism"] = self.realism.to_dict()
+        return data
+
+    def with_realism(self, profile: RealismProfile | None) -> CampaignSpec:
+        """The same campaign under ``profile`` (None keeps the spec's own)."""
+        return self if profile is None else dataclasses.replace(self, realism=profile)
 
 
 def derive_seed(root_seed: int, run_id: str) -> int:
@@ -139,6 +155,11 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     if not isinstance(groups, list) or not groups or not all(isinstance(g, dict) for g in groups):
         raise ConfigError("'maneuvers' must be a non-empty array of tables ([[maneuvers]])")
 
+    realism = document.get("realism")
+    if realism is not None and not isinstance(realism, str | Mapping):
+        raise ConfigError(f"'realism' must be a profile name or file, or a [realism] table, got {realism!r}")
+    profile = None if realism is None else load_profile(realism)
+
     runs: list[RunSpec] = []
     seen: set[str] = set()
     for index, group in enumerate(groups):
@@ -150,7 +171,13 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
             seen.add(run_id)
             runs.append(RunSpec(run_id, spec[1], spec[2], derive_seed(root_seed, run_id), spec[3]))
     return CampaignSpec(
-        name=name, root_seed=root_seed, plant=plant, variant=dict(variant), maneuvers=tuple(groups), runs=tuple(runs)
+        name=name,
+        root_seed=root_seed,
+        plant=plant,
+        variant=dict(variant),
+        maneuvers=tuple(groups),
+        runs=tuple(runs),
+        realism=profile,
     )
 
 

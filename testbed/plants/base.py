@@ -26,6 +26,8 @@ from testbed.errors import InputError
 
 STATE_NAMES = ("x", "y", "theta", "v", "omega", "delta")
 """Names of the state components, in ``State.as_array`` order."""
+GRAVITY_MPS2 = 9.81
+"""Gravitational acceleration of the analytic plants (the MuJoCo scene's is the same), m/s^2."""
 
 Y = TypeVar("Y")
 
@@ -85,6 +87,7 @@ class Plant(abc.ABC):
         self._state = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._last_input = (0.0, 0.0)
         self._steps = 0
+        self._clock = 0.0
 
     @abc.abstractmethod
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
@@ -95,12 +98,18 @@ class Plant(abc.ABC):
     def _advance(self, tau: float, delta_cmd: float) -> State:
         """Advance one control period with saturated, finite inputs."""
 
-    def step(self, tau: float, delta_cmd: float) -> State:
-        """Apply throttle ``tau`` [-] and steering command ``delta_cmd`` [rad] for one control period.
+    @abc.abstractmethod
+    def _advance_for(
+        self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """Advance ``duration`` s with saturated, finite inputs, a body-frame force (N) on the chassis and the road
+        sloped ``slope`` rad uphill along +x; returns (x, y, theta, v, omega, delta) at the end."""
+
+    def saturate(self, tau: float, delta_cmd: float) -> tuple[float, float]:
+        """(tau, delta_cmd) clipped to the actuators' ranges, [-1, 1] and +-0.5236 rad.
 
         Raises:
             InputError: if an input is NaN or infinite.
-            PhysicsDivergenceError: if the simulation diverged.
         """
         tau = float(tau)
         delta_cmd = float(delta_cmd)
@@ -111,6 +120,57 @@ class Plant(abc.ABC):
             )
         tau = min(max(tau, -vehicle.THROTTLE_MAX), vehicle.THROTTLE_MAX)
         delta_cmd = min(max(delta_cmd, -vehicle.STEER_MAX_RAD), vehicle.STEER_MAX_RAD)
+        return tau, delta_cmd
+
+    def advance(
+        self,
+        tau: float,
+        delta_cmd: float,
+        duration_s: float,
+        *,
+        force_n: tuple[float, float] = (0.0, 0.0),
+        slope_rad: float = 0.0,
+    ) -> State:
+        """Apply throttle ``tau`` and steering command ``delta_cmd`` for ``duration_s`` s (any length: the
+        physics or RK4 step is shortened so that the interval is integrated exactly), with the body-frame force
+        ``force_n`` (longitudinal, lateral, N) on the chassis and the road sloped ``slope_rad`` uphill along +x.
+        The state's time is the sum of the durations advanced since reset (``step`` counts control periods).
+
+        Raises:
+            InputError: if an input is NaN or infinite, or ``duration_s`` is not a positive finite number.
+            PhysicsDivergenceError: if the simulation diverged.
+        """
+        tau, delta_cmd = self.saturate(tau, delta_cmd)
+        duration = float(duration_s)
+        values = (duration, *force_n, slope_rad)
+        if not (all(math.isfinite(v) for v in values) and duration > 0):
+            raise InputError(
+                f"plant {self.name}: advance needs a positive duration and finite force and slope, got "
+                f"duration_s={duration_s!r}, force_n={force_n!r}, slope_rad={slope_rad!r}"
+            )
+        self._last_input = (tau, delta_cmd)
+        self._clock += duration
+        x, y, theta, v, omega, delta = self._advance_for(
+            tau, delta_cmd, duration, (float(force_n[0]), float(force_n[1])), float(slope_rad)
+        )
+        self._state = State(self._clock, x, y, theta, v, omega, delta)
+        return self._state
+
+    def substeps_for(self, duration: float, nominal_step: float) -> int:
+        """Integration steps for an interval of ``duration`` s: ``duration / nominal_step`` when that is a whole
+        number (to 1e-9), else the next whole number above, at least 1."""
+        ratio = duration / nominal_step
+        whole = round(ratio)
+        return max(1, whole if abs(ratio - whole) < 1e-9 else math.ceil(ratio))
+
+    def step(self, tau: float, delta_cmd: float) -> State:
+        """Apply throttle ``tau`` [-] and steering command ``delta_cmd`` [rad] for one control period.
+
+        Raises:
+            InputError: if an input is NaN or infinite.
+            PhysicsDivergenceError: if the simulation diverged.
+        """
+        tau, delta_cmd = self.saturate(tau, delta_cmd)
         self._last_input = (tau, delta_cmd)
         self._steps += 1
         self._state = self._advance(tau, delta_cmd)
@@ -177,3 +237,10 @@ def validate_reset(**values: float) -> None:
             raise InputError(f"reset: {label} must be finite, got {value!r}")
     if abs(values["delta"]) > vehicle.STEER_MAX_RAD:
         raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {values['delta']}")
+
+
+def slope_acceleration(slope_rad: float, theta: float) -> tuple[float, float]:
+    """Gravity's body-frame (longitudinal, lateral) acceleration on a road sloped ``slope_rad`` uphill along the
+    world x axis, for heading ``theta``: (-g sin(slope) cos(theta), g sin(slope) sin(theta)), m/s^2."""
+    along = GRAVITY_MPS2 * math.sin(slope_rad)
+    return -along * math.cos(theta), along * math.sin(theta)

@@ -25,7 +25,7 @@ import numpy as np
 
 from testbed.car import vehicle
 from testbed.errors import ConfigError
-from testbed.plants.base import Plant, State, rk4_step, validate_reset
+from testbed.plants.base import Plant, State, rk4_step, slope_acceleration, validate_reset
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -84,6 +84,7 @@ class DynamicBicyclePlant(Plant):
         self._delta = delta
         self._last_input = (0.0, delta)
         self._steps = 0
+        self._clock = 0.0
         self._state = self._observe()
         return self._state
 
@@ -92,7 +93,10 @@ class DynamicBicyclePlant(Plant):
         lr = self.settings.cg_to_rear_m
         return State(self._time(), xc - lr * math.cos(theta), yc - lr * math.sin(theta), theta, vx, omega, self._delta)
 
-    def _rates(self, z: np.ndarray, v_target: float, delta: float) -> np.ndarray:
+    def _rates(
+        self, z: np.ndarray, v_target: float, delta: float, push: tuple[float, float, float] | None = None
+    ) -> np.ndarray:
+        """dz/dt; ``push``: (F_x, F_y, slope) on the CG, the body-frame force (N) and the road's slope (rad)."""
         s = self.settings
         _, _, theta, vx, vy, omega = z
         c, si = math.cos(theta), math.sin(theta)
@@ -114,26 +118,44 @@ class DynamicBicyclePlant(Plant):
         domega_kin = (omega_kin - omega) / s.speed_lag_s
         dvy = blend * dvy_dyn + (1 - blend) * dvy_kin
         domega = blend * domega_dyn + (1 - blend) * domega_kin
+        if push is not None:  # the tires hold the car against a lateral push only when they roll
+            along, across = slope_acceleration(push[2], theta)
+            dvx += push[0] / s.mass_kg + along
+            dvy += blend * (push[1] / s.mass_kg + across)
         return np.array([vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega])
 
     def _advance(self, tau: float, delta_cmd: float) -> State:
+        self._integrate(tau, delta_cmd, self._h, self.settings.substeps, None)
+        return self._observe()
+
+    def _advance_for(
+        self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """The force acts at the centre of gravity, the slope through gravity's body-frame components."""
+        n = self.substeps_for(duration, self._h)
+        self._integrate(tau, delta_cmd, duration / n, n, (force[0], force[1], slope))
+        state = self._observe()
+        return state.x, state.y, state.theta, state.v, state.omega, state.delta
+
+    def _integrate(
+        self, tau: float, delta_cmd: float, h: float, substeps: int, push: tuple[float, float, float] | None
+    ) -> None:
+        """``substeps`` RK4 steps of ``h`` s with the steering slew-limited exactly, onto ``_z`` and ``_delta``."""
         v_target = float(self.speed_map.speed(tau))
-        h = self._h
         rate = vehicle.STEER_SLEW_RADPS * h
         z = self._z
-        for _ in range(self.settings.substeps):
+        for _ in range(substeps):
             d0 = self._delta
             d1 = d0 + min(max(delta_cmd - d0, -rate), rate)
             dm = 0.5 * (d0 + d1)
 
             def rates(s: float, z: np.ndarray, d0: float = d0, dm: float = dm, d1: float = d1) -> np.ndarray:
                 # the slew-limited angle is linear over the substep: its start, mid and end values at RK4's stages
-                return self._rates(z, v_target, d0 if s == 0.0 else dm if s < h else d1)
+                return self._rates(z, v_target, d0 if s == 0.0 else dm if s < h else d1, push)
 
             z = rk4_step(rates, 0.0, z, h)
             self._delta = d1
         self._z = z
-        return self._observe()
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "speed_map": self.speed_map.to_dict()}

@@ -24,7 +24,7 @@ import numpy as np
 
 from testbed.car import vehicle
 from testbed.errors import ConfigError
-from testbed.plants.base import Plant, State, rk4_step, validate_reset
+from testbed.plants.base import Plant, State, rk4_step, slope_acceleration, validate_reset
 
 RISE_FRACTION = 0.632
 """The speed lag T_v is the time to this fraction (1 - 1/e) of the steady-state speed from rest."""
@@ -88,13 +88,33 @@ class KinematicBicyclePlant(Plant):
         validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
         self._last_input = (0.0, delta)
         self._steps = 0
+        self._clock = 0.0
         self._state = State(0.0, x, y, theta, v, v * math.tan(delta) / self.settings.wheelbase_m, delta)
         return self._state
 
     def _advance(self, tau: float, delta_cmd: float) -> State:
+        return State(self._time(), *self._integrate(tau, delta_cmd, self.control_period, self.settings.substeps, 0.0))
+
+    def _advance_for(
+        self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """The kinematic bicycle cannot slip: a lateral force does nothing; the longitudinal force and the slope
+        accelerate it, a_x = F_x / m - g sin(slope) cos(theta) (theta at the interval's start), which moves the
+        speed lag's target by a_x T_v."""
+        along, _ = slope_acceleration(slope, self._state.theta)
+        extra = force[0] / vehicle.MASS_KG + along
+        return self._integrate(tau, delta_cmd, duration, self.substeps_for(duration, self._h), extra)
+
+    def _integrate(
+        self, tau: float, delta_cmd: float, period: float, substeps: int, acceleration: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """(x, y, theta, v, omega, delta) after ``period`` s in ``substeps`` RK4 steps, with an extra constant
+        longitudinal ``acceleration`` (m/s^2) on the speed."""
         s = self._state
         inv_l = 1.0 / self.settings.wheelbase_m
         v_target = float(self.speed_map.speed(tau))
+        if acceleration:
+            v_target += acceleration * self.settings.speed_lag_s
         speed, steer = _closed_form(s.v, s.delta, v_target, delta_cmd, self.settings.speed_lag_s)
 
         def rates(tau_s: float, pose: np.ndarray) -> np.ndarray:
@@ -102,12 +122,12 @@ class KinematicBicyclePlant(Plant):
             return np.array([v * math.cos(pose[2]), v * math.sin(pose[2]), v * math.tan(steer(tau_s)) * inv_l])
 
         pose = np.array([s.x, s.y, s.theta])
-        h = self._h
-        for k in range(self.settings.substeps):
+        h = self._h if period == self.control_period else period / substeps
+        for k in range(substeps):
             pose = rk4_step(rates, k * h, pose, h)
-        v, delta = speed(self.control_period), steer(self.control_period)
+        v, delta = speed(period), steer(period)
         x, y, theta = pose.tolist()
-        return State(self._time(), x, y, theta, v, v * math.tan(delta) * inv_l, delta)
+        return x, y, theta, v, v * math.tan(delta) * inv_l, delta
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "speed_map": self.speed_map.to_dict()}

@@ -14,7 +14,7 @@ from typing import Any
 import mujoco
 
 from testbed.angles import unwrap_next
-from testbed.car.rig import CarRig
+from testbed.car.rig import CarReadout, CarRig
 from testbed.car.variant import NigelVariant, load_model, model_hash
 from testbed.errors import PhysicsDivergenceError
 from testbed.plants.base import Plant, State, validate_reset
@@ -62,6 +62,8 @@ class MujocoPlant(Plant):
         self.timestep = float(self.model.opt.timestep)
         self.model_hash = model_hash(self.model)
         self._rig = CarRig(self.model)
+        self._chassis = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "chassis")
+        self._gravity = self.model.opt.gravity.copy()
         self.reset()
 
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
@@ -70,6 +72,7 @@ class MujocoPlant(Plant):
         self._warning_count = self._divergence_warnings()
         self._last_input = (0.0, delta)
         self._steps = 0
+        self._clock = 0.0
         read = self._rig.read(self.data)
         self._state = State(0.0, read.x, read.y, theta, read.v, read.omega, read.delta)
         return self._state
@@ -82,7 +85,43 @@ class MujocoPlant(Plant):
         self._rig.apply(self.data, tau, delta_cmd, self.control_period)
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self._rig.refresh(self.model, self.data)
-        read = self._rig.read(self.data)
+        read = self._check(self._rig.read(self.data), tau, delta_cmd)
+        theta = unwrap_next(self._state.theta, read.yaw)
+        self._state = State(self._time(), read.x, read.y, theta, read.v, read.omega, read.delta)
+        return self._state
+
+    def _advance_for(
+        self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """``duration`` s in substeps of at most the variant's physics timestep (the timestep shortened so that
+        they fill the interval exactly); the force acts at the chassis' centre of mass, turned into the world
+        frame at the interval's start heading; the slope tilts gravity."""
+        model, data = self.model, self.data
+        n = self.substeps_for(duration, self.timestep)
+        self._rig.apply(data, tau, delta_cmd, duration)
+        theta = self._state.theta
+        c, s = math.cos(theta), math.sin(theta)
+        data.xfrc_applied[self._chassis, :3] = (c * force[0] - s * force[1], s * force[0] + c * force[1], 0.0)
+        g = -float(self._gravity[2])
+        model.opt.gravity[:] = (-g * math.sin(slope), 0.0, -g * math.cos(slope))
+        model.opt.timestep = duration / n
+        try:
+            mujoco.mj_step(model, data, nstep=n)
+        finally:
+            model.opt.timestep = self.timestep
+            model.opt.gravity[:] = self._gravity
+            data.xfrc_applied[self._chassis, :3] = 0.0
+        self._rig.refresh(model, data)
+        read = self._check(self._rig.read(data), tau, delta_cmd)
+        theta = unwrap_next(self._state.theta, read.yaw)
+        return read.x, read.y, theta, read.v, read.omega, read.delta
+
+    def _check(self, read: CarReadout, tau: float, delta_cmd: float) -> CarReadout:
+        """``read``, unless the simulation diverged (MuJoCo's warnings, a non-finite or absurd state).
+
+        Raises:
+            PhysicsDivergenceError: naming the time, the inputs and the variant.
+        """
         if self._divergence_warnings() != self._warning_count or not (
             math.isfinite(read.x)
             and math.isfinite(read.y)
@@ -91,13 +130,11 @@ class MujocoPlant(Plant):
             and abs(read.v) < _SPEED_LIMIT_MPS
         ):
             raise PhysicsDivergenceError(
-                f"plant nigel diverged at t={self._time():.4f} s "
+                f"plant nigel diverged at t={max(self._time(), self._clock):.4f} s "
                 f"(tau={tau}, delta_cmd={delta_cmd}, variant={self.settings.to_dict()}); "
                 "the simulation is unstable: use a smaller timestep or milder motor constants"
             )
-        theta = unwrap_next(self._state.theta, read.yaw)
-        self._state = State(self._time(), read.x, read.y, theta, read.v, read.omega, read.delta)
-        return self._state
+        return read
 
     @property
     def rig(self) -> CarRig:

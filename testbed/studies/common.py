@@ -10,6 +10,7 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from testbed.errors import ConfigError
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.plants.registry import parse_settings
+from testbed.realism.profile import RealismProfile
 
 TRACKED = ("skidpad", "slalom", "eight")
 """The maneuvers whose held-out runs are tracked (Table 2's)."""
@@ -64,17 +66,33 @@ def controller_key(controller: Controller, model: KoopmanEDMDc | None) -> str:
     return digest.hexdigest()
 
 
-def run_key(controller: str, reference: Trajectory, plant: str) -> str:
-    """SHA-256 of a ``controller_key``, the plant's name and settings and the reference's samples."""
+def run_key(
+    controller: str,
+    reference: Trajectory,
+    plant: str,
+    *,
+    realism: RealismProfile | None = None,
+    seed: int = 0,
+    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> str:
+    """SHA-256 of a ``controller_key``, the plant's name and settings, the reference's samples and, where they
+    differ from the plain loop, the realism profile and seed and the start offset."""
     digest = hashlib.sha256()
     settings = dataclasses.asdict(parse_settings(plant, {}))
-    digest.update(json.dumps([controller, plant, settings], sort_keys=True, default=str).encode())
+    how: list[Any] = [controller, plant, settings]
+    if realism is not None and not realism.is_ideal:
+        how += [realism.to_dict(), int(seed)]
+    if any(start_offset):
+        how.append([float(v) for v in start_offset])
+    digest.update(json.dumps(how, sort_keys=True, default=str).encode())
     for array in (reference.t, reference.states, reference.inputs):
         digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
     return digest.hexdigest()
 
 
-def tracking_key(controller: Controller, model: KoopmanEDMDc | None, reference: Trajectory, plant: str) -> str:
-    """``run_key(controller_key(controller, model), reference, plant)``: a stored result with another key is
-    stale."""
-    return run_key(controller_key(controller, model), reference, plant)
+def tracking_key(
+    controller: Controller, model: KoopmanEDMDc | None, reference: Trajectory, plant: str, **how: Any
+) -> str:
+    """``run_key(controller_key(controller, model), reference, plant, **how)``: a stored result with another key is
+    stale (``how``: ``realism``, ``seed``, ``start_offset``)."""
+    return run_key(controller_key(controller, model), reference, plant, **how)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.control.closed_loop import check_offset
 from testbed.control.registry import CONTROLLERS, controller_settings, make_controller, track
 from testbed.data.dataset import load_dataset
 from testbed.data.trajectory import Trajectory
@@ -37,6 +38,7 @@ from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.figures import tracking_figure
 from testbed.outputs.recording import recording
 from testbed.plants.kinematic import BicycleSettings, identify_bicycle
+from testbed.realism.profile import RealismProfile
 from testbed.studies.common import TRACKED, fit_or_reuse, held_out_references, tracking_key
 
 PAPER_TABLE2 = {
@@ -66,6 +68,9 @@ class ReproduceSettings:
         rrd: write a Rerun recording of every tracking run.
         controller_set: ``--controller-set`` pairs (``KEY`` or ``NAME.KEY`` -> value) applied to the
             controllers' settings (``testbed.control.registry.controller_settings``).
+        realism: the realism profile of the campaign (what the datasets record) and of the tracking runs.
+        start_offset: (forward, leftward, heading) offset of each tracking run's start from its reference's first
+            pose, [m, m, rad].
     """
 
     out: Path = Path("runs/reproduce")
@@ -76,9 +81,12 @@ class ReproduceSettings:
     workers: int = 2
     rrd: bool = True
     controller_set: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
+    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "controller_set", dict(self.controller_set))
+        check_offset(self.start_offset)
         self.controllers()
         if not (isinstance(self.references_per_maneuver, int) and self.references_per_maneuver >= 1):
             raise ConfigError(f"'references_per_maneuver' must be an integer >= 1, got {self.references_per_maneuver}")
@@ -86,8 +94,9 @@ class ReproduceSettings:
             raise ConfigError(f"'workers' must be an integer >= 1, got {self.workers}")
 
     def controllers(self) -> dict[str, Any]:
-        """Each Table 2 controller's settings with ``controller_set`` applied."""
-        return controller_settings(self.controller_set, CONTROLLERS)
+        """Each Table 2 controller's settings with ``controller_set`` applied (the delay they compensate from the
+        realism profile, unless set)."""
+        return controller_settings(self.controller_set, CONTROLLERS, realism=self.realism)
 
 
 Progress = Callable[[str], None]
@@ -101,7 +110,8 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     per_maneuver = 1 if settings.quick else settings.references_per_maneuver
 
     say(f"[1/4] campaign {campaign_name} -> {out / 'campaign'}")
-    result = run_campaign(load_spec(campaign_name), out / "campaign", workers=settings.workers)
+    spec = load_spec(campaign_name).with_realism(None if settings.realism.is_ideal else settings.realism)
+    result = run_campaign(spec, out / "campaign", workers=settings.workers)
     if result.failed:
         raise RuntimeError(f"campaign {campaign_name}: {result.failed} runs failed; see {out / 'campaign'}")
     dataset = load_dataset(out / "campaign")
@@ -127,7 +137,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
             path = out / "tracking" / controller_name / f"{reference.run_id}.parquet"
             model = models.get(controller_name)
             config = controller_config[controller_name]
-            metrics = _track_or_reuse(path, controller_name, model, bicycle, config, reference, settings.rrd)
+            metrics = _track_or_reuse(path, controller_name, model, bicycle, config, reference, settings)
             results.setdefault((maneuver, controller_name), []).append((reference.run_id, metrics))
             if controller_name not in examples.setdefault(maneuver, {}):  # the first reference of each maneuver
                 examples[maneuver][controller_name] = pd.read_parquet(path)
@@ -138,7 +148,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
             )
 
     say(f"[4/4] Table 2 and Figure 2 -> {out}")
-    rows = table2_rows(results)
+    rows = table2_rows(results, realism=settings.realism.name)
     write_text_atomic(out / "table2.json", json.dumps(rows, indent=1))
     write_text_atomic(out / "table2.md", table2_markdown(rows))
     write_text_atomic(out / "table2.csv", table2_csv(rows))
@@ -162,38 +172,46 @@ def _track_or_reuse(
     bicycle: BicycleSettings,
     config: Any,
     reference: Trajectory,
-    rrd: bool,
+    settings: ReproduceSettings,
 ) -> dict[str, Any]:
     """The tracking run's metrics, from ``path``'s ``.json`` if an earlier reproduction wrote it with the
-    same inputs (``tracking_key``: controller settings, model, reference, plant and its settings); else tracked
-    anew (and recorded to ``path``'s ``.rrd`` with ``rrd``)."""
+    same inputs (``tracking_key``: controller settings, model, reference, plant and its settings, realism, seed
+    and start offset); else tracked anew (and recorded to ``path``'s ``.rrd`` with ``settings.rrd``)."""
     summary = path.with_suffix(".json")
-    key = tracking_key(make_controller(controller_name, model, bicycle, config), model, reference, "nigel")
-    if summary.exists() and path.exists() and (not rrd or path.with_suffix(".rrd").exists()):
+    how = {"realism": settings.realism, "seed": settings.seed, "start_offset": settings.start_offset}
+    key = tracking_key(make_controller(controller_name, model, bicycle, config), model, reference, "nigel", **how)
+    if summary.exists() and path.exists() and (not settings.rrd or path.with_suffix(".rrd").exists()):
         metrics = json.loads(summary.read_text())
         if metrics.get("key") == key:
             return metrics
     run_id = f"{controller_name}-{reference.run_id}"
-    if rrd:
+    if settings.rrd:
         with recording(path.with_suffix(".rrd"), run_id=run_id, reference_xy=reference.states[:, :2]) as recorder:
-            closed = track(controller_name, model, bicycle, reference, settings=config, recorder=recorder)
+            closed = track(controller_name, model, bicycle, reference, settings=config, recorder=recorder, **how)
     else:
-        closed = track(controller_name, model, bicycle, reference, settings=config)
+        closed = track(controller_name, model, bicycle, reference, settings=config, **how)
     closed.to_parquet(path)
     metrics = {**closed.metrics(), "key": key}
     write_text_atomic(summary, json.dumps(metrics))
     return metrics
 
 
-def table2_rows(results: dict[tuple[str, str], list[tuple[str, dict]]]) -> list[dict[str, Any]]:
-    """Mean MSEs per (maneuver, controller) with the paper's numbers beside them, and the controller's settings."""
+def table2_rows(
+    results: dict[tuple[str, str], list[tuple[str, dict]]], *, realism: str = "ideal"
+) -> list[dict[str, Any]]:
+    """Mean MSEs per (maneuver, controller) over the references whose runs did not fail (None if all failed),
+    with the paper's numbers beside them, the failed runs, the controller's settings and the profile's name."""
     rows = []
     for maneuver in TRACKED:
         for controller in CONTROLLERS:
             entries = results.get((maneuver, controller), [])
             if not entries:
                 continue
-            mean = {k: float(np.mean([m[k] for _, m in entries])) for k in ("x_mse", "y_mse", "theta_mse", "v_mse")}
+            scored = [m for _, m in entries if not m.get("failed")]
+            mean = {
+                k: float(np.mean([m[k] for m in scored])) if scored else None
+                for k in ("x_mse", "y_mse", "theta_mse", "v_mse")
+            }
             paper = PAPER_TABLE2[(maneuver, controller)]
             rows.append(
                 {
@@ -201,7 +219,9 @@ def table2_rows(results: dict[tuple[str, str], list[tuple[str, dict]]]) -> list[
                     "controller": controller,
                     **mean,
                     "n_references": len(entries),
+                    "n_failed": len(entries) - len(scored),
                     "references": [r for r, _ in entries],
+                    "realism": realism,
                     "failures": int(sum(m["failures"] for _, m in entries)),
                     "solve_ms_median": float(np.median([m["solve_ms"]["median"] for _, m in entries])),
                     "controller_settings": entries[0][1].get("controller_settings"),
@@ -225,11 +245,16 @@ def table2_markdown(rows: list[dict[str, Any]]) -> str:
         " median step [ms] |",
         "|---|---|---|---|---|---|---|---|",
     ]
+
+    def cell(value: float | None) -> str:
+        return "failed" if value is None else f"{value:.2e}"
+
     for r in rows:
+        refs = f"{r['n_references']}" + (f" ({r['n_failed']} failed)" if r.get("n_failed") else "")
         lines.append(
-            f"| {r['maneuver']} | {names[r['controller']]} | {r['x_mse']:.2e} ({r['paper_x_mse']:.2g}) | "
-            f"{r['y_mse']:.2e} ({r['paper_y_mse']:.2g}) | {r['theta_mse']:.2e} ({r['paper_theta_mse']:.3g}) | "
-            f"{r['n_references']} | {r['failures']} | {r['solve_ms_median']:.2f} |"
+            f"| {r['maneuver']} | {names[r['controller']]} | {cell(r['x_mse'])} ({r['paper_x_mse']:.2g}) | "
+            f"{cell(r['y_mse'])} ({r['paper_y_mse']:.2g}) | {cell(r['theta_mse'])} ({r['paper_theta_mse']:.3g}) | "
+            f"{refs} | {r['failures']} | {r['solve_ms_median']:.2f} |"
         )
     return "\n".join(lines) + "\n"
 

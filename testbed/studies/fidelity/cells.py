@@ -15,13 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from testbed.control.closed_loop import LOST_M
 from testbed.files import json_ready
 from testbed.studies.common import TRACKED
 
 ALL = "all"
 """The maneuver key of the mean over every reference."""
-LOST_M = 0.3
-"""A tracking run that was ever this far from the reference (about a car length, m) lost the car."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

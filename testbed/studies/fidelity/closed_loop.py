@@ -41,6 +41,7 @@ from testbed.files import write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.plants.kinematic import BicycleSettings, identify_bicycle
 from testbed.plants.registry import parse_settings
+from testbed.realism.profile import RealismProfile
 from testbed.studies.common import controller_key, fit_or_reuse, held_out_references, run_key
 from testbed.studies.fidelity.cells import Cell, matrix_rows
 
@@ -50,6 +51,8 @@ the kinematic bicycle (the NMPC's own model); the dynamic bicycle, which drifts 
 kinematic one does open loop, is left to ``--plants``."""
 QUICK_CLOSED_LOOP_PLANTS = ("nigel", "kinematic-bicycle", "dynamic-bicycle")
 LIFTING = "lie"
+STUDY_SEED = 0
+"""The seed of every tracking run's realism draws (the same noise for every controller and plant)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -63,6 +66,7 @@ class TrackingController:
         model_path: the Koopman model's ``.npz`` (None for the NMPC).
         bicycle: the NMPC's identified bicycle (tau -> v map, speed lag).
         settings: the controller's settings (``LMPCSettings`` or ``NMPCSettings``).
+        realism: the profile its tracking runs are driven under (seeded by the study's seed).
         fingerprint: ``testbed.studies.common.controller_key``: the controller's type and full settings (the
             NMPC's include the identified bicycle) and the model's matrices.
     """
@@ -74,12 +78,13 @@ class TrackingController:
     bicycle: BicycleSettings
     settings: Any
     fingerprint: str
+    realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
 
 
 def cell_fingerprint(controller: TrackingController, plant: str, reference: Trajectory) -> str:
-    """``testbed.studies.common.run_key`` of the controller's key, the plant and the reference (as
-    ``reproduce`` keys Table 2's tracking runs)."""
-    return run_key(controller.fingerprint, reference, plant)
+    """``testbed.studies.common.run_key`` of the controller's key, the plant, the reference and the controller's
+    realism (as ``reproduce`` keys Table 2's tracking runs)."""
+    return run_key(controller.fingerprint, reference, plant, realism=controller.realism, seed=STUDY_SEED)
 
 
 def track_cell(controller: TrackingController, plant: str, reference: Trajectory, folder: str) -> dict[str, Any]:
@@ -97,7 +102,14 @@ def track_cell(controller: TrackingController, plant: str, reference: Trajectory
     }
     try:
         closed = track(
-            controller.kind, model, controller.bicycle, reference, settings=controller.settings, plant_name=plant
+            controller.kind,
+            model,
+            controller.bicycle,
+            reference,
+            settings=controller.settings,
+            plant_name=plant,
+            realism=controller.realism,
+            seed=STUDY_SEED,
         )
     except (PhysicsDivergenceError, InputError, SolverError) as error:
         nan = dict.fromkeys(("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "solve_ms_median"), math.nan)
@@ -205,6 +217,7 @@ def closed_loop_study(
     references_per_maneuver: int = 3,
     seed: int = 0,
     controller_set: Mapping[str, str] | None = None,
+    realism: RealismProfile | None = None,
     executor: concurrent.futures.Executor | None = None,
     progress: Progress | None = None,
 ) -> ClosedLoopStudy:
@@ -220,6 +233,7 @@ def closed_loop_study(
         seed: seed of the split and of the ridge cross-validation.
         controller_set: ``--controller-set`` pairs for the controllers (``koopman``: every ``koopman@P``,
             ``bicycle``: the NMPC; see ``testbed.control.registry.controller_settings``).
+        realism: the profile every campaign and tracking run is driven under (``ideal`` if None).
         executor: where campaign runs and tracking runs execute; in this process if None.
         progress: called with one line per stage, campaign and finished (controller, plant) pair.
 
@@ -232,7 +246,8 @@ def closed_loop_study(
     out = Path(out)
     for plant in (*plants, reference_plant):
         parse_settings(plant, {})
-    configs = controller_settings(controller_set or {}, ("koopman", "bicycle"))
+    profile = realism or RealismProfile()
+    configs = controller_settings(controller_set or {}, ("koopman", "bicycle"), realism=profile)
     spec = load_spec(campaign)
     datasets: dict[str, Dataset] = {}
     campaigns: dict[str, dict[str, Any]] = {}
@@ -240,7 +255,10 @@ def closed_loop_study(
         folder = reference_data if plant == reference_plant else out / plant / "campaign"
         say(f"      campaign {campaign} on {plant} ({i + 1}/{len(set(plants) | {reference_plant})}) -> {folder}")
         result = run_campaign(
-            dataclasses.replace(spec, plant=plant), folder, executor=executor, progress=campaign_progress(say)
+            dataclasses.replace(spec, plant=plant).with_realism(None if profile.is_ideal else profile),
+            folder,
+            executor=executor,
+            progress=campaign_progress(say),
         )
         if not result.succeeded:
             raise RuntimeError(f"campaign {campaign} on {plant}: every run failed; see {folder / 'manifest.json'}")
@@ -249,9 +267,9 @@ def closed_loop_study(
     splits = {plant: data.split(test_fraction=0.2, seed=seed) for plant, data in datasets.items()}
 
     say(f"      fits: {LIFTING} (bilinear inputs) on each plant's training runs; NMPC on {reference_plant}'s")
-    controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"]) for plant in plants]
+    controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"], profile) for plant in plants]
     bicycle = identify_bicycle(splits[reference_plant][0])
-    controllers.append(_bicycle(reference_plant, bicycle, configs["bicycle"]))
+    controllers.append(_bicycle(reference_plant, bicycle, configs["bicycle"], profile))
     spread = {plant: _speed_map_spread(identify_bicycle(splits[plant][0]), bicycle) for plant in plants}
     references = held_out_references(splits[reference_plant][1], references_per_maneuver)
 
@@ -284,7 +302,9 @@ def campaign_progress(say: Progress) -> Callable[[int, int, int, float], None]:
     return report
 
 
-def _koopman(plant: str, out: Path, train: Dataset, seed: int, settings: Any) -> TrackingController:
+def _koopman(
+    plant: str, out: Path, train: Dataset, seed: int, settings: Any, realism: RealismProfile
+) -> TrackingController:
     path = out / plant / "koopman.npz"
     model = fit_or_reuse(path, LIFTING, "bilinear", train, seed)
     return TrackingController(
@@ -295,10 +315,11 @@ def _koopman(plant: str, out: Path, train: Dataset, seed: int, settings: Any) ->
         bicycle=BicycleSettings(),
         settings=settings,
         fingerprint=controller_key(make_controller("koopman", model, None, settings), model),
+        realism=realism,
     )
 
 
-def _bicycle(plant: str, bicycle: BicycleSettings, settings: Any) -> TrackingController:
+def _bicycle(plant: str, bicycle: BicycleSettings, settings: Any, realism: RealismProfile) -> TrackingController:
     return TrackingController(
         name=f"bicycle@{plant}",
         kind="bicycle",
@@ -307,6 +328,7 @@ def _bicycle(plant: str, bicycle: BicycleSettings, settings: Any) -> TrackingCon
         bicycle=bicycle,
         settings=settings,
         fingerprint=controller_key(make_controller("bicycle", None, bicycle, settings), None),
+        realism=realism,
     )
 
 

@@ -39,7 +39,7 @@ def replay(plant_name: str, run: Trajectory) -> np.ndarray:
     """States (x, y, theta, v, omega, delta), shape ``(n, 6)``, of ``plant_name`` under ``run``'s inputs
     from its initial state (row k: the state at t_k, as in the run file)."""
     plant = make_plant(plant_name)
-    x, y, theta, v, _, delta = run.states[0]
+    x, y, theta, v, _, delta = run.true_states[0]
     state = plant.reset(x=x, y=y, theta=theta, v=v, delta=delta)
     out = np.empty((len(run.t), 6))
     for k, (tau, delta_cmd) in enumerate(run.inputs):

@@ -12,12 +12,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.control.closed_loop import LOST_M
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.files import json_ready, write_text_atomic
 from testbed.outputs.figures import closed_loop_figure, fidelity_figure
 from testbed.outputs.overlay import record_overlay
-from testbed.studies.fidelity.cells import ALL, LOST_M, cell_path, matrix_arrays
+from testbed.studies.fidelity.cells import ALL, cell_path, matrix_arrays
 from testbed.studies.fidelity.closed_loop import LIFTING, ClosedLoopStudy
 from testbed.studies.fidelity.open_loop import Divergence, open_loop_markdown
 from testbed.studies.fidelity.summary import summarize

@@ -21,6 +21,7 @@ from testbed.driving.campaign import process_pool, run_campaign
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
 from testbed.plants.registry import PRESETS
+from testbed.realism.profile import RealismProfile
 from testbed.studies.fidelity.closed_loop import (
     CLOSED_LOOP_PLANTS,
     QUICK_CLOSED_LOOP_PLANTS,
@@ -44,6 +45,7 @@ class FidelitySettings:
         seed: seed of the splits and of the ridge cross-validation.
         workers: worker processes for campaign runs, replays and tracking runs.
         controller_set: ``--controller-set`` pairs for the controllers (``koopman`` and ``bicycle``).
+        realism: the profile every campaign run and tracking run is driven under.
     """
 
     out: Path = Path("runs/fidelity")
@@ -53,6 +55,7 @@ class FidelitySettings:
     seed: int = 0
     workers: int = 2
     controller_set: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "controller_set", dict(self.controller_set))
@@ -99,7 +102,8 @@ def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] 
     plants = settings.open_loop_plants()
     with process_pool(settings.workers) as pool:
         say(f"[1/4] campaign {campaign} on {REFERENCE_PLANT} -> {out / 'campaign'}")
-        result = run_campaign(load_spec(campaign), out / "campaign", executor=pool, progress=campaign_progress(say))
+        spec = load_spec(campaign).with_realism(None if settings.realism.is_ideal else settings.realism)
+        result = run_campaign(spec, out / "campaign", executor=pool, progress=campaign_progress(say))
         if result.failed:
             raise RuntimeError(f"campaign {campaign}: {result.failed} runs failed; see {out / 'campaign'}")
         _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed)
@@ -118,6 +122,7 @@ def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] 
             references_per_maneuver=1 if settings.quick else settings.references_per_maneuver,
             seed=settings.seed,
             controller_set=settings.controller_set,
+            realism=settings.realism,
             executor=pool,
             progress=say,
         )

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 import scipy.stats
 
-from testbed.studies.fidelity.cells import ALL, LOST_M
+from testbed.control.closed_loop import LOST_M
+from testbed.studies.fidelity.cells import ALL
 from testbed.studies.fidelity.open_loop import Divergence
 
 
