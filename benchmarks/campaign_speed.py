@@ -6,11 +6,12 @@ Measured in one process, one after the other:
      no files;
   2. the campaign with 1 worker process (the runner, drivers, Parquet writes, manifest, all of it);
   3. the campaign with 2 worker processes.
-Prints sim-s/wall-s of each, the ratio of (2) to (1) and the speed-up of (3) over (2). Targets
-(issue 3): ratio >= 0.8 with recording off, speed-up >= 1.7 on 2 cores. ``--rrd`` also times (2)
-with recordings on.
+Prints sim-s/wall-s of each, the ratio of (2) to (1) and the speed-up of (3) over (2). Targets:
+ratio >= 0.8 with recording off, speed-up >= 1.7 on 2 cores. ``--rrd`` also times (2) with recordings on;
+``--realism NAME`` also times (2) under that realism profile (target for ``paper``: >= 0.85 of ideal's rate),
+alternating ideal and realism rounds so that a busy spell of the machine slows both.
 
-    python benchmarks/campaign_speed.py [--campaign table1] [--fraction 0.3] [--rrd] [--json]
+    python benchmarks/campaign_speed.py [--campaign table1] [--fraction 0.3] [--rrd] [--realism paper] [--json]
 
 ``--fraction`` runs that share of the campaign's runs (every k-th run, so all maneuvers are in it).
 """
@@ -25,6 +26,7 @@ import time
 from pathlib import Path
 
 import mujoco
+import numpy as np
 
 from testbed.driving.campaign import run_campaign
 from testbed.driving.maneuvers import make_maneuver
@@ -32,6 +34,7 @@ from testbed.driving.simulate import simulate
 from testbed.driving.spec import CampaignSpec, load_spec
 from testbed.outputs.recording import recording
 from testbed.plants.registry import make_plant
+from testbed.realism.profile import load_profile
 
 
 def subset(spec: CampaignSpec, fraction: float) -> CampaignSpec:
@@ -62,6 +65,16 @@ def bare_mj_step_rate(spec: CampaignSpec) -> float:
     return total_sim / total_wall
 
 
+def realism_ratio(spec: CampaignSpec, profile: str, rounds: int) -> tuple[float, float, list[float]]:
+    """(ideal rate, realism rate, per-round ratios) of 1-worker campaigns, ideal and realism alternating."""
+    ideal, real = [], []
+    for _ in range(rounds):
+        ideal.append(campaign_rate(spec, 1, rrd=False))
+        real.append(campaign_rate(spec.with_realism(load_profile(profile)), 1, rrd=False))
+    ratios = [r / i for r, i in zip(real, ideal, strict=True)]
+    return float(np.median(ideal)), float(np.median(real)), ratios
+
+
 def campaign_rate(spec: CampaignSpec, workers: int, rrd: bool) -> float:
     with tempfile.TemporaryDirectory() as folder:
         result = run_campaign(spec, Path(folder) / "out", workers=workers, recorder=recording if rrd else None)
@@ -75,6 +88,8 @@ def main() -> None:
     parser.add_argument("--campaign", default="table1", help="campaign TOML or built-in name")
     parser.add_argument("--fraction", type=float, default=1.0, help="share of the runs to time (0, 1]")
     parser.add_argument("--rrd", action="store_true", help="also time 1 worker with recordings on")
+    parser.add_argument("--realism", default=None, metavar="NAME", help="also time 1 worker under this profile")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of the --realism comparison")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
 
@@ -96,6 +111,9 @@ def main() -> None:
         with_rrd = campaign_rate(spec, 1, rrd=True)
         result["campaign_1_worker_rrd_sim_s_per_wall_s"] = with_rrd
         result["recording_slowdown"] = 1 - with_rrd / one
+    if args.realism:
+        ideal, real, ratios = realism_ratio(spec, args.realism, args.rounds)
+        result |= {"realism": args.realism, "ideal_rate": ideal, "realism_rate": real, "realism_ratios": ratios}
     if args.json:
         print(json.dumps(result))
         return
@@ -107,6 +125,13 @@ def main() -> None:
         print(
             f"  campaign, 1 worker, recording  {result['campaign_1_worker_rrd_sim_s_per_wall_s']:7.1f} sim s / wall s"
             f"   slowdown {result['recording_slowdown']:.1%} (<= 15 %)"
+        )
+    if args.realism:
+        ratio = result["realism_rate"] / result["ideal_rate"]
+        rounds = ", ".join(f"{r:.2f}" for r in result["realism_ratios"])
+        print(
+            f"  campaign, 1 worker, {args.realism:7s}  {result['realism_rate']:7.1f} sim s / wall s   ratio to ideal "
+            f"{ratio:.2f} (>= 0.85; rounds {rounds})"
         )
 
 

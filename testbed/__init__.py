@@ -115,3 +115,8 @@ __all__ = [
     "split",
     "track",
 ]
+
+# Gymnasium environments by id: gymnasium.make("testbed/Nigel-v0", realism="paper").
+from testbed.envs.registration import register as _register_gymnasium_environments  # noqa: E402
+
+_register_gymnasium_environments()

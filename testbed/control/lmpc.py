@@ -47,7 +47,7 @@ import scipy.sparse as sparse
 from testbed.angles import turns_between
 from testbed.car.vehicle import STEER_MAX_RAD, THROTTLE_MAX
 from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real, osqp_solve
-from testbed.errors import ConfigError, InputError
+from testbed.errors import ConfigError, InputError, SolverError
 from testbed.files import json_ready
 from testbed.koopman.inputs import BILINEAR_NAMES, input_names, phi_jacobians, phi_one
 
@@ -183,6 +183,7 @@ class KoopmanLMPC:
     Raises:
         ConfigError: a model that is not fitted, has inconsistent shapes or non-finite entries, or an
             unknown ``inputs``.
+        SolverError: OSQP cannot set up the model's QP (values that overflow it).
     """
 
     name = "koopman"
@@ -229,7 +230,13 @@ class KoopmanLMPC:
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
         self.solver = osqp.OSQP()
         a_box = sparse.eye(h * m, format="csc")
-        self.solver.setup(self._hessian(px), np.zeros(h * m), a_box, *self._bounds, **settings.osqp_settings())
+        try:
+            self.solver.setup(self._hessian(px), np.zeros(h * m), a_box, *self._bounds, **settings.osqp_settings())
+        except osqp.OSQPException as error:
+            raise SolverError(
+                f"KoopmanLMPC: OSQP cannot set up this model's QP (error {error}); the model's A_ or B_ is not "
+                "fit to plan with (check its spectral radius)"
+            ) from None
 
     def describe(self) -> dict[str, Any]:
         """The settings, JSON-ready (``dataclasses.asdict``, tuples as lists)."""

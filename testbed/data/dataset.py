@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.angles import wrap_angle
 from testbed.data.manifest import MANIFEST_NAME, read_manifest_runs
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import ConfigError, DataError
@@ -144,12 +145,20 @@ class Dataset:
         seconds = dict.fromkeys(counts, 0.0)
         for run, maneuver in zip(self.runs, self.maneuvers, strict=True):
             seconds[maneuver] += len(run.t) * run.dt
-        return {
+        summary: dict[str, Any] = {
             "runs": len(self),
             "rows": int(sum(len(run.t) for run in self.runs)),
             "dt_s": self.dt,
             "maneuvers": {m: {"runs": counts[m], "simulated_s": seconds[m]} for m in sorted(counts)},
         }
+        measured = [run for run in self.runs if run.truth is not None]
+        if measured:  # under realism: how far what the car logged is from the truth (RMS over every row)
+            errors = np.concatenate([run.states - run.true_states for run in measured])
+            summary["measured_rmse"] = _rmse(errors)
+            estimated = [run for run in measured if run.estimates is not None]
+            if estimated:
+                summary["estimate_rmse"] = _rmse(np.concatenate([run.estimates - run.true_states for run in estimated]))
+        return summary
 
     def to_pandas(self) -> pd.DataFrame:
         """All runs in one long frame: columns ``run_id, maneuver`` then ``COLUMNS``, one row per step."""
@@ -296,6 +305,19 @@ def _read_run(path: Path, *, defaults: Mapping[str, Any] | None = None) -> Traje
     if missing:
         run = dataclasses.replace(run, meta={**run.meta, **missing})
     return run
+
+
+def _rmse(errors: np.ndarray) -> dict[str, float]:
+    """RMS of (x, y, theta, v, omega, delta) errors ``(n, 6)``: ``position_m`` (Euclidean), ``theta_rad`` (wrapped),
+    ``v_mps``, ``omega_radps``, ``delta_rad``."""
+    theta = wrap_angle(errors[:, 2])
+    return {
+        "position_m": float(np.sqrt(np.mean(errors[:, 0] ** 2 + errors[:, 1] ** 2))),
+        "theta_rad": float(np.sqrt(np.mean(theta**2))),
+        "v_mps": float(np.sqrt(np.mean(errors[:, 3] ** 2))),
+        "omega_radps": float(np.sqrt(np.mean(errors[:, 4] ** 2))),
+        "delta_rad": float(np.sqrt(np.mean(errors[:, 5] ** 2))),
+    }
 
 
 def _name_set(names: str | Iterable[str] | None) -> set[str] | None:

@@ -36,6 +36,8 @@ class Paths:
         trail: the path driven, one ``LineStrips2D`` segment (previous position to this one) per step.
         track: the track to follow (e.g. a figure-eight), a static ``LineStrips2D``.
         reference: a closed loop's reference path, a static ``LineStrips2D`` on the map.
+        measured: under realism, the pose the sensors delivered at each step (``Points2D``; the car is the truth).
+        estimate: under realism with an estimator, its pose at each step (``Points2D``).
         plan_root: the plan view's frame (the same y-flip as ``map``); it shows the latest step only.
         plan: the controller's predicted path at each step, a ``LineStrips2D`` per step.
         plan_reference: the reference path again, static, in the plan view.
@@ -56,6 +58,8 @@ class Paths:
     trail: str = "map/trail"
     track: str = "map/track"
     reference: str = "map/reference"
+    measured: str = "map/measured"
+    estimate: str = "map/estimate"
     plan_root: str = "plan"
     plan: str = "plan/predicted"
     plan_reference: str = "plan/reference"
@@ -86,6 +90,8 @@ _CAR_COLOR = (31, 119, 180)
 _TRAIL_COLOR = (255, 127, 14)
 _TRACK_COLOR = (150, 150, 150)
 _PLAN_COLOR = (214, 39, 40)
+_MEASURED_COLOR = (127, 127, 127)
+_ESTIMATE_COLOR = (44, 160, 44)
 _OVERHANG_M = 0.04
 """Body length beyond each axle, m (drawing only)."""
 
@@ -114,6 +120,12 @@ def blueprint(*, closed_loop: bool = False) -> rrb.Blueprint:
         left = rrb.Vertical(map_view, plan_view)
     plots = rrb.Vertical(*views)
     return rrb.Blueprint(rrb.Horizontal(left, plots, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE))
+
+
+def log_measurement_style(stream: rr.RecordingStream) -> None:
+    """The colours and radii of the measured and estimated poses (static)."""
+    stream.log(PATHS.measured, rr.Points2D.from_fields(colors=[_MEASURED_COLOR], radii=0.004), static=True)
+    stream.log(PATHS.estimate, rr.Points2D.from_fields(colors=[_ESTIMATE_COLOR], radii=0.004), static=True)
 
 
 def log_plan_style(stream: rr.RecordingStream) -> None:

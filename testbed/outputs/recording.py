@@ -25,7 +25,15 @@ import rerun as rr
 
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import ConfigError
-from testbed.outputs.layout import PATHS, SIGNALS, blueprint, log_plan_style, log_reference, log_static
+from testbed.outputs.layout import (
+    PATHS,
+    SIGNALS,
+    blueprint,
+    log_measurement_style,
+    log_plan_style,
+    log_reference,
+    log_static,
+)
 from testbed.outputs.rrd_files import TIMELINE
 
 PARTIAL_SUFFIX = ".partial.rrd"
@@ -85,6 +93,8 @@ class RunRecorder:
         self._rows: list[tuple[float, ...]] = []
         self._plans: list[tuple[float, np.ndarray, float]] = []
         self._plans_styled = False
+        self._measured: list[tuple[float, np.ndarray, np.ndarray | None]] = []
+        self._measured_styled = False
         self._last_xy: np.ndarray | None = None
         self._steps = 0
         self._closed = False
@@ -157,6 +167,17 @@ class RunRecorder:
             log_plan_style(self._stream)
         self._plans.append((float(t), xy, float(solve_ms)))
 
+    def log_measurement(self, t: float, measured: np.ndarray, estimate: np.ndarray | None) -> None:
+        """Buffer, at ``t``, the pose the sensors delivered (x, y, theta), shape ``(3,)``, and the estimator's (or
+        None); sent with the buffered steps (``map/measured``, ``map/estimate``)."""
+        if self._closed:
+            raise ConfigError(f"RunRecorder {self.run_id}: log_measurement after close")
+        if not self._measured_styled:
+            self._measured_styled = True
+            log_measurement_style(self._stream)
+        pose = np.asarray(measured, dtype=np.float32)[:2]
+        self._measured.append((float(t), pose, None if estimate is None else np.asarray(estimate, np.float32)[:2]))
+
     def log_rows(self, rows: np.ndarray) -> None:
         """Log many steps at once (after any buffered ones) and flush them.
 
@@ -203,6 +224,19 @@ class RunRecorder:
         if self._plans:
             plans, self._plans = self._plans, []
             self._send_plans(plans)
+        if self._measured:
+            measured, self._measured = self._measured, []
+            self._send_measured(measured)
+
+    def _send_measured(self, measured: list[tuple[float, np.ndarray, np.ndarray | None]]) -> None:
+        """Send buffered measured (and estimated) positions as one chunk per entity."""
+        nanos = np.rint(np.array([m[0] for m in measured]) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        times = [rr.TimeColumn(TIMELINE, duration=nanos)]
+        offsets = np.arange(len(measured) + 1, dtype=np.int32)
+        send, build = self._stream.send_columns, self._columns
+        send(PATHS.measured, times, build.points(np.array([m[1] for m in measured]), offsets), strict=True)
+        if all(m[2] is not None for m in measured):
+            send(PATHS.estimate, times, build.points(np.array([m[2] for m in measured]), offsets), strict=True)
 
     def _send_plans(self, plans: list[tuple[float, np.ndarray, float]]) -> None:
         """Send buffered plans as one chunk per entity: the predicted paths, their first points, the times."""

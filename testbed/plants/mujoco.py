@@ -99,18 +99,25 @@ class MujocoPlant(Plant):
         model, data = self.model, self.data
         n = self.substeps_for(duration, self.timestep)
         self._rig.apply(data, tau, delta_cmd, duration)
-        theta = self._state.theta
-        c, s = math.cos(theta), math.sin(theta)
-        data.xfrc_applied[self._chassis, :3] = (c * force[0] - s * force[1], s * force[0] + c * force[1], 0.0)
-        g = -float(self._gravity[2])
-        model.opt.gravity[:] = (-g * math.sin(slope), 0.0, -g * math.cos(slope))
-        model.opt.timestep = duration / n
+        pushed = force != (0.0, 0.0)
+        if pushed:
+            c, s = math.cos(self._state.theta), math.sin(self._state.theta)
+            data.xfrc_applied[self._chassis, :3] = (c * force[0] - s * force[1], s * force[0] + c * force[1], 0.0)
+        if slope:
+            g = -float(self._gravity[2])
+            model.opt.gravity[:] = (-g * math.sin(slope), 0.0, -g * math.cos(slope))
+        exact = n * self.timestep == duration
+        if not exact:
+            model.opt.timestep = duration / n
         try:
             mujoco.mj_step(model, data, nstep=n)
         finally:
-            model.opt.timestep = self.timestep
-            model.opt.gravity[:] = self._gravity
-            data.xfrc_applied[self._chassis, :3] = 0.0
+            if not exact:
+                model.opt.timestep = self.timestep
+            if slope:
+                model.opt.gravity[:] = self._gravity
+            if pushed:
+                data.xfrc_applied[self._chassis, :3] = 0.0
         self._rig.refresh(model, data)
         read = self._check(self._rig.read(data), tau, delta_cmd)
         theta = unwrap_next(self._state.theta, read.yaw)

@@ -40,6 +40,8 @@ from testbed.realism.sensors import Sensors
 REALISM_STREAM = 0x7EA1
 """Second word of the realism generator's seed, ``default_rng([seed, REALISM_STREAM])``: the realism draws are
 a stream of their own, apart from a maneuver's driver (seeded with the run's seed alone)."""
+_FORGET_EVERY = 30
+"""Steps between two trimmings of the sample and input histories (to what is older than 1 s)."""
 _EXACT_STD = 1e-4
 """The standard deviation the EKF gives a channel the profile leaves exact (a tight, not singular, sensor)."""
 
@@ -103,6 +105,7 @@ class RealismLoop:
         [rad], restart every random stream from the seed, take the first samples; the observation at t = 0."""
         truth = self.plant.reset(x=x, y=y, theta=theta, v=v, delta=delta)
         self._t = 0.0
+        self._steps = 0
         self._last_command = (0.0, float(delta))
         if self.ideal:
             return Observation(0.0, truth, truth.as_array())
@@ -163,7 +166,9 @@ class RealismLoop:
         seen_at = end - profile.latency.sensing_s
         measured = self._sensors.latest(seen_at)
         estimate = self._estimate(seen_at, end) if self._ekf is not None else None
-        self._forget(min(seen_at, self._ekf_time if self._ekf is not None else seen_at) - 1.0)
+        self._steps += 1
+        if self._steps % _FORGET_EVERY == 0:
+            self._forget(min(seen_at, self._ekf_time if self._ekf is not None else seen_at) - 1.0)
         return Observation(end, truth, measured, estimate)
 
     def _estimate(self, seen_at: float, now: float) -> np.ndarray:

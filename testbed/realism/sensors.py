@@ -47,6 +47,8 @@ class Sensors:
         self._due = np.zeros(len(CHANNELS))
         self._last = np.zeros(len(CHANNELS))
         self._bias = self._bias0.copy()
+        self._all = np.arange(len(CHANNELS))
+        self._drifts = bool(self._walk.any())
 
     def reset(self, t: float, truth: np.ndarray) -> None:
         """Forget every sample; take the first sample of every channel at ``t`` of the true state ``truth`` (6,)."""
@@ -64,14 +66,17 @@ class Sensors:
         due = self._due <= t + 1e-12
         if not due.any():
             return due
-        index = np.flatnonzero(due)
+        everything = due.all()
+        index = self._all if everything else np.flatnonzero(due)
         rng = self._rng
-        elapsed = t - self._last[index]
-        self._bias[index] += self._walk[index] * np.sqrt(np.maximum(elapsed, 0.0)) * rng.standard_normal(len(index))
-        error = self._bias[index] + self._noise[index] * rng.standard_normal(len(index))
+        count = len(index)
+        if self._drifts:
+            elapsed = t - self._last[index]
+            self._bias[index] += self._walk[index] * np.sqrt(np.maximum(elapsed, 0.0)) * rng.standard_normal(count)
+        error = self._bias[index] + self._noise[index] * rng.standard_normal(count)
         if self._outlier_rate > 0:
-            hit = rng.random(len(index)) < self._outlier_rate
-            error += np.where(hit, self._outlier[index] * rng.standard_normal(len(index)), 0.0)
+            hit = rng.random(count) < self._outlier_rate
+            error += np.where(hit, self._outlier[index] * rng.standard_normal(count), 0.0)
         values = np.asarray(truth, dtype=float)[index] + error
         for i, value in zip(index.tolist(), values.tolist(), strict=True):
             self._stamps[i].append(t)

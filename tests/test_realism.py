@@ -1,0 +1,194 @@
+"""Realism profiles: `ideal` is the plain plant bit for bit; noise, latency and jitter are what the profile says;
+the EKF beats the raw pose sensor; a real car's loop costs a controller orders of magnitude and delay
+compensation wins some of it back; failed runs fail; bad profiles exit 2 naming the file and key."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from testbed import KoopmanEDMDc, Trajectory, load_dataset, make_dictionary, make_maneuver, make_plant, simulate
+from testbed.cli import main as cli
+from testbed.control.closed_loop import neutral_input, run_closed_loop
+from testbed.control.lmpc import KoopmanLMPC
+from testbed.realism.loop import RealismLoop
+from testbed.realism.profile import RealismProfile, load_profile
+
+GOLDEN = Path(__file__).parent / "data" / "quick_sha256.json"
+"""SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed."""
+
+
+def _json(argv: list) -> tuple[int, dict]:
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        status = cli.main([*map(str, argv), "--json"])
+    return status, json.loads(stdout.getvalue())
+
+
+def _profile(tmp_path: Path, text: str, name: str = "custom.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("realism") / "quick"
+    status, _ = _json(["campaign", "quick", "--out", out])
+    assert status == 0
+    return out
+
+
+def test_ideal_writes_exactly_what_the_code_wrote_before_profiles(quick: Path, tmp_path: Path) -> None:
+    manifest = json.loads((quick / "manifest.json").read_text())
+    assert {r["run_id"]: r["sha256"] for r in manifest["runs"]} == json.loads(GOLDEN.read_text())
+    status, _ = _json(["campaign", "quick", "--realism", "ideal", "--out", tmp_path / "ideal"])
+    assert status == 0
+    again = json.loads((tmp_path / "ideal" / "manifest.json").read_text())
+    assert [r["sha256"] for r in again["runs"]] == [r["sha256"] for r in manifest["runs"]]
+
+
+def test_sensor_noise_has_the_profile_std_and_the_same_seed_repeats_it(tmp_path: Path) -> None:
+    profile = load_profile(_profile(tmp_path, "[sensors]\nnoise_std = { x = 0.005 }\n"))
+    skidpad = make_maneuver("skidpad", {"tau": 0.6, "delta": 0.3})
+    run = simulate(make_plant("nigel"), skidpad, duration_s=60.0, seed=4, realism=profile)
+    error = run.states - run.true_states
+    assert np.std(error[:, 0]) == pytest.approx(0.005, rel=0.1)
+    assert np.array_equal(error[:, 1:], np.zeros_like(error[:, 1:])), "the other channels are exact"
+    again = simulate(make_plant("nigel"), skidpad, duration_s=60.0, seed=4, realism=profile)
+    np.testing.assert_array_equal(again.states, run.states)
+    other = simulate(make_plant("nigel"), skidpad, duration_s=60.0, seed=5, realism=profile)
+    assert not np.array_equal(other.states, run.states)
+    np.testing.assert_array_equal(other.true_states, run.true_states), "noise does not touch the physics"
+
+
+def test_actuation_latency_delays_the_steering_by_exactly_its_length(tmp_path: Path) -> None:
+    inputs = tmp_path / "step.csv"
+    t = np.arange(90) / 30.0
+    pd.DataFrame({"t": t, "tau": 0.5, "delta_cmd": np.where(t >= 1.0, 0.3, 0.0)}).to_csv(inputs, index=False)
+    step = make_maneuver("replay", {"path": str(inputs)})
+    for plant in ("nigel", "kinematic-bicycle"):
+        for latency in (0.0, 0.1, 0.047):
+            profile = RealismProfile(name="late", latency=load_profile({"latency": {"actuation_s": latency}}).latency)
+            run = simulate(make_plant(plant), step, duration_s=3.0, realism=profile)
+            moving = run.true_t[np.argmax(np.abs(run.true_states[:, 5]) > 1e-6)]
+            # the first row that shows the wheels turning: within one control step after 1 s + latency
+            assert 1.0 + latency < moving <= 1.0 + latency + run.dt + 1e-9, (plant, latency, moving)
+
+
+def test_jittered_periods_lie_in_the_profiles_range_and_the_plant_integrates_them(tmp_path: Path) -> None:
+    profile = load_profile(_profile(tmp_path, "[timing]\nrate_hz_range = [23.0, 26.0]\n"))
+    run = simulate(make_plant("nigel"), make_maneuver("slalom", {"tau": 0.6}), duration_s=20.0, realism=profile)
+    periods = np.diff(run.t)
+    assert periods.min() >= 1 / 26 - 1e-12 and periods.max() <= 1 / 23 + 1e-12
+    assert periods.std() > 1e-3 and run.t[-1] < 20.0 <= run.t[-1] + 1 / 23
+    np.testing.assert_allclose(run.true_t, run.t)  # the car's clock is exact
+    run.to_parquet(tmp_path / "jitter.parquet")
+    back = Trajectory.from_parquet(tmp_path / "jitter.parquet")
+    np.testing.assert_array_equal(back.truth, run.truth)
+    assert back.dt == pytest.approx(1 / 30)
+
+
+def test_the_ekf_beats_the_raw_pose_sensor_on_harsh() -> None:
+    run = simulate(
+        make_plant("nigel"),
+        make_maneuver("eight", {"tau": 0.8}),
+        duration_s=40.0,
+        seed=1,
+        realism=load_profile("harsh"),
+    )
+    raw = np.sqrt(np.mean(np.sum((run.states[:, :2] - run.true_states[:, :2]) ** 2, axis=1)))
+    estimated = np.sqrt(np.mean(np.sum((run.estimates[:, :2] - run.true_states[:, :2]) ** 2, axis=1)))
+    assert estimated < 0.6 * raw, (estimated, raw)
+
+
+def test_the_loop_is_the_plain_plant_under_ideal() -> None:
+    plant, loop_plant = make_plant("kinematic-bicycle"), make_plant("kinematic-bicycle")
+    loop = RealismLoop(loop_plant, RealismProfile(), seed=3)
+    observation = loop.reset(v=0.1)
+    plant.reset(v=0.1)
+    for k in range(30):
+        state = plant.step(0.6, 0.2 * np.sin(k))
+        observation = loop.step(0.6, 0.2 * np.sin(k))
+        assert observation.truth == state and np.array_equal(observation.seen, state.as_array())
+
+
+@pytest.fixture(scope="module")
+def model(quick: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    train, _ = load_dataset(quick).split(test_fraction=0.2, seed=0)
+    path = tmp_path_factory.mktemp("model") / "koopman.npz"
+    KoopmanEDMDc(make_dictionary("lie"), ridge="cv", inputs="bilinear").fit(train).save(path)
+    return path
+
+
+def test_a_real_loop_costs_both_controllers_and_delay_compensation_wins_back(
+    quick: Path, model: Path, tmp_path: Path
+) -> None:
+    reference = next((quick / "data").glob("skidpad_tau0.8_delta0.2094_ccw*.parquet"))
+    scores = {}
+    for controller in ("koopman", "bicycle"):
+        common = ["track", "--controller", controller, "--reference", reference, "--bicycle-data", quick]
+        common += ["--model", model] if controller == "koopman" else []
+        for how, extra in (
+            ("ideal", []),
+            ("paper", ["--realism", "paper"]),
+            ("paper, not compensated", ["--realism", "paper", "--controller-set", "compensate_delay=false"]),
+        ):
+            status, metrics = _json([*common, "--out", tmp_path / controller / how, *extra])
+            assert status == 0 and not metrics["failed"], (controller, how, metrics)
+            scores[controller, how] = metrics["x_mse"] + metrics["y_mse"]
+        assert metrics["controller_settings"]["delay_s"] == pytest.approx(0.033)
+        assert scores[controller, "paper"] >= 10 * scores[controller, "ideal"], scores
+        assert scores[controller, "paper"] < scores[controller, "paper, not compensated"], scores
+
+
+def test_the_controller_starts_from_a_neutral_input_not_the_references(quick: Path, model: Path) -> None:
+    reference = Trajectory.from_parquet(next((quick / "data").glob("slalom*.parquet")))
+    controller = KoopmanLMPC(KoopmanEDMDc.load(model))
+    recorded = []
+    original = controller.reset
+    controller.reset = lambda x0, u0: (recorded.append(u0), original(x0, u0))[1]  # type: ignore[method-assign]
+    run_closed_loop(make_plant("nigel"), controller, reference)
+    np.testing.assert_allclose(recorded[0], neutral_input(reference.states[0, 3]))
+    assert recorded[0][1] == 0.0 and not np.allclose(recorded[0], reference.inputs[0])
+
+
+def test_a_run_that_only_falls_back_fails_and_track_exits_1(quick: Path, model: Path, tmp_path: Path) -> None:
+    """One OSQP iteration per solve: no step is solved, every step holds the previous plan (which, on a
+    constant-input skidpad, would reproduce the reference: the score would be perfect)."""
+    reference = next((quick / "data").glob("skidpad*.parquet"))
+    argv = ["track", "--controller", "koopman", "--model", model, "--reference", reference, "--out", tmp_path / "o"]
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert cli.main([*map(str, argv), "--controller-set", "max_iter=1", "--json"]) == 1
+    metrics = json.loads(stdout.getvalue())
+    assert metrics["failed"] and metrics["failures"] == metrics["steps"]
+    assert "fell back" in metrics["failure"]
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[sensors]\nnoise_sd = { x = 0.1 }\n", "unknown key 'sensors.noise_sd'"),
+        ("[sensors]\nnoise_std = { z = 0.1 }\n", "unknown key 'sensors.noise_std.z'"),
+        ("[sensors]\nnoise_std = { x = -0.1 }\n", "'sensors.noise_std.x' must be a finite number >= 0"),
+        ("[latency]\nactuation_s = -0.01\n", "'latency.actuation_s' must be a finite number >= 0"),
+        ("[timing]\nrate_hz_range = [26.0, 23.0]\n", "'timing.rate_hz_range' must have lowest <= highest"),
+        ('[estimator]\nkind = "ukf"\n', "'estimator.kind' must be one of none, ekf"),
+        ("[wind]\nspeed = 1\n", "unknown key 'wind'"),
+        ("[latency\n", "invalid TOML"),
+    ],
+)
+def test_bad_profiles_exit_2_naming_the_file_and_key(text: str, needle: str, tmp_path: Path, exits_2) -> None:
+    path = _profile(tmp_path, text, "bad.toml")
+    exits_2(
+        ["simulate", "--maneuver", "straight", "--realism", path, "--out", tmp_path / "x.parquet"], needle, str(path)
+    )
+    assert not (tmp_path / "x.parquet").exists()
+    exits_2(["simulate", "--maneuver", "straight", "--realism", "nope", "--out", tmp_path / "x.parquet"], "'nope'")
