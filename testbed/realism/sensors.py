@@ -13,7 +13,6 @@ time window (``taken_in``).
 from __future__ import annotations
 
 import bisect
-import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -42,19 +41,17 @@ class Sensors:
         self._outlier = np.array(
             [settings.outlier_std.get(c, OUTLIER_FACTOR * settings.noise_std.get(c, 0.0)) for c in CHANNELS]
         )
-        self._stamps: list[list[float]] = [[] for _ in CHANNELS]
-        self._values: list[list[float]] = [[] for _ in CHANNELS]
+        self._every_step = not settings.rate_hz
+        self._drifts = bool(self._walk.any())
+        self._history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (stamp, values (6,), sampled mask (6,))
+        self._held = np.zeros(len(CHANNELS))
         self._due = np.zeros(len(CHANNELS))
         self._last = np.zeros(len(CHANNELS))
         self._bias = self._bias0.copy()
-        self._all = np.arange(len(CHANNELS))
-        self._drifts = bool(self._walk.any())
 
     def reset(self, t: float, truth: np.ndarray) -> None:
         """Forget every sample; take the first sample of every channel at ``t`` of the true state ``truth`` (6,)."""
-        for stamps, values in zip(self._stamps, self._values, strict=True):
-            stamps.clear()
-            values.clear()
+        self._history.clear()
         self._bias = self._bias0.copy()
         self._due = np.full(len(CHANNELS), float(t))
         self._last = np.full(len(CHANNELS), float(t))
@@ -63,57 +60,53 @@ class Sensors:
     def sample(self, t: float, truth: np.ndarray) -> np.ndarray:
         """Take the samples due at instant ``t`` of the true state ``truth`` (x, y, theta, v, omega, delta);
         returns which channels were sampled, a boolean mask (6,)."""
-        due = self._due <= t + 1e-12
-        if not due.any():
+        due = np.ones(len(CHANNELS), dtype=bool) if self._every_step else self._due <= t + 1e-12
+        count = int(due.sum())
+        if not count:
             return due
-        everything = due.all()
-        index = self._all if everything else np.flatnonzero(due)
         rng = self._rng
-        count = len(index)
         if self._drifts:
-            elapsed = t - self._last[index]
-            self._bias[index] += self._walk[index] * np.sqrt(np.maximum(elapsed, 0.0)) * rng.standard_normal(count)
-        error = self._bias[index] + self._noise[index] * rng.standard_normal(count)
+            elapsed = np.maximum(t - self._last[due], 0.0)
+            self._bias[due] += self._walk[due] * np.sqrt(elapsed) * rng.standard_normal(count)
+        error = self._bias[due] + self._noise[due] * rng.standard_normal(count)
         if self._outlier_rate > 0:
             hit = rng.random(count) < self._outlier_rate
-            error += np.where(hit, self._outlier[index] * rng.standard_normal(count), 0.0)
-        values = np.asarray(truth, dtype=float)[index] + error
-        for i, value in zip(index.tolist(), values.tolist(), strict=True):
-            self._stamps[i].append(t)
-            self._values[i].append(value)
-            period = self._period[i]
-            # the next tick after t (a sensor slower than the loop skips the ticks between two instants)
-            self._due[i] = (
-                t if period == 0 else self._due[i] + period * max(1, math.floor((t - self._due[i]) / period) + 1)
-            )
-        self._last[index] = t
+            error += np.where(hit, self._outlier[due] * rng.standard_normal(count), 0.0)
+        values = self._held.copy()
+        values[due] = np.asarray(truth, dtype=float)[due] + error
+        self._held = values
+        self._history.append((float(t), values, due))
+        self._last[due] = t
+        if not self._every_step:  # each sampled channel's next tick after t (ticks between instants are skipped)
+            period = self._period[due]
+            steps = np.where(period > 0, np.floor((t - self._due[due]) / np.where(period > 0, period, 1.0)) + 1, 0)
+            self._due[due] = np.where(period > 0, self._due[due] + period * steps, t)
         return due
 
     def latest(self, t: float) -> np.ndarray:
         """Each channel's latest sample taken at or before ``t`` (its first sample if none), shape (6,)."""
-        out = np.empty(len(CHANNELS))
-        for i, (stamps, values) in enumerate(zip(self._stamps, self._values, strict=True)):
-            k = bisect.bisect_right(stamps, t + 1e-12) - 1
-            out[i] = values[max(k, 0)]
-        return out
+        history = self._history
+        for k in range(len(history) - 1, -1, -1):
+            if history[k][0] <= t + 1e-12:
+                return history[k][1]
+        return history[0][1]
 
     def taken_in(self, start: float, end: float) -> list[tuple[float, dict[str, float]]]:
         """The samples taken in (start, end], grouped by instant: (stamp, {channel: value}), in time order."""
-        found: dict[float, dict[str, float]] = {}
-        for name, stamps, values in zip(CHANNELS, self._stamps, self._values, strict=True):
-            first = bisect.bisect_right(stamps, start + 1e-12)
-            last = bisect.bisect_right(stamps, end + 1e-12)
-            for stamp, value in zip(stamps[first:last], values[first:last], strict=True):
-                found.setdefault(stamp, {})[name] = value
-        return sorted(found.items())
+        found = []
+        for stamp, values, due in reversed(self._history):
+            if stamp <= start + 1e-12:
+                break
+            if stamp <= end + 1e-12:
+                found.append((stamp, {c: float(v) for c, v, d in zip(CHANNELS, values, due, strict=True) if d}))
+        return found[::-1]
 
     def forget_before(self, t: float) -> None:
-        """Drop samples older than ``t`` (each channel keeps at least its latest one before ``t``)."""
-        for stamps, values in zip(self._stamps, self._values, strict=True):
-            k = bisect.bisect_right(stamps, t) - 1
-            if k > 0:
-                del stamps[:k]
-                del values[:k]
+        """Drop samples older than ``t`` (the latest one before ``t`` is kept)."""
+        history = self._history
+        k = bisect.bisect_right([h[0] for h in history], t) - 1
+        if k > 0:
+            del history[:k]
 
 
 def noise_std(settings: SensorSettings) -> Mapping[str, float]:
