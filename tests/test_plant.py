@@ -175,3 +175,47 @@ def test_plant_registry_and_settings_from_strings() -> None:
     geom = mujoco.mj_name2id(plant.model, mujoco.mjtObj.mjOBJ_GEOM, "rear_left_tire")
     assert plant.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_SPHERE
     assert isinstance(make_plant("kinematic-bicycle", {"speed_lag_s": "0.2"}), KinematicBicyclePlant)
+
+
+@pytest.mark.parametrize("name", ["nigel", "kinematic-bicycle", "dynamic-bicycle"])
+def test_a_schedule_is_its_pieces_one_after_the_other(name: str) -> None:
+    """advance_schedule integrates each piece exactly as advance would: the MuJoCo plant reads its sensors
+    once, at the end, which must not change the dynamics (bit for bit); the clock is the sum of the pieces."""
+    pieces = [(0.8, 0.3, 0.033), (0.8, -0.2, 0.0075), (0.4, -0.2, 0.041)]
+    whole, parts = make_plant(name), make_plant(name)
+    for plant in (whole, parts):
+        plant.reset(v=0.5)
+        for _ in range(30):
+            plant.step(0.6, 0.25)
+    for _ in range(20):
+        end = whole.advance_schedule(pieces)
+        for piece in pieces:
+            last = parts.advance(*piece)
+    assert end == last
+    assert end.t == pytest.approx(1.0 + 20 * 0.0815, abs=1e-9)
+    assert whole.last_input == (0.4, -0.2)
+
+
+def test_advancing_one_control_period_is_a_step() -> None:
+    stepped, advanced = MujocoPlant(), MujocoPlant()
+    for plant in (stepped, advanced):
+        plant.reset()
+    for k in range(60):
+        u = (0.7, 0.4 * math.sin(k / 7))
+        a, b = stepped.step(*u), advanced.advance(*u, stepped.control_period)
+    np.testing.assert_allclose(a.as_array(), b.as_array(), atol=1e-9)
+    assert b.t == pytest.approx(a.t)
+
+
+@pytest.mark.parametrize(
+    ("pieces", "needle"),
+    [([], "at least one"), ([(0.5, 0.0, 0.0)], "positive finite duration"), ([(0.5, math.nan, 0.01)], "finite")],
+)
+def test_bad_schedules_are_refused_and_keep_the_state(nigel: MujocoPlant, pieces: list, needle: str) -> None:
+    nigel.reset()
+    before = nigel.step(0.5, 0.1)
+    with pytest.raises(InputError, match=needle):
+        nigel.advance_schedule(pieces)
+    with pytest.raises(InputError, match="finite force and slope"):
+        nigel.advance(0.5, 0.0, 0.01, force_n=(math.inf, 0.0))
+    assert nigel.state == before

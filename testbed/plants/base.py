@@ -16,7 +16,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -86,8 +86,7 @@ class Plant(abc.ABC):
         self.control_period = 1.0 / settings.control_rate_hz
         self._state = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._last_input = (0.0, 0.0)
-        self._steps = 0
-        self._clock = 0.0
+        self._restart_clock()
 
     @abc.abstractmethod
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
@@ -98,12 +97,13 @@ class Plant(abc.ABC):
     def _advance(self, tau: float, delta_cmd: float) -> State:
         """Advance one control period with saturated, finite inputs."""
 
-    @abc.abstractmethod
     def _advance_for(
         self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
     ) -> tuple[float, float, float, float, float, float]:
         """Advance ``duration`` s with saturated, finite inputs, a body-frame force (N) on the chassis and the road
-        sloped ``slope`` rad uphill along +x; returns (x, y, theta, v, omega, delta) at the end."""
+        sloped ``slope`` rad uphill along +x; returns (x, y, theta, v, omega, delta) at the end. A plant
+        implements this or, to integrate a whole schedule at once, ``_advance_schedule``."""
+        raise NotImplementedError(f"plant {self.name} implements neither _advance_for nor _advance_schedule")
 
     def saturate(self, tau: float, delta_cmd: float) -> tuple[float, float]:
         """(tau, delta_cmd) clipped to the actuators' ranges, [-1, 1] and +-0.5236 rad.
@@ -134,27 +134,64 @@ class Plant(abc.ABC):
         """Apply throttle ``tau`` and steering command ``delta_cmd`` for ``duration_s`` s (any length: the
         physics or RK4 step is shortened so that the interval is integrated exactly), with the body-frame force
         ``force_n`` (longitudinal, lateral, N) on the chassis and the road sloped ``slope_rad`` uphill along +x.
-        The state's time is the sum of the durations advanced since reset (``step`` counts control periods).
+        The state's time is the time before it plus ``duration_s`` (``step`` adds control periods).
 
         Raises:
             InputError: if an input is NaN or infinite, or ``duration_s`` is not a positive finite number.
             PhysicsDivergenceError: if the simulation diverged.
         """
-        tau, delta_cmd = self.saturate(tau, delta_cmd)
-        duration = float(duration_s)
-        values = (duration, *force_n, slope_rad)
-        if not (all(math.isfinite(v) for v in values) and duration > 0):
+        return self.advance_schedule(((tau, delta_cmd, duration_s),), force_n=force_n, slope_rad=slope_rad)
+
+    def advance_schedule(
+        self,
+        pieces: Sequence[tuple[float, float, float]],
+        *,
+        force_n: tuple[float, float] = (0.0, 0.0),
+        slope_rad: float = 0.0,
+    ) -> State:
+        """Apply each (tau, delta_cmd, duration_s) of ``pieces`` in turn, as ``advance`` does one, under one
+        body-frame force ``force_n`` (N; turned into the world frame at the heading the schedule starts from)
+        and slope ``slope_rad``; the state at the end. One call per control period of a latency schedule: the
+        plant reads its state once, at the end (the MuJoCo plant skips the readouts in between).
+
+        Raises:
+            InputError: no pieces, a NaN or infinite input, a duration that is not positive and finite.
+            PhysicsDivergenceError: if the simulation diverged.
+        """
+        checked = []
+        for tau, delta_cmd, duration_s in pieces:
+            tau, delta_cmd = self.saturate(tau, delta_cmd)
+            duration = float(duration_s)
+            if not (math.isfinite(duration) and duration > 0):
+                raise InputError(f"plant {self.name}: advance needs a positive finite duration, got {duration_s!r}")
+            checked.append((tau, delta_cmd, duration))
+        if not checked:
+            raise InputError(f"plant {self.name}: advance_schedule needs at least one (tau, delta_cmd, duration)")
+        force = (float(force_n[0]), float(force_n[1]))
+        slope = float(slope_rad)
+        if not all(math.isfinite(v) for v in (*force, slope)):
             raise InputError(
-                f"plant {self.name}: advance needs a positive duration and finite force and slope, got "
-                f"duration_s={duration_s!r}, force_n={force_n!r}, slope_rad={slope_rad!r}"
+                f"plant {self.name}: advance needs a finite force and slope, got force_n={force_n!r}, "
+                f"slope_rad={slope_rad!r}"
             )
-        self._last_input = (tau, delta_cmd)
-        self._clock += duration
-        x, y, theta, v, omega, delta = self._advance_for(
-            tau, delta_cmd, duration, (float(force_n[0]), float(force_n[1])), float(slope_rad)
-        )
+        self._clock = self._state.t
+        x, y, theta, v, omega, delta = self._advance_schedule(checked, force, slope)
+        self._last_input = checked[-1][:2]
+        self._origin, self._steps = self._clock, 0
         self._state = State(self._clock, x, y, theta, v, omega, delta)
         return self._state
+
+    def _advance_schedule(
+        self, pieces: list[tuple[float, float, float]], force: tuple[float, float], slope: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """The checked ``pieces`` one after the other, each through ``_advance_for``; advances ``_clock``;
+        returns (x, y, theta, v, omega, delta) at the end."""
+        for tau, delta_cmd, duration in pieces:
+            self._last_input = (tau, delta_cmd)
+            self._clock += duration
+            end = self._advance_for(tau, delta_cmd, duration, force, slope)
+            self._state = State(self._clock, *end)
+        return end
 
     def substeps_for(self, duration: float, nominal_step: float) -> int:
         """Integration steps for an interval of ``duration`` s: ``duration / nominal_step`` when that is a whole
@@ -176,9 +213,16 @@ class Plant(abc.ABC):
         self._state = self._advance(tau, delta_cmd)
         return self._state
 
+    def _restart_clock(self) -> None:
+        """Time 0, no steps (at reset)."""
+        self._origin = 0.0
+        self._steps = 0
+        self._clock = 0.0
+
     def _time(self) -> float:
-        """Time after the step in progress: steps x control period (no accumulated rounding), s."""
-        return self._steps * self.control_period
+        """Time after the step in progress: the time of the last ``advance`` (0 after reset) plus the steps since
+        then x control period (no accumulated rounding), s."""
+        return self._origin + self._steps * self.control_period
 
     @property
     def state(self) -> State:

@@ -83,8 +83,7 @@ class DynamicBicyclePlant(Plant):
         self._z = np.array([x + lr * math.cos(theta), y + lr * math.sin(theta), theta, v, lr * omega, omega])
         self._delta = delta
         self._last_input = (0.0, delta)
-        self._steps = 0
-        self._clock = 0.0
+        self._restart_clock()
         self._state = self._observe()
         return self._state
 

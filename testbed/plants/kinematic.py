@@ -87,8 +87,7 @@ class KinematicBicyclePlant(Plant):
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
         validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
         self._last_input = (0.0, delta)
-        self._steps = 0
-        self._clock = 0.0
+        self._restart_clock()
         self._state = State(0.0, x, y, theta, v, v * math.tan(delta) / self.settings.wheelbase_m, delta)
         return self._state
 

@@ -71,8 +71,7 @@ class MujocoPlant(Plant):
         self._rig.place(self.model, self.data, x=x, y=y, theta=theta, v=v, delta=delta)
         self._warning_count = self._divergence_warnings()
         self._last_input = (0.0, delta)
-        self._steps = 0
-        self._clock = 0.0
+        self._restart_clock()
         read = self._rig.read(self.data)
         self._state = State(0.0, read.x, read.y, theta, read.v, read.omega, read.delta)
         return self._state
@@ -90,15 +89,14 @@ class MujocoPlant(Plant):
         self._state = State(self._time(), read.x, read.y, theta, read.v, read.omega, read.delta)
         return self._state
 
-    def _advance_for(
-        self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
+    def _advance_schedule(
+        self, pieces: list[tuple[float, float, float]], force: tuple[float, float], slope: float
     ) -> tuple[float, float, float, float, float, float]:
-        """``duration`` s in substeps of at most the variant's physics timestep (the timestep shortened so that
-        they fill the interval exactly); the force acts at the chassis' centre of mass, turned into the world
-        frame at the interval's start heading; the slope tilts gravity."""
-        model, data = self.model, self.data
-        n = self.substeps_for(duration, self.timestep)
-        self._rig.apply(data, tau, delta_cmd, duration)
+        """Each piece in substeps of at most the variant's physics timestep (the timestep shortened so that
+        they fill the piece exactly); the force acts at the chassis' centre of mass, turned into the world
+        frame at the schedule's start heading; the slope tilts gravity. The sensors are brought up to date and
+        read once, at the end (divergence is checked there too: MuJoCo's warning counters keep count)."""
+        model, data, rig = self.model, self.data, self._rig
         pushed = force != (0.0, 0.0)
         if pushed:
             c, s = math.cos(self._state.theta), math.sin(self._state.theta)
@@ -106,20 +104,26 @@ class MujocoPlant(Plant):
         if slope:
             g = -float(self._gravity[2])
             model.opt.gravity[:] = (-g * math.sin(slope), 0.0, -g * math.cos(slope))
-        exact = n * self.timestep == duration
-        if not exact:
-            model.opt.timestep = duration / n
         try:
-            mujoco.mj_step(model, data, nstep=n)
+            for tau, delta_cmd, duration in pieces:
+                n = self.substeps_for(duration, self.timestep)
+                rig.apply(data, tau, delta_cmd, duration)
+                exact = n * self.timestep == duration
+                if not exact:
+                    model.opt.timestep = duration / n
+                try:
+                    mujoco.mj_step(model, data, nstep=n)
+                finally:
+                    if not exact:
+                        model.opt.timestep = self.timestep
+                self._clock += duration
         finally:
-            if not exact:
-                model.opt.timestep = self.timestep
             if slope:
                 model.opt.gravity[:] = self._gravity
             if pushed:
                 data.xfrc_applied[self._chassis, :3] = 0.0
-        self._rig.refresh(model, data)
-        read = self._check(self._rig.read(data), tau, delta_cmd)
+        rig.refresh(model, data)
+        read = self._check(rig.read(data), tau, delta_cmd)
         theta = unwrap_next(self._state.theta, read.yaw)
         return read.x, read.y, theta, read.v, read.omega, read.delta
 

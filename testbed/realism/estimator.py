@@ -35,7 +35,6 @@ import types
 from collections.abc import Mapping
 
 import numpy as np
-from scipy import linalg
 
 from testbed.angles import wrap_angle
 from testbed.car import vehicle
@@ -102,7 +101,8 @@ class ExtendedKalmanFilter:
         H, R = _array("H", H, (y.size, n)), _array("R", R, (y.size, y.size))
         P = self._P
         S = H @ P @ H.T + R
-        K = linalg.cho_solve(linalg.cho_factor(S), H @ P).T  # K' = S^-1 H P (S and P symmetric)
+        L = np.linalg.cholesky(S)  # S = L L'; refuses an S that is not positive definite
+        K = np.linalg.solve(L.T, np.linalg.solve(L, H @ P)).T  # K' = S^-1 H P (S and P symmetric)
         A = np.eye(n) - K @ H
         P = A @ P @ A.T + K @ R @ K.T
         self._x, self._P = self._x + K @ y, (P + P.T) / 2

@@ -5,9 +5,10 @@ command at the present control instant t_k and advances to the next one, t_k+1 =
 
 - **timing**: P_k is the plant's control period, or 1 / rate with the rate drawn uniformly from
   ``timing.rate_hz_range``; the plant integrates over the true P_k (``Plant.advance``);
-- **actuation latency**: a command issued at t reaches the actuators at t + ``actuation_s``; the interval is
-  integrated in pieces between those switching times, so any latency is realized exactly (the MuJoCo plant
-  shortens its physics step to fill a piece; the analytic plants integrate it exactly). Before the first
+- **actuation latency**: a command issued at t reaches the actuators at t + ``actuation_s``; the period is
+  integrated in pieces between those switching times (``Plant.advance_schedule``), so any latency is realized
+  exactly (the MuJoCo plant shortens its physics step to fill a piece; the analytic plants integrate it
+  exactly). Before the first
   command arrives the actuators hold the reset input (no throttle, the initial steering angle);
 - **disturbances**: the gust forces of ``Gusts`` held over the period and the road's slope;
 - **sensors**: at t_k+1 the due channels are sampled (``Sensors``); the controller sees, per channel, the
@@ -151,16 +152,16 @@ class RealismLoop:
         period = self.nominal_period if rates is None else 1.0 / self._rng.uniform(rates[0], rates[1])
         end = start + period
         force = self._gusts.advance(period)
-        slope = profile.disturbance.slope_rad
+        pending, pieces = self._pending, []
         at = start
         while at < end - 1e-12:
-            while self._pending and self._pending[0][0] <= at + 1e-12:
-                self._active = self._pending.popleft()[1]
+            while pending and pending[0][0] <= at + 1e-12:
+                self._active = pending.popleft()[1]
                 self._applied.append((at, self._active))
-            switch = self._pending[0][0] if self._pending else math.inf
-            until = min(switch, end)
-            truth = plant.advance(*self._active, until - at, force_n=force, slope_rad=slope)
+            until = min(pending[0][0], end) if pending else end
+            pieces.append((*self._active, until - at))
             at = until
+        truth = plant.advance_schedule(pieces, force_n=force, slope_rad=profile.disturbance.slope_rad)
         self._t = end
         self._sensors.sample(end, truth.as_array())
         seen_at = end - profile.latency.sensing_s

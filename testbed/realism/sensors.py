@@ -42,6 +42,8 @@ class Sensors:
             [settings.outlier_std.get(c, OUTLIER_FACTOR * settings.noise_std.get(c, 0.0)) for c in CHANNELS]
         )
         self._every_step = not settings.rate_hz
+        self._all = np.ones(len(CHANNELS), dtype=bool)
+        self._all.flags.writeable = False
         self._drifts = bool(self._walk.any())
         self._history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (stamp, values (6,), sampled mask (6,))
         self._held = np.zeros(len(CHANNELS))
@@ -60,23 +62,29 @@ class Sensors:
     def sample(self, t: float, truth: np.ndarray) -> np.ndarray:
         """Take the samples due at instant ``t`` of the true state ``truth`` (x, y, theta, v, omega, delta);
         returns which channels were sampled, a boolean mask (6,)."""
-        due = np.ones(len(CHANNELS), dtype=bool) if self._every_step else self._due <= t + 1e-12
-        count = int(due.sum())
-        if not count:
-            return due
+        if self._every_step:
+            due, sel, count = self._all, slice(None), len(CHANNELS)  # a slice indexes without copying
+        else:
+            due = self._due <= t + 1e-12
+            sel, count = due, int(due.sum())
+            if not count:
+                return due
         rng = self._rng
         if self._drifts:
-            elapsed = np.maximum(t - self._last[due], 0.0)
-            self._bias[due] += self._walk[due] * np.sqrt(elapsed) * rng.standard_normal(count)
-        error = self._bias[due] + self._noise[due] * rng.standard_normal(count)
+            elapsed = np.maximum(t - self._last[sel], 0.0)
+            self._bias[sel] += self._walk[sel] * np.sqrt(elapsed) * rng.standard_normal(count)
+        error = self._bias[sel] + self._noise[sel] * rng.standard_normal(count)
         if self._outlier_rate > 0:
             hit = rng.random(count) < self._outlier_rate
-            error += np.where(hit, self._outlier[due] * rng.standard_normal(count), 0.0)
-        values = self._held.copy()
-        values[due] = np.asarray(truth, dtype=float)[due] + error
+            error += np.where(hit, self._outlier[sel] * rng.standard_normal(count), 0.0)
+        if self._every_step:
+            values = np.asarray(truth, dtype=float) + error
+        else:
+            values = self._held.copy()
+            values[sel] = np.asarray(truth, dtype=float)[sel] + error
         self._held = values
         self._history.append((float(t), values, due))
-        self._last[due] = t
+        self._last[sel] = t
         if not self._every_step:  # each sampled channel's next tick after t (ticks between instants are skipped)
             period = self._period[due]
             steps = np.where(period > 0, np.floor((t - self._due[due]) / np.where(period > 0, period, 1.0)) + 1, 0)
