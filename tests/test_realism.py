@@ -17,8 +17,10 @@ from testbed import KoopmanEDMDc, Trajectory, load_dataset, make_dictionary, mak
 from testbed.cli import main as cli
 from testbed.control.closed_loop import neutral_input, run_closed_loop
 from testbed.control.lmpc import KoopmanLMPC
+from testbed.driving.spec import load_spec
 from testbed.realism.loop import RealismLoop
 from testbed.realism.profile import RealismProfile, load_profile
+from testbed.studies.common import run_key
 
 GOLDEN = Path(__file__).parent / "data" / "quick_sha256.json"
 """SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed."""
@@ -192,3 +194,47 @@ def test_bad_profiles_exit_2_naming_the_file_and_key(text: str, needle: str, tmp
     )
     assert not (tmp_path / "x.parquet").exists()
     exits_2(["simulate", "--maneuver", "straight", "--realism", "nope", "--out", tmp_path / "x.parquet"], "'nope'")
+
+
+def test_track_starts_off_the_reference_and_comes_back(quick: Path, model: Path, tmp_path: Path, exits_2) -> None:
+    """--start-offset 0,0.1,0.1: the car starts 10 cm left of the reference's first pose, turned 0.1 rad, and the
+    controller brings it back (the last second within 2 cm); the offset is part of the result's identity."""
+    path = next((quick / "data").glob("slalom*.parquet"))
+    reference = Trajectory.from_parquet(path)
+    argv = ["track", "--controller", "koopman", "--model", model, "--reference", path, "--out", tmp_path / "o"]
+    status, metrics = _json([*argv, "--start-offset", "0,0.1,0.1"])
+    assert status == 0 and not metrics["failed"] and metrics["start_offset"] == [0.0, 0.1, 0.1]
+    run = Trajectory.from_parquet(tmp_path / "o" / f"koopman-{reference.run_id}.parquet")
+    x0, y0, theta0 = reference.states[0, :3]
+    np.testing.assert_allclose(
+        run.states[0, :3], [x0 - 0.1 * np.sin(theta0), y0 + 0.1 * np.cos(theta0), theta0 + 0.1], atol=1e-9
+    )
+    error = np.hypot(*(run.states[:, :2] - reference.states[: len(run.t), :2]).T)
+    assert error[0] == pytest.approx(0.1) and error[-30:].max() < 0.02
+    keys = {
+        run_key("koopman", reference, "nigel", start_offset=offset, realism=profile, seed=seed)
+        for offset, profile, seed in [
+            ((0.0, 0.0, 0.0), None, 0),
+            ((0.0, 0.1, 0.1), None, 0),
+            ((0.0, 0.0, 0.0), load_profile("paper"), 0),
+            ((0.0, 0.0, 0.0), load_profile("paper"), 1),
+        ]
+    }
+    assert len(keys) == 4
+    assert run_key("koopman", reference, "nigel", realism=load_profile("ideal"), seed=5) == run_key(
+        "koopman", reference, "nigel"
+    )
+    exits_2([*argv, "--start-offset", "0.1,0"], "--start-offset expects DX,DY,DTHETA", "'0.1,0'")
+
+
+def test_a_campaign_spec_names_or_inlines_its_realism(tmp_path: Path, exits_2) -> None:
+    base = '[[maneuvers]]\nmaneuver = "straight"\ngrid = { tau = [0.5] }\nduration_s = 2\n'
+    named = load_spec(_profile(tmp_path, f'name = "a"\nrealism = "paper"\n{base}', "a.toml"))
+    assert named.realism == load_profile("paper")
+    inline = load_spec(
+        _profile(tmp_path, f'name = "b"\n{base}[realism]\n[realism.latency]\nactuation_s = 0.1\n', "b.toml")
+    )
+    assert inline.realism.latency.actuation_s == 0.1 and inline.realism.sensors == RealismProfile().sensors
+    bad = _profile(tmp_path, f'name = "c"\n{base}[realism]\n[realism.latency]\nactuation = 0.1\n', "c.toml")
+    exits_2(["campaign", bad, "--out", tmp_path / "c"], "latency.actuation", str(bad))
+    assert not (tmp_path / "c").exists()

@@ -102,11 +102,13 @@ class ClosedLoopResult:
         return None
 
     def metrics(self) -> dict[str, Any]:
-        """Table 2's MSEs (of the true state), the failure count and verdict, solve-time percentiles and the
-        controller's settings; the keys of ``track --json``."""
+        """Table 2's MSEs (of the true state), the failure count and verdict, solve-time percentiles, the
+        controller's settings, the realism profile's name and seed (None under ``ideal``) and the start offset;
+        the keys of ``track --json``."""
         e = self.errors()
         ms = self.solve_time_s * 1e3
         failure = self.failure()
+        realism = self.trajectory.meta.get("realism")
         return {
             "controller": self.controller,
             "x_mse": float(np.mean(e[:, 0] ** 2)),
@@ -125,6 +127,9 @@ class ClosedLoopResult:
                 "max": float(ms.max()),
             },
             "controller_settings": self.controller_settings,
+            "realism": realism["profile"]["name"] if realism else "ideal",
+            "seed": realism["seed"] if realism else None,
+            "start_offset": self.trajectory.meta.get("start_offset", [0.0, 0.0, 0.0]),
         }
 
     def to_pandas(self) -> pd.DataFrame:
