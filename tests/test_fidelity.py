@@ -206,11 +206,11 @@ def _made_up() -> list[Cell]:
     return cells
 
 
-def test_matrix_rows_average_per_maneuver_and_overall_and_skip_failures() -> None:
+def test_matrix_rows_average_per_maneuver_and_overall_and_count_failures_unscored() -> None:
     cells = [
         _cell("koopman@a", "a", "skidpad", 1e-8),
         _cell("koopman@a", "a", "skidpad", 3e-8, fallbacks=4),
-        _cell("koopman@a", "a", "slalom", 5e-8, max_pos_error_m=0.5),
+        _cell("koopman@a", "a", "slalom", 5e-8, max_pos_error_m=0.5, status="failed", error="lost the car: 0.5 m"),
         _cell("koopman@a", "b", "slalom", math.nan, status="failed", error="PhysicsDivergenceError: x"),
     ]
     rows = {
@@ -219,7 +219,8 @@ def test_matrix_rows_average_per_maneuver_and_overall_and_skip_failures() -> Non
     assert set(rows) == {(p, m) for p in "ab" for m in ("skidpad", "slalom", ALL)}
     assert rows[("a", "skidpad")]["pos_mse"] == pytest.approx(2e-8)
     assert rows[("a", "skidpad")]["fallbacks"] == 4 and rows[("a", "skidpad")]["n_references"] == 2
-    assert rows[("a", ALL)]["pos_mse"] == pytest.approx(3e-8) and rows[("a", ALL)]["lost"] == 1
+    assert rows[("a", ALL)]["pos_mse"] == pytest.approx(2e-8)  # the lost run is counted, not scored
+    assert (rows[("a", ALL)]["failed"], rows[("a", ALL)]["lost"]) == (1, 1)
     assert rows[("a", ALL)]["diagonal"] and not rows[("b", ALL)]["diagonal"]
     assert rows[("b", "slalom")]["pos_mse"] is None and rows[("b", "slalom")]["failed"] == 1
     assert rows[("b", "skidpad")]["n_references"] == 0
@@ -265,6 +266,7 @@ def test_findings_name_the_largest_gap_the_nmpc_and_the_failures() -> None:
     failed = [*_made_up()[:-1], _cell("bicycle@a", "b", "slalom", math.nan, status="failed", error="x")]
     values = _by_key(findings(open_loop, matrix_rows(failed, fit_plants=FIT, plants=["a", "b"]), reference_plant="a"))
     assert values["failures"] == {"runs": 12, "failed": 1, "lost": 0, "where": ["bicycle@a on b"]}
+    assert values["nmpc"]["compared"] == ["a"]  # a cell with a failed reference is compared with nothing
 
 
 def test_findings_say_whether_open_and_closed_loop_rank_the_plants_alike() -> None:

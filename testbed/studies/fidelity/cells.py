@@ -28,8 +28,10 @@ class Cell:
     """One tracking run of the matrix: ``controller`` follows ``reference`` on ``plant``.
 
     Attributes:
-        status: ``ok``, or ``failed`` (the plant diverged or rejected the controller's input: ``error``).
-        x_mse, y_mse: position MSEs, m² (NaN if failed). theta_mse: wrapped-heading MSE, rad². v_mse: m²/s².
+        status: ``ok``, or ``failed`` (``error`` says why: the plant diverged or rejected the controller's input,
+            or the run failed as ``ClosedLoopResult.failure`` says: it lost the car or mostly fell back).
+        x_mse, y_mse: position MSEs, m² (NaN if the plant diverged; a failed run's numbers are kept but never
+            averaged). theta_mse: wrapped-heading MSE, rad². v_mse: m²/s².
         max_pos_error_m: the largest distance from the reference, m.
         steps: control steps run. fallbacks: steps whose solve failed and fell back to the previous plan.
         solve_ms_median: the controller's median time per step, ms (not part of the results' identity).
@@ -79,8 +81,9 @@ def matrix_rows(cells: Sequence[Cell], *, fit_plants: Mapping[str, str], plants:
     Returns:
         dicts with ``controller, fit_plant, plant, maneuver, diagonal`` (identified on the plant it drives),
         ``pos_mse`` [m²], ``x_mse``, ``y_mse``, ``theta_mse`` [rad²] (means over the references that did not
-        fail; None if all failed), ``max_pos_error_m``, ``n_references``, ``failed``, ``lost`` (ever more than
-        ``LOST_M`` from the reference), ``fallbacks`` (solver fallback steps, summed).
+        fail; None if all failed), ``max_pos_error_m`` (of those), ``n_references``, ``failed`` (diverged, lost
+        the car or mostly fell back), ``lost`` (of the failed: ever more than ``LOST_M`` from the reference),
+        ``fallbacks`` (solver fallback steps of the runs that did not fail, summed).
     """
     by_key: dict[tuple[str, str, str], list[Cell]] = {}
     for cell in cells:
@@ -111,7 +114,7 @@ def matrix_rows(cells: Sequence[Cell], *, fit_plants: Mapping[str, str], plants:
                         "max_pos_error_m": float(max(c.max_pos_error_m for c in ok)) if ok else None,
                         "n_references": len(group),
                         "failed": len(group) - len(ok),
-                        "lost": sum(c.max_pos_error_m > LOST_M for c in ok),
+                        "lost": sum(c.max_pos_error_m > LOST_M for c in group),
                         "fallbacks": int(sum(c.fallbacks for c in ok)),
                     }
                 )

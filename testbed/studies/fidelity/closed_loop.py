@@ -81,10 +81,17 @@ class TrackingController:
     realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
 
 
+CELL_FORMAT = 2
+"""Version of what a cell's ``.json`` means (2: a run that lost the car or mostly fell back is ``failed``); part of
+its fingerprint, so cells stored under another version are tracked again."""
+
+
 def cell_fingerprint(controller: TrackingController, plant: str, reference: Trajectory) -> str:
     """``testbed.studies.common.run_key`` of the controller's key, the plant, the reference and the controller's
     realism (as ``reproduce`` keys Table 2's tracking runs)."""
-    return run_key(controller.fingerprint, reference, plant, realism=controller.realism, seed=STUDY_SEED)
+    return run_key(
+        f"{controller.fingerprint}/{CELL_FORMAT}", reference, plant, realism=controller.realism, seed=STUDY_SEED
+    )
 
 
 def track_cell(controller: TrackingController, plant: str, reference: Trajectory, folder: str) -> dict[str, Any]:
@@ -121,8 +128,8 @@ def track_cell(controller: TrackingController, plant: str, reference: Trajectory
         cell = Cell(
             **common,
             **{k: metrics[k] for k in ("x_mse", "y_mse", "theta_mse", "v_mse", "steps")},
-            status="ok",
-            error=None,
+            status="failed" if metrics["failed"] else "ok",
+            error=metrics["failure"],
             max_pos_error_m=float(np.hypot(errors[:, 0], errors[:, 1]).max()),
             fallbacks=metrics["failures"],
             solve_ms_median=metrics["solve_ms"]["median"],

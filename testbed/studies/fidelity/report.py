@@ -129,8 +129,8 @@ def matrix_markdown(
     for maneuver in maneuvers:
         table(f"Position MSE [m²], {maneuver}:", maneuver, "pos_mse")
     notes = [
-        f"- {r['controller']} on {r['plant']}: {r['failed']} of {r['n_references']} failed, {r['lost']} lost the car "
-        f"(> {LOST_M} m off), {r['fallbacks']} solver fallback steps"
+        f"- {r['controller']} on {r['plant']}: {r['failed']} of {r['n_references']} failed ({r['lost']} lost the car, "
+        f"> {LOST_M} m off), {r['fallbacks']} solver fallback steps in the others"
         for r in rows
         if r["maneuver"] == ALL and (r["failed"] or r["lost"] or r["fallbacks"])
     ]

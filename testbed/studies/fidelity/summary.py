@@ -1,7 +1,8 @@
 """What the fidelity numbers say: findings computed from the open-loop table and the closed-loop matrix.
 
 Each ``Finding`` has a key, the values it rests on and a sentence that states them; ``summarize`` returns the
-sentences (``fidelity.md``'s "What the numbers say"). A finding whose numbers are missing is left out.
+sentences (``fidelity.md``'s "What the numbers say"). A finding whose numbers are missing is left out; a cell
+where some reference failed is compared with nothing (its mean covers fewer references than the others').
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ def findings(
     nmpcs = [c for c in dict.fromkeys(r["controller"] for r in rows) if c.startswith("bicycle@")]
 
     def value(controller: str, plant: str, key: str = "pos_mse") -> float | None:
-        return overall.get((controller, plant), {}).get(key)
+        """A cell's mean, None where a reference failed (its mean covers fewer references: not comparable)."""
+        row = overall.get((controller, plant), {})
+        return None if row.get("failed") else row.get(key)
 
     found: list[Finding] = []
 
@@ -233,8 +236,8 @@ def findings(
         bad = [f"{r['controller']} on {r['plant']}" for r in every if r["failed"] or r["lost"]]
         say(
             "failures",
-            f"{failed} of {runs} tracking runs failed and {lost} lost the car (more than {LOST_M} m off the "
-            f"reference): {', '.join(bad)}.",
+            f"{failed} of {runs} tracking runs failed, counted and not scored ({lost} of them lost the car, more "
+            f"than {LOST_M} m off the reference): {', '.join(bad)}.",
             runs=runs,
             failed=failed,
             lost=lost,
