@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import io
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -54,3 +56,20 @@ def exits_2(capsys: pytest.CaptureFixture[str]) -> ExitTwo:
         return err.strip()
 
     return check
+
+
+def run_json(argv: list) -> dict:
+    """``testbed ARGV --json`` in this process (it must exit 0); its printed JSON."""
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main([*map(str, argv), "--json"]) == 0
+    return json.loads(stdout.getvalue())
+
+
+@pytest.fixture(scope="session")
+def quick_reproduction(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``testbed reproduce --quick`` (the ``ideal`` profile, one seed, every method), run once per test session;
+    tests that change it put it back."""
+    out = tmp_path_factory.mktemp("reproduce") / "quick"
+    run_json(["reproduce", "--quick", "--out", out])
+    return out

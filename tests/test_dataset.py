@@ -22,7 +22,9 @@ import pytest
 from matplotlib import image
 
 from testbed.data.dataset import Dataset, load_dataset, split
+from testbed.data.splits import condition, test_run_ids
 from testbed.data.trajectory import COLUMNS, Trajectory
+from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError, DataError
 from testbed.outputs.figures import campaign_overview
 
@@ -392,38 +394,81 @@ COUNTS = {"straight": 10, "skidpad": 5, "slalom": 2, "replay": 1}
 
 def test_split_is_by_run_disjoint_complete_and_stratified() -> None:
     dataset = small_dataset(COUNTS)
-    train, test = split(dataset, test_fraction=0.2, seed=3)
+    train, test = split(dataset, test_fraction=0.2, seed=3, by="run")
     assert set(train.run_ids).isdisjoint(test.run_ids)
     assert sorted(train.run_ids + test.run_ids) == sorted(dataset.run_ids)
     assert test.maneuver_counts() == {"skidpad": 1, "slalom": 1, "straight": 2}
     assert train.maneuver_counts() == {"replay": 1, "skidpad": 4, "slalom": 1, "straight": 8}
     assert list(train.run_ids) == [r for r in dataset.run_ids if r in train]  # order kept
-    big_train, big_test = split(dataset, test_fraction=0.9, seed=3)  # at least one run stays in train
+    big_train, big_test = split(dataset, test_fraction=0.9, seed=3, by="run")  # at least one run stays in train
     assert big_test.maneuver_counts() == {"skidpad": 4, "slalom": 1, "straight": 9}
     assert big_train.maneuver_counts() == {"replay": 1, "skidpad": 1, "slalom": 1, "straight": 1}
 
 
 def test_split_is_deterministic_per_seed_and_varies_with_it() -> None:
     dataset = small_dataset(COUNTS)
-    first = dataset.split(seed=11)[1].run_ids
-    assert first == split(dataset, seed=11)[1].run_ids
-    assert any(split(dataset, seed=seed)[1].run_ids != first for seed in (12, 13))
-    assert len({split(dataset, seed=seed)[1].run_ids for seed in range(20)}) > 10
+    first = dataset.split(seed=11, by="run")[1].run_ids
+    assert first == split(dataset, seed=11, by="run")[1].run_ids
+    assert any(split(dataset, seed=seed, by="run")[1].run_ids != first for seed in (12, 13))
+    assert len({split(dataset, seed=seed, by="run")[1].run_ids for seed in range(20)}) > 10
 
 
 def test_split_of_a_maneuver_ignores_load_order_and_other_maneuvers() -> None:
     dataset = small_dataset(COUNTS)
-    test_ids = set(split(dataset, seed=5)[1].run_ids)
+    test_ids = set(split(dataset, seed=5, by="run")[1].run_ids)
     reversed_ = Dataset(tuple(reversed(dataset.runs)))
-    assert set(split(reversed_, seed=5)[1].run_ids) == test_ids
+    assert set(split(reversed_, seed=5, by="run")[1].run_ids) == test_ids
     alone = dataset.select(maneuvers="straight")
-    assert set(split(alone, seed=5)[1].run_ids) == {r for r in test_ids if r.startswith("straight")}
+    assert set(split(alone, seed=5, by="run")[1].run_ids) == {r for r in test_ids if r.startswith("straight")}
 
 
-@pytest.mark.parametrize(("options", "field"), [({"test_fraction": 0.0}, "test_fraction"), ({"seed": -1}, "seed")])
+@pytest.mark.parametrize(
+    ("options", "field"),
+    [({"test_fraction": 0.0}, "test_fraction"), ({"seed": -1}, "seed"), ({"by": "maneuver"}, "by")],
+)
 def test_split_rejects_bad_options(options: dict, field: str) -> None:
     with pytest.raises(ConfigError, match=field):
         split(small_dataset(COUNTS), **{"seed": 0, **options})
+
+
+def _table1_split(by: str, seed: int = 0) -> tuple[list, list]:
+    """(train, test) conditions of the ``table1`` spec's runs (a split needs ids, maneuvers and params only)."""
+    runs = load_spec("table1").runs
+    ids, maneuvers, params = [r.run_id for r in runs], [r.maneuver for r in runs], [r.params for r in runs]
+    test = test_run_ids(ids, maneuvers, params, by=by, test_fraction=0.2, seed=seed)
+    train_c = [condition(r.maneuver, r.params) for r in runs if r.run_id not in test]
+    test_c = [condition(r.maneuver, r.params) for r in runs if r.run_id in test]
+    return train_c, test_c
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_condition_split_holds_out_whole_conditions(seed: int) -> None:
+    """No test run of ``table1`` has a training run with the same (maneuver, tau, |delta|): its mirror image and
+    its repeats are on its side. By run, most test runs have one (the split this replaces)."""
+    train, test = _table1_split("condition", seed)
+    assert not set(test) & set(train)
+    levels = {c[1] for c in test}
+    assert len(levels) == 1 and levels < {0.4, 0.6, 0.8}  # one throttle level, inside every maneuver's range
+    assert {c[0] for c in test} == {"straight", "skidpad", "slalom", "eight", "fishhook", "ramp-steer"}
+    assert 0.15 < len(test) / (len(test) + len(train)) < 0.25
+    run_train, run_test = _table1_split("run", seed)
+    assert sum(c in set(run_train) for c in run_test) > len(run_test) / 2
+
+
+def test_a_dataset_splits_by_condition_by_default_and_keeps_loose_runs_by_run() -> None:
+    skidpads = [synthetic(f"skid{k}", "skidpad", radius=1.0) for k in range(6)]
+    tagged = tuple(
+        dataclasses.replace(r, meta={**r.meta, "params": {"tau": 0.2 * (1 + k // 2), "delta": 0.3}})
+        for k, r in enumerate(skidpads)
+    )
+    loose = tuple(  # runs without a throttle parameter (imported logs, replays)
+        dataclasses.replace(r, meta={k: v for k, v in r.meta.items() if k != "params"})
+        for r in small_dataset({"replay": 5}).runs
+    )
+    train, test = Dataset(tagged + loose).split(seed=0)
+    assert len(train) + len(test) == 11
+    assert {r.meta["params"]["tau"] for r in test if "params" in r.meta} == {0.4}  # the one level inside 0.2 .. 0.6
+    assert sum(r.run_id.startswith("replay") for r in test) == 1  # round(0.2 * 5), split by run
 
 
 # The overview figure.

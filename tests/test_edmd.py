@@ -451,3 +451,65 @@ def test_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path) -> None
     )
     with pytest.raises(ConfigError, match="inputs must be one of linear, bilinear"):
         KoopmanEDMDc(Identity(), inputs="quadratic")
+
+
+def test_generic_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path) -> None:
+    """z+ = A z + B u + u_1 N_1 z + u_2 N_2 z on the identity lift: A, B, N_1, N_2 recovered to 1e-10 (one chunk
+    or many), predictions equal the system's rollout, names say what each input column is, a reload is exact."""
+    rng = np.random.default_rng(8)
+    a, _ = stable_system(seed=8, radius=0.9)
+    b, n1, n2 = 0.05 * rng.normal(size=(5, 2)), 0.02 * rng.normal(size=(5, 5)), 0.02 * rng.normal(size=(5, 5))
+    runs = []
+    for k in range(4):
+        u = np.column_stack([rng.uniform(-1, 1, 60), rng.uniform(-0.5, 0.5, 60)])
+        x = np.empty((60, 5))
+        x[0] = rng.normal(size=5)
+        for i in range(59):
+            x[i + 1] = a @ x[i] + b @ u[i] + u[i, 0] * n1 @ x[i] + u[i, 1] * n2 @ x[i]
+        states = np.zeros((60, 6))
+        states[:, list(STATE_COLUMNS)] = x
+        runs.append(Trajectory(np.arange(60) * DT, states, u, {"run_id": f"g{k}"}))
+    for chunk in (16384, 7):
+        model = KoopmanEDMDc(Identity(), ridge=0.0, inputs="generic", chunk_size=chunk).fit(runs)
+        np.testing.assert_allclose(model.A_, a, atol=1e-10)
+        np.testing.assert_allclose(model.B_, np.hstack([b, n1, n2]), atol=1e-10)
+    truth = lift_state(runs[0].states)
+    np.testing.assert_allclose(model.predict(truth[0], runs[0].inputs[:-1]), truth, atol=1e-9)
+    names = model.meta()["input_names"]
+    assert names[:3] == ["tau", "delta_cmd", "tau*x"] and names[-1] == "delta_cmd*delta" and len(names) == 12
+    loaded = KoopmanEDMDc.load(model.save(tmp_path / "generic.npz"), dictionary_factory=factory)
+    assert loaded.inputs == "generic"
+    np.testing.assert_array_equal(
+        loaded.predict(truth[0], runs[0].inputs[:-1]), model.predict(truth[0], runs[0].inputs[:-1])
+    )
+
+
+def test_a_lift_without_raw_theta_sees_theta_and_theta_plus_a_turn_alike(tmp_path: Path) -> None:
+    """raw_theta=False drops the heading column: the lift has cos and sin only, so theta and theta + 2 pi lift and
+    predict alike (with the raw heading they do not); it survives a reload; it needs cos and sin features."""
+    rng = np.random.default_rng(4)
+    runs = []
+    for k in range(4):
+        t = np.arange(80) * DT
+        theta = 0.3 * k + 0.8 * t
+        states = np.column_stack(
+            [np.cos(theta), np.sin(theta), theta, np.full_like(t, 0.2), 0 * t, np.full_like(t, 0.1)]
+        )
+        runs.append(Trajectory(t, states, rng.uniform(0, 1, (80, 2)), {"run_id": f"c{k}"}))
+    model = KoopmanEDMDc(make_dictionary("lie"), ridge=1e-6, raw_theta=False).fit(runs)
+    assert "theta" not in model.feature_names_ and {"cos(theta)", "sin(theta)"} <= set(model.feature_names_)
+    x = np.array([0.1, 0.2, 0.5, 0.2, 0.1])
+    turned = x + np.array([0, 0, 2 * np.pi, 0, 0])
+    np.testing.assert_allclose(model.lift(x[None]), model.lift(turned[None]), atol=1e-12)
+    np.testing.assert_allclose(model.lift_one(x), model.lift(x[None])[0], atol=1e-12)
+    u = np.full((10, 2), 0.5)
+    np.testing.assert_allclose(model.predict(x, u)[:, :2], model.predict(turned, u)[:, :2], atol=1e-10)
+    raw = KoopmanEDMDc(make_dictionary("lie"), ridge=1e-6).fit(runs)
+    assert not np.allclose(raw.predict(x, u)[:, :2], raw.predict(turned, u)[:, :2], atol=1e-6)
+    loaded = KoopmanEDMDc.load(model.save(tmp_path / "sincos.npz"))
+    assert loaded.raw_theta is False and loaded.feature_names_ == model.feature_names_
+    np.testing.assert_array_equal(loaded.predict(x, u), model.predict(x, u))
+    with pytest.raises(ConfigError, match="cos\\(theta\\), sin\\(theta\\)"):
+        KoopmanEDMDc(Identity(), raw_theta=False).fit(runs)
+    with pytest.raises(ConfigError, match="raw_theta=False needs inputs"):
+        KoopmanEDMDc(make_dictionary("lie"), raw_theta=False, inputs="bilinear")

@@ -135,3 +135,23 @@ def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Pat
         ["fit", str(bad.parent), "--lifting", "lie", "--out", str(tmp_path / "m.npz")],
         f"{bad}: column 'theta': non-finite value nan at row 3",
     )
+
+
+def test_fit_and_evaluate_split_alike_and_evaluate_refuses_a_model_fit_on_its_test_runs(
+    campaign: Path, tmp_path: Path, capsys, exits_2
+) -> None:
+    """Both default to the condition split (whole throttle levels held out); a model fit by run has seen some of
+    those runs, and `evaluate` says so in one line rather than scoring it on its own training data."""
+    by_condition, by_run = tmp_path / "condition.npz", tmp_path / "run.npz"
+    assert cli.main(["fit", str(campaign), "--lifting", "lie", "--out", str(by_condition)]) == 0
+    assert cli.main(["fit", str(campaign), "--lifting", "lie", "--split", "run", "--out", str(by_run)]) == 0
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(by_condition), str(campaign), "--out", str(tmp_path / "e"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    taus = {
+        json.loads(pq.read_schema(campaign / "data" / f"{r}.parquet").metadata[b"testbed"])["params"]["tau"]
+        for r in report["test_runs"]
+    }
+    assert len(taus) == 1 and set(report["test_runs"]).isdisjoint(KoopmanEDMDc.load(by_condition).train_runs_)
+    exits_2(["evaluate", str(by_run), str(campaign), "--out", str(tmp_path / "e2")], str(by_run), "--split condition")
+    assert cli.main(["evaluate", str(by_run), str(campaign), "--split", "run", "--out", str(tmp_path / "e3")]) == 0

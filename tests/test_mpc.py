@@ -47,7 +47,7 @@ class LinearModel:
         return np.asarray(x, dtype=float) @ self.mix.T
 
     def next(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self.A_ @ z + self.B_ @ lift_inputs(self.inputs, self.C_ @ z, u)
+        return self.A_ @ z + self.B_ @ lift_inputs(self.inputs, self.C_ @ z, u, z)
 
 
 def linear_model(seed: int = 0, radius: float = 0.97) -> LinearModel:
@@ -66,6 +66,15 @@ def bilinear_model(seed: int = 0) -> LinearModel:
     b[2, 2] = DT  # w
     b[3, 0] = 0.05  # tau
     return LinearModel(a, b, inputs="bilinear")
+
+
+def generic_model(seed: int = 0) -> LinearModel:
+    """A generic bilinear model z+ = A z + B u + u_1 N_1 z + u_2 N_2 z (N = 5)."""
+    rng = np.random.default_rng(seed)
+    a = np.eye(5) + 0.01 * rng.normal(size=(5, 5))
+    return LinearModel(
+        a, np.hstack([0.05 * rng.normal(size=(5, 2)), 0.02 * rng.normal(size=(5, 10))]), inputs="generic"
+    )
 
 
 def riccati_plan(
@@ -326,16 +335,17 @@ def test_phi_jacobians_match_finite_differences() -> None:
         np.testing.assert_allclose(ju[:, :, column], numeric, atol=1e-8)
 
 
-@pytest.mark.parametrize("selection", [True, False])
-def test_bilinear_linearization_is_the_rollouts_derivative(selection: bool) -> None:
+@pytest.mark.parametrize(("kind", "selection"), [("bilinear", True), ("bilinear", False), ("generic", True)])
+def test_bilinear_linearization_is_the_rollouts_derivative(kind: str, selection: bool) -> None:
     """White-box: Gamma of the LTV condensing equals the finite-difference derivative of the model's own
     (nonlinear) rollout of (x, y, theta, v) with respect to the plan, and Y_bar = y_aff + Gamma U_bar; for
-    a C that selects the state and for one that mixes the features (x = C z read in full)."""
-    model = bilinear_model(14)
+    a C that selects the state and for one that mixes the features (x = C z read in full), and for the generic
+    bilinear model."""
+    model = bilinear_model(14) if kind == "bilinear" else generic_model(14)
     if not selection:
         model = dataclasses.replace(model, mix=np.eye(5) + 0.3 * np.random.default_rng(16).normal(size=(5, 5)))
     controller = KoopmanLMPC(model, LMPCSettings(horizon=6))
-    assert controller._c_selects == selection
+    assert controller._m.selects == selection and controller.bilinear
     rng = np.random.default_rng(15)
     z0, plan = model.lift(np.array([[0.0, 0.0, 0.7, 0.2, 0.1]]))[0], rng.uniform(-0.4, 0.4, 12)
 
@@ -392,6 +402,7 @@ def test_bilinear_ltv_mpc_tracks_a_skidpad_on_the_kinematic_bicycle() -> None:
         ({"polish": 1}, "polish"),
         ({"alpha": 2.0}, "alpha"),
         ({"alpha": True}, "alpha"),
+        ({"frame": "body"}, "frame must be one of world, reference, car"),
     ],
 )
 def test_bad_settings_name_the_field(options: dict[str, Any], field: str) -> None:
@@ -403,7 +414,7 @@ def test_bad_models_and_inputs_are_refused() -> None:
     model = linear_model(16)
     with pytest.raises(ConfigError, match="lacks A_"):
         KoopmanLMPC(object())
-    with pytest.raises(ConfigError, match="inputs must be 'linear' or 'bilinear'"):
+    with pytest.raises(ConfigError, match="inputs must be one of linear, bilinear, generic"):
         KoopmanLMPC(dataclasses.replace(model, inputs="quadratic"))
     with pytest.raises(ConfigError, match=r"B \(N, 7\)"):
         KoopmanLMPC(dataclasses.replace(model, inputs="bilinear"))
@@ -417,3 +428,37 @@ def test_bad_models_and_inputs_are_refused() -> None:
         controller.step(np.zeros(5), np.full((4, 4), np.nan))
     with pytest.raises(InputError, match="u0"):
         controller.reset(np.zeros(5), np.zeros(3))
+
+
+def _rigid(rows: np.ndarray, angle: float, shift: tuple[float, float]) -> np.ndarray:
+    """``rows`` (x, y, theta, ...) turned by ``angle`` about the origin and moved by ``shift``."""
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.array(rows, dtype=float)
+    out[..., 0], out[..., 1] = (
+        c * rows[..., 0] - s * rows[..., 1] + shift[0],
+        s * rows[..., 0] + c * rows[..., 1] + shift[1],
+    )
+    out[..., 2] = rows[..., 2] + angle
+    return out
+
+
+@pytest.mark.parametrize("frame", ["car", "reference", "world"])
+def test_a_plan_in_a_moving_frame_does_not_change_when_the_whole_problem_moves(frame: str) -> None:
+    """Planned in the car's or the reference's frame, a linear model's plan is the same for the same problem
+    turned and moved anywhere (its states turned and moved with it); planned in the world frame it is not: a
+    constant B steers one way at every heading."""
+    model = bilinear_model(3)
+    model = LinearModel(model.A_, 0.05 * np.random.default_rng(3).normal(size=(5, 2)))  # a linear model
+    x = np.array([0.1, -0.2, 0.4, 0.2, 0.05])
+    reference = np.column_stack(
+        [0.1 + 0.02 * np.arange(1, 9), -0.2 + 0.01 * np.arange(1, 9), np.full(8, 0.45), np.full(8, 0.2)]
+    )
+    plans = []
+    for angle, shift in ((0.0, (0.0, 0.0)), (2.1, (3.0, -1.5))):
+        controller = KoopmanLMPC(model, LMPCSettings(horizon=8, frame=frame, **TIGHT))
+        controller.reset(x, np.zeros(2))
+        plans.append(controller.step(_rigid(x, angle, shift), _rigid(reference, angle, shift)))
+    same = np.allclose(plans[0].inputs, plans[1].inputs, atol=1e-7)
+    assert same == (frame != "world")
+    if same:
+        np.testing.assert_allclose(_rigid(plans[0].states, 2.1, (3.0, -1.5)), plans[1].states, atol=1e-7)

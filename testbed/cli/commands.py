@@ -147,7 +147,7 @@ def fit(args: argparse.Namespace) -> int:
             ridge = float(ridge)
         except ValueError:
             raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
-    train, test = load_dataset(*args.data).split(test_fraction=args.test_fraction, seed=args.seed)
+    train, test = load_dataset(*args.data).split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
     model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed, inputs=args.inputs).fit(train)
     model.save(out)
     result = {
@@ -177,12 +177,22 @@ def evaluate(args: argparse.Namespace) -> int:
     models = [(KoopmanEDMDc.load(p), p) for p in model_paths]
     runs = load_dataset(data)
     train_runs = sorted({r for model, _ in models for r in model.train_runs_})
+    _, test = runs.split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
+    for model, path in models:
+        seen = sorted(set(model.train_runs_) & set(test.run_ids))
+        if seen:
+            raise ConfigError(
+                f"model {path} was fit on {len(seen)} runs that the {args.split} split holds out (e.g. {seen[0]}); "
+                f"fit it with --split {args.split} --seed {args.seed}, or evaluate with the split it was fit with"
+            )
     horizons = args.horizon or [0.5, 1.0, 3.0]
     named = [
         (model.meta()["dictionary"]["name"] + ("+bilinear" if model.inputs == "bilinear" else ""), path, model)
         for model, path in models
     ]
-    evaluation = evaluate_models(named, runs, train_runs, horizons_s=horizons, stride=args.stride)
+    evaluation = evaluate_models(
+        named, runs, train_runs, horizons_s=horizons, stride=args.stride, test_runs=test.run_ids
+    )
     out = Path(args.out) if args.out else Path(model_paths[0]).parent
     write_text_atomic(out / "evaluation.md", evaluation.to_markdown())
     write_text_atomic(out / "evaluation.csv", evaluation.to_csv())
@@ -255,9 +265,13 @@ def track_run(args: argparse.Namespace) -> int:
 
 
 def reproduce_paper(args: argparse.Namespace) -> int:
+    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods is not None else None
     settings = ReproduceSettings(
         out=Path(args.out),
         quick=args.quick,
+        seeds=args.seeds,
+        split=args.split,
+        methods=methods,
         workers=args.workers,
         rrd=not args.no_rrd,
         controller_set=parse_assignments(args.controller_set, "--controller-set"),
@@ -272,7 +286,7 @@ def reproduce_paper(args: argparse.Namespace) -> int:
         for name, path in result["outputs"].items():
             print(f"  {name:9s} {path}")
         if settings.rrd:
-            print(f"  open a recording with: rerun {Path(args.out) / 'tracking' / 'koopman'}/<run_id>.rrd")
+            print(f"  open a recording with: rerun {Path(args.out) / 'tracking' / 'koopman'}/<run_id>.seed0.rrd")
     return 0
 
 

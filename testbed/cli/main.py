@@ -16,6 +16,7 @@ from testbed.cli import commands
 from testbed.control.registry import CONTROLLERS
 from testbed.driving.maneuvers import MANEUVERS
 from testbed.errors import ConfigError, DataError, InputError
+from testbed.studies.table2 import METHOD
 
 
 class _Parser(argparse.ArgumentParser):
@@ -81,6 +82,17 @@ OFFSET = _parent(
         },
     ),
 )
+SPLIT = _parent(
+    (
+        ("--split",),
+        {
+            "default": "condition",
+            "choices": ["condition", "run"],
+            "help": "hold out whole conditions (throttle levels: no test run has its mirror image or a repeat in "
+            "training; default) or runs",
+        },
+    ),
+)
 
 
 def _out(metavar: str, help: str, *, default: str | None = None, required: bool = False) -> argparse.ArgumentParser:
@@ -140,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit = command(
         "fit",
         commands.fit,
-        "fit a Koopman EDMDc model on a dataset, split by run",
+        "fit a Koopman EDMDc model on a dataset's training split",
+        SPLIT,
         _out("MODEL.npz", "output model file", required=True),
         JSON,
     )
@@ -155,13 +168,16 @@ def build_parser() -> argparse.ArgumentParser:
         "z+ = Az + B phi(x, u) with the state-input products of the car's kinematics",
     )
     fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
-    fit.add_argument("--test-fraction", type=float, default=0.2, help="share of runs held out per maneuver")
+    fit.add_argument(
+        "--test-fraction", type=float, default=0.2, help="share of runs (of throttle levels, by condition) held out"
+    )
     fit.add_argument("--seed", type=int, default=0, help="seed of the split and the cross-validation folds")
 
     evaluate = command(
         "evaluate",
         commands.evaluate,
         "open-loop prediction errors of models on held-out runs",
+        SPLIT,
         _out("DIR", "where the table and figure go (default: the first model's folder)"),
         JSON,
     )
@@ -175,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="prediction horizon in s (repeatable; default 0.5, 1, 3)",
     )
     evaluate.add_argument("--stride", type=int, default=15, help="control steps between window starts")
+    evaluate.add_argument("--test-fraction", type=float, default=0.2, help="as for `fit`: the split's held-out share")
+    evaluate.add_argument("--seed", type=int, default=0, help="as for `fit`: the split's seed (default 0)")
 
     track = command(
         "track",
@@ -209,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce",
         commands.reproduce_paper,
         "the paper end to end: campaign, fit, tracking, Table 2, figures",
+        SPLIT,
         CONTROLLER_SET,
         REALISM,
         OFFSET,
@@ -216,7 +235,21 @@ def build_parser() -> argparse.ArgumentParser:
         JSON,
     )
     repro.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
-    repro.add_argument("--workers", type=int, default=2, help="campaign worker processes (default 2)")
+    repro.add_argument(
+        "--workers", type=int, default=2, help="worker processes of the campaign and tracking (default 2)"
+    )
+    repro.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="track every reference under seeds 0 .. N-1 of the realism draws (default 1)",
+    )
+    repro.add_argument(
+        "--methods",
+        default=None,
+        metavar="A,B,...",
+        help="the rows to track (default all): " + ", ".join(METHOD),
+    )
     repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
 
     fidelity = command(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -28,7 +29,7 @@ from testbed.data.trajectory import Trajectory, write_parquet
 from testbed.driving.simulate import MeasurementSink, RunLogger
 from testbed.errors import ConfigError, DataError
 from testbed.plants.base import Plant
-from testbed.realism.loop import RealismLoop
+from testbed.realism.loop import Observation, RealismLoop
 from testbed.realism.profile import RealismProfile
 
 _REFERENCE_COLUMNS = (0, 1, 2, 3)
@@ -80,7 +81,7 @@ class ClosedLoopResult:
         """The reference's (x, y, theta, v) at each row's true time, shape ``(n, 4)``: its own samples when the
         run kept the reference's clock, else interpolated in time (and continued past its end)."""
         n = len(self.trajectory.t)
-        if self.trajectory.truth is None:
+        if self.trajectory.truth is None and on_grid(self.reference, self.trajectory.dt):
             return self.reference.states[:n, list(_REFERENCE_COLUMNS)]
         return reference_at(self.reference, self.trajectory.true_t)
 
@@ -216,6 +217,19 @@ def start_pose(reference: Trajectory, offset: tuple[float, float, float]) -> tup
     return x0 + c * dx - s * dy, y0 + s * dx + c * dy, theta0 + dtheta
 
 
+def followed(reference: Trajectory) -> Trajectory:
+    """The path a reference asks to follow: the true path of a run logged under realism (its measured states are
+    what the car thought; the path it drove is the truth), else the run itself."""
+    if reference.truth is None:
+        return reference
+    return Trajectory(reference.true_t.copy(), reference.true_states.copy(), reference.inputs, dict(reference.meta))
+
+
+def on_grid(reference: Trajectory, period: float) -> bool:
+    """Whether the reference's samples are at k * ``period`` (a loop without jitter then reads them by index)."""
+    return bool(np.allclose(reference.t, period * np.arange(len(reference.t)), rtol=0.0, atol=1e-9))
+
+
 def run_closed_loop(
     plant: Plant,
     controller: Controller,
@@ -226,12 +240,13 @@ def run_closed_loop(
     start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
     recorder: PlanSink | None = None,
 ) -> ClosedLoopResult:
-    """Track ``reference`` with ``controller`` on ``plant`` from the reference's initial state (module docstring).
+    """Track ``reference`` (``followed``: its true path under realism) with ``controller`` on ``plant`` from the
+    reference's initial state (module docstring).
 
     Args:
         plant: the plant (reset here to the reference's first state, moved by ``start_offset``).
         controller: the tracking controller (reset here, to the neutral input).
-        reference: the run to follow; its states' (x, y, theta, v) are the reference.
+        reference: the run to follow; its (true) states' (x, y, theta, v) are the reference.
         realism: the realism profile (``ideal`` if None), seeded by ``seed``.
         seed: the run's seed (the realism's noise, timing and gusts).
         start_offset: (forward, leftward, heading) offset of the start from the reference's first pose, [m, m, rad].
@@ -240,72 +255,136 @@ def run_closed_loop(
     Raises:
         PhysicsDivergenceError: the plant diverged (a controller that loses the car entirely).
     """
-    check_reference(reference, plant.control_period, f"reference {reference.run_id or '(unnamed)'}")
-    check_offset(start_offset)
-    profile = realism or RealismProfile()
-    loop = RealismLoop(plant, profile, seed=seed)
-    period = plant.control_period
-    ahead = controller.lookahead
-    x0, y0, theta0 = start_pose(reference, start_offset)
-    v0, delta0 = float(reference.states[0, 3]), float(reference.states[0, 5])
-    observation = loop.reset(x=x0, y=y0, theta=theta0, v=v0, delta=delta0)
-    controller.reset(observation.seen[[0, 1, 2, 3, 5]], neutral_input(v0))
-    jittered = profile.timing.rate_hz_range is not None
-    steps = len(reference.t)
-    rows = steps if not jittered else max(2, math.ceil(reference.t[-1] * profile.timing.rate_hz_range[1]) + 2)
-    padded = None
-    if not jittered:
-        ref = reference.states[:, list(_REFERENCE_COLUMNS)]
-        padded = np.vstack([ref, extrapolate(reference.states[-1], reference.dt, ahead)])
-    lookahead_times = period * np.arange(1, ahead + 1)
-    logger = RunLogger(rows, period, sink=recorder)
-    plan_states = np.empty((rows, controller.horizon + 1, 4))
-    plan_inputs = np.empty((rows, controller.horizon, 2))
-    status, iterations = np.empty(rows, dtype=object), np.empty(rows, dtype=int)
-    times, fallback = np.empty(rows), np.empty(rows, dtype=bool)
-    k = 0
-    while k < rows and (not jittered or k < 2 or observation.t <= reference.t[-1]):
+
+    def decide(observation: Observation, window: np.ndarray) -> Plan:
         seen = observation.seen
-        window = (
-            padded[k + 1 : k + 1 + ahead]
-            if padded is not None
-            else reference_at(reference, observation.t + lookahead_times)
+        return controller.step(np.array([seen[0], seen[1], seen[2], seen[3], seen[5]]), window)
+
+    def start(observation: Observation, v0: float) -> None:
+        controller.reset(observation.seen[[0, 1, 2, 3, 5]], neutral_input(v0))
+
+    loop = _Drive(plant, followed(reference), realism, seed, start_offset, controller.horizon, controller.lookahead)
+    return loop.run(controller.name, controller.describe(), start, decide, recorder)
+
+
+REPLAY = "replay"
+"""The name of the open-loop replay baseline (``replay_reference``)."""
+
+
+def replay_reference(
+    plant: Plant,
+    reference: Trajectory,
+    *,
+    realism: RealismProfile | None = None,
+    seed: int = 0,
+    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    recorder: PlanSink | None = None,
+) -> ClosedLoopResult:
+    """The trivial baseline: the reference's own recorded inputs played open loop, each held from its time stamp
+    on (on the loop's clock), from the reference's initial state, on ``plant`` under ``realism``; scored as a
+    tracking run. Under ``ideal`` on the plant that drove the reference it reproduces it exactly (MSE 0); under a
+    profile it shows what open loop costs (jitter shifts the inputs in time, latency delays them, gusts push)."""
+    times, inputs = reference.t, reference.inputs
+
+    def decide(observation: Observation, window: np.ndarray) -> Plan:
+        k = max(0, int(np.searchsorted(times, observation.t + 1e-9, side="right")) - 1)
+        u = inputs[k].copy()
+        return Plan(u=u, inputs=u[None], states=window[:1], status=REPLAY, iterations=0, solve_time_s=0.0)
+
+    loop = _Drive(plant, followed(reference), realism, seed, start_offset, horizon=0, lookahead=1)
+    return loop.run(REPLAY, {}, lambda observation, v0: None, decide, recorder)
+
+
+class _Drive:
+    """The loop both ``run_closed_loop`` and ``replay_reference`` run: reset at the reference's first state, then
+    each step the reference window on the loop's clock, a decision, a step of the realism loop, a logged row."""
+
+    def __init__(
+        self,
+        plant: Plant,
+        reference: Trajectory,
+        realism: RealismProfile | None,
+        seed: int,
+        start_offset: tuple[float, float, float],
+        horizon: int,
+        lookahead: int,
+    ) -> None:
+        check_reference(reference, plant.control_period, f"reference {reference.run_id or '(unnamed)'}")
+        check_offset(start_offset)
+        self.plant, self.reference, self.seed, self.start_offset = plant, reference, seed, start_offset
+        self.profile = realism or RealismProfile()
+        self.horizon, self.lookahead = horizon, lookahead
+
+    def run(
+        self,
+        name: str,
+        settings: dict[str, Any],
+        start: Callable[[Observation, float], None],
+        decide: Callable[[Observation, np.ndarray], Plan],
+        recorder: PlanSink | None,
+    ) -> ClosedLoopResult:
+        plant, reference, profile, ahead = self.plant, self.reference, self.profile, self.lookahead
+        loop = RealismLoop(plant, profile, seed=self.seed)
+        period = plant.control_period
+        x0, y0, theta0 = start_pose(reference, self.start_offset)
+        v0, delta0 = float(reference.states[0, 3]), float(reference.states[0, 5])
+        observation = loop.reset(x=x0, y=y0, theta=theta0, v=v0, delta=delta0)
+        start(observation, v0)
+        jittered = profile.timing.rate_hz_range is not None
+        steps = len(reference.t)
+        rows = steps if not jittered else max(2, math.ceil(reference.t[-1] * profile.timing.rate_hz_range[1]) + 2)
+        padded = None
+        if not jittered and on_grid(reference, period):
+            ref = reference.states[:, list(_REFERENCE_COLUMNS)]
+            padded = np.vstack([ref, extrapolate(reference.states[-1], reference.dt, ahead)])
+        lookahead_times = period * np.arange(1, ahead + 1)
+        logger = RunLogger(rows, period, sink=recorder)
+        plan_states = np.empty((rows, self.horizon + 1, 4))
+        plan_inputs = np.empty((rows, self.horizon, 2))
+        status, iterations = np.empty(rows, dtype=object), np.empty(rows, dtype=int)
+        times, fallback = np.empty(rows), np.empty(rows, dtype=bool)
+        k = 0
+        while k < rows and (not jittered or k < 2 or observation.t <= reference.t[-1]):
+            window = (
+                padded[k + 1 : k + 1 + ahead]
+                if padded is not None
+                else reference_at(reference, observation.t + lookahead_times)
+            )
+            plan: Plan = decide(observation, window)
+            if loop.ideal:
+                state = observation.truth
+                following = loop.step(*plan.u)
+                t = logger.log(state, loop.last_command)
+            else:
+                following = loop.step(*plan.u)
+                t = logger.log_observation(observation, loop.last_command)
+            plan_states[k], plan_inputs[k] = plan.states, plan.inputs[: self.horizon]
+            status[k], iterations[k], times[k] = plan.status, plan.iterations, plan.solve_time_s
+            fallback[k] = plan.fallback
+            if recorder is not None and self.horizon:
+                recorder.log_plan(t, plan.states[:, :2], plan.solve_time_s * 1e3)
+            observation = following
+            k += 1
+        meta = {
+            "run_id": f"{name}-{reference.run_id}",
+            "maneuver": reference.meta.get("maneuver", "unknown"),
+            "reference": reference.run_id,
+            "controller": name,
+            "controller_settings": settings,
+            "start_offset": list(self.start_offset),
+            **plant.describe(),
+        }
+        if not loop.ideal:
+            meta |= {"realism": loop.describe(), "nominal_period_s": period}
+        return ClosedLoopResult(
+            controller=name,
+            controller_settings=settings,
+            trajectory=logger.trajectory(meta),
+            reference=reference,
+            plan_states=plan_states[:k],
+            plan_inputs=plan_inputs[:k],
+            status=status[:k].astype(str),
+            iterations=iterations[:k],
+            solve_time_s=times[:k],
+            fallback=fallback[:k],
         )
-        plan: Plan = controller.step(np.array([seen[0], seen[1], seen[2], seen[3], seen[5]]), window)
-        if loop.ideal:
-            state = observation.truth
-            following = loop.step(*plan.u)
-            t = logger.log(state, loop.last_command)
-        else:
-            following = loop.step(*plan.u)
-            t = logger.log_observation(observation, loop.last_command)
-        plan_states[k], plan_inputs[k] = plan.states, plan.inputs
-        status[k], iterations[k], times[k], fallback[k] = plan.status, plan.iterations, plan.solve_time_s, plan.fallback
-        if recorder is not None:
-            recorder.log_plan(t, plan.states[:, :2], plan.solve_time_s * 1e3)
-        observation = following
-        k += 1
-    settings = controller.describe()
-    meta = {
-        "run_id": f"{controller.name}-{reference.run_id}",
-        "maneuver": reference.meta.get("maneuver", "unknown"),
-        "reference": reference.run_id,
-        "controller": controller.name,
-        "controller_settings": settings,
-        "start_offset": list(start_offset),
-        **plant.describe(),
-    }
-    if not loop.ideal:
-        meta |= {"realism": loop.describe(), "nominal_period_s": period}
-    return ClosedLoopResult(
-        controller=controller.name,
-        controller_settings=settings,
-        trajectory=logger.trajectory(meta),
-        reference=reference,
-        plan_states=plan_states[:k],
-        plan_inputs=plan_inputs[:k],
-        status=status[:k].astype(str),
-        iterations=iterations[:k],
-        solve_time_s=times[:k],
-        fallback=fallback[:k],
-    )

@@ -46,20 +46,27 @@ import scipy.sparse as sparse
 
 from testbed.angles import turns_between
 from testbed.car.vehicle import STEER_MAX_RAD, THROTTLE_MAX
+from testbed.control.lifted import (
+    N_INPUTS,
+    N_REFERENCE,
+    anchor,
+    check_model,
+    condensed_gamma,
+    into_frame,
+    out_of_frame,
+    toeplitz_gamma,
+)
 from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real, osqp_solve
 from testbed.errors import ConfigError, InputError, SolverError
 from testbed.files import json_ready
-from testbed.koopman.inputs import BILINEAR_NAMES, input_names, phi_jacobians, phi_one
 
-N_TRACKED = 4
-"""Tracked outputs (x, y, theta, v): the first four rows of the model's C."""
-N_INPUTS = 2
-"""Inputs (tau, delta_cmd)."""
 SOLVED = "solved"
 """OSQP's status text of a successful solve."""
 _NOMINAL_STATE = (0.0, 0.0, 0.0, 0.15, 0.0)
 """Where a bilinear model is linearized for OSQP's setup (its scaling), holding ``_NOMINAL_INPUT``."""
 _NOMINAL_INPUT = (0.5, 0.0)
+FRAMES = ("world", "reference", "car")
+"""The coordinate frames an LMPC can plan in (``LMPCSettings.frame``)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -91,6 +98,11 @@ class LMPCSettings:
             no estimator runs), compensated to the nearest model step.
         compensate_delay: predict the measured state forward over ``delay_s`` with the model and the commands
             already sent but not yet applied, and plan from there (``delay_s`` > 0 only).
+        frame: the coordinates the model plans in: ``"world"`` (as measured), ``"reference"`` (moved and turned
+            so that the reference's next pose is the origin, heading 0: errors in the path's frame) or ``"car"``
+            (so that the measured pose is: the heading re-anchored at 0 every step). The car's motion is the
+            same in any frame; a model that is not (a constant input matrix B steers one way at every heading)
+            plans as it would at the anchor's heading.
     """
 
     horizon: int = 20
@@ -109,8 +121,11 @@ class LMPCSettings:
     warm_start: bool = True
     delay_s: float = 0.0
     compensate_delay: bool = True
+    frame: str = "world"
 
     def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise ConfigError(f"LMPCSettings: frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
         if not (is_real(self.delay_s) and self.delay_s >= 0):
             raise ConfigError(f"LMPCSettings: delay_s must be a finite number >= 0, got {self.delay_s!r}")
         if not isinstance(self.compensate_delay, bool):
@@ -119,7 +134,7 @@ class LMPCSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"LMPCSettings: {name} must be an integer >= {low}, got {value!r}")
-        for name, size in (("q", N_TRACKED), ("p", N_INPUTS), ("u_min", N_INPUTS), ("u_max", N_INPUTS)):
+        for name, size in (("q", N_REFERENCE), ("p", N_INPUTS), ("u_min", N_INPUTS), ("u_max", N_INPUTS)):
             value = getattr(self, name)
             if not (isinstance(value, tuple) and len(value) == size and all(is_real(v) for v in value)):
                 raise ConfigError(f"LMPCSettings: {name} must be a tuple of {size} finite numbers, got {value!r}")
@@ -168,9 +183,10 @@ class KoopmanLMPC:
 
     Args:
         model: a fitted lifted model with ``A_`` (N, N), ``B_`` (N, m), ``C_`` (n >= 4, N) whose first four
-            rows give (x, y, theta, v), ``dt_`` (s), ``inputs`` (``"linear"``, m = 2, or ``"bilinear"``,
-            m = 7, see ``testbed.koopman.inputs``; missing means linear) and ``lift(x (n, 5)) -> (n, N)``
-            (and, if it has one, ``lift_one(x (5,)) -> (N,)``, used instead): a ``KoopmanEDMDc``.
+            rows give (x, y, theta, v), ``dt_`` (s), ``inputs`` (``"linear"``, ``"bilinear"`` or ``"generic"``,
+            see ``testbed.koopman.inputs``; missing means linear), optionally ``raw_theta`` (False: the heading
+            is tracked through the lift's cos and sin, ``testbed.control.lifted``) and ``lift(x (n, 5)) ->
+            (n, N)`` (and, if it has one, ``lift_one(x (5,)) -> (N,)``, used instead): a ``KoopmanEDMDc``.
         settings: controller and solver settings; defaults if None.
 
     Attributes:
@@ -190,22 +206,21 @@ class KoopmanLMPC:
 
     def __init__(self, model: Any, settings: LMPCSettings | None = None) -> None:
         self.settings = settings = settings or LMPCSettings()
-        a, b, c, self.dt, self.bilinear = _check_model(model)
-        self.model, self.horizon, self.failures = model, settings.horizon, 0
+        self._m = lm = check_model(model)
+        self.model, self.dt, self.horizon, self.failures = model, lm.dt, settings.horizon, 0
+        self.bilinear = lm.kind != "linear"  # the LTV-MPC: linearized along the previous plan every step
         self.delay_steps = round(settings.delay_s / self.dt) if settings.compensate_delay else 0
         self.lookahead = self.horizon + self.delay_steps
         one = getattr(model, "lift_one", None)  # KoopmanEDMDc's one-state path, else lift of one row
         self._lift = one if callable(one) else (lambda x: np.asarray(model.lift(x[None]), dtype=float)[0])
-        h, m = settings.horizon, N_INPUTS
-        self._a, self._b, self._c, self._cr = a, b, c, np.ascontiguousarray(c[:N_TRACKED])
-        self._ab = np.ascontiguousarray(np.hstack([a, b]))  # z+ = [A B] (z, phi)
-        self._c_selects = c.shape[1] >= 4 and np.array_equal(c[2:4], np.eye(2, c.shape[1], 2))  # theta, v = z[2:4]
-        self._weights = np.tile(np.asarray(settings.q, dtype=float), h)
+        h, m, n_out = settings.horizon, N_INPUTS, lm.n_out
+        q = np.asarray(settings.q, dtype=float)
+        self._weights = np.tile(np.insert(q, 3, q[2]) if lm.sincos else q, h)  # cos and sin share theta's weight
         self._rate = np.asarray(settings.p, dtype=float) / self.dt**2
         diff = sparse.eye(h * m) - sparse.eye(h * m, k=-m)
         self._rate_hessian = (diff.T @ sparse.diags(np.tile(self._rate, h)) @ diff).toarray()
         self._shift = np.concatenate([np.arange(m, h * m), np.arange((h - 1) * m, h * m)])
-        self._zeros = np.zeros((N_TRACKED, h * m))
+        self._zeros = np.zeros((n_out, h * m))
         cols = np.repeat(np.arange(h * m), np.arange(1, h * m + 1))  # the full upper triangle, column-major
         self._triu = (np.concatenate([np.arange(j + 1) for j in range(h * m)]), cols)
         self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, h * m + 1))])
@@ -214,17 +229,18 @@ class KoopmanLMPC:
             z0 = np.asarray(model.lift(np.array([_NOMINAL_STATE])), dtype=float)[0]
             px = self._linearize(z0, np.tile(_NOMINAL_INPUT, h))[0]
         else:
-            powers = np.empty((h + 1, N_TRACKED, a.shape[0]))  # C_r A^k, k = 0..H
-            powers[0] = self._cr
+            a, b = lm.a, lm.b
+            powers = np.empty((h + 1, n_out, a.shape[0]))  # C_out A^k, k = 0..H
+            powers[0] = lm.outputs
             for k in range(1, h + 1):
                 powers[k] = powers[k - 1] @ a
-            gamma = _gamma(powers[:h] @ b)
+            gamma = toeplitz_gamma(powers[:h] @ b)
             wg = self._weights[:, None] * gamma
             px = self._hessian_values(gamma, wg)
-            g_z = wg.T @ powers[1:].reshape(h * N_TRACKED, -1)  # g = G_z z0 - G_r r
-            s_z = powers.reshape((h + 1) * N_TRACKED, -1)  # states = S_z z0 + S_u U
+            g_z = wg.T @ powers[1:].reshape(h * n_out, -1)  # g = G_z z0 - G_r r
+            s_z = powers.reshape((h + 1) * n_out, -1)  # outputs = S_z z0 + S_u U
             # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
-            self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * N_TRACKED))]])
+            self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * n_out))]])
             self._s_u = np.vstack([self._zeros, gamma])
         self._px = px
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
@@ -270,15 +286,25 @@ class KoopmanLMPC:
                 ``delay_steps`` ahead and follows the last H rows.
 
         Returns:
-            The ``Plan``. ``states`` are C_r z predicted under ``inputs`` (by the linearized model for a
-            bilinear one; a fallback plan's are its exact rollout).
+            The ``Plan``. ``states`` are the tracked outputs predicted under ``inputs`` (by the linearized model
+            for an LTV-MPC), as (x, y, theta, v) in the world frame.
 
         Raises:
             InputError: wrong shapes, or a non-finite state, reference or lifted state.
         """
         start = time.perf_counter()
         plan = self._plan.take(self._shift)
-        px, g, s_aff, s_u = self._condense(x, reference, plan)
+        x = np.asarray(x, dtype=float)
+        if x.shape != (5,) or np.shape(reference) != (self.lookahead, N_REFERENCE):
+            raise InputError(
+                f"KoopmanLMPC.step: x must have shape (5,) and reference ({self.lookahead}, 4), got {x.shape} and "
+                f"{np.shape(reference)}"
+            )
+        ref = np.asarray(reference, dtype=float)[self.delay_steps :]
+        pose = anchor(self.settings.frame, x, ref)
+        if pose is not None:
+            x, ref = into_frame(pose, x), into_frame(pose, ref)
+        px, g, s_aff, s_u = self._condense(x, ref, plan)
         solver = self.solver
         if px is None:
             solver.update(q=g)
@@ -299,7 +325,10 @@ class KoopmanLMPC:
         self._plan, self._u_prev = plan, plan[:N_INPUTS]
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
-        states = (s_aff + s_u @ plan).reshape(self.horizon + 1, N_TRACKED)
+        outputs = (s_aff + s_u @ plan).reshape(self.horizon + 1, self._m.n_out)
+        states = self._m.plan_states(outputs, float(x[2]))
+        if pose is not None:
+            states = out_of_frame(pose, states)
         inputs = plan.reshape(self.horizon, N_INPUTS).copy()
         elapsed = time.perf_counter() - start
         return Plan(
@@ -316,42 +345,43 @@ class KoopmanLMPC:
         """The QP that ``step(x, reference)`` would solve now (for inspection; changes nothing).
 
         Args:
-            x: measured state, shape ``(5,)``. reference: shape ``(H, 4)`` (as for ``step``).
+            x: measured state, shape ``(5,)``. reference: shape ``(lookahead, 4)`` (as for ``step``).
 
         Raises:
             InputError: as ``step``.
         """
-        px, g, _, _ = self._condense(x, reference, self._plan.take(self._shift))
+        x, ref = np.asarray(x, dtype=float), np.asarray(reference, dtype=float)[self.delay_steps :]
+        pose = anchor(self.settings.frame, x, ref)
+        if pose is not None:
+            x, ref = into_frame(pose, x), into_frame(pose, ref)
+        px, g, _, _ = self._condense(x, ref, self._plan.take(self._shift))
         a = sparse.eye(self.horizon * N_INPUTS, format="csc")
         return QP(self._hessian(self._px if px is None else px), g, a, *(bound.copy() for bound in self._bounds))
 
     # ------------------------------------------------------------------------------------------ internals
     def _condense(
-        self, x: np.ndarray, reference: np.ndarray, plan: np.ndarray
+        self, x: np.ndarray, ref: np.ndarray, plan: np.ndarray
     ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
-        """(P values or None if constant, g, s_aff, s_u): predicted states = s_aff + s_u U, ``(4 (H + 1),)``."""
-        h = self.horizon
-        x = np.asarray(x, dtype=float)
-        if x.shape != (5,) or np.shape(reference) != (self.lookahead, N_TRACKED):
-            raise InputError(
-                f"KoopmanLMPC.step: x must have shape (5,) and reference ({self.lookahead}, 4), got {x.shape} and "
-                f"{np.shape(reference)}"
-            )
+        """(P values or None if constant, g, s_aff, s_u): predicted outputs = s_aff + s_u U, ``(n_out (H + 1),)``;
+        ``x`` and the H reference rows ``ref`` already in the planning frame."""
+        h, lm = self.horizon, self._m
+        if x.shape != (5,) or ref.shape != (h, N_REFERENCE):
+            raise InputError(f"KoopmanLMPC.step: x must have shape (5,) and reference rows (H, 4), got {ref.shape}")
         z0 = self._ahead(self._lift(x))
-        ref = np.asarray(reference, dtype=float)[self.delay_steps :]
         turns = turns_between(x[2], ref[0, 2])
         if turns:
             ref = ref.copy()
             ref[:, 2] += turns * math.tau
+        tracked = lm.tracked(ref).reshape(-1)
         if self.bilinear:
             if not np.isfinite(z0).all():
                 raise InputError(f"KoopmanLMPC.step: the state {x.tolist()} or its lift is not finite")
             px, gamma, y_aff = self._linearize(z0, plan)
-            g = gamma.T @ (self._weights * (y_aff - ref.reshape(-1)))
-            s_aff, s_u = np.concatenate([self._cr @ z0, y_aff]), np.vstack([self._zeros, gamma])
+            g = gamma.T @ (self._weights * (y_aff - tracked))
+            s_aff, s_u = np.concatenate([lm.outputs @ z0, y_aff]), np.vstack([self._zeros, gamma])
         else:
             px, s_u = None, self._s_u
-            both = self._affine @ np.concatenate([z0, ref.reshape(-1)])
+            both = self._affine @ np.concatenate([z0, tracked])
             g, s_aff = both[: h * N_INPUTS], both[h * N_INPUTS :]
         g[:N_INPUTS] -= self._rate * self._u_prev
         if not np.isfinite(g).all():
@@ -363,39 +393,17 @@ class KoopmanLMPC:
 
     def _ahead(self, z: np.ndarray) -> np.ndarray:
         """The lifted state ``delay_steps`` ahead under the commands sent but not yet applied (the model's own
-        prediction: z+ = A z + B u, or B phi(C z, u))."""
+        prediction)."""
         for u in self._sent if self.delay_steps else ():
-            if self.bilinear:
-                theta, v = (float(z[2]), float(z[3])) if self._c_selects else (self._c[2:4] @ z).tolist()
-                z = self._a @ z + self._b @ np.array(phi_one(float(u[0]), float(u[1]), theta, v))
-            else:
-                z = self._a @ z + self._b @ u
+            z = self._m.step(z, u)
         return z
 
     def _linearize(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Bilinear model about ``plan`` from ``z0``: (P values, Gamma ``(4H, 2H)``, Y_bar - Gamma U_bar ``(4H,)``)."""
-        h, n, a, b, c23 = self.horizon, len(z0), self._a, self._b, self._c[2:4]
-        u = plan.reshape(h, N_INPUTS)
-        taus, deltas = u[:, 0].tolist(), u[:, 1].tolist()
-        rows = np.empty((h + 1, n + len(BILINEAR_NAMES)))  # row k: (z_bar_k, phi_k)
-        rows[0, :n] = z0
-        theta_v = np.empty((h, 2))
-        for k in range(h):  # the rollout z_bar under the plan (x = C z; phi needs theta and v only)
-            row = rows[k]
-            theta, v = (float(row[2]), float(row[3])) if self._c_selects else (c23 @ row[:n]).tolist()
-            row[n:] = phi_one(taus[k], deltas[k], theta, v)
-            np.dot(self._ab, row, out=rows[k + 1, :n])
-            theta_v[k] = theta, v
-        jx, ju = phi_jacobians(theta_v[:, 0], theta_v[:, 1], u)
-        a_k = a + (b @ jx) @ c23  # (H, N, N); A_0 is not needed (z_0 is known)
-        b_k = b @ ju  # (H, N, 2)
-        sens = np.zeros((h, n, h * N_INPUTS))  # sens[k] = d z_k+1 / dU (zero for inputs after step k)
-        for k in range(h):
-            if k:
-                np.matmul(a_k[k], sens[k - 1], out=sens[k])
-            sens[k, :, 2 * k : 2 * k + 2] = b_k[k]
-        gamma = (self._cr @ sens).reshape(h * N_TRACKED, h * N_INPUTS)
-        y_aff = (rows[1:, :n] @ self._cr.T).reshape(-1) - gamma @ plan
+        """The model about ``plan`` from ``z0``: (P values, Gamma ``(n_out H, 2H)``, Y_bar - Gamma U_bar)."""
+        zbar, a_k, b_k = self._m.linearize(z0, plan.reshape(self.horizon, N_INPUTS))
+        outputs = self._m.outputs
+        gamma = condensed_gamma(outputs, a_k, b_k)
+        y_aff = (zbar[1:] @ outputs.T).reshape(-1) - gamma @ plan
         return self._hessian_values(gamma, self._weights[:, None] * gamma), gamma, y_aff
 
     def _hessian_values(self, gamma: np.ndarray, weighted_gamma: np.ndarray) -> np.ndarray:
@@ -406,39 +414,3 @@ class KoopmanLMPC:
     def _hessian(self, values: np.ndarray) -> sparse.csc_matrix:
         size = self.horizon * N_INPUTS
         return sparse.csc_matrix((values, self._triu[0], self._indptr), shape=(size, size))
-
-
-def _gamma(impulse: np.ndarray) -> np.ndarray:
-    """Block lower-triangular Toeplitz Gamma ``(4H, 2H)`` from impulse responses C_r A^i B, shape ``(H, 4, 2)``."""
-    h = len(impulse)
-    gamma = np.zeros((h, N_TRACKED, h, N_INPUTS))
-    for k in range(h):
-        for j in range(k + 1):
-            gamma[k, :, j] = impulse[k - j]
-    return gamma.reshape(h * N_TRACKED, h * N_INPUTS)
-
-
-def _check_model(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool]:
-    """(A, B, C, dt, bilinear) of a lifted model, checked (``KoopmanLMPC``'s Raises)."""
-    missing = [name for name in ("A_", "B_", "C_", "dt_") if not hasattr(model, name)]
-    if missing or not callable(getattr(model, "lift", None)):
-        raise ConfigError(
-            f"KoopmanLMPC: model {type(model).__name__} lacks {', '.join(missing) or 'lift()'}; pass a fitted "
-            "(or loaded) KoopmanEDMDc"
-        )
-    inputs = getattr(model, "inputs", "linear")
-    if inputs not in ("linear", "bilinear"):
-        raise ConfigError(f"KoopmanLMPC: model inputs must be 'linear' or 'bilinear', got {inputs!r}")
-    a, b, c = (np.asarray(getattr(model, name), dtype=float) for name in ("A_", "B_", "C_"))
-    n, m = a.shape[0] if a.ndim == 2 else -1, len(input_names(inputs))
-    if a.shape != (n, n) or b.shape != (n, m) or c.ndim != 2 or c.shape[0] < N_TRACKED or c.shape[1] != n:
-        raise ConfigError(
-            f"KoopmanLMPC: a model with inputs={inputs!r} must have A (N, N), B (N, {m}), C (>= 4, N); got "
-            f"A {a.shape}, B {b.shape}, C {c.shape}"
-        )
-    if not (np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(c).all()):
-        raise ConfigError("KoopmanLMPC: the model's A_, B_ or C_ has non-finite entries")
-    dt = model.dt_
-    if not (is_real(dt) and dt > 0):
-        raise ConfigError(f"KoopmanLMPC: model dt_ must be a positive number of seconds, got {dt!r}")
-    return a, b, c, float(dt), inputs == "bilinear"

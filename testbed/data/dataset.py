@@ -6,8 +6,8 @@ objects with one sample period. Every file goes through ``Trajectory.from_parque
 fails with a one-line ``DataError`` naming the file, the column and the problem; a campaign's manifest is
 checked too (each "done" run's file exists and matches its recorded sha256 and row count).
 
-``split`` divides a dataset into train and test sets by run (never inside a run), stratified by maneuver
-and reproducible from a seed.
+``split`` divides a dataset into train and test sets (never inside a run), holding out whole conditions or
+runs (``testbed.data.splits``), reproducible from a seed.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -26,8 +25,9 @@ import pandas as pd
 
 from testbed.angles import wrap_angle
 from testbed.data.manifest import MANIFEST_NAME, read_manifest_runs
+from testbed.data.splits import test_run_ids
 from testbed.data.trajectory import COLUMNS, Trajectory
-from testbed.errors import ConfigError, DataError
+from testbed.errors import DataError
 
 UNKNOWN_MANEUVER = "unknown"
 _DT_RTOL = 1e-6  # the relative tolerance validate_frame allows within a run
@@ -135,9 +135,9 @@ class Dataset:
         ]
         return self._subset(keep)
 
-    def split(self, *, test_fraction: float = 0.2, seed: int) -> tuple[Dataset, Dataset]:
-        """(train, test) by run, stratified by maneuver; see ``split``."""
-        return split(self, test_fraction=test_fraction, seed=seed)
+    def split(self, *, test_fraction: float = 0.2, seed: int, by: str = "condition") -> tuple[Dataset, Dataset]:
+        """(train, test), whole conditions (the default) or runs held out; see ``split``."""
+        return split(self, test_fraction=test_fraction, seed=seed, by=by)
 
     def summary(self) -> dict[str, Any]:
         """Runs, rows, the sample period and, per maneuver, runs and simulated seconds; JSON-ready."""
@@ -212,39 +212,29 @@ def load_dataset(*sources: str | Path) -> Dataset:
     return Dataset(tuple(runs), sources=tuple(files))
 
 
-def split(dataset: Dataset, *, test_fraction: float = 0.2, seed: int) -> tuple[Dataset, Dataset]:
-    """Split a dataset into train and test sets by run, stratified by maneuver.
+def split(dataset: Dataset, *, test_fraction: float = 0.2, seed: int, by: str = "condition") -> tuple[Dataset, Dataset]:
+    """Split a dataset into train and test sets: by run, or by condition (``testbed.data.splits``).
 
-    For each maneuver with k >= 2 runs, round(test_fraction * k) runs, at least 1 and at most k - 1, go
-    to the test set, drawn with a generator seeded by (``seed``, maneuver name) from the maneuver's runs
-    sorted by id: the split of one maneuver depends only on the seed and that maneuver's run ids, not on
-    load order or on the other maneuvers. A maneuver with one run goes to the training set.
+    ``"condition"`` (the default) holds out whole throttle levels, so that no test run has its mirror image or a
+    repeat in the training set; ``"run"`` draws runs per maneuver (round(test_fraction * k) of a maneuver's k
+    runs, at least 1 and at most k - 1; a maneuver with one run trains). Either depends only on the seed and
+    the runs' ids, maneuvers and parameters, not on load order.
 
     Args:
         dataset: the runs to split.
-        test_fraction: share of each maneuver's runs to put in the test set, in (0, 1).
+        test_fraction: share of the runs (or of the throttle levels) to hold out, in (0, 1).
         seed: non-negative integer seed.
+        by: ``"condition"`` or ``"run"``.
 
     Returns:
         (train, test): disjoint, together all runs, each in the dataset's order.
 
     Raises:
-        ConfigError: ``test_fraction`` outside (0, 1) or ``seed`` not a non-negative integer.
+        ConfigError: an unknown ``by``, ``test_fraction`` outside (0, 1), ``seed`` not a non-negative integer,
+            or (by condition) maneuvers that share no throttle level.
     """
-    if not 0.0 < test_fraction < 1.0:
-        raise ConfigError(f"split: test_fraction must be in (0, 1), got {test_fraction!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ConfigError(f"split: seed must be a non-negative integer, got {seed!r}")
-    by_maneuver: dict[str, list[str]] = {}
-    for run_id, maneuver in zip(dataset.run_ids, dataset.maneuvers, strict=True):
-        by_maneuver.setdefault(maneuver, []).append(run_id)
-    test_ids: set[str] = set()
-    for maneuver, run_ids in by_maneuver.items():
-        if len(run_ids) < 2:
-            continue
-        n_test = min(max(math.floor(test_fraction * len(run_ids) + 0.5), 1), len(run_ids) - 1)
-        rng = np.random.default_rng([int(seed), zlib.crc32(maneuver.encode())])
-        test_ids.update(rng.permutation(sorted(run_ids))[:n_test].tolist())
+    params = [run.meta.get("params") or {} for run in dataset.runs]
+    test_ids = test_run_ids(dataset.run_ids, dataset.maneuvers, params, by=by, test_fraction=test_fraction, seed=seed)
     train = [k for k, run_id in enumerate(dataset.run_ids) if run_id not in test_ids]
     test = [k for k, run_id in enumerate(dataset.run_ids) if run_id in test_ids]
     return dataset._subset(train), dataset._subset(test)

@@ -33,7 +33,7 @@ import numpy as np
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, DataError, InputError, NotFittedError, first_line
 from testbed.files import json_ready, write_atomic
-from testbed.koopman.inputs import INPUT_LIFTINGS, input_names
+from testbed.koopman.inputs import INPUT_LIFTINGS, input_names, n_lifted_inputs
 from testbed.koopman.lifting.base import STATE_NAMES
 from testbed.koopman.lifting.registry import dictionary_from_dict
 from testbed.koopman.lstsq import Accumulator, CVResult, Layout, dictionary_name, rollout, solve
@@ -53,6 +53,46 @@ DEFAULT_RIDGE_GRID = (0.0, *(10.0**k for k in range(-10, 1)))
 """Ridges tried by ``ridge="cv"``: per sample, on unit-RMS features and inputs."""
 
 
+class WithoutRawTheta:
+    """A fitted dictionary's lift without its raw heading column (``KoopmanEDMDc(raw_theta=False)``).
+
+    Raises:
+        ConfigError: the dictionary has no cos(theta) and sin(theta) features to carry the heading.
+    """
+
+    def __init__(self, dictionary: Any) -> None:
+        names = [str(n) for n in dictionary.feature_names]
+        if not {"cos(theta)", "sin(theta)"} <= set(names) or names[THETA] != "theta":
+            raise ConfigError(
+                f"raw_theta=False: dictionary {dictionary_name(dictionary)!r} must have the state first and "
+                "cos(theta), sin(theta) features"
+            )
+        self.dictionary = dictionary
+
+    @property
+    def feature_names(self) -> list[str]:
+        return [n for i, n in enumerate(self.dictionary.feature_names) if i != THETA]
+
+    @property
+    def n_features(self) -> int:
+        return int(self.dictionary.n_features) - 1
+
+    def transform(self, X: np.ndarray) -> np.ndarray:
+        return np.delete(np.asarray(self.dictionary.transform(X), dtype=np.float64), THETA, axis=1)
+
+    def transform_one(self, x: np.ndarray) -> np.ndarray:
+        one = getattr(self.dictionary, "transform_one", None)
+        lifted = one(x) if one is not None else self.dictionary.transform(np.reshape(x, (1, -1)))[0]
+        return np.delete(np.asarray(lifted, dtype=np.float64), THETA)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.dictionary.to_dict()
+
+
+THETA = 2
+"""The heading's column in the state (x, y, theta, v, delta)."""
+
+
 class KoopmanEDMDc:
     """Koopman EDMD with control, eq. 7-10 of the paper, fitted in chunks (scikit-learn estimator contract).
 
@@ -68,6 +108,10 @@ class KoopmanEDMDc:
         seed: seeds the assignment of runs to folds.
         chunk_size: pairs lifted and folded into the R factor at a time (memory ~ chunk_size * 2N * 8 bytes).
         dictionary_samples: at most this many states are passed to ``dictionary.fit``.
+        inputs: how the inputs enter (``testbed.koopman.inputs``): ``"linear"``, ``"bilinear"`` or ``"generic"``.
+        raw_theta: keep the raw (unwrapped) heading in the lift; False drops it, so the heading enters only
+            through the dictionary's cos(theta) and sin(theta) (which it must have), and theta and theta + 2 pi
+            lift alike. C is then regressed (eq. 10).
 
     Attributes (after ``fit`` or ``load``):
         A_: shape ``(N, N)``. B_: shape ``(N, 2)``. C_: shape ``(5, N)``.
@@ -93,6 +137,7 @@ class KoopmanEDMDc:
         chunk_size: int = 16384,
         dictionary_samples: int = 100_000,
         inputs: str = "linear",
+        raw_theta: bool = True,
     ) -> None:
         for method in ("fit", "transform", "to_dict"):
             if not callable(getattr(dictionary, method, None)):
@@ -112,8 +157,13 @@ class KoopmanEDMDc:
             raise ConfigError(f"KoopmanEDMDc: cv_columns must be state columns in 0..4, got {cv_columns!r}")
         if inputs not in INPUT_LIFTINGS:
             raise ConfigError(f"KoopmanEDMDc: inputs must be one of {', '.join(INPUT_LIFTINGS)}, got {inputs!r}")
+        if not isinstance(raw_theta, bool):
+            raise ConfigError(f"KoopmanEDMDc: raw_theta must be a bool, got {raw_theta!r}")
+        if not raw_theta and inputs == "bilinear":
+            raise ConfigError("KoopmanEDMDc: raw_theta=False needs inputs 'linear' or 'generic' (phi needs theta)")
         self.dictionary = dictionary
         self.inputs = inputs
+        self.raw_theta = raw_theta
         self.ridge = ridge if ridge == "cv" else float(ridge)
         self.ridge_grid = tuple(sorted(grid))
         self.cv_folds, self.cv_horizon, self.cv_stride, self.cv_columns = cv_folds, cv_horizon, cv_stride, columns
@@ -149,7 +199,8 @@ class KoopmanEDMDc:
                 raise ConfigError("KoopmanEDMDc.fit: ridge='cv' reads the runs twice; pass a list or a Dataset")
             runs = tuple(runs)
         sample, runs = self._dictionary_sample(runs)
-        dictionary = copy.deepcopy(self.dictionary).fit(sample)
+        fitted = copy.deepcopy(self.dictionary).fit(sample)
+        dictionary = fitted if self.raw_theta else WithoutRawTheta(fitted)
         names = [str(name) for name in dictionary.feature_names]
         lifted = np.asarray(dictionary.transform(sample[:64]), dtype=np.float64)
         n_features = int(dictionary.n_features)
@@ -159,20 +210,20 @@ class KoopmanEDMDc:
                 f"{len(sample[:64])} states, n_features is {n_features}, {len(names)} feature_names"
             )
         selects = n_features >= 5 and np.allclose(lifted[:, :5], sample[:64], rtol=1e-12, atol=1e-12)
-        layout = Layout(n_features, len(input_names(self.inputs)), 0 if selects else 5)
+        layout = Layout(n_features, n_lifted_inputs(self.inputs, n_features), 0 if selects else 5)
         seen, cv = RunLog(), None
         if self.ridge == "cv":
             total, cv = self._cross_validate(runs, dictionary, layout, seen)
             ridge = cv.ridge
         else:
-            total, ridge = Accumulator(dictionary, layout, self.chunk_size), self.ridge
+            total, ridge = Accumulator(dictionary, layout, self.chunk_size, self.inputs), self.ridge
             for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs):
                 total.add(piece)
             total.finish()
         if total.n == 0:
             raise DataError("KoopmanEDMDc.fit: no snapshot pairs (every run has fewer than 2 samples, or no runs)")
         solution = solve(total, ridge)
-        self.dictionary_, self.feature_names_, self.cv_ = dictionary, names, cv
+        self.dictionary_, self._lift_map, self.feature_names_, self.cv_ = fitted, dictionary, names, cv
         self.A_, self.B_, self.C_ = solution.A, solution.B, solution.C
         self.z_scale_, self.u_scale_ = solution.z_scale, solution.u_scale
         self.ridge_, self.dt_, self.train_runs_ = float(ridge), seen.dt, list(seen.run_ids)
@@ -226,7 +277,7 @@ class KoopmanEDMDc:
         n_folds = min(self.cv_folds, len(runs))
         fold = np.empty(len(runs), dtype=int)
         fold[np.random.default_rng(self.seed).permutation(len(runs))] = np.arange(len(runs)) % n_folds
-        folds = [Accumulator(dictionary, layout, self.chunk_size) for _ in range(n_folds)]
+        folds = [Accumulator(dictionary, layout, self.chunk_size, self.inputs) for _ in range(n_folds)]
         for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs):
             folds[fold[piece.index]].add(piece)
         for accumulator in folds:
@@ -282,7 +333,7 @@ class KoopmanEDMDc:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != len(STATE_NAMES):
             raise InputError(f"KoopmanEDMDc.lift: x must have shape (n, 5), got {x.shape}")
-        return np.asarray(self.dictionary_.transform(x), dtype=np.float64)
+        return np.asarray(self._lift_map.transform(x), dtype=np.float64)
 
     def lift_one(self, x: np.ndarray) -> np.ndarray:
         """psi(x) of one state, shape ``(5,)`` -> ``(N,)``: ``lift(x[None])[0]``, on the dictionary's
@@ -290,7 +341,7 @@ class KoopmanEDMDc:
         self._check_fitted("lift_one")
         if np.shape(x) != (len(STATE_NAMES),):
             raise InputError(f"KoopmanEDMDc.lift_one: x must have shape (5,), got {np.shape(x)}")
-        one = getattr(self.dictionary_, "transform_one", None)  # a dictionary of our own kind has it
+        one = getattr(self._lift_map, "transform_one", None)  # a dictionary of our own kind has it
         if one is None:
             return self.lift(np.reshape(x, (1, -1)))[0]
         return np.asarray(one(x), dtype=np.float64)
@@ -352,7 +403,7 @@ class KoopmanEDMDc:
                 "dictionary": self.dictionary_.to_dict(),
                 "feature_names": self.feature_names_,
                 "state_names": list(STATE_NAMES),
-                "input_names": list(input_names(self.inputs)),
+                "input_names": list(input_names(self.inputs, self.feature_names_)),
                 "dt": self.dt_,
                 "normalization": {
                     "method": "rms",
@@ -373,6 +424,7 @@ class KoopmanEDMDc:
                     "chunk_size": self.chunk_size,
                     "dictionary_samples": self.dictionary_samples,
                     "inputs": self.inputs,
+                    "raw_theta": self.raw_theta,
                 },
             }
         )
@@ -410,12 +462,14 @@ class KoopmanEDMDc:
         dictionary_factory = dictionary_factory or dictionary_from_dict
         try:
             dictionary = dictionary_factory(meta["dictionary"])
-            n_features = int(dictionary.n_features)
+            int(dictionary.n_features)
         except (ValueError, TypeError, KeyError, AttributeError) as error:
             raise DataError(f"{path}: meta 'dictionary' cannot be rebuilt ({first_line(error)})") from None
-        if n_features != arrays["A"].shape[0]:
-            raise DataError(f"{path}: the dictionary has {n_features} features but A is {arrays['A'].shape}")
         settings = meta.get("settings") if isinstance(meta.get("settings"), dict) else {}
+        raw_theta = settings.get("raw_theta", True)
+        lift_map = dictionary if raw_theta is not False else WithoutRawTheta(dictionary)
+        if lift_map.n_features != arrays["A"].shape[0]:
+            raise DataError(f"{path}: the dictionary has {lift_map.n_features} features but A is {arrays['A'].shape}")
         known = (
             "ridge",
             "ridge_grid",
@@ -426,12 +480,14 @@ class KoopmanEDMDc:
             "seed",
             "chunk_size",
             "inputs",
+            "raw_theta",
         )
         try:
             model = cls(dictionary, **{"ridge": meta["ridge"], **{k: settings[k] for k in known if k in settings}})
         except ConfigError as error:
             raise DataError(f"{path}: meta 'settings': {first_line(error)}") from None
-        model.dictionary_, model.feature_names_ = dictionary, [str(n) for n in dictionary.feature_names]
+        model.dictionary_, model._lift_map = dictionary, lift_map
+        model.feature_names_ = [str(n) for n in lift_map.feature_names]
         model.A_, model.B_, model.C_ = arrays["A"], arrays["B"], arrays["C"]
         model.z_scale_, model.u_scale_ = arrays["z_scale"], arrays["u_scale"]
         model.ridge_, model.dt_ = float(meta["ridge"]), float(meta["dt"])

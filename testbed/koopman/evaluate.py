@@ -241,15 +241,20 @@ def evaluate_models(
     *,
     horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
     stride: int = 15,
+    test_runs: Sequence[str] | None = None,
 ) -> Evaluation:
     """Score ``models`` ((name, source, predictor)) and the identified bicycle on the runs of ``dataset``
-    not in ``train_runs``; the bicycle's tau -> v map comes from the training runs' straight runs.
+    in ``test_runs`` (default: those not in ``train_runs``); the bicycle's tau -> v map comes from the training
+    runs' straight runs.
 
     Raises:
-        ConfigError: no held-out runs.
+        ConfigError: no held-out runs, or a test run in ``train_runs``.
     """
     train = set(train_runs)
-    test = dataset.select(run_ids=[r for r in dataset.run_ids if r not in train])
+    if test_runs is not None and train & set(test_runs):
+        raise ConfigError(f"a model was fit on held-out run {sorted(train & set(test_runs))[0]}")
+    held_out = [r for r in dataset.run_ids if r not in train] if test_runs is None else list(test_runs)
+    test = dataset.select(run_ids=held_out)
     if len(test) == 0:
         raise ConfigError("no held-out runs: every run of DATA was used to fit the model")
     training = dataset.select(run_ids=[r for r in dataset.run_ids if r in train])

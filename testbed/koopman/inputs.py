@@ -1,6 +1,9 @@
-"""How the inputs enter a lifted model: as they are, or through the car's input map phi(x, u) (DESIGN.md §7).
+"""How the inputs enter a lifted model: as they are, through the car's input map phi(x, u) (DESIGN.md §7), or
+multiplying the lifted state.
 
-``"linear"``: z+ = A z + B u with u = (tau, delta_cmd) (eq. 7 of the paper). ``"bilinear"``:
+``"linear"``: z+ = A z + B u with u = (tau, delta_cmd) (eq. 7 of the paper). ``"generic"``: the generic
+bilinear model z+ = A z + B u + sum_i u_i N_i z (inputs times the lifted state, no knowledge of the car),
+fit as z+ = A z + [B N_1 N_2] (u, u_1 z, u_2 z). ``"bilinear"``, the physics-informed input map:
 z+ = A z + B phi(x, u) with
 
     phi(x, u) = (tau, delta_cmd, w, tau cos theta, tau sin theta, w v cos theta, w v sin theta),
@@ -15,6 +18,7 @@ gives its derivatives for the LTV-MPC's linearization.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from types import ModuleType
 from typing import Any
 
@@ -24,8 +28,8 @@ from testbed.car.vehicle import WHEELBASE_M
 
 INPUT_NAMES = ("tau", "delta_cmd")
 """The inputs u, ``[-, rad]``."""
-INPUT_LIFTINGS = ("linear", "bilinear")
-"""How the inputs enter: ``"linear"`` (u itself) or ``"bilinear"`` (phi(x, u))."""
+INPUT_LIFTINGS = ("linear", "bilinear", "generic")
+"""How the inputs enter: ``"linear"`` (u itself), ``"bilinear"`` (phi(x, u)) or ``"generic"`` (u, u_1 z, u_2 z)."""
 BILINEAR_NAMES = (
     "tau",
     "delta_cmd",
@@ -38,9 +42,16 @@ BILINEAR_NAMES = (
 """Names of the components of phi(x, u)."""
 
 
-def input_names(kind: str) -> tuple[str, ...]:
-    """Names of the (lifted) inputs of input lifting ``kind``."""
+def input_names(kind: str, feature_names: Sequence[str] = ()) -> tuple[str, ...]:
+    """Names of the (lifted) inputs of input lifting ``kind`` (``"generic"``: from the lift's ``feature_names``)."""
+    if kind == "generic":
+        return (*INPUT_NAMES, *(f"{u}*{z}" for u in INPUT_NAMES for z in feature_names))
     return INPUT_NAMES if kind == "linear" else BILINEAR_NAMES
+
+
+def n_lifted_inputs(kind: str, n_features: int) -> int:
+    """The number of lifted inputs of ``kind`` for a lift of ``n_features`` observables."""
+    return {"linear": 2, "bilinear": len(BILINEAR_NAMES)}.get(kind, 2 + 2 * n_features)
 
 
 def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType) -> tuple[Any, ...]:
@@ -50,19 +61,24 @@ def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType) -> tuple
     return tau, delta_cmd, w, tau * c, tau * s, w * v * c, w * v * s
 
 
-def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """The inputs as the model takes them: ``u`` itself, or phi(x, u).
+def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+    """The inputs as the model takes them: ``u`` itself, phi(x, u), or (u, u_1 z, u_2 z).
 
     Args:
-        kind: ``"linear"`` or ``"bilinear"``.
+        kind: ``"linear"``, ``"bilinear"`` or ``"generic"``.
         x: states (x, y, theta, v, delta), shape ``(..., 5)``.
         u: inputs (tau, delta_cmd), shape ``(..., 2)``.
+        z: the lifted states, shape ``(..., N)`` (``"generic"`` only).
 
     Returns:
-        shape ``(..., m)`` with m = len(input_names(kind)).
+        shape ``(..., m)`` with m = ``n_lifted_inputs(kind, N)``.
     """
     if kind == "linear":
         return u
+    if kind == "generic":
+        if z is None:
+            raise ValueError("lift_inputs: generic inputs need the lifted state z")
+        return np.concatenate([u, u[..., :1] * z, u[..., 1:] * z], axis=-1)
     return np.stack(_phi(u[..., 0], u[..., 1], x[..., 2], x[..., 3], np), axis=-1)
 
 

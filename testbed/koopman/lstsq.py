@@ -91,7 +91,7 @@ def rollout(
     at, bt, ct = a.T, b.T, c.T
     out[:, 0] = z @ ct
     for k in range(u.shape[1]):
-        z = z @ at + lift_inputs(inputs, out[:, k], u[:, k]) @ bt
+        z = z @ at + lift_inputs(inputs, out[:, k], u[:, k], z) @ bt
         out[:, k + 1] = z @ ct
     return out
 
@@ -99,8 +99,8 @@ def rollout(
 class Accumulator:
     """The R factor of all rows [z_k, u_k, z_k+1 (, x_k)] seen so far (TSQR), built a chunk at a time."""
 
-    def __init__(self, dictionary: Any, layout: Layout, chunk_size: int) -> None:
-        self.dictionary, self.layout, self.chunk_size = dictionary, layout, chunk_size
+    def __init__(self, dictionary: Any, layout: Layout, chunk_size: int, inputs: str = "linear") -> None:
+        self.dictionary, self.layout, self.chunk_size, self.inputs = dictionary, layout, chunk_size, inputs
         self.r = np.zeros((0, layout.width))
         self.n = 0
         self._pieces: list[Piece] = []
@@ -138,7 +138,8 @@ class Accumulator:
         rows = np.empty((r + k, self.layout.width), order="F")
         rows[:r] = self.r
         rows[r:, :n] = z[current]
-        rows[r:, n : n + m] = np.concatenate([p.u for p in pieces]) if len(pieces) > 1 else pieces[0].u
+        u = np.concatenate([p.u for p in pieces]) if len(pieces) > 1 else pieces[0].u
+        rows[r:, n : n + m] = lift_inputs("generic", x, u, z[current]) if self.inputs == "generic" else u
         rows[r:, n + m : 2 * n + m] = z[following]
         if self.layout.n_state:
             rows[r:, 2 * n + m :] = x[current]
@@ -156,7 +157,7 @@ class Accumulator:
     def merge(cls, accumulators: Sequence[Accumulator]) -> Accumulator:
         """One accumulator for the union of the (finished) accumulators' rows."""
         first = accumulators[0]
-        merged = cls(first.dictionary, first.layout, first.chunk_size)
+        merged = cls(first.dictionary, first.layout, first.chunk_size, first.inputs)
         merged.r = _r_factor(np.vstack([a.r for a in accumulators]))
         merged.n = sum(a.n for a in accumulators)
         merged.finish()

@@ -174,7 +174,9 @@ def pieces(
         step = int(min(chunk_size, n - 1))
         for a in range(0, n - 1, step):
             b = min(a + step, n - 1)
-            yield Piece(index, run_id, x[a : b + 1], lift_inputs(inputs, x[a:b], u[a:b]))
+            # generic inputs multiply the lifted state: the accumulator lifts them with it
+            lifted = u[a:b] if inputs == "generic" else lift_inputs(inputs, x[a:b], u[a:b])
+            yield Piece(index, run_id, x[a : b + 1], lifted)
 
 
 def check_finite(run_id: str, x: np.ndarray, u: np.ndarray) -> None:

@@ -174,24 +174,30 @@ def prediction_figure(
     return _save(figure, path, dpi)
 
 
-def tracking_figure(runs: dict[str, dict[str, pd.DataFrame]], path: str | Path, *, dpi: int = 110) -> Path:
+def tracking_figure(
+    runs: dict[str, dict[str, pd.DataFrame]],
+    path: str | Path,
+    *,
+    labels: dict[str, str] | None = None,
+    dpi: int = 110,
+) -> Path:
     """Figure-2-style tracking plot: per maneuver, the paths on the map, the position error and the heading
-    against time, the reference and each controller.
+    against time, the reference and each controller. Under realism (``true_*`` columns) each path is the true
+    one, with the measured one faint beside it.
 
     Args:
         runs: maneuver -> controller -> ``ClosedLoopResult.to_pandas()`` of one tracking run (same reference).
         path: output file.
+        labels: controller -> its legend label (the name if absent).
     """
     if not runs:
         raise DataError(f"{path}: no tracking runs to plot")
-    colours = {"koopman": "tab:blue", "koopman-linear": "tab:green", "bicycle": "tab:orange"}
-    labels = {
-        "koopman": "Koopman (bilinear) + LTV-MPC",
-        "koopman-linear": "Koopman (linear, eq. 18) + MPC",
-        "bicycle": "kinematic bicycle + NMPC",
-    }
+    labels = labels or {}
+    names = list(dict.fromkeys(c for by_controller in runs.values() for c in by_controller))
+    colours = dict(zip(names, plant_colours(len(names)), strict=True))
     figure = Figure(figsize=(15.0, 4.0 * len(runs)), layout="constrained")
     axes = figure.subplots(len(runs), 3, squeeze=False)
+    measured = any("true_x" in f for by_controller in runs.values() for f in by_controller.values())
     for row, (maneuver, by_controller) in enumerate(runs.items()):
         any_run = next(iter(by_controller.values()))
         t = any_run["t"].to_numpy()
@@ -199,18 +205,34 @@ def tracking_figure(runs: dict[str, dict[str, pd.DataFrame]], path: str | Path, 
         ax_map.plot(any_run["ref_x"], any_run["ref_y"], color="black", lw=2.2, alpha=0.5, label="reference")
         ax_theta.plot(t, any_run["ref_theta"], color="black", lw=2.2, alpha=0.5, label="reference")
         for controller, frame in by_controller.items():
-            colour, label = colours.get(controller, "tab:green"), labels.get(controller, controller)
-            ax_map.plot(frame["x"], frame["y"], color=colour, lw=1.1, label=label)
-            error = np.hypot(frame["x"] - frame["ref_x"], frame["y"] - frame["ref_y"])
-            ax_err.plot(frame["t"], error * 1e3, color=colour, lw=1.1, label=label)
-            ax_theta.plot(frame["t"], frame["theta"], color=colour, lw=1.1, label=label)
+            colour, label = colours[controller], labels.get(controller, controller)
+            true = "true_" if "true_x" in frame else ""
+            if true:
+                ax_map.plot(frame["x"], frame["y"], color=colour, lw=0.6, alpha=0.3)
+                seen = np.hypot(frame["x"] - frame["ref_x"], frame["y"] - frame["ref_y"])
+                ax_err.plot(frame["t"], np.maximum(seen * 1e3, 1e-3), color=colour, lw=0.5, alpha=0.25)
+            ax_map.plot(frame[f"{true}x"], frame[f"{true}y"], color=colour, lw=1.1, label=label)
+            error = np.hypot(frame[f"{true}x"] - frame["ref_x"], frame[f"{true}y"] - frame["ref_y"])
+            ax_err.plot(frame["t"], np.maximum(error * 1e3, 1e-3), color=colour, lw=1.1, label=label)
+            ax_theta.plot(frame["t"], frame[f"{true}theta"], color=colour, lw=1.1, label=label)
         ax_map.set(title=f"{maneuver}: path", xlabel="x [m]", ylabel="y [m]")
         ax_map.set_aspect("equal", adjustable="datalim")
-        ax_err.set(title=f"{maneuver}: position error", xlabel="t [s]", ylabel="|p - p_ref| [mm]")
+        ax_err.set(title=f"{maneuver}: position error", xlabel="t [s]", ylabel="|p - p_ref| [mm]", yscale="log")
         ax_theta.set(title=f"{maneuver}: heading", xlabel="t [s]", ylabel="theta [rad]")
         for ax in (ax_map, ax_err, ax_theta):
             ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=8, loc="best")
+    handles, names = axes[0][0].get_legend_handles_labels()
+    note = "; faint: as measured (the car's sensors)" if measured else ""
+    figure.legend(
+        handles,
+        names,
+        loc="outside upper center",
+        ncols=min(len(names), 3),
+        fontsize=9,
+        frameon=False,
+        title=f"true paths and errors{note}; the error axis is logarithmic (floor 1 µm)",
+        title_fontsize=9,
+    )
     return _save(figure, path, dpi)
 
 

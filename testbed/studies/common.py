@@ -27,15 +27,18 @@ TRACKED = ("skidpad", "slalom", "eight")
 """The maneuvers whose held-out runs are tracked (Table 2's)."""
 
 
-def fit_or_reuse(path: Path, lifting: str, inputs: str, train: Dataset, seed: int) -> KoopmanEDMDc:
-    """The model at ``path`` if it has this dictionary and inputs and was fit on exactly ``train``'s runs;
+def fit_or_reuse(
+    path: Path, lifting: str, inputs: str, train: Dataset, seed: int, *, raw_theta: bool = True
+) -> KoopmanEDMDc:
+    """The model at ``path`` if it has this dictionary, inputs and heading and was fit on exactly ``train``'s runs;
     else a new fit (ridge by cross-validation, ``seed``), saved to ``path``."""
     if path.exists():
         model = KoopmanEDMDc.load(path)
         same = model.meta()["dictionary"]["name"] == lifting and model.inputs == inputs
-        if same and sorted(model.train_runs_) == sorted(train.run_ids):
+        if same and model.raw_theta == raw_theta and sorted(model.train_runs_) == sorted(train.run_ids):
             return model
-    model = KoopmanEDMDc(make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs).fit(train)
+    model = KoopmanEDMDc(make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs, raw_theta=raw_theta)
+    model.fit(train)
     model.save(path)
     return model
 

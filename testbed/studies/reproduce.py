@@ -1,57 +1,51 @@
-"""The paper end to end on our plant: campaign -> Koopman fit -> tracking of held-out runs -> Table 2.
+"""The paper end to end on our plant: campaign -> Koopman fits -> tracking of held-out runs -> Table 2.
 
 Stages, each reused when its output is already there (so an interrupted reproduction resumes):
 
-1. the campaign (``table1``, or ``quick``) into ``OUT/campaign`` (the campaign runner's own resume);
-2. the split by run (seeded, stratified by maneuver) and two Koopman EDMDc fits of the derived ``lie``
-   dictionary on the training runs: with bilinear inputs (``OUT/models/koopman.npz``, the LMPC then
-   linearizes the input map about its previous plan: an LTV-MPC) and with the paper's linear inputs
-   (``OUT/models/koopman-linear.npz``, eq. 18 as printed); the kinematic bicycle's tau -> v map and
-   speed lag from the training runs' straight runs;
-3. tracking: ``references_per_maneuver`` held-out skidpad, slalom and eight runs, each tracked on the
-   MuJoCo plant by both Koopman LMPCs and by the bicycle NMPC, ``OUT/tracking/<controller>/<run>.parquet``
-   with a ``.json`` of its metrics and an ``.rrd`` recording;
-4. Table 2 (mean MSE over the references per maneuver and controller, beside the paper's numbers) as
-   ``OUT/table2.json``, ``table2.md``, ``table2.csv``, and the Figure-2-style ``OUT/figure2.png``.
+1. the campaign (``table1``, or ``quick``) into ``OUT/campaign``, under the realism profile (what the car's
+   logger records; the campaign runner's own resume), and the split: whole conditions held out (``condition``,
+   the default: no test reference has its mirror image or a repeat in training) or runs (``run``);
+2. the Koopman EDMDc fits the methods need (``testbed.studies.table2.METHODS``) on the training runs, each to
+   ``OUT/models/<model>.npz`` (``koopman.npz``: ``lie`` with the physics-informed input map, the LTV-MPC's;
+   ``koopman-linear.npz``: ``lie`` with linear inputs, eq. 18), and the kinematic bicycle's tau -> v map and
+   speed lag from the training straight runs;
+3. tracking: ``references_per_maneuver`` held-out skidpad, slalom and eight runs (their true paths), each
+   followed by every method under every seed, on the MuJoCo plant under the profile, in worker processes,
+   ``OUT/tracking/<method>/<run>.seed<k>.parquet`` with a ``.json`` of metrics (and, for the first seed, an
+   ``.rrd`` recording; ``testbed.studies.tracking``);
+4. the tables (``testbed.studies.table2``: means over references x seeds with 95 % bootstrap intervals, failed
+   runs counted, never averaged) as ``OUT/table2.json``, ``table2.md``, ``table2.csv``, and the
+   Figure-2-style ``OUT/figure2.png`` (first reference, first seed: true path, measured path faint).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from testbed.control.closed_loop import check_offset
-from testbed.control.registry import CONTROLLERS, controller_settings, make_controller, track
+from testbed.control.registry import CONTROLLERS, controller_settings
 from testbed.data.dataset import load_dataset
-from testbed.data.trajectory import Trajectory
+from testbed.data.splits import check_split
 from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.figures import tracking_figure
-from testbed.outputs.recording import recording
-from testbed.plants.kinematic import BicycleSettings, identify_bicycle
+from testbed.plants.kinematic import identify_bicycle
 from testbed.realism.profile import RealismProfile
-from testbed.studies.common import TRACKED, fit_or_reuse, held_out_references, tracking_key
+from testbed.studies.common import fit_or_reuse, held_out_references
+from testbed.studies.table2 import GROUPS, METHOD, METHODS, Method, table2_csv, table2_markdown, table_rows
+from testbed.studies.tracking import Job, job_key, job_path, method_key, run_jobs
 
-PAPER_TABLE2 = {
-    ("skidpad", "koopman"): (1.7e-4, 1.9e-3, 1.09e-6),
-    ("skidpad", "bicycle"): (4.9e-4, 2.8e-4, 0.08),
-    ("slalom", "koopman"): (1.8e-5, 5.8e-5, 3.4e-5),
-    ("slalom", "bicycle"): (1.4e-4, 0.010, 0.0015),
-    ("eight", "koopman"): (0.0024, 0.0093, 0.039),
-    ("eight", "bicycle"): (1e-4, 9.0e-4, 1e-4),
-}
-for _maneuver in ("skidpad", "slalom", "eight"):
-    PAPER_TABLE2[(_maneuver, "koopman-linear")] = PAPER_TABLE2[(_maneuver, "koopman")]
-"""Table 2 of the paper: (x-MSE m², y-MSE m², theta-MSE rad²) per (maneuver, controller)."""
+MODEL_FILES = {"lie-bilinear": "koopman", "lie-linear": "koopman-linear"}
+"""File stems of the two models of Table 2 proper (the others are named by their model)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -60,14 +54,16 @@ class ReproduceSettings:
 
     Attributes:
         out: output folder.
-        quick: the small ``quick`` campaign and one reference per maneuver (for tests; under 2 minutes).
-        lifting: the Koopman model's dictionary (linear inputs: what the linear MPC takes).
+        quick: the small ``quick`` campaign and one reference per maneuver (for tests; under a minute).
         references_per_maneuver: held-out runs tracked per maneuver (>= 1).
-        seed: seed of the split.
-        workers: campaign worker processes.
-        rrd: write a Rerun recording of every tracking run.
+        seeds: seeds 0 .. seeds - 1 of every tracking run's realism draws (>= 1).
+        split: how references are held out, ``"condition"`` or ``"run"`` (``testbed.data.splits``).
+        seed: seed of the split and of the fits' cross-validation.
+        workers: worker processes for the campaign and the tracking.
+        rrd: write a Rerun recording of every tracking run of the first seed.
+        methods: the rows to track (keys of ``METHODS``); all if None.
         controller_set: ``--controller-set`` pairs (``KEY`` or ``NAME.KEY`` -> value) applied to the
-            controllers' settings (``testbed.control.registry.controller_settings``).
+            controllers' settings (``testbed.control.registry.controller_settings``; NAME a controller).
         realism: the realism profile of the campaign (what the datasets record) and of the tracking runs.
         start_offset: (forward, leftward, heading) offset of each tracking run's start from its reference's first
             pose, [m, m, rad].
@@ -75,11 +71,13 @@ class ReproduceSettings:
 
     out: Path = Path("runs/reproduce")
     quick: bool = False
-    lifting: str = "lie"
     references_per_maneuver: int = 3
+    seeds: int = 1
+    split: str = "condition"
     seed: int = 0
     workers: int = 2
     rrd: bool = True
+    methods: tuple[str, ...] | None = None
     controller_set: Mapping[str, str] = dataclasses.field(default_factory=dict)
     realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
     start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -87,16 +85,27 @@ class ReproduceSettings:
     def __post_init__(self) -> None:
         object.__setattr__(self, "controller_set", dict(self.controller_set))
         check_offset(self.start_offset)
+        check_split(self.split, 0.2, self.seed)
+        for name, value in (
+            ("references_per_maneuver", self.references_per_maneuver),
+            ("seeds", self.seeds),
+            ("workers", self.workers),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name!r} must be an integer >= 1, got {value!r}")
+        unknown = [m for m in self.methods or () if m not in METHOD]
+        if unknown or self.methods == ():
+            raise ConfigError(f"unknown method {unknown[0] if unknown else '(none)'!r}; valid: {', '.join(METHOD)}")
         self.controllers()
-        if not (isinstance(self.references_per_maneuver, int) and self.references_per_maneuver >= 1):
-            raise ConfigError(f"'references_per_maneuver' must be an integer >= 1, got {self.references_per_maneuver}")
-        if not (isinstance(self.workers, int) and self.workers >= 1):
-            raise ConfigError(f"'workers' must be an integer >= 1, got {self.workers}")
 
     def controllers(self) -> dict[str, Any]:
-        """Each Table 2 controller's settings with ``controller_set`` applied (the delay they compensate from the
+        """Each controller's settings with ``controller_set`` applied (the delay they compensate from the
         realism profile, unless set)."""
         return controller_settings(self.controller_set, CONTROLLERS, realism=self.realism)
+
+    def chosen(self) -> tuple[Method, ...]:
+        """The methods tracked, in table order."""
+        return tuple(m for m in METHODS if self.methods is None or m.key in self.methods)
 
 
 Progress = Callable[[str], None]
@@ -108,51 +117,48 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     out = Path(settings.out)
     campaign_name = "quick" if settings.quick else "table1"
     per_maneuver = 1 if settings.quick else settings.references_per_maneuver
+    methods = settings.chosen()
 
-    say(f"[1/4] campaign {campaign_name} -> {out / 'campaign'}")
+    say(f"[1/4] campaign {campaign_name} ({settings.realism.name}) -> {out / 'campaign'}; split by {settings.split}")
     spec = load_spec(campaign_name).with_realism(None if settings.realism.is_ideal else settings.realism)
     result = run_campaign(spec, out / "campaign", workers=settings.workers)
     if result.failed:
         raise RuntimeError(f"campaign {campaign_name}: {result.failed} runs failed; see {out / 'campaign'}")
-    dataset = load_dataset(out / "campaign")
-    train, test = dataset.split(test_fraction=0.2, seed=settings.seed)
+    train, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed, by=settings.split)
 
-    say(f"[2/4] Koopman fits ({settings.lifting}, bilinear and linear inputs) on {len(train)} runs -> {out / 'models'}")
+    specs = {m.model: m for m in methods if m.model is not None}
+    say(f"[2/4] {len(specs)} Koopman fits on {len(train)} training runs -> {out / 'models'}")
     models = {
-        "koopman": fit_or_reuse(out / "models" / "koopman.npz", settings.lifting, "bilinear", train, settings.seed),
-        "koopman-linear": fit_or_reuse(
-            out / "models" / "koopman-linear.npz", settings.lifting, "linear", train, settings.seed
-        ),
+        stem: fit_or_reuse(
+            out / "models" / f"{MODEL_FILES.get(stem, stem)}.npz",
+            m.lifting,
+            m.inputs,
+            train,
+            settings.seed,
+            raw_theta=m.raw_theta,
+        )
+        for stem, m in specs.items()
     }
     bicycle = identify_bicycle(train)
-    controller_config = settings.controllers()
 
     references = held_out_references(test, per_maneuver)
-    say(f"[3/4] tracking {len(references)} held-out references with {' and '.join(CONTROLLERS)}")
-    results: dict[tuple[str, str], list[tuple[str, dict]]] = {}
-    examples: dict[str, dict[str, pd.DataFrame]] = {}
-    for i, reference in enumerate(references):
-        maneuver = reference.meta["maneuver"]
-        for controller_name in CONTROLLERS:
-            path = out / "tracking" / controller_name / f"{reference.run_id}.parquet"
-            model = models.get(controller_name)
-            config = controller_config[controller_name]
-            metrics = _track_or_reuse(path, controller_name, model, bicycle, config, reference, settings)
-            results.setdefault((maneuver, controller_name), []).append((reference.run_id, metrics))
-            if controller_name not in examples.setdefault(maneuver, {}):  # the first reference of each maneuver
-                examples[maneuver][controller_name] = pd.read_parquet(path)
-            say(
-                f"      {i + 1}/{len(references)} {controller_name:8s} {reference.run_id}: "
-                f"x {metrics['x_mse']:.2e} y {metrics['y_mse']:.2e} theta {metrics['theta_mse']:.2e} "
-                f"({metrics['failures']} fallbacks, median {metrics['solve_ms']['median']:.2f} ms)"
-            )
+    seeds = list(range(settings.seeds))
+    say(
+        f"[3/4] tracking {len(references)} held-out references x {len(seeds)} seeds x {len(methods)} methods "
+        f"({settings.realism.name})"
+    )
+    jobs = _jobs(methods, models, bicycle, references, seeds, settings, out)
+    metrics = run_jobs(jobs, workers=settings.workers, say=say)
+    results: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for job, m in zip(jobs, metrics, strict=True):
+        results.setdefault((job.reference.meta["maneuver"], job.method), []).append(m)
 
-    say(f"[4/4] Table 2 and Figure 2 -> {out}")
-    rows = table2_rows(results, realism=settings.realism.name)
+    say(f"[4/4] tables and Figure 2 -> {out}")
+    rows = table_rows(results, methods=methods, realism=settings.realism.name, seeds=seeds, split=settings.split)
     write_text_atomic(out / "table2.json", json.dumps(rows, indent=1))
     write_text_atomic(out / "table2.md", table2_markdown(rows))
     write_text_atomic(out / "table2.csv", table2_csv(rows))
-    figure = tracking_figure(examples, out / "figure2.png")
+    figure = _figure(jobs, metrics, methods, settings, out)
     return {
         "table2": rows,
         "outputs": {
@@ -160,119 +166,68 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
             "models": str(out / "models"),
             "tracking": str(out / "tracking"),
             "table2": str(out / "table2.md"),
-            "figure2": str(figure),
+            **({"figure2": str(figure)} if figure else {}),
         },
     }
 
 
-def _track_or_reuse(
-    path: Path,
-    controller_name: str,
-    model: KoopmanEDMDc | None,
-    bicycle: BicycleSettings,
-    config: Any,
-    reference: Trajectory,
+def _jobs(
+    methods: Sequence[Method],
+    models: Mapping[str, KoopmanEDMDc],
+    bicycle: Any,
+    references: Sequence[Any],
+    seeds: Sequence[int],
     settings: ReproduceSettings,
-) -> dict[str, Any]:
-    """The tracking run's metrics, from ``path``'s ``.json`` if an earlier reproduction wrote it with the
-    same inputs (``tracking_key``: controller settings, model, reference, plant and its settings, realism, seed
-    and start offset); else tracked anew (and recorded to ``path``'s ``.rrd`` with ``settings.rrd``)."""
-    summary = path.with_suffix(".json")
-    how = {"realism": settings.realism, "seed": settings.seed, "start_offset": settings.start_offset}
-    key = tracking_key(make_controller(controller_name, model, bicycle, config), model, reference, "nigel", **how)
-    if summary.exists() and path.exists() and (not settings.rrd or path.with_suffix(".rrd").exists()):
-        metrics = json.loads(summary.read_text())
-        if metrics.get("key") == key:
-            return metrics
-    run_id = f"{controller_name}-{reference.run_id}"
-    if settings.rrd:
-        with recording(path.with_suffix(".rrd"), run_id=run_id, reference_xy=reference.states[:, :2]) as recorder:
-            closed = track(controller_name, model, bicycle, reference, settings=config, recorder=recorder, **how)
-    else:
-        closed = track(controller_name, model, bicycle, reference, settings=config, **how)
-    closed.to_parquet(path)
-    metrics = {**closed.metrics(), "key": key}
-    write_text_atomic(summary, json.dumps(metrics))
-    return metrics
+    out: Path,
+) -> list[Job]:
+    """Every (method, reference, seed) job, its key computed once per method's controller."""
+    configs = settings.controllers()
+    jobs = []
+    for method in methods:
+        model = models.get(method.model) if method.model else None
+        config = None
+        if method.controller != "replay":
+            config = configs[method.controller]
+            if method.frame != "world":
+                config = dataclasses.replace(config, frame=method.frame)
+        fingerprint = method_key(method.controller, model, bicycle, config)
+        model_path = out / "models" / f"{MODEL_FILES.get(method.model, method.model)}.npz" if model else None
+        for reference in references:
+            for seed in seeds:
+                path = job_path(out / "tracking", method.key, reference, seed)
+                jobs.append(
+                    Job(
+                        method=method.key,
+                        controller=method.controller,
+                        model_path=str(model_path) if model_path else None,
+                        bicycle=bicycle,
+                        settings=config,
+                        reference=reference,
+                        seed=seed,
+                        realism=settings.realism,
+                        start_offset=settings.start_offset,
+                        path=str(path),
+                        record=settings.rrd and seed == seeds[0],
+                        key=job_key(fingerprint, reference, settings.realism, seed, settings.start_offset),
+                    )
+                )
+    return jobs
 
 
-def table2_rows(
-    results: dict[tuple[str, str], list[tuple[str, dict]]], *, realism: str = "ideal"
-) -> list[dict[str, Any]]:
-    """Mean MSEs per (maneuver, controller) over the references whose runs did not fail (None if all failed),
-    with the paper's numbers beside them, the failed runs, the controller's settings and the profile's name."""
-    rows = []
-    for maneuver in TRACKED:
-        for controller in CONTROLLERS:
-            entries = results.get((maneuver, controller), [])
-            if not entries:
-                continue
-            scored = [m for _, m in entries if not m.get("failed")]
-            mean = {
-                k: float(np.mean([m[k] for m in scored])) if scored else None
-                for k in ("x_mse", "y_mse", "theta_mse", "v_mse")
-            }
-            paper = PAPER_TABLE2[(maneuver, controller)]
-            rows.append(
-                {
-                    "maneuver": maneuver,
-                    "controller": controller,
-                    **mean,
-                    "n_references": len(entries),
-                    "n_failed": len(entries) - len(scored),
-                    "references": [r for r, _ in entries],
-                    "realism": realism,
-                    "failures": int(sum(m["failures"] for _, m in entries)),
-                    "solve_ms_median": float(np.median([m["solve_ms"]["median"] for _, m in entries])),
-                    "controller_settings": entries[0][1].get("controller_settings"),
-                    "paper_x_mse": paper[0],
-                    "paper_y_mse": paper[1],
-                    "paper_theta_mse": paper[2],
-                }
-            )
-    return rows
-
-
-def table2_markdown(rows: list[dict[str, Any]]) -> str:
-    """Table 2 as Markdown: mean MSEs with the paper's numbers in brackets, references, fallbacks, step time."""
-    names = {
-        "koopman": "Koopman model (bilinear inputs) + LTV-MPC",
-        "koopman-linear": "Koopman model (linear inputs, eq. 18) + linear MPC",
-        "bicycle": "Kinematic model + NMPC",
-    }
-    lines = [
-        "| maneuver | controller | x-MSE [m²] (paper) | y-MSE [m²] (paper) | θ-MSE [rad²] (paper) | refs | fallbacks |"
-        " median step [ms] |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-
-    def cell(value: float | None) -> str:
-        return "failed" if value is None else f"{value:.2e}"
-
-    for r in rows:
-        refs = f"{r['n_references']}" + (f" ({r['n_failed']} failed)" if r.get("n_failed") else "")
-        lines.append(
-            f"| {r['maneuver']} | {names[r['controller']]} | {cell(r['x_mse'])} ({r['paper_x_mse']:.2g}) | "
-            f"{cell(r['y_mse'])} ({r['paper_y_mse']:.2g}) | {cell(r['theta_mse'])} ({r['paper_theta_mse']:.3g}) | "
-            f"{refs} | {r['failures']} | {r['solve_ms_median']:.2f} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-def table2_csv(rows: list[dict[str, Any]]) -> str:
-    """The rows' numbers as CSV (one row per maneuver and controller)."""
-    columns = [
-        "maneuver",
-        "controller",
-        "x_mse",
-        "y_mse",
-        "theta_mse",
-        "v_mse",
-        "n_references",
-        "failures",
-        "solve_ms_median",
-        "paper_x_mse",
-        "paper_y_mse",
-        "paper_theta_mse",
-    ]
-    return pd.DataFrame(rows, columns=columns).to_csv(index=False, lineterminator="\n")
+def _figure(
+    jobs: Sequence[Job], metrics: Sequence[dict], methods: Sequence[Method], settings: ReproduceSettings, out: Path
+) -> Path | None:
+    """Figure 2: per maneuver, its first reference under the first seed, Table 2's methods (the replay too
+    under a profile that is not ``ideal``, where it is not the reference itself)."""
+    shown = [m.key for m in methods if m.group == GROUPS[0] and (m.key != "replay" or not settings.realism.is_ideal)]
+    examples: dict[str, dict[str, pd.DataFrame]] = {}
+    first: dict[str, str] = {}
+    for job, m in zip(jobs, metrics, strict=True):
+        maneuver = job.reference.meta["maneuver"]
+        first.setdefault(maneuver, job.reference.run_id)
+        if job.method in shown and job.seed == 0 and job.reference.run_id == first[maneuver] and m.get("steps"):
+            examples.setdefault(maneuver, {})[job.method] = pd.read_parquet(job.path)
+    if not examples:
+        return None
+    labels = {m.key: m.label for m in methods}
+    return tracking_figure(examples, out / "figure2.png", labels=labels)
