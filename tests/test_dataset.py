@@ -22,7 +22,7 @@ import pytest
 from matplotlib import image
 
 from testbed.data.dataset import Dataset, load_dataset, split
-from testbed.data.splits import condition, test_run_ids
+from testbed.data.splits import condition, held_out_run_ids
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError, DataError
@@ -435,7 +435,7 @@ def _table1_split(by: str, seed: int = 0) -> tuple[list, list]:
     """(train, test) conditions of the ``table1`` spec's runs (a split needs ids, maneuvers and params only)."""
     runs = load_spec("table1").runs
     ids, maneuvers, params = [r.run_id for r in runs], [r.maneuver for r in runs], [r.params for r in runs]
-    test = test_run_ids(ids, maneuvers, params, by=by, test_fraction=0.2, seed=seed)
+    test = held_out_run_ids(ids, maneuvers, params, by=by, test_fraction=0.2, seed=seed)
     train_c = [condition(r.maneuver, r.params) for r in runs if r.run_id not in test]
     test_c = [condition(r.maneuver, r.params) for r in runs if r.run_id in test]
     return train_c, test_c

@@ -25,7 +25,7 @@ import pandas as pd
 
 from testbed.angles import wrap_angle
 from testbed.data.manifest import MANIFEST_NAME, read_manifest_runs
-from testbed.data.splits import test_run_ids
+from testbed.data.splits import held_out_run_ids
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import DataError
 
@@ -234,7 +234,7 @@ def split(dataset: Dataset, *, test_fraction: float = 0.2, seed: int, by: str = 
             or (by condition) maneuvers that share no throttle level.
     """
     params = [run.meta.get("params") or {} for run in dataset.runs]
-    test_ids = test_run_ids(dataset.run_ids, dataset.maneuvers, params, by=by, test_fraction=test_fraction, seed=seed)
+    test_ids = held_out_run_ids(dataset.run_ids, dataset.maneuvers, params, by=by, test_fraction=test_fraction, seed=seed)
     train = [k for k, run_id in enumerate(dataset.run_ids) if run_id not in test_ids]
     test = [k for k, run_id in enumerate(dataset.run_ids) if run_id in test_ids]
     return dataset._subset(train), dataset._subset(test)

@@ -53,7 +53,7 @@ def check_split(by: str, test_fraction: float, seed: Any) -> None:
         raise ConfigError(f"split: seed must be a non-negative integer, got {seed!r}")
 
 
-def test_run_ids(
+def held_out_run_ids(
     run_ids: Sequence[str],
     maneuvers: Sequence[str],
     params: Sequence[Mapping[str, Any]],
