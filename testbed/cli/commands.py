@@ -296,6 +296,7 @@ def fidelity(args: argparse.Namespace) -> int:
         out=Path(args.out),
         quick=args.quick,
         plants=plants,
+        split=args.split,
         workers=args.workers,
         controller_set=parse_assignments(args.controller_set, "--controller-set"),
         realism=load_profile(args.realism),

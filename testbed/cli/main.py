@@ -256,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
         "fidelity",
         commands.fidelity,
         "the same inputs and the same controllers on plants of different fidelity",
+        SPLIT,
         CONTROLLER_SET,
         REALISM,
         _out("DIR", "output folder (default runs/fidelity)", default="runs/fidelity"),

@@ -234,7 +234,9 @@ def split(dataset: Dataset, *, test_fraction: float = 0.2, seed: int, by: str = 
             or (by condition) maneuvers that share no throttle level.
     """
     params = [run.meta.get("params") or {} for run in dataset.runs]
-    test_ids = held_out_run_ids(dataset.run_ids, dataset.maneuvers, params, by=by, test_fraction=test_fraction, seed=seed)
+    test_ids = held_out_run_ids(
+        dataset.run_ids, dataset.maneuvers, params, by=by, test_fraction=test_fraction, seed=seed
+    )
     train = [k for k, run_id in enumerate(dataset.run_ids) if run_id not in test_ids]
     test = [k for k, run_id in enumerate(dataset.run_ids) if run_id in test_ids]
     return dataset._subset(train), dataset._subset(test)

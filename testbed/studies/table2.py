@@ -255,7 +255,8 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     main = [r for r in rows if r["group"] == GROUPS[0]]
     if main:
         lines += [
-            f"**{GROUPS[0]}** (mean over references × seeds [95 % CI]; the paper's number in brackets):",
+            f"**{GROUPS[0]}** (mean over references × seeds [95 % CI]; in brackets the paper's number, measured on "
+            "AutoDRIVE: another plant, noise and rate):",
             "",
             "| maneuver | method | x-MSE [m²] | y-MSE [m²] | θ-MSE [rad²] | runs | fallbacks | median step [ms] |",
             "|---|---|---|---|---|---|---|---|",
@@ -270,6 +271,20 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
                 f"{_cell(r, 'y_mse')}{paper('y_mse')} | {_cell(r, 'theta_mse')}{paper('theta_mse')} | {_runs(r)} | "
                 f"{r['fallbacks']} | {r['solve_ms_median']:.2f} |"
             )
+        replay = [r for r in main if r["method"] == "replay"]
+        if replay and all(r["x_mse"] == r["y_mse"] == r["theta_mse"] == 0.0 for r in replay):
+            lines += [
+                "",
+                "The replay row is exactly 0: the reference's own inputs, played open loop, reproduce it. Each "
+                "reference is a feasible run of this deterministic plant, so the table measures how close a "
+                "controller gets to a path its plant can drive exactly.",
+            ]
+        elif replay:
+            lines += [
+                "",
+                "The replay row is what the reference's own inputs score when played open loop on this loop "
+                "(its jitter, latency and noise): what feedback has to beat.",
+            ]
     for group in GROUPS[1:]:
         mine = [r for r in rows if r["group"] == group]
         if not mine:

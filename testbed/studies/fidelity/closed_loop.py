@@ -223,6 +223,7 @@ def closed_loop_study(
     reference_plant: str = "nigel",
     references_per_maneuver: int = 3,
     seed: int = 0,
+    split: str = "condition",
     controller_set: Mapping[str, str] | None = None,
     realism: RealismProfile | None = None,
     executor: concurrent.futures.Executor | None = None,
@@ -238,6 +239,7 @@ def closed_loop_study(
         reference_plant: the plant ``reference_data`` was recorded on.
         references_per_maneuver: held-out runs tracked per maneuver.
         seed: seed of the split and of the ridge cross-validation.
+        split: ``"condition"`` or ``"run"`` (``testbed.data.splits``), as every plant's campaign is split.
         controller_set: ``--controller-set`` pairs for the controllers (``koopman``: every ``koopman@P``,
             ``bicycle``: the NMPC; see ``testbed.control.registry.controller_settings``).
         realism: the profile every campaign and tracking run is driven under (``ideal`` if None).
@@ -271,7 +273,7 @@ def closed_loop_study(
             raise RuntimeError(f"campaign {campaign} on {plant}: every run failed; see {folder / 'manifest.json'}")
         campaigns[plant] = {"dir": str(folder), "runs": result.runs, "failed": result.failed}
         datasets[plant] = load_dataset(folder)
-    splits = {plant: data.split(test_fraction=0.2, seed=seed) for plant, data in datasets.items()}
+    splits = {plant: data.split(test_fraction=0.2, seed=seed, by=split) for plant, data in datasets.items()}
 
     say(f"      fits: {LIFTING} (bilinear inputs) on each plant's training runs; NMPC on {reference_plant}'s")
     controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"], profile) for plant in plants]

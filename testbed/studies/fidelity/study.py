@@ -17,6 +17,7 @@ from typing import Any
 
 from testbed.control.registry import controller_settings
 from testbed.data.dataset import load_dataset
+from testbed.data.splits import check_split
 from testbed.driving.campaign import process_pool, run_campaign
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
@@ -43,6 +44,7 @@ class FidelitySettings:
             default set, ``CLOSED_LOOP_PLANTS`` (quick: ``QUICK_CLOSED_LOOP_PLANTS``).
         references_per_maneuver: held-out nigel runs tracked per maneuver (quick: 1).
         seed: seed of the splits and of the ridge cross-validation.
+        split: how the held-out runs are chosen, ``"condition"`` (whole throttle levels) or ``"run"``.
         workers: worker processes for campaign runs, replays and tracking runs.
         controller_set: ``--controller-set`` pairs for the controllers (``koopman`` and ``bicycle``).
         realism: the profile every campaign run and tracking run is driven under.
@@ -53,6 +55,7 @@ class FidelitySettings:
     plants: tuple[str, ...] | None = None
     references_per_maneuver: int = 3
     seed: int = 0
+    split: str = "condition"
     workers: int = 2
     controller_set: Mapping[str, str] = dataclasses.field(default_factory=dict)
     realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
@@ -60,6 +63,7 @@ class FidelitySettings:
     def __post_init__(self) -> None:
         object.__setattr__(self, "controller_set", dict(self.controller_set))
         controller_settings(self.controller_set, ("koopman", "bicycle"))
+        check_split(self.split, 0.2, self.seed)
         if self.plants is not None:
             if not self.plants or len(set(self.plants)) != len(self.plants):
                 raise ConfigError(f"'plants' must be distinct plant names, at least one, got {list(self.plants)}")
@@ -106,7 +110,7 @@ def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] 
         result = run_campaign(spec, out / "campaign", executor=pool, progress=campaign_progress(say))
         if result.failed:
             raise RuntimeError(f"campaign {campaign}: {result.failed} runs failed; see {out / 'campaign'}")
-        _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed)
+        _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed, by=settings.split)
         say(f"[2/4] open loop: {len(test)} held-out runs replayed on {len(plants)} plants")
         table, paths = open_loop_study(
             list(test), plants=plants, reference_plant=REFERENCE_PLANT, executor=pool, progress=say
@@ -121,6 +125,7 @@ def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] 
             reference_plant=REFERENCE_PLANT,
             references_per_maneuver=1 if settings.quick else settings.references_per_maneuver,
             seed=settings.seed,
+            split=settings.split,
             controller_set=settings.controller_set,
             realism=settings.realism,
             executor=pool,
