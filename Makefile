@@ -19,14 +19,15 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-## run: the main job on the embedded default (MuJoCo Nigel plant, local runner): the paper end to end
+## run: the main job on the embedded default (MuJoCo Nigel plant, local runner): the paper end to end, as
+## a real car's loop sees it (the `paper` realism profile, 5 seeds): the README's Table 2
 run: $(STAMP)
-	$(BIN)/testbed reproduce --out runs/reproduce
+	$(BIN)/testbed reproduce --realism paper --seeds 5 --out runs/reproduce
 
 ## test: lint, then the whole test suite
 test: $(STAMP)
-	$(BIN)/ruff check testbed tests benchmarks
-	$(BIN)/ruff format --check testbed tests benchmarks
+	$(BIN)/ruff check testbed tests benchmarks scripts
+	$(BIN)/ruff format --check testbed tests benchmarks scripts
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
@@ -52,6 +53,13 @@ koopman: $(STAMP)
 docs: koopman run
 	cp runs/reproduce/figure2.png docs/figure2.png
 	cp runs/reproduce/table2.md docs/table2.md
+	$(BIN)/testbed reproduce --out runs/reproduce-ideal
+	cp runs/reproduce-ideal/table2.md docs/table2_ideal.md
+	cp runs/reproduce-ideal/figure2.png docs/figure2_ideal.png
+	$(BIN)/testbed reproduce --split run --methods koopman-linear,koopman,bicycle,replay --out runs/reproduce-ideal-run
+	cp runs/reproduce-ideal-run/table2.md docs/table2_ideal_run.md
+	$(BIN)/python scripts/table2_compare.py "ideal, by run"=runs/reproduce-ideal-run \
+	  "ideal, by condition"=runs/reproduce-ideal "paper, 5 seeds"=runs/reproduce > docs/table2_compare.md
 	$(BIN)/testbed fidelity --out runs/fidelity
 	cp runs/fidelity/fidelity.png docs/fidelity.png
 	cp runs/fidelity/fidelity_closed_loop.png docs/fidelity_closed_loop.png

@@ -148,7 +148,8 @@ def fit(args: argparse.Namespace) -> int:
         except ValueError:
             raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
     train, test = load_dataset(*args.data).split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
-    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed, inputs=args.inputs).fit(train)
+    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed, inputs=args.inputs, raw_theta=not args.no_raw_theta)
+    model.fit(train)
     model.save(out)
     result = {
         "out": str(out),
@@ -187,7 +188,7 @@ def evaluate(args: argparse.Namespace) -> int:
             )
     horizons = args.horizon or [0.5, 1.0, 3.0]
     named = [
-        (model.meta()["dictionary"]["name"] + ("+bilinear" if model.inputs == "bilinear" else ""), path, model)
+        (model.meta()["dictionary"]["name"] + ("" if model.inputs == "linear" else f"+{model.inputs}"), path, model)
         for model, path in models
     ]
     evaluation = evaluate_models(

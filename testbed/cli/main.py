@@ -163,9 +163,15 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument(
         "--inputs",
         default="linear",
-        choices=["linear", "bilinear"],
-        help="how inputs enter: linear, z+ = Az + Bu (the paper's EDMDc, default), or bilinear, "
-        "z+ = Az + B phi(x, u) with the state-input products of the car's kinematics",
+        choices=["linear", "bilinear", "generic"],
+        help="how inputs enter: linear, z+ = Az + Bu (the paper's EDMDc, default); bilinear, "
+        "z+ = Az + B phi(x, u) with the state-input products of the car's kinematics; or generic, "
+        "z+ = Az + Bu + sum_i u_i N_i z",
+    )
+    fit.add_argument(
+        "--no-raw-theta",
+        action="store_true",
+        help="drop the raw heading from the lift (cos and sin only; not with bilinear inputs)",
     )
     fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
     fit.add_argument(
