@@ -21,7 +21,6 @@ The snapshot pairs and windows are cut by ``testbed.koopman.snapshots``, the lea
 from __future__ import annotations
 
 import copy
-import itertools
 import json
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -35,14 +34,14 @@ from testbed.errors import ConfigError, DataError, InputError, NotFittedError, f
 from testbed.files import json_ready, write_atomic
 from testbed.koopman.inputs import INPUT_LIFTINGS, input_names, n_lifted_inputs
 from testbed.koopman.lifting.base import STATE_NAMES
+from testbed.koopman.lifting.heading import WithoutRawTheta
 from testbed.koopman.lifting.registry import dictionary_from_dict
 from testbed.koopman.lstsq import Accumulator, CVResult, Layout, dictionary_name, rollout, solve
 from testbed.koopman.model_file import MODEL_FORMAT, read_model_file
 from testbed.koopman.snapshots import (
     STATE_COLUMNS,
     RunLog,
-    check_finite,
-    check_run,
+    dictionary_sample,
     lift_state,
     pieces,
     positive_int,
@@ -51,46 +50,6 @@ from testbed.koopman.snapshots import (
 
 DEFAULT_RIDGE_GRID = (0.0, *(10.0**k for k in range(-10, 1)))
 """Ridges tried by ``ridge="cv"``: per sample, on unit-RMS features and inputs."""
-
-
-class WithoutRawTheta:
-    """A fitted dictionary's lift without its raw heading column (``KoopmanEDMDc(raw_theta=False)``).
-
-    Raises:
-        ConfigError: the dictionary has no cos(theta) and sin(theta) features to carry the heading.
-    """
-
-    def __init__(self, dictionary: Any) -> None:
-        names = [str(n) for n in dictionary.feature_names]
-        if not {"cos(theta)", "sin(theta)"} <= set(names) or names[THETA] != "theta":
-            raise ConfigError(
-                f"raw_theta=False: dictionary {dictionary_name(dictionary)!r} must have the state first and "
-                "cos(theta), sin(theta) features"
-            )
-        self.dictionary = dictionary
-
-    @property
-    def feature_names(self) -> list[str]:
-        return [n for i, n in enumerate(self.dictionary.feature_names) if i != THETA]
-
-    @property
-    def n_features(self) -> int:
-        return int(self.dictionary.n_features) - 1
-
-    def transform(self, X: np.ndarray) -> np.ndarray:
-        return np.delete(np.asarray(self.dictionary.transform(X), dtype=np.float64), THETA, axis=1)
-
-    def transform_one(self, x: np.ndarray) -> np.ndarray:
-        one = getattr(self.dictionary, "transform_one", None)
-        lifted = one(x) if one is not None else self.dictionary.transform(np.reshape(x, (1, -1)))[0]
-        return np.delete(np.asarray(lifted, dtype=np.float64), THETA)
-
-    def to_dict(self) -> dict[str, Any]:
-        return self.dictionary.to_dict()
-
-
-THETA = 2
-"""The heading's column in the state (x, y, theta, v, delta)."""
 
 
 class KoopmanEDMDc:
@@ -198,7 +157,7 @@ class KoopmanEDMDc:
             if iter(runs) is runs:
                 raise ConfigError("KoopmanEDMDc.fit: ridge='cv' reads the runs twice; pass a list or a Dataset")
             runs = tuple(runs)
-        sample, runs = self._dictionary_sample(runs)
+        sample, runs = dictionary_sample(runs, self.dictionary_samples)
         fitted = copy.deepcopy(self.dictionary).fit(sample)
         dictionary = fitted if self.raw_theta else WithoutRawTheta(fitted)
         names = [str(name) for name in dictionary.feature_names]
@@ -237,36 +196,6 @@ class KoopmanEDMDc:
             **({"cv": cv.to_dict()} if cv else {}),
         }
         return self
-
-    def _dictionary_sample(self, runs: Iterable[Trajectory]) -> tuple[np.ndarray, Iterable[Trajectory]]:
-        """States for ``dictionary.fit``: every k-th state of all runs (re-iterable input) or the first ones."""
-        limit = self.dictionary_samples
-        parts, head, count = [], [], 0
-        if iter(runs) is not runs:
-            for index, run in enumerate(runs):
-                check_run(index, run)
-                count += len(run.t)
-            stride, offset = max(1, -(-count // limit)), 0
-            for run in runs:
-                parts.append(lift_state(run.states[(-offset) % stride :: stride]))
-                offset += len(run.t)
-            rest: Iterable[Trajectory] = runs
-        else:
-            for index, run in enumerate(runs):
-                check_run(index, run)
-                head.append(run)
-                parts.append(lift_state(run.states[: limit - count]))
-                count += len(parts[-1])
-                if count >= limit:
-                    break
-            rest = itertools.chain(head, runs)
-        sample = np.concatenate(parts) if parts else np.empty((0, 5))
-        if len(sample) == 0:
-            raise DataError("KoopmanEDMDc.fit: no states in the runs (no runs, or all empty)")
-        if not np.isfinite(sample).all():  # find the run, for the message
-            for index, run in enumerate(head or runs):
-                check_finite(run.run_id or f"#{index}", lift_state(run.states), run.inputs)
-        return sample, rest
 
     def _cross_validate(
         self, runs: tuple[Trajectory, ...], dictionary: Any, layout: Layout, seen: RunLog

@@ -8,6 +8,7 @@ pieces ``KoopmanEDMDc.fit`` folds into its R factor, ``windows`` the open-loop w
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any, NamedTuple
@@ -207,3 +208,38 @@ def positive_int(where: str, name: str, value: Any, error: type[Exception], low:
     """Raise ``error`` (``"<where>: <name> must be an integer >= <low>, got ..."``) unless ``value`` is one."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
         raise error(f"{where}: {name} must be an integer >= {low}, got {value!r}")
+
+
+def dictionary_sample(runs: Iterable[Trajectory], limit: int) -> tuple[np.ndarray, Iterable[Trajectory]]:
+    """At most about ``limit`` states to fit a dictionary on: every k-th state of all runs (a re-iterable
+    ``runs``) or the first ones (a one-shot iterable); and the runs to iterate next (the consumed head put back).
+
+    Raises:
+        DataError: no states, or a non-finite one (naming its run).
+    """
+    parts, head, count = [], [], 0
+    if iter(runs) is not runs:
+        for index, run in enumerate(runs):
+            check_run(index, run)
+            count += len(run.t)
+        stride, offset = max(1, -(-count // limit)), 0
+        for run in runs:
+            parts.append(lift_state(run.states[(-offset) % stride :: stride]))
+            offset += len(run.t)
+        rest: Iterable[Trajectory] = runs
+    else:
+        for index, run in enumerate(runs):
+            check_run(index, run)
+            head.append(run)
+            parts.append(lift_state(run.states[: limit - count]))
+            count += len(parts[-1])
+            if count >= limit:
+                break
+        rest = itertools.chain(head, runs)
+    sample = np.concatenate(parts) if parts else np.empty((0, 5))
+    if len(sample) == 0:
+        raise DataError("KoopmanEDMDc.fit: no states in the runs (no runs, or all empty)")
+    if not np.isfinite(sample).all():  # find the run, for the message
+        for index, run in enumerate(head or runs):
+            check_finite(run.run_id or f"#{index}", lift_state(run.states), run.inputs)
+    return sample, rest
