@@ -505,3 +505,19 @@ def test_campaign_overview_leaves_no_pyplot_state(tmp_path: Path) -> None:
     )
     subprocess.run([sys.executable, "-W", "error", "-c", script], check=True, timeout=60)
     assert (tmp_path / "a.png").stat().st_size > 10_000
+
+
+def test_run_files_carry_vy_and_files_without_it_still_load(tmp_path: Path) -> None:
+    run = synthetic("vy", "skidpad", radius=1.0)
+    with_vy = dataclasses.replace(run, vy=np.linspace(-0.01, 0.01, len(run.t)))
+    loaded = Trajectory.from_parquet(with_vy.to_parquet(tmp_path / "vy.parquet"))
+    np.testing.assert_array_equal(loaded.vy, with_vy.vy)
+    assert "vy" in pd.read_parquet(tmp_path / "vy.parquet").columns
+    old = Trajectory.from_parquet(run.to_parquet(tmp_path / "old.parquet"))  # as written before vy was logged
+    assert old.vy is None and list(pd.read_parquet(tmp_path / "old.parquet").columns) == list(COLUMNS)
+    truth = np.column_stack([run.t, run.states])
+    real = dataclasses.replace(with_vy, truth=truth)
+    frame = real.to_pandas()
+    assert "true_vy" in frame.columns and "vy" not in frame.columns  # the truth: the loop has no vy sensor
+    with pytest.raises(DataError, match="vy must have shape"):
+        dataclasses.replace(run, vy=np.zeros(3))

@@ -219,3 +219,25 @@ def test_bad_schedules_are_refused_and_keep_the_state(nigel: MujocoPlant, pieces
     with pytest.raises(InputError, match="finite force and slope"):
         nigel.advance(0.5, 0.0, 0.01, force_n=(math.inf, 0.0))
     assert nigel.state == before
+
+
+def test_lateral_velocity_is_zero_without_slip_and_the_dynamic_bicycles_rear_tire_holds_the_turn() -> None:
+    """vy is the rear-axle point's lateral velocity: 0 on the kinematic bicycle; on the dynamic bicycle in a steady
+    turn, the rear slip angle atan2(vy, v) is what makes the rear tire carry its share of the centripetal force,
+    F_r = -C alpha_r = m v omega l_f / L; on MuJoCo's car at walking pace it is small against v."""
+    kinematic = make_plant("kinematic-bicycle")
+    kinematic.reset(v=0.3)
+    assert all(kinematic.step(0.8, 0.3).vy == 0.0 for _ in range(60))
+    dynamic = make_plant("dynamic-bicycle", {"speed_lag_s": 0.1})
+    dynamic.reset()
+    for _ in range(600):
+        state = dynamic.step(1.0, 0.2)
+    s = dynamic.settings
+    lf, length = s.cg_to_front_m, s.cg_to_front_m + s.cg_to_rear_m
+    force = -s.cornering_stiffness_nprad * math.atan2(state.vy, state.v)
+    assert force == pytest.approx(s.mass_kg * state.v * state.omega * lf / length, rel=2e-3)
+    assert state.vy < 0 < state.omega  # turning left, the rear slides out to the right
+    nigel = make_plant("nigel")
+    nigel.reset()
+    states = [nigel.step(0.8, 0.3) for _ in range(150)]
+    assert 0 < max(abs(st.vy) for st in states[60:]) < 0.05 * states[-1].v

@@ -23,7 +23,8 @@ from testbed.realism.profile import RealismProfile, load_profile
 from testbed.studies.common import run_key
 
 GOLDEN = Path(__file__).parent / "data" / "quick_sha256.json"
-"""SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed."""
+"""SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed
+and regenerated once, when run files gained their ``vy`` column (every other column was checked equal)."""
 
 
 def _json(argv: list) -> tuple[int, dict]:

@@ -12,6 +12,10 @@ records: ``t`` the control instant's time stamp, the states as measured, the inp
 truth is in ``true_t, true_x, ..., true_delta`` (``TRUE_COLUMNS``) and, when an estimator runs, its estimate in
 ``est_x, ..., est_delta`` (``ESTIMATE_COLUMNS``). With timing jitter the time step varies within the
 profile's range; the metadata's ``nominal_period_s`` is the plant's control period.
+
+The lateral velocity of the rear-axle point in the body frame (the sideslip follows from it and v) is logged
+as ``vy`` (``true_vy`` under realism: the profiles model no lateral-velocity sensor, so it is the truth). Files
+written before it was logged load with ``vy`` None; the stages that need it say so.
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ TRUE_COLUMNS = ("true_t", *(f"true_{c}" for c in STATE_COLUMNS))
 """The ground truth of a run under realism: the true time and state at each row."""
 ESTIMATE_COLUMNS = tuple(f"est_{c}" for c in STATE_COLUMNS)
 """The estimator's state at each row of a run under realism."""
+VY_COLUMN = "vy"
+"""The lateral velocity, m/s (``TRUE_VY_COLUMN`` under realism)."""
+TRUE_VY_COLUMN = "true_vy"
 METADATA_KEY = b"testbed"
 
 
@@ -51,6 +58,8 @@ class Trajectory:
         meta: run metadata (JSON-serializable).
         truth: under realism, the true (t, x, y, theta, v, omega, delta), shape ``(n, 7)``; else None.
         estimates: under realism with an estimator, its (x, y, theta, v, omega, delta), shape ``(n, 6)``.
+        vy: the true lateral velocity of the rear-axle point in the body frame, m/s, shape ``(n,)``; None in
+            files written before it was logged.
     """
 
     t: np.ndarray
@@ -59,6 +68,7 @@ class Trajectory:
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
     truth: np.ndarray | None = None
     estimates: np.ndarray | None = None
+    vy: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t)
@@ -71,6 +81,8 @@ class Trajectory:
             value = getattr(self, name)
             if value is not None and value.shape != (n, width):
                 raise DataError(f"trajectory: {name} must have shape ({n}, {width}), got {value.shape}")
+        if self.vy is not None and self.vy.shape != (n,):
+            raise DataError(f"trajectory: vy must have shape ({n},), got {self.vy.shape}")
 
     @property
     def true_states(self) -> np.ndarray:
@@ -109,11 +121,15 @@ class Trajectory:
         return float(self.t[1] - self.t[0]) if len(self.t) > 1 else float("nan")
 
     def to_pandas(self) -> pd.DataFrame:
-        """One row per control step, columns ``COLUMNS`` (then ``TRUE_COLUMNS`` and ``ESTIMATE_COLUMNS`` where the
-        run has them); metadata in ``DataFrame.attrs['testbed']``."""
+        """One row per control step, columns ``COLUMNS`` (then ``vy``, or ``TRUE_COLUMNS`` and ``true_vy``, and
+        ``ESTIMATE_COLUMNS`` where the run has them); metadata in ``DataFrame.attrs['testbed']``."""
         frame = pd.DataFrame(self.rows(), columns=list(COLUMNS))
+        if self.vy is not None and self.truth is None:
+            frame[VY_COLUMN] = self.vy
         if self.truth is not None:
             frame[list(TRUE_COLUMNS)] = self.truth
+            if self.vy is not None:
+                frame[TRUE_VY_COLUMN] = self.vy
         if self.estimates is not None:
             frame[list(ESTIMATE_COLUMNS)] = self.estimates
         frame.attrs["testbed"] = self.meta
@@ -153,8 +169,13 @@ class Trajectory:
         if ESTIMATE_COLUMNS[0] in frame.columns:
             validate_frame(frame, str(path), columns=ESTIMATE_COLUMNS, period_range=jitter)
             estimates = frame[list(ESTIMATE_COLUMNS)].to_numpy(dtype=float)
+        vy = None
+        for column in (VY_COLUMN, TRUE_VY_COLUMN):
+            if column in frame.columns:
+                validate_frame(frame, str(path), columns=(column,))
+                vy = frame[column].to_numpy(dtype=float)
         run = cls.from_rows(frame[list(COLUMNS)].to_numpy(dtype=float), meta)
-        return dataclasses.replace(run, truth=truth, estimates=estimates) if truth is not None else run
+        return dataclasses.replace(run, truth=truth, estimates=estimates, vy=vy)
 
 
 def write_parquet(path: str | Path, frame: pd.DataFrame, meta: dict[str, Any]) -> Path:

@@ -65,6 +65,7 @@ class RunLogger:
         self._k = 0
         self._truth: np.ndarray | None = None
         self._estimates: np.ndarray | None = None
+        self._vy = np.empty(steps)
 
     def log(self, state: State, applied: tuple[float, float]) -> float:
         """Log the state at the start of the next step and the inputs ``applied`` over it (tau, delta_cmd);
@@ -73,6 +74,7 @@ class RunLogger:
         tau, delta_cmd = applied
         row = (k * self._period, state.x, state.y, state.theta, state.v, state.omega, state.delta, tau, delta_cmd)
         self._rows[k] = row
+        self._vy[k] = state.vy
         if self._sink is not None:
             self._sink.log_step(*row)
         self._k = k + 1
@@ -94,6 +96,7 @@ class RunLogger:
         self._rows[k, 7:9] = commanded
         truth = observation.truth
         self._truth[k] = (t, truth.x, truth.y, truth.theta, truth.v, truth.omega, truth.delta)
+        self._vy[k] = truth.vy
         if self._estimates is not None and observation.estimate is not None:
             self._estimates[k] = observation.estimate
         if self._sink is not None:
@@ -108,7 +111,7 @@ class RunLogger:
     def trajectory(self, meta: dict[str, Any]) -> Trajectory:
         """The rows logged so far as a ``Trajectory`` with metadata ``meta`` (and, under realism, the truth and
         the estimates)."""
-        run = Trajectory.from_rows(self._rows[: self._k], meta)
+        run = dataclasses.replace(Trajectory.from_rows(self._rows[: self._k], meta), vy=self._vy[: self._k].copy())
         if self._truth is None:
             return run
         estimates = None if self._estimates is None else self._estimates[: self._k].copy()

@@ -57,6 +57,8 @@ class State:
         v: forward speed in the body frame, m/s.
         omega: yaw rate, rad/s.
         delta: actual bicycle-equivalent steering angle, > 0 turns left, rad.
+        vy: lateral velocity in the body frame, > 0 to the left, m/s (0 for a car that cannot slip); the
+            sideslip angle is atan2(vy, v).
     """
 
     t: float
@@ -66,6 +68,7 @@ class State:
     v: float
     omega: float
     delta: float
+    vy: float = 0.0
 
     def as_array(self) -> np.ndarray:
         """(x, y, theta, v, omega, delta), shape ``(6,)``, ``[m, m, rad, m/s, rad/s, rad]``."""
@@ -99,9 +102,9 @@ class Plant(abc.ABC):
 
     def _advance_for(
         self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
-    ) -> tuple[float, float, float, float, float, float]:
+    ) -> tuple[float, ...]:
         """Advance ``duration`` s with saturated, finite inputs, a body-frame force (N) on the chassis and the road
-        sloped ``slope`` rad uphill along +x; returns (x, y, theta, v, omega, delta) at the end. A plant
+        sloped ``slope`` rad uphill along +x; returns (x, y, theta, v, omega, delta[, vy]) at the end. A plant
         implements this or, to integrate a whole schedule at once, ``_advance_schedule``."""
         raise NotImplementedError(f"plant {self.name} implements neither _advance_for nor _advance_schedule")
 
@@ -175,17 +178,17 @@ class Plant(abc.ABC):
                 f"slope_rad={slope_rad!r}"
             )
         self._clock = self._state.t
-        x, y, theta, v, omega, delta = self._advance_schedule(checked, force, slope)
+        end = self._advance_schedule(checked, force, slope)
         self._last_input = checked[-1][:2]
         self._origin, self._steps = self._clock, 0
-        self._state = State(self._clock, x, y, theta, v, omega, delta)
+        self._state = State(self._clock, *end)
         return self._state
 
     def _advance_schedule(
         self, pieces: list[tuple[float, float, float]], force: tuple[float, float], slope: float
-    ) -> tuple[float, float, float, float, float, float]:
+    ) -> tuple[float, ...]:
         """The checked ``pieces`` one after the other, each through ``_advance_for``; advances ``_clock``;
-        returns (x, y, theta, v, omega, delta) at the end."""
+        returns (x, y, theta, v, omega, delta[, vy]) at the end."""
         for tau, delta_cmd, duration in pieces:
             self._last_input = (tau, delta_cmd)
             self._clock += duration

@@ -88,9 +88,10 @@ class DynamicBicyclePlant(Plant):
         return self._state
 
     def _observe(self) -> State:
-        xc, yc, theta, vx, _, omega = self._z.tolist()
+        xc, yc, theta, vx, vy, omega = self._z.tolist()
         lr = self.settings.cg_to_rear_m
-        return State(self._time(), xc - lr * math.cos(theta), yc - lr * math.sin(theta), theta, vx, omega, self._delta)
+        x, y = xc - lr * math.cos(theta), yc - lr * math.sin(theta)
+        return State(self._time(), x, y, theta, vx, omega, self._delta, vy - lr * omega)  # the rear axle's v_y
 
     def _rates(
         self, z: np.ndarray, v_target: float, delta: float, push: tuple[float, float, float] | None = None
@@ -129,12 +130,12 @@ class DynamicBicyclePlant(Plant):
 
     def _advance_for(
         self, tau: float, delta_cmd: float, duration: float, force: tuple[float, float], slope: float
-    ) -> tuple[float, float, float, float, float, float]:
+    ) -> tuple[float, ...]:
         """The force acts at the centre of gravity, the slope through gravity's body-frame components."""
         n = self.substeps_for(duration, self._h)
         self._integrate(tau, delta_cmd, duration / n, n, (force[0], force[1], slope))
         state = self._observe()
-        return state.x, state.y, state.theta, state.v, state.omega, state.delta
+        return state.x, state.y, state.theta, state.v, state.omega, state.delta, state.vy
 
     def _integrate(
         self, tau: float, delta_cmd: float, h: float, substeps: int, push: tuple[float, float, float] | None

@@ -73,7 +73,7 @@ class MujocoPlant(Plant):
         self._last_input = (0.0, delta)
         self._restart_clock()
         read = self._rig.read(self.data)
-        self._state = State(0.0, read.x, read.y, theta, read.v, read.omega, read.delta)
+        self._state = State(0.0, read.x, read.y, theta, read.v, read.omega, read.delta, read.v_lateral)
         return self._state
 
     def _divergence_warnings(self) -> int:
@@ -86,12 +86,12 @@ class MujocoPlant(Plant):
         self._rig.refresh(self.model, self.data)
         read = self._check(self._rig.read(self.data), tau, delta_cmd)
         theta = unwrap_next(self._state.theta, read.yaw)
-        self._state = State(self._time(), read.x, read.y, theta, read.v, read.omega, read.delta)
+        self._state = State(self._time(), read.x, read.y, theta, read.v, read.omega, read.delta, read.v_lateral)
         return self._state
 
     def _advance_schedule(
         self, pieces: list[tuple[float, float, float]], force: tuple[float, float], slope: float
-    ) -> tuple[float, float, float, float, float, float]:
+    ) -> tuple[float, ...]:
         """Each piece in substeps of at most the variant's physics timestep (the timestep shortened so that
         they fill the piece exactly); the force acts at the chassis' centre of mass, turned into the world
         frame at the schedule's start heading; the slope tilts gravity. The sensors are brought up to date and
@@ -125,7 +125,7 @@ class MujocoPlant(Plant):
         rig.refresh(model, data)
         read = self._check(rig.read(data), tau, delta_cmd)
         theta = unwrap_next(self._state.theta, read.yaw)
-        return read.x, read.y, theta, read.v, read.omega, read.delta
+        return read.x, read.y, theta, read.v, read.omega, read.delta, read.v_lateral
 
     def _check(self, read: CarReadout, tau: float, delta_cmd: float) -> CarReadout:
         """``read``, unless the simulation diverged (MuJoCo's warnings, a non-finite or absurd state).
