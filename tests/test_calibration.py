@@ -75,3 +75,18 @@ def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixtu
 )
 def test_bad_input_exits_2_with_one_line(argv: list[str], needle: str, exits_2) -> None:
     exits_2(argv, needle)
+
+
+def test_cornering_stiffness_is_identified_and_checked_against_autodrives(report: dict, capsys) -> None:
+    """The ramp-steer recovers the dynamic bicycle's 22.48 N/rad on both axles (within 10 %: the check passes);
+    the MuJoCo car's contact gives about twice that at its top speed, and the check says so."""
+    assert report["cornering_target_npr"] == vehicle.CORNERING_STIFFNESS_NPRAD == 22.48
+    mujoco_c = report["cornering_stiffness_npr"]
+    assert set(mujoco_c) == {"front", "rear"} and report["checks"]["cornering"] is False
+    assert all(c > 1.5 * 22.48 for c in mujoco_c.values())
+    assert cli.main(["calibrate", "--plant", "dynamic-bicycle", "--json"]) == 0
+    bicycle = json.loads(capsys.readouterr().out)
+    assert bicycle["cornering_stiffness_npr"] == pytest.approx({"front": 22.48, "rear": 22.48}, rel=0.05)
+    assert bicycle["checks"]["cornering"] is True and bicycle["cornering"]["samples"] > 300
+    assert cli.main(["calibrate", "--plant", "dynamic-bicycle", "--set", "cornering_stiffness_nprad=40"]) == 0
+    assert "OUT" in capsys.readouterr().out.split("cornering stiffness")[1].splitlines()[1]

@@ -7,7 +7,10 @@ plant can be calibrated. The figures and their tolerances:
 - speed rise time, 0 -> 63 % of v_ss(1.0): 0.05 ... 0.25 s;
 - steering slew rate: within 2 % of 5.51 rad/s;
 - knuckle angles against exact Ackermann over the steering range: within 1e-3 rad (MuJoCo only);
-- steady skidpad radius at tau = 0.2, delta = 0.1047, 0.3142, 0.5236: within 3 % of L / tan(delta).
+- steady skidpad radius at tau = 0.2, delta = 0.1047, 0.3142, 0.5236: within 3 % of L / tan(delta);
+- each axle's cornering stiffness from a slow ramp-steer at full throttle (``testbed.plants.tires``): within
+  10 % of AutoDRIVE's 22.48 N/rad. The MuJoCo car does not meet it: its contact's lateral force grows with the
+  slip velocity, not the slip angle, so its stiffness grows with speed (``models/README.md``).
 
 Beyond the targets it reports how the car behaves like a car: the speed at full lock and full
 throttle (it slows down as the tires scrub), the coast-down and the braking distance.
@@ -25,12 +28,16 @@ from testbed.plants.base import Plant
 from testbed.plants.kinematic import RISE_FRACTION, crossing_time
 from testbed.plants.mujoco import MujocoPlant
 from testbed.plants.registry import make_plant
+from testbed.plants.tires import CorneringStiffness, cornering_stiffness
 
 SPEED_TOLERANCE = 0.03
 RISE_TIME_RANGE_S = (0.05, 0.25)
 SLEW_TOLERANCE = 0.02
 ACKERMANN_TOLERANCE_RAD = 1e-3
 RADIUS_TOLERANCE = 0.03
+CORNERING_TOLERANCE = 0.10
+CORNERING_TAU = 1.0
+CORNERING_STEER_RAD = 0.3
 SKIDPAD_TAU = 0.2
 SKIDPAD_DELTAS = (0.1047, 0.3142, 0.5236)
 FINE_RATE_HZ = 600.0
@@ -74,6 +81,7 @@ class CalibrationReport:
     ackermann_max_error_rad: float | None
     skidpad: list[dict[str, float]]
     behaviour: dict[str, float]
+    cornering: CorneringStiffness
 
     def checks(self) -> dict[str, bool]:
         """Each target's pass/fail."""
@@ -82,6 +90,10 @@ class CalibrationReport:
             "rise_time": RISE_TIME_RANGE_S[0] <= self.rise_time_s <= RISE_TIME_RANGE_S[1],
             "slew_rate": abs(self.slew_rate_radps / vehicle.STEER_SLEW_RADPS - 1) <= SLEW_TOLERANCE,
             "skidpad": all(abs(r["radius_m"] / r["kinematic_radius_m"] - 1) <= RADIUS_TOLERANCE for r in self.skidpad),
+            "cornering": all(
+                abs(c / vehicle.CORNERING_STIFFNESS_NPRAD - 1) <= CORNERING_TOLERANCE
+                for c in (self.cornering.front_npr, self.cornering.rear_npr)
+            ),
         }
         if self.ackermann_max_error_rad is not None:
             ok["ackermann"] = self.ackermann_max_error_rad <= ACKERMANN_TOLERANCE_RAD
@@ -97,6 +109,9 @@ class CalibrationReport:
             "ackermann_max_error_rad": self.ackermann_max_error_rad,
             "skidpad": self.skidpad,
             "behaviour": self.behaviour,
+            "cornering_stiffness_npr": {"front": self.cornering.front_npr, "rear": self.cornering.rear_npr},
+            "cornering_target_npr": vehicle.CORNERING_STIFFNESS_NPRAD,
+            "cornering": self.cornering.to_dict(),
             "checks": self.checks(),
         }
 
@@ -141,6 +156,14 @@ class CalibrationReport:
                 f"  {r['delta']:9.4f}  {r['radius_m']:8.4f}  {r['kinematic_radius_m']:14.4f}  "
                 f"{err:+6.2%} {mark(abs(err) <= RADIUS_TOLERANCE)}"
             )
+        c, target = self.cornering, vehicle.CORNERING_STIFFNESS_NPRAD
+        lines += [
+            "",
+            f"cornering stiffness (ramp-steer at tau = {c.tau}, {c.speed_mps:.3f} m/s, {c.samples} samples of small "
+            f"slip up to {c.max_slip_rad:.4f} rad):",
+            f"  front {c.front_npr:7.2f} N/rad, rear {c.rear_npr:7.2f} N/rad   (target {target} +- 10 %) "
+            f"{mark(checks['cornering'])}",
+        ]
         b = self.behaviour
         lines += [
             "",
@@ -209,6 +232,7 @@ def calibrate(plant: Plant) -> CalibrationReport:
         ackermann_max_error_rad=ackermann_error,
         skidpad=skidpad,
         behaviour=_behaviour(plant, v_top, skidpad[-1]["speed_mps"]),
+        cornering=cornering_stiffness(plant, tau=CORNERING_TAU, steer_to_rad=CORNERING_STEER_RAD),
     )
 
 

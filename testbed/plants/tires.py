@@ -1,0 +1,101 @@
+"""Each axle's cornering stiffness, identified from a plant's motion as one would on a real car.
+
+The experiment: settle at constant throttle, then ramp the steering command slowly (quasi-steady: the yaw
+rate follows, omega' ~ 0), logging the rear-axle point's (v, omega, delta, vy). With the single-track model's
+force and moment balance at steady yaw, the axles carry the centripetal force a_y = v omega in proportion to
+the CG's distance from the other axle,
+
+    F_r = m a_y l_f / L,    F_f cos(delta) = m a_y l_r / L,
+
+at the slip angles alpha_r = atan2(vy, v) and alpha_f = atan2(vy + L omega, v) - delta. Over the samples of
+small slip (lateral acceleration below a share of mu g) the cornering stiffness is the least-squares slope
+C = -sum(F alpha) / sum(alpha^2) per axle (force against slip angle through the origin). On the dynamic bicycle
+it recovers the stiffness it was given (a test); on MuJoCo it measures what the contact model does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+from testbed.car import vehicle
+from testbed.plants.base import GRAVITY_MPS2, Plant
+
+SMALL_SLIP_G = 0.3
+"""Samples count as small slip while the lateral acceleration is below this share of mu g."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CorneringStiffness:
+    """One ramp-steer's result.
+
+    Attributes:
+        front_npr, rear_npr: each axle's cornering stiffness, N/rad.
+        speed_mps: the mean speed over the fitted samples. samples: how many. max_slip_rad: the largest
+            rear slip angle among them. lateral_acc_max_mps2: the largest lateral acceleration among them.
+        tau: the throttle held; steer_to_rad: the steering command the ramp ends at.
+    """
+
+    front_npr: float
+    rear_npr: float
+    speed_mps: float
+    samples: int
+    max_slip_rad: float
+    lateral_acc_max_mps2: float
+    tau: float
+    steer_to_rad: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"front": self.front_npr, "rear": self.rear_npr} | {
+            k: getattr(self, k)
+            for k in ("speed_mps", "samples", "max_slip_rad", "lateral_acc_max_mps2", "tau", "steer_to_rad")
+        }
+
+
+def cornering_stiffness(
+    plant: Plant, *, tau: float = 0.5, steer_to_rad: float = 0.2, seconds: float = 20.0, settle_s: float = 4.0
+) -> CorneringStiffness:
+    """Identify each axle's cornering stiffness from a slow ramp-steer at constant throttle ``tau`` (module
+    docstring); the ramp takes the steering command from 0 to ``steer_to_rad`` over ``seconds``.
+
+    The mass and CG position are the plant's settings where it has them (``mass_kg``, ``cg_to_front_m``), else
+    Nigel's published figures.
+    """
+    settings = plant.settings
+    mass = float(getattr(settings, "mass_kg", vehicle.MASS_KG))
+    lf = float(getattr(settings, "cg_to_front_m", vehicle.CG_TO_FRONT_AXLE_M))
+    length = lf + float(getattr(settings, "cg_to_rear_m", vehicle.WHEELBASE_M - lf))
+    mu = float(getattr(settings, "mu", 0.4))
+    plant.reset()
+    for _ in range(round(settle_s / plant.control_period)):
+        plant.step(tau, 0.0)
+    n = round(seconds / plant.control_period)
+    rows = np.empty((n, 4))
+    for k in range(n):
+        s = plant.step(tau, steer_to_rad * (k + 1) / n)
+        rows[k] = s.v, s.omega, s.delta, s.vy
+    v, omega, delta, vy = rows.T
+    lateral = v * omega
+    rear_force = mass * lateral * lf / length
+    front_force = mass * lateral * (length - lf) / length / np.cos(delta)
+    rear_slip = np.arctan2(vy, v)
+    front_slip = np.arctan2(vy + length * omega, v) - delta
+    small = (np.abs(lateral) < SMALL_SLIP_G * mu * GRAVITY_MPS2) & (v > 0) & (np.abs(rear_slip) > 1e-6)
+
+    def slope(force: np.ndarray, slip: np.ndarray) -> float:
+        x, y = slip[small], force[small]
+        return float(-np.sum(x * y) / np.sum(x * x)) if len(x) else math.nan
+
+    return CorneringStiffness(
+        front_npr=slope(front_force, front_slip),
+        rear_npr=slope(rear_force, rear_slip),
+        speed_mps=float(v[small].mean()) if small.any() else math.nan,
+        samples=int(small.sum()),
+        max_slip_rad=float(np.abs(rear_slip[small]).max()) if small.any() else math.nan,
+        lateral_acc_max_mps2=float(np.abs(lateral[small]).max()) if small.any() else math.nan,
+        tau=float(tau),
+        steer_to_rad=float(steer_to_rad),
+    )
