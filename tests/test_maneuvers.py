@@ -30,7 +30,7 @@ def _examples(tmp_path_factory: pytest.TempPathFactory) -> list:
 
 
 def test_registry_lists_every_maneuver() -> None:
-    assert set(MANEUVERS) == {"straight", "skidpad", "slalom", "ramp-steer", "fishhook", "eight", "replay"}
+    assert set(MANEUVERS) == {"straight", "skidpad", "slalom", "ramp-steer", "fishhook", "eight", "lane-change", "replay"}
 
 
 def test_every_maneuvers_inputs_stay_within_the_actuator_limits(tmp_path_factory: pytest.TempPathFactory) -> None:

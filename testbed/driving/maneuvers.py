@@ -1,21 +1,23 @@
-"""Scripted maneuvers (DESIGN.md §4, Table 1 of the paper) and the drivers that perform them.
+"""Scripted maneuvers (DESIGN.md §4, Table 1 of the paper).
 
 A maneuver is a frozen, validated parameter set; ``driver(seed, control_period)`` returns a fresh
-``Driver`` whose ``command(k, state)`` gives the inputs (tau, delta_cmd) for control step k from the
-state at its start. Open-loop maneuvers ignore the state; the eight's driver closes the loop around a
-figure-eight track with human-like imperfections. Turn direction: ``"ccw"`` turns left (delta > 0) first,
+``Driver`` (``testbed.driving.drivers``) whose ``command(k, state)`` gives the inputs (tau, delta_cmd) for
+control step k from the state at its start. Open-loop maneuvers ignore the state; the eight's and the lane
+change's drivers follow a track with human-like imperfections. At speed (the fast car), ``speed_mps`` > 0
+replaces the constant throttle ``tau`` by a driver's foot holding that speed (``SpeedHold``) on the skidpad,
+the slalom, the eight and the lane change; 0 keeps ``tau`` (and the run's parameters as they were written
+before speeds existed). Turn direction: ``"ccw"`` turns left (delta > 0) first,
 ``"cw"`` right. ``MANEUVERS`` registers every maneuver by name; ``make_maneuver`` builds one from a
 mapping (CLI ``K=V`` pairs or a TOML table), refusing unknown keys and out-of-range values.
 """
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
@@ -23,29 +25,10 @@ import pandas as pd
 from testbed.car import vehicle
 from testbed.config import from_mapping
 from testbed.driving import tracks
+from testbed.driving.drivers import Driver, OpenLoop, PathDriver, SpeedHold
 from testbed.errors import ConfigError, InputError, first_line
-from testbed.plants.base import State
 
 DIRECTIONS = ("ccw", "cw")
-
-
-class Driver(Protocol):
-    """Gives the inputs of each control step."""
-
-    def command(self, k: int, state: State) -> tuple[float, float]:
-        """(tau, delta_cmd) for control step ``k`` (time k * period), given the state at its start."""
-        ...
-
-
-class _OpenLoop:
-    """A driver that plays ``profile(t)``, t = k * period, whatever the state."""
-
-    def __init__(self, profile: Any, period: float):
-        self._profile = profile
-        self._period = period
-
-    def command(self, k: int, state: State) -> tuple[float, float]:
-        return self._profile(k * self._period)
 
 
 def _check_range(name: str, value: float, lo: float, hi: float, *, open_lo: bool = False) -> None:
@@ -84,12 +67,22 @@ class Maneuver:
         raise NotImplementedError
 
     def to_dict(self) -> dict[str, Any]:
-        """Parameters, JSON-ready."""
-        return dataclasses.asdict(self)
+        """Parameters, JSON-ready (``speed_mps`` only where it is set)."""
+        values = dataclasses.asdict(self)
+        if not values.get("speed_mps", 1.0):
+            del values["speed_mps"]
+        return values
 
     def _speed(self) -> float:
-        """Steady-state speed of the table at this throttle, m/s."""
-        return max(float(vehicle.SpeedMap().speed(abs(self.tau))), 1e-3)
+        """The speed the run is driven at: ``speed_mps`` where set, else the table's steady speed at this
+        throttle, m/s."""
+        held = getattr(self, "speed_mps", 0.0)
+        return held if held > 0 else max(float(vehicle.SpeedMap().speed(abs(self.tau))), 1e-3)
+
+    def _foot(self, period: float) -> SpeedHold | None:
+        """The speed-holding foot of a run at ``speed_mps``, or None at constant throttle."""
+        held = getattr(self, "speed_mps", 0.0)
+        return SpeedHold(held, period) if held > 0 else None
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -102,7 +95,7 @@ class Straight(Maneuver):
         return 10.0
 
     def driver(self, seed: int, control_period: float) -> Driver:
-        return _OpenLoop(lambda t: (self.tau, 0.0), control_period)
+        return OpenLoop(lambda t: (self.tau, 0.0), control_period)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -112,11 +105,13 @@ class Skidpad(Maneuver):
     name = "skidpad"
     delta: float = 0.3142
     direction: str = "ccw"
+    speed_mps: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD)
         _check_direction(self.direction)
+        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
 
     def default_duration(self) -> float:
         """One full circle at the table speed plus 3 s to settle, at most 120 s."""
@@ -126,7 +121,7 @@ class Skidpad(Maneuver):
 
     def driver(self, seed: int, control_period: float) -> Driver:
         delta = _check_direction(self.direction) * self.delta
-        return _OpenLoop(lambda t: (self.tau, delta), control_period)
+        return OpenLoop(lambda t: (self.tau, delta), control_period, self._foot(control_period))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -138,6 +133,7 @@ class Slalom(Maneuver):
     direction: str = "ccw"
     frequency_radps: float = 1.0
     lead_in_s: float = 0.0
+    speed_mps: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -145,6 +141,7 @@ class Slalom(Maneuver):
         _check_direction(self.direction)
         _check_range("frequency_radps", self.frequency_radps, 0.0, 20.0, open_lo=True)
         _check_range("lead_in_s", self.lead_in_s, 0.0, 600.0)
+        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
 
     def default_duration(self) -> float:
         """Four periods after the lead-in."""
@@ -158,7 +155,7 @@ class Slalom(Maneuver):
                 return self.tau, 0.0
             return self.tau, amplitude * math.sin(math.pi / 2 + self.frequency_radps * (t - self.lead_in_s))
 
-        return _OpenLoop(profile, control_period)
+        return OpenLoop(profile, control_period, self._foot(control_period))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -188,7 +185,7 @@ class RampSteer(Maneuver):
         def profile(t: float) -> tuple[float, float]:
             return self.tau, sign * min(self.delta, self.rate_radps * max(0.0, t - self.lead_in_s))
 
-        return _OpenLoop(profile, control_period)
+        return OpenLoop(profile, control_period)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -234,7 +231,7 @@ class Fishhook(Maneuver):
                 angle = -self.delta
             return self.tau, sign * angle
 
-        return _OpenLoop(profile, control_period)
+        return OpenLoop(profile, control_period)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -257,9 +254,11 @@ class Eight(Maneuver):
     noise_rad: float = 0.02
     noise_hz: float = 0.5
     gain_per_m: float = 5.0
+    speed_mps: float = 0.0
 
     def __post_init__(self) -> None:
         _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
+        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
         _check_direction(self.direction)
         _check_range("lobe_m", self.lobe_m, 0.3, 20.0)
         _check_range("laps", self.laps, 0.0, 100.0, open_lo=True)
@@ -280,44 +279,68 @@ class Eight(Maneuver):
         return self.laps * 5.2441 * self.lobe_m / self._speed() + 1.0
 
     def driver(self, seed: int, control_period: float) -> Driver:
-        return _EightDriver(self, np.random.default_rng(seed), control_period)
+        return _path_driver(self, self.track(), seed, control_period)
 
 
-class _EightDriver:
-    def __init__(self, eight: Eight, rng: np.random.Generator, period: float):
-        self._eight = eight
-        self._track = eight.track()
-        self._rng = rng
-        self._index = 0
-        self._k_y = vehicle.WHEELBASE_M * eight.gain_per_m**2
-        self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * vehicle.WHEELBASE_M)
-        self._decay = math.exp(-math.tau * eight.noise_hz * period)
-        self._noise = 0.0
-        self._queue: collections.deque[float] = collections.deque([0.0] * round(eight.reaction_s / period))
+def _path_driver(maneuver: Any, track: tracks.Track, seed: int, period: float) -> PathDriver:
+    return PathDriver(
+        track,
+        tau=maneuver.tau,
+        rng=np.random.default_rng(seed),
+        period=period,
+        gain_per_m=maneuver.gain_per_m,
+        reaction_s=maneuver.reaction_s,
+        noise_rad=maneuver.noise_rad,
+        noise_hz=maneuver.noise_hz,
+        speed=maneuver._foot(period),
+    )
 
-    def _nearest(self, x: float, y: float) -> int:
-        """Nearest track point, searched in a window ahead of the last one (the eight crosses itself)."""
-        n = len(self._track.xy)
-        window = (self._index + np.arange(-20, 400)) % n
-        d = ((self._track.xy[window] - (x, y)) ** 2).sum(axis=1)
-        self._index = int(window[np.argmin(d)])
-        return self._index
 
-    def command(self, k: int, state: State) -> tuple[float, float]:
-        track = self._track
-        i = self._nearest(state.x, state.y)
-        heading = track.heading[i]
-        dx, dy = state.x - track.xy[i, 0], state.y - track.xy[i, 1]
-        lateral = -math.sin(heading) * dx + math.cos(heading) * dy  # > 0: left of the track
-        heading_error = math.remainder(state.theta - heading, math.tau)
-        wanted = (
-            math.atan(vehicle.WHEELBASE_M * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
-        )
-        a = self._decay
-        self._noise = a * self._noise + math.sqrt(1 - a * a) * self._eight.noise_rad * self._rng.standard_normal()
-        limit = vehicle.STEER_MAX_RAD
-        self._queue.append(min(max(wanted + self._noise, -limit), limit))  # a hand stops at full lock
-        return self._eight.tau, self._queue.popleft()
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LaneChange(Maneuver):
+    """The ISO 3888-1 double lane change, scaled to the car (``tracks.lane_change``), driven at ``speed_mps``
+    (or at throttle ``tau``) by the eight's scripted human, then straight on for ``run_out_m``.
+
+    ``direction`` ``"ccw"`` moves left first, ``"cw"`` right.
+    """
+
+    name = "lane-change"
+    tau: float = 0.6
+    direction: str = "ccw"
+    speed_mps: float = 0.0
+    scale: float = tracks.NIGEL_SCALE
+    run_out_m: float = 1.0
+    reaction_s: float = 0.15
+    noise_rad: float = 0.01
+    noise_hz: float = 0.5
+    gain_per_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
+        _check_direction(self.direction)
+        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
+        _check_range("scale", self.scale, 1.0, 100.0)
+        _check_range("run_out_m", self.run_out_m, 0.0, 100.0)
+        _check_range("reaction_s", self.reaction_s, 0.0, 2.0)
+        _check_range("noise_rad", self.noise_rad, 0.0, 0.2)
+        _check_range("noise_hz", self.noise_hz, 0.0, 15.0, open_lo=True)
+        _check_range("gain_per_m", self.gain_per_m, 0.0, 50.0, open_lo=True)
+
+    def track(self) -> tracks.Track:
+        """The course, from the origin along +x, its run-out included."""
+        course = tracks.lane_change(scale=self.scale, mirror=self.direction == "cw")
+        if self.run_out_m <= 0:
+            return course
+        extra = np.arange(1, round(self.run_out_m / 0.001) + 1) * 0.001
+        xy = np.vstack([course.xy, np.column_stack([course.xy[-1, 0] + extra, np.full_like(extra, course.xy[-1, 1])])])
+        return tracks.open_track(xy)
+
+    def default_duration(self) -> float:
+        """The course and its run-out at the run's speed, plus the launch."""
+        return (sum(tracks.ISO_3888_1_M) / self.scale + self.run_out_m) / self._speed() + 1.0
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        return _path_driver(self, self.track(), seed, control_period)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -371,11 +394,11 @@ class Replay(Maneuver):
             i = max(0, int(np.searchsorted(times, t + 1e-9, side="right")) - 1)
             return float(tau[i]), float(delta[i])
 
-        return _OpenLoop(profile, control_period)
+        return OpenLoop(profile, control_period)
 
 
 MANEUVERS: Mapping[str, type[Maneuver]] = {
-    m.name: m for m in (Straight, Skidpad, Slalom, RampSteer, Fishhook, Eight, Replay)
+    m.name: m for m in (Straight, Skidpad, Slalom, RampSteer, Fishhook, Eight, LaneChange, Replay)
 }
 """Every registered maneuver by name."""
 

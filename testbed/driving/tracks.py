@@ -1,9 +1,15 @@
-"""Closed tracks for scripted drivers: the figure-eight (a lemniscate of Bernoulli) as a dense polyline.
+"""Tracks for scripted drivers as dense polylines: the figure-eight (a lemniscate of Bernoulli, closed) and
+the double lane change of ISO 3888-1 scaled to the car (open).
 
 The eight of Table 1 starts at pose (1.327, 0.711, 5.498): that point is the crossing of the eight
 and the heading is the crossing direction, 45 degrees to the lobes' axis, which is exactly where a
 lemniscate of Bernoulli crosses itself. With half-length a (centre to lobe tip) the lobes are about
 a long, the tips' radius of curvature is a / 3 and a lap is 5.244 a.
+
+The double lane change (ISO 3888-1, severe lane change) is, at full scale: 15 m in the entry lane, 30 m to move
+3.5 m sideways, 25 m in the side lane, 25 m back, 15 m in the exit lane. ``lane_change`` scales it by the
+car's scale (1:14 for Nigel: 7.9 m long, 0.25 m offset) and joins the lanes' centre lines with cosine
+transitions.
 """
 
 from __future__ import annotations
@@ -19,16 +25,25 @@ EIGHT_START = (1.327, 0.711, 5.498)
 """Start pose of the eight in Table 1 of the paper: x [m], y [m], theta [rad]."""
 
 
+ISO_3888_1_M = (15.0, 30.0, 25.0, 25.0, 15.0)
+"""Full-scale section lengths of the ISO 3888-1 double lane change, m (entry, out, side lane, back, exit)."""
+ISO_3888_1_OFFSET_M = 3.5
+"""Its full-scale lateral offset, m."""
+NIGEL_SCALE = 14.0
+"""Nigel is a 1:14 car."""
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Track:
-    """A closed track as a dense polyline with arc length, heading and curvature at each point.
+    """A track as a dense polyline with arc length, heading and curvature at each point.
 
     Attributes:
-        xy: points, shape ``(n, 2)``, m; the last point is not repeated (the track closes onto xy[0]).
+        xy: points, shape ``(n, 2)``, m; on a closed track the last point is not repeated (it closes onto xy[0]).
         s: arc length at each point, shape ``(n,)``, m.
         heading: travel direction at each point, shape ``(n,)``, rad.
         curvature: signed curvature (> 0 turning left), shape ``(n,)``, 1/m.
         length: total length, m.
+        closed: whether the track closes onto its start (laps) or ends.
     """
 
     xy: np.ndarray
@@ -36,6 +51,7 @@ class Track:
     heading: np.ndarray
     curvature: np.ndarray
     length: float
+    closed: bool = True
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each of ``points`` (shape ``(m, 2)``) to the track polyline, shape ``(m,)``, m."""
@@ -90,3 +106,37 @@ def _track_from_points(xy: np.ndarray) -> Track:
     ds[0] += seg.sum()
     ds[-1] += seg.sum()
     return Track(xy=xy, s=s, heading=heading, curvature=dh / ds, length=float(seg.sum()))
+
+
+def lane_change(
+    *,
+    scale: float = NIGEL_SCALE,
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    mirror: bool = False,
+    spacing_m: float = 0.001,
+) -> Track:
+    """The ISO 3888-1 double lane change scaled by 1 / ``scale`` (module docstring), an open track from ``start``
+    along its heading, moving left (``mirror``: right) and back; points every ``spacing_m``."""
+    lengths = np.array(ISO_3888_1_M) / scale
+    offset = (-1.0 if mirror else 1.0) * ISO_3888_1_OFFSET_M / scale
+    ends = np.cumsum(lengths)
+    u = np.arange(0.0, ends[-1] + spacing_m / 2, spacing_m)
+    lateral = np.zeros_like(u)
+    out = (u > ends[0]) & (u <= ends[1])
+    lateral[out] = offset * (1 - np.cos(math.pi * (u[out] - ends[0]) / lengths[1])) / 2
+    lateral[(u > ends[1]) & (u <= ends[2])] = offset
+    back = (u > ends[2]) & (u <= ends[3])
+    lateral[back] = offset * (1 + np.cos(math.pi * (u[back] - ends[2]) / lengths[3])) / 2
+    x0, y0, theta0 = start
+    c, s_ = math.cos(theta0), math.sin(theta0)
+    xy = np.column_stack([x0 + c * u - s_ * lateral, y0 + s_ * u + c * lateral])
+    return open_track(xy)
+
+
+def open_track(xy: np.ndarray) -> Track:
+    """An open track through the points ``xy``, shape ``(n, 2)``: arc length, heading and curvature at each."""
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    heading = np.unwrap(np.arctan2(np.gradient(xy[:, 1]), np.gradient(xy[:, 0])))
+    curvature = np.gradient(heading, s)
+    return Track(xy=xy, s=s, heading=heading, curvature=curvature, length=float(s[-1]), closed=False)

@@ -1,0 +1,135 @@
+"""The drivers that perform the maneuvers: open-loop profiles, a speed-holding throttle foot, a path follower.
+
+A ``Driver``'s ``command(k, state)`` gives the inputs (tau, delta_cmd) for control step k from the state at its
+start (the true state: a human watching the car). ``OpenLoop`` plays a profile of time. ``SpeedHold`` is a
+throttle foot that holds a speed (a PI loop on the speed error, gains scaled by the target speed, so the same
+driver holds 0.2 m/s on Nigel and 2 m/s on the fast car). ``PathDriver`` follows a track: curvature feedforward
+plus feedback on the lateral and heading errors to the nearest track point, with a reaction delay and
+band-limited steering noise, as a scripted human.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from testbed.car import vehicle
+from testbed.driving.tracks import Track
+from testbed.plants.base import State
+
+
+class Driver(Protocol):
+    """Gives the inputs of each control step."""
+
+    def command(self, k: int, state: State) -> tuple[float, float]:
+        """(tau, delta_cmd) for control step ``k`` (time k * period), given the state at its start."""
+        ...
+
+
+class OpenLoop:
+    """A driver that plays ``profile(t)``, t = k * period, whatever the state; with ``speed`` its throttle is
+    replaced by a ``SpeedHold`` of that speed."""
+
+    def __init__(
+        self, profile: Callable[[float], tuple[float, float]], period: float, speed: SpeedHold | None = None
+    ) -> None:
+        self._profile = profile
+        self._period = period
+        self._speed = speed
+
+    def command(self, k: int, state: State) -> tuple[float, float]:
+        tau, delta = self._profile(k * self._period)
+        return (tau if self._speed is None else self._speed.throttle(state.v)), delta
+
+
+class SpeedHold:
+    """A throttle foot holding ``target_mps``: tau = kp e + ki integral(e), e = target - v, clipped to the
+    throttle range with the integral held while clipped (no wind-up); kp = ``gain`` / target,
+    ki = ``gain`` / (target ``time_s``) in throttle per m/s: a step of the target's size asks for ``gain``."""
+
+    def __init__(self, target_mps: float, period: float, *, gain: float = 0.5, time_s: float = 0.5) -> None:
+        self.target = float(target_mps)
+        self._period = period
+        self._kp = gain / self.target
+        self._ki = gain / (self.target * time_s)
+        self._integral = 0.0
+
+    def throttle(self, v: float) -> float:
+        error = self.target - v
+        integral = self._integral + self._ki * error * self._period
+        tau = self._kp * error + integral
+        limit = vehicle.THROTTLE_MAX
+        if -limit < tau < limit:
+            self._integral = integral
+        return min(max(tau, -limit), limit)
+
+
+class PathDriver:
+    """Follows ``track`` (closed: laps; open: on, then straight ahead past its end) at throttle ``tau`` or, with
+    ``speed``, holding a speed (module docstring).
+
+    Args:
+        track: the path.
+        tau: the throttle, held unless ``speed`` holds a speed.
+        rng: the driver's noise.
+        period: the control period, s.
+        gain_per_m: spatial natural frequency of the lateral feedback, 1/m (damping 0.8), the same at every
+            speed.
+        reaction_s: the driver's delay, s. noise_rad, noise_hz: the steering noise's std and corner frequency.
+        speed: a ``SpeedHold`` for the throttle, or None.
+    """
+
+    def __init__(
+        self,
+        track: Track,
+        *,
+        tau: float,
+        rng: np.random.Generator,
+        period: float,
+        gain_per_m: float,
+        reaction_s: float,
+        noise_rad: float,
+        noise_hz: float,
+        speed: SpeedHold | None = None,
+    ) -> None:
+        self._track = track
+        self._tau = tau
+        self._rng = rng
+        self._index = 0
+        self._k_y = vehicle.WHEELBASE_M * gain_per_m**2
+        self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * vehicle.WHEELBASE_M)
+        self._decay = math.exp(-math.tau * noise_hz * period)
+        self._noise_rad = noise_rad
+        self._noise = 0.0
+        self._queue: collections.deque[float] = collections.deque([0.0] * round(reaction_s / period))
+        self._speed = speed
+
+    def _nearest(self, x: float, y: float) -> int:
+        """Nearest track point, searched in a window ahead of the last one (the eight crosses itself)."""
+        n = len(self._track.xy)
+        window = self._index + np.arange(-20, 400)
+        window = window % n if self._track.closed else np.clip(window, 0, n - 1)
+        d = ((self._track.xy[window] - (x, y)) ** 2).sum(axis=1)
+        self._index = int(window[np.argmin(d)])
+        return self._index
+
+    def command(self, k: int, state: State) -> tuple[float, float]:
+        track = self._track
+        i = self._nearest(state.x, state.y)
+        heading = track.heading[i]
+        dx, dy = state.x - track.xy[i, 0], state.y - track.xy[i, 1]
+        lateral = -math.sin(heading) * dx + math.cos(heading) * dy  # > 0: left of the track
+        heading_error = math.remainder(state.theta - heading, math.tau)
+        wanted = (
+            math.atan(vehicle.WHEELBASE_M * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
+        )
+        a = self._decay
+        self._noise = a * self._noise + math.sqrt(1 - a * a) * self._noise_rad * self._rng.standard_normal()
+        limit = vehicle.STEER_MAX_RAD
+        self._queue.append(min(max(wanted + self._noise, -limit), limit))  # a hand stops at full lock
+        tau = self._tau if self._speed is None else self._speed.throttle(state.v)
+        return tau, self._queue.popleft()
