@@ -214,6 +214,8 @@ BAD_SPECS = [
     ('[[maneuvers]]\nmaneuver = "replay"\nparams = { path = "nope.csv" }\n', "no such file"),
     ('[[maneuvers]]\nmaneuver = "skidpad"\ngrid = { tau = [0.2, 0.2] }\n', "appears twice"),
     ("[[maneuvers]\nmaneuver = 'straight'\n", "invalid TOML"),
+    ('variants = { mu = 0.4 }\n[[maneuvers]]\nmaneuver = "straight"\n', "'variants' must be a table of non-empty"),
+    ('variants = { mu = [0.4, -1.0] }\n[[maneuvers]]\nmaneuver = "straight"\n', "variants: plant nigel: variant"),
 ]
 
 
@@ -232,7 +234,7 @@ def test_missing_campaign_file_exit_2_from_the_console(tmp_path: Path) -> None:
         [sys.executable, "-m", "testbed.cli", "campaign", str(tmp_path / "nope.toml")], capture_output=True, text=True
     )
     assert out.returncode == 2
-    assert "no such file, and not a built-in campaign (quick, table1)" in out.stderr
+    assert "no such file, and not a built-in campaign (fast, quick, table1)" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
 
 
@@ -249,3 +251,39 @@ def test_rrd_campaign_writes_a_verified_recording_per_run(reference: Path, tmp_p
         assert rows["signals/v"] == rows["signals/tau"] == rows["map/car"] == run["rows"]
         assert ("map/track" in rows) == (run["maneuver"] == "eight")
     assert not list((out / "rrd").glob("*.partial.rrd"))
+
+
+def test_variants_repeat_every_run_per_plant_setting_and_reach_the_plant(tmp_path: Path) -> None:
+    text = (
+        'name = "v"\nvariants = { mu = [1.0, 0.2] }\n[[maneuvers]]\nmaneuver = "straight"\n'
+        "grid = { tau = [1.0] }\nduration_s = 1.5\n"
+    )
+    spec = load_spec(_write(tmp_path, text))
+    assert [(r.run_id, r.variant) for r in spec.runs] == [
+        ("straight_tau1_mu1", {"mu": 1.0}),
+        ("straight_tau1_mu0.2", {"mu": 0.2}),
+    ]
+    assert spec.to_dict()["variants"] == {"mu": [1.0, 0.2]}
+    run_campaign(spec, tmp_path / "out", workers=1)
+    runs = {
+        r: Trajectory.from_parquet(tmp_path / "out" / "data" / f"{r}.parquet")
+        for r in ("straight_tau1_mu1", "straight_tau1_mu0.2")
+    }
+    assert runs["straight_tau1_mu0.2"].meta["variant"] == {"mu": 0.2}
+    # the nigel motor at full throttle slips on mu = 0.2: its 1.5 s speed is lower than on mu = 1.0
+    assert runs["straight_tau1_mu0.2"].states[-1, 3] < runs["straight_tau1_mu1"].states[-1, 3]
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert [r["variant"] for r in manifest["runs"]] == [{"mu": 1.0}, {"mu": 0.2}]
+
+
+def test_builtin_fast_campaign_holds_out_the_regime_speeds_on_four_floors() -> None:
+    spec = load_spec("fast")
+    assert spec.plant == "nigel-fast" and spec.variants == {"mu": [1.0, 0.6, 0.4, 0.2]}
+    per_mu = {}
+    for run in spec.runs:
+        per_mu.setdefault(run.variant["mu"], []).append(run)
+    assert len({len(runs) for runs in per_mu.values()}) == 1
+    maneuvers = {r.maneuver for r in spec.runs}
+    assert maneuvers == {"straight", "skidpad", "slalom", "eight", "lane-change"}
+    speeds = {r.params["speed_mps"] for r in spec.runs if r.maneuver in ("eight", "lane-change")}
+    assert not speeds & {0.5, 1.0, 1.5, 2.0}, "the paths at speed train; the regime's speeds are not among them"

@@ -30,7 +30,16 @@ def _examples(tmp_path_factory: pytest.TempPathFactory) -> list:
 
 
 def test_registry_lists_every_maneuver() -> None:
-    assert set(MANEUVERS) == {"straight", "skidpad", "slalom", "ramp-steer", "fishhook", "eight", "lane-change", "replay"}
+    assert set(MANEUVERS) == {
+        "straight",
+        "skidpad",
+        "slalom",
+        "ramp-steer",
+        "fishhook",
+        "eight",
+        "lane-change",
+        "replay",
+    }
 
 
 def test_every_maneuvers_inputs_stay_within_the_actuator_limits(tmp_path_factory: pytest.TempPathFactory) -> None:
@@ -169,3 +178,40 @@ def test_bad_inputs_files_are_refused(tmp_path, content: str | None, needle: str
     with pytest.raises(InputError) as error:
         make_maneuver("replay", {"path": str(path)})
     assert needle in str(error.value) and str(path) in str(error.value)
+
+
+def test_speed_hold_holds_the_asked_speed_on_the_fast_car() -> None:
+    for speed in (0.5, 2.0):
+        maneuver = make_maneuver("skidpad", {"speed_mps": speed, "delta": 0.15})
+        run = simulate(_fast(), maneuver, duration_s=6.0)
+        np.testing.assert_allclose(run.states[-60:, 3], speed, rtol=0.02)
+        assert "speed_mps" in maneuver.to_dict()
+    assert "speed_mps" not in make_maneuver("skidpad", {"tau": 0.4}).to_dict(), "older runs keep their parameters"
+
+
+def _fast():
+    from testbed.plants.registry import make_plant
+
+    return make_plant("nigel-fast")
+
+
+def test_lane_change_is_iso_3888_1_at_one_fourteenth_and_the_driver_follows_it_at_speed() -> None:
+    from testbed.driving import tracks
+
+    course = tracks.lane_change()
+    assert sum(tracks.ISO_3888_1_M) / 14.0 < course.length < 1.01 * sum(tracks.ISO_3888_1_M) / 14.0
+    assert course.xy[-1, 0] == pytest.approx(110.0 / 14.0, abs=1e-3)
+    assert course.xy[:, 1].max() == pytest.approx(3.5 / 14.0, abs=1e-9) and not course.closed
+    mirrored = tracks.lane_change(mirror=True)
+    np.testing.assert_allclose(mirrored.xy[:, 1], -course.xy[:, 1])
+    maneuver = make_maneuver("lane-change", {"speed_mps": 1.5})
+    run = simulate(_fast(), maneuver, duration_s=maneuver.default_duration(), seed=3)
+    on_course = run.states[:, 0] < course.xy[-1, 0]
+    assert course.distance(run.states[on_course, :2]).max() < 0.2
+    assert run.states[-1, 0] > course.xy[-1, 0], "the car drives the whole course"
+
+
+def test_the_eights_driver_at_speed_stays_on_its_track() -> None:
+    maneuver = make_maneuver("eight", {"speed_mps": 1.25, "lobe_m": 2.0, "laps": 1.0})
+    run = simulate(_fast(), maneuver, duration_s=maneuver.default_duration(), seed=2)
+    assert maneuver.track().distance(run.states[:, :2]).max() < 0.2

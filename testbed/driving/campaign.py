@@ -88,9 +88,9 @@ def execute_run(
     data_path = out_dir / "data" / f"{spec.run_id}.parquet"
     rrd_path = out_dir / "rrd" / f"{spec.run_id}.rrd"
     try:
-        the_plant = make_plant(plant, variant)
+        the_plant = make_plant(plant, {**variant, **spec.variant})
         maneuver = make_maneuver(spec.maneuver, spec.params)
-        meta = {"campaign": campaign}
+        meta: dict[str, Any] = {"campaign": campaign, **({"variant": spec.variant} if spec.variant else {})}
         with _recording(recorder, rrd_path, spec.run_id, maneuver) as sink:
             trajectory = simulate(
                 the_plant,
@@ -287,5 +287,10 @@ def _rows_if_written_by(path: Path, run: RunSpec) -> int | None:
     except DataError:
         return None
     meta = trajectory.meta
-    same = meta.get("run_id") == run.run_id and meta.get("seed") == run.seed and meta.get("params") == run.params
+    same = (
+        meta.get("run_id") == run.run_id
+        and meta.get("seed") == run.seed
+        and meta.get("params") == run.params
+        and meta.get("variant", {}) == run.variant
+    )
     return len(trajectory.t) if same else None

@@ -5,7 +5,10 @@ start (the true state: a human watching the car). ``OpenLoop`` plays a profile o
 throttle foot that holds a speed (a PI loop on the speed error, gains scaled by the target speed, so the same
 driver holds 0.2 m/s on Nigel and 2 m/s on the fast car). ``PathDriver`` follows a track: curvature feedforward
 plus feedback on the lateral and heading errors to the nearest track point, with a reaction delay and
-band-limited steering noise, as a scripted human.
+band-limited steering noise, as a scripted human; with ``preview`` it steers for the pose it will be at when
+its hand acts (the present pose moved on by the speed and yaw rate over the reaction time), as drivers at speed
+do, which keeps the loop stable when the reaction time is a large share of the time to cross the track's
+features.
 """
 
 from __future__ import annotations
@@ -47,19 +50,25 @@ class OpenLoop:
 
 
 class SpeedHold:
-    """A throttle foot holding ``target_mps``: tau = kp e + ki integral(e), e = target - v, clipped to the
+    """A throttle foot holding ``target_mps``: tau = kp e + ki integral(e), e = target(t) - v, clipped to the
     throttle range with the integral held while clipped (no wind-up); kp = ``gain`` / target,
-    ki = ``gain`` / (target ``time_s``) in throttle per m/s: a step of the target's size asks for ``gain``."""
+    ki = ``gain`` / (target ``time_s``) in throttle per m/s: a step of the target's size asks for ``gain``.
+    The target rises from 0 at ``accel_mps2`` (a driver who floors it on ice spins the wheels and the car)."""
 
-    def __init__(self, target_mps: float, period: float, *, gain: float = 0.5, time_s: float = 0.5) -> None:
+    def __init__(
+        self, target_mps: float, period: float, *, gain: float = 0.5, time_s: float = 0.25, accel_mps2: float = 1.0
+    ) -> None:
         self.target = float(target_mps)
         self._period = period
         self._kp = gain / self.target
         self._ki = gain / (self.target * time_s)
+        self._ramp = accel_mps2 * period
+        self._now = 0.0
         self._integral = 0.0
 
     def throttle(self, v: float) -> float:
-        error = self.target - v
+        self._now = min(self.target, self._now + self._ramp)
+        error = self._now - v
         integral = self._integral + self._ki * error * self._period
         tau = self._kp * error + integral
         limit = vehicle.THROTTLE_MAX
@@ -81,6 +90,7 @@ class PathDriver:
             speed.
         reaction_s: the driver's delay, s. noise_rad, noise_hz: the steering noise's std and corner frequency.
         speed: a ``SpeedHold`` for the throttle, or None.
+        preview: steer for the pose one reaction time ahead (module docstring).
     """
 
     def __init__(
@@ -95,8 +105,10 @@ class PathDriver:
         noise_rad: float,
         noise_hz: float,
         speed: SpeedHold | None = None,
+        preview: bool = False,
     ) -> None:
         self._track = track
+        self._preview = reaction_s if preview else 0.0
         self._tau = tau
         self._rng = rng
         self._index = 0
@@ -119,11 +131,17 @@ class PathDriver:
 
     def command(self, k: int, state: State) -> tuple[float, float]:
         track = self._track
-        i = self._nearest(state.x, state.y)
+        x, y, theta = state.x, state.y, state.theta
+        if self._preview:
+            ahead = state.v * self._preview
+            theta_mid = theta + 0.5 * state.omega * self._preview
+            x, y = x + ahead * math.cos(theta_mid), y + ahead * math.sin(theta_mid)
+            theta = theta + state.omega * self._preview
+        i = self._nearest(x, y)
         heading = track.heading[i]
-        dx, dy = state.x - track.xy[i, 0], state.y - track.xy[i, 1]
+        dx, dy = x - track.xy[i, 0], y - track.xy[i, 1]
         lateral = -math.sin(heading) * dx + math.cos(heading) * dy  # > 0: left of the track
-        heading_error = math.remainder(state.theta - heading, math.tau)
+        heading_error = math.remainder(theta - heading, math.tau)
         wanted = (
             math.atan(vehicle.WHEELBASE_M * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
         )

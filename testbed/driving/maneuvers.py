@@ -293,6 +293,7 @@ def _path_driver(maneuver: Any, track: tracks.Track, seed: int, period: float) -
         noise_rad=maneuver.noise_rad,
         noise_hz=maneuver.noise_hz,
         speed=maneuver._foot(period),
+        preview=getattr(maneuver, "speed_mps", 0.0) > 0,  # a driver at speed looks ahead
     )
 
 

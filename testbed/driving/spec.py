@@ -15,6 +15,9 @@ A spec names a plant and variant, a root seed and groups of maneuvers with param
     repeats = 1                     # runs per grid point (different seeds)
     realism = "paper"               # optional: a profile name or file, or an inline [realism] table
 
+A top-level ``variants`` table of arrays (``variants = { mu = [1.0, 0.4] }``) repeats every run once per point
+of that grid of plant settings (applied over ``[variant]``), its id suffixed with the point (``_mu0.4``).
+
 Each run's seed derives from the root seed and its run id. The built-in specs are in
 ``testbed/driving/campaigns`` (``builtin_names``).
 """
@@ -38,22 +41,28 @@ from testbed.realism.profile import RealismProfile, load_profile
 
 BUILTIN_DIR = Path(__file__).resolve().parent / "campaigns"
 """Folder of the built-in campaign specs (``<name>.toml``)."""
-_TOP_KEYS = {"name", "root_seed", "plant", "variant", "maneuvers", "realism"}
+_TOP_KEYS = {"name", "root_seed", "plant", "variant", "variants", "maneuvers", "realism"}
 _GROUP_KEYS = {"maneuver", "grid", "params", "duration_s", "repeats"}
 
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-    """One run of a campaign: what to drive, for how long, with which seed."""
+    """One run of a campaign: what to drive, for how long, with which seed; ``variant``: the plant settings of
+    its point of the spec's ``variants`` grid (over the spec's ``variant``), empty without one."""
 
     run_id: str
     maneuver: str
     params: dict[str, Any]
     seed: int
     duration_s: float
+    variant: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The run, JSON-ready; ``variant`` only where it is set (the runs of older specs read as they did)."""
+        data = dataclasses.asdict(self)
+        if not self.variant:
+            del data["variant"]
+        return data
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -72,6 +81,7 @@ class CampaignSpec:
     maneuvers: tuple[dict[str, Any], ...]
     runs: tuple[RunSpec, ...]
     realism: RealismProfile | None = None
+    variants: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as written (plant, variant, groups, the profile unless ``ideal``), JSON-ready; runs are
@@ -83,6 +93,8 @@ class CampaignSpec:
             "variant": self.variant,
             "maneuvers": list(self.maneuvers),
         }
+        if self.variants:
+            data["variants"] = self.variants
         if self.realism is not None and not self.realism.is_ideal:
             data["realism"] = self.realism.to_dict()
         return data
@@ -151,6 +163,15 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     if not isinstance(variant, dict):
         raise ConfigError(f"'variant' must be a table of plant settings, got {variant!r}")
     parse_settings(plant, variant)
+    variants = document.get("variants", {})
+    if not isinstance(variants, dict) or not all(isinstance(v, list) and v for v in variants.values()):
+        raise ConfigError(f"'variants' must be a table of non-empty arrays of plant settings, got {variants!r}")
+    points = [dict(zip(variants, values, strict=True)) for values in itertools.product(*variants.values())]
+    for point in points:
+        try:
+            parse_settings(plant, {**variant, **point})
+        except ConfigError as error:
+            raise ConfigError(f"variants: {error}") from None
     groups = document.get("maneuvers")
     if not isinstance(groups, list) or not groups or not all(isinstance(g, dict) for g in groups):
         raise ConfigError("'maneuvers' must be a non-empty array of tables ([[maneuvers]])")
@@ -165,11 +186,12 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     for index, group in enumerate(groups):
         where = f"maneuvers[{index}]"
         for spec in _expand_group(group, where):
-            run_id = spec[0]
-            if run_id in seen:
-                raise ConfigError(f"{where}: run {run_id!r} appears twice; change a grid value or use 'repeats'")
-            seen.add(run_id)
-            runs.append(RunSpec(run_id, spec[1], spec[2], derive_seed(root_seed, run_id), spec[3]))
+            for point in points:
+                run_id = "_".join([spec[0], *(_label(k, v) for k, v in point.items())])
+                if run_id in seen:
+                    raise ConfigError(f"{where}: run {run_id!r} appears twice; change a grid value or use 'repeats'")
+                seen.add(run_id)
+                runs.append(RunSpec(run_id, spec[1], spec[2], derive_seed(root_seed, run_id), spec[3], point))
     return CampaignSpec(
         name=name,
         root_seed=root_seed,
@@ -178,6 +200,7 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
         maneuvers=tuple(groups),
         runs=tuple(runs),
         realism=profile,
+        variants={k: list(v) for k, v in variants.items()},
     )
 
 
