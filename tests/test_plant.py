@@ -234,7 +234,7 @@ def test_lateral_velocity_is_zero_without_slip_and_the_dynamic_bicycles_rear_tir
         state = dynamic.step(1.0, 0.2)
     s = dynamic.settings
     lf, length = s.cg_to_front_m, s.cg_to_front_m + s.cg_to_rear_m
-    force = -s.cornering_stiffness_nprad * math.atan2(state.vy, state.v)
+    force = -s.rear_stiffness_nprad * math.atan2(state.vy, state.v)
     assert force == pytest.approx(s.mass_kg * state.v * state.omega * lf / length, rel=2e-3)
     assert state.vy < 0 < state.omega  # turning left, the rear slides out to the right
     nigel = make_plant("nigel")

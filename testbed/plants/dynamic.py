@@ -1,10 +1,12 @@
-"""The dynamic bicycle with linear tires behind the ``Plant`` interface (DESIGN.md §3).
+"""The dynamic bicycle with saturating tires behind the ``Plant`` interface (DESIGN.md §3).
 
 State at the centre of gravity: position, yaw theta, body velocities (v_x, v_y), yaw rate omega, and the
 steering angle delta (slew-limited exactly like the servo). With slip angles
 alpha_f = atan2(v_y + l_f omega, v_x) - delta and alpha_r = atan2(v_y - l_r omega, v_x), lateral tire
-forces F_f = -C alpha_f and F_r = -C alpha_r (C: Nigel's cornering stiffness per axle), and the
-longitudinal speed following the tau -> v map with a first-order lag:
+forces F = fiala(alpha, C(v_x), mu F_z) per axle (the rear's mu scaled by ``rear_mu_ratio``) (``testbed.plants.tires.fiala_force``; linear, -C alpha,
+when ``tire_mu`` is 0), each axle's cornering stiffness C(v_x) = C_0 + C_1 |v_x| (MuJoCo's contact behaves like
+C_1 > 0, ``models/README.md``), static loads F_z,f = m g l_r / L and F_z,r = m g l_f / L, and the longitudinal
+speed following the tau -> v map with a first-order lag:
 
     v_x' = (v_ss(tau) - v_x) / T_v + omega v_y
     v_y' = (F_f cos(delta) + F_r) / m - omega v_x
@@ -12,7 +14,9 @@ longitudinal speed following the tau -> v map with a first-order lag:
 
 Below ``blend_speed`` the tire model is stiff and ill-posed (the slip angles are undefined at rest), so
 v_y and omega are blended into their kinematic values (v_y = l_r omega, omega = v_x tan(delta) / L), as
-is usual for such models. The reported state is the rear-axle point's, like every plant's.
+is usual for such models. The reported state is the rear-axle point's, like every plant's. ``dynamic_rates``
+is the same ODE vectorized over leading axes (the dynamic NMPC's model); ``identify_dynamic_bicycle``
+(``testbed.plants.identify``) fits the tires and the speed map to a campaign's runs.
 """
 
 from __future__ import annotations
@@ -25,18 +29,26 @@ import numpy as np
 
 from testbed.car import vehicle
 from testbed.errors import ConfigError
-from testbed.plants.base import Plant, State, rk4_step, slope_acceleration, validate_reset
+from testbed.plants.base import GRAVITY_MPS2, Plant, State, rk4_step, slope_acceleration, validate_reset
+from testbed.plants.tires import fiala_force
+
+_NONNEGATIVE = ("front_stiffness_per_mps", "rear_stiffness_per_mps", "tire_mu")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class DynamicBicycleSettings:
-    """Settings of the dynamic-bicycle plant (DESIGN.md §2 figures by default).
+    """Settings of the dynamic-bicycle plant (DESIGN.md §2 figures and linear tires by default).
 
     Attributes:
         mass_kg: m, kg. yaw_inertia_kgm2: I_z about the CG, kg m^2.
         cg_to_front_m: l_f, m. cg_to_rear_m: l_r, m.
-        cornering_stiffness_nprad: C per axle, N/rad.
-        speed_lag_s: T_v, s. control_rate_hz: Hz. substeps: RK4 steps per control period.
+        front_stiffness_nprad, rear_stiffness_nprad: each axle's cornering stiffness at rest C_0, N/rad.
+        front_stiffness_per_mps, rear_stiffness_per_mps: its growth with forward speed C_1, N/rad per m/s.
+        tire_mu: the tire-road friction of the Fiala tire; 0: linear tires that never saturate.
+        rear_mu_ratio: the rear axle's friction as a share of the front's (a driven axle spends some of its
+            grip on traction: an identified rear tire saturates earlier).
+        speed_lag_s: T_v, s. speed_map_tau, speed_map_mps: the tau -> v_ss map's points.
+        control_rate_hz: Hz. substeps: RK4 steps per control period.
         blend_speed_mps: below it the lateral dynamics blend into the kinematic ones, m/s.
     """
 
@@ -44,8 +56,15 @@ class DynamicBicycleSettings:
     yaw_inertia_kgm2: float = vehicle.YAW_INERTIA_KGM2
     cg_to_front_m: float = vehicle.CG_TO_FRONT_AXLE_M
     cg_to_rear_m: float = vehicle.CG_TO_REAR_AXLE_M
-    cornering_stiffness_nprad: float = vehicle.CORNERING_STIFFNESS_NPRAD
+    front_stiffness_nprad: float = vehicle.CORNERING_STIFFNESS_NPRAD
+    rear_stiffness_nprad: float = vehicle.CORNERING_STIFFNESS_NPRAD
+    front_stiffness_per_mps: float = 0.0
+    rear_stiffness_per_mps: float = 0.0
+    tire_mu: float = 0.0
+    rear_mu_ratio: float = 1.0
     speed_lag_s: float = 0.1
+    speed_map_tau: tuple[float, ...] = tuple(vehicle.SPEED_TABLE_TAU.tolist())
+    speed_map_mps: tuple[float, ...] = tuple(vehicle.SPEED_TABLE_MPS.tolist())
     control_rate_hz: float = 30.0
     substeps: int = 20
     blend_speed_mps: float = 0.05
@@ -56,12 +75,60 @@ class DynamicBicycleSettings:
             if f.name == "substeps":
                 if not (isinstance(value, int) and value >= 1):
                     raise ConfigError(f"dynamic-bicycle setting 'substeps' must be an integer >= 1, got {value!r}")
+            elif f.name.startswith("speed_map"):
+                continue
+            elif f.name in _NONNEGATIVE or f.name.endswith("stiffness_nprad"):
+                if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                    raise ConfigError(f"dynamic-bicycle setting {f.name!r} must be a number >= 0, got {value!r}")
             elif not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"dynamic-bicycle setting {f.name!r} must be a positive number, got {value!r}")
+        for axle in ("front", "rear"):
+            if getattr(self, f"{axle}_stiffness_nprad") + getattr(self, f"{axle}_stiffness_per_mps") <= 0:
+                raise ConfigError(f"dynamic-bicycle: the {axle} axle needs a cornering stiffness > 0")
+        try:
+            self.speed_map()
+        except ValueError as error:
+            raise ConfigError(f"dynamic-bicycle setting speed_map: {error}") from None
+
+    def speed_map(self) -> vehicle.SpeedMap:
+        """The tau <-> v_ss map of ``speed_map_tau`` and ``speed_map_mps``."""
+        return vehicle.SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
+
+    def peaks(self) -> tuple[float, float]:
+        """Each axle's peak lateral force mu F_z (front, rear), N; 0 for linear tires."""
+        load = self.mass_kg * GRAVITY_MPS2 / (self.cg_to_front_m + self.cg_to_rear_m)
+        rear = self.tire_mu * self.rear_mu_ratio
+        return self.tire_mu * load * self.cg_to_rear_m, rear * load * self.cg_to_front_m
+
+
+def dynamic_rates(
+    z: np.ndarray, v_target: np.ndarray, delta: np.ndarray, settings: DynamicBicycleSettings
+) -> np.ndarray:
+    """dz/dt of the CG state z = (x, y, theta, v_x, v_y, omega), shape ``(..., 6)``, at speed target ``v_target``
+    and steering angle ``delta`` (broadcast against z's leading axes); the module docstring's ODE and blend."""
+    s = settings
+    theta, vx, vy, omega = z[..., 2], z[..., 3], z[..., 4], z[..., 5]
+    lf, lr = s.cg_to_front_m, s.cg_to_rear_m
+    speed = np.abs(vx)
+    peak_f, peak_r = s.peaks()
+    alpha_f = np.arctan2(vy + lf * omega, vx) - delta
+    alpha_r = np.arctan2(vy - lr * omega, vx)
+    ff = fiala_force(alpha_f, s.front_stiffness_nprad + s.front_stiffness_per_mps * speed, peak_f)
+    fr = fiala_force(alpha_r, s.rear_stiffness_nprad + s.rear_stiffness_per_mps * speed, peak_r)
+    cos_d = np.cos(delta)
+    blend = np.clip(vx / s.blend_speed_mps, 0.0, 1.0)  # reversing: kinematic
+    omega_kin = vx * np.tan(delta) / (lf + lr)
+    dvy = blend * ((ff * cos_d + fr) / s.mass_kg - omega * vx) + (1 - blend) * (lr * omega_kin - vy) / s.speed_lag_s
+    domega = (
+        blend * (lf * ff * cos_d - lr * fr) / s.yaw_inertia_kgm2 + (1 - blend) * (omega_kin - omega) / s.speed_lag_s
+    )
+    c, si = np.cos(theta), np.sin(theta)
+    dvx = (v_target - vx) / s.speed_lag_s + omega * vy
+    return np.stack([vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega], axis=-1)
 
 
 class DynamicBicyclePlant(Plant):
-    """The dynamic bicycle with linear tires (module docstring)."""
+    """The dynamic bicycle with saturating tires (module docstring)."""
 
     name = "dynamic-bicycle"
     settings_type = DynamicBicycleSettings
@@ -69,7 +136,7 @@ class DynamicBicyclePlant(Plant):
     def __init__(self, settings: DynamicBicycleSettings | None = None):
         settings = settings or DynamicBicycleSettings()
         super().__init__(settings)
-        self.speed_map = vehicle.SpeedMap()
+        self.speed_map = settings.speed_map()
         self._h = self.control_period / settings.substeps
         self._wheelbase = settings.cg_to_front_m + settings.cg_to_rear_m
         self._z = np.zeros(6)  # x_cg, y_cg, theta, v_x, v_y, omega
@@ -97,32 +164,14 @@ class DynamicBicyclePlant(Plant):
         self, z: np.ndarray, v_target: float, delta: float, push: tuple[float, float, float] | None = None
     ) -> np.ndarray:
         """dz/dt; ``push``: (F_x, F_y, slope) on the CG, the body-frame force (N) and the road's slope (rad)."""
-        s = self.settings
-        _, _, theta, vx, vy, omega = z
-        c, si = math.cos(theta), math.sin(theta)
-        lf, lr = s.cg_to_front_m, s.cg_to_rear_m
-        dvx = (v_target - vx) / s.speed_lag_s + omega * vy
-        blend = min(1.0, max(vx, 0.0) / s.blend_speed_mps)  # reversing: kinematic
-        if blend > 0:
-            alpha_f = math.atan2(vy + lf * omega, vx) - delta
-            alpha_r = math.atan2(vy - lr * omega, vx)
-            ff = -s.cornering_stiffness_nprad * alpha_f
-            fr = -s.cornering_stiffness_nprad * alpha_r
-            dvy_dyn = (ff * math.cos(delta) + fr) / s.mass_kg - omega * vx
-            domega_dyn = (lf * ff * math.cos(delta) - lr * fr) / s.yaw_inertia_kgm2
-        else:
-            dvy_dyn = domega_dyn = 0.0
-        # kinematic targets, approached with the speed lag's time constant where the tires cannot act
-        omega_kin = vx * math.tan(delta) / self._wheelbase
-        dvy_kin = (lr * omega_kin - vy) / s.speed_lag_s
-        domega_kin = (omega_kin - omega) / s.speed_lag_s
-        dvy = blend * dvy_dyn + (1 - blend) * dvy_kin
-        domega = blend * domega_dyn + (1 - blend) * domega_kin
+        rates = dynamic_rates(z, v_target, delta, self.settings)
         if push is not None:  # the tires hold the car against a lateral push only when they roll
-            along, across = slope_acceleration(push[2], theta)
-            dvx += push[0] / s.mass_kg + along
-            dvy += blend * (push[1] / s.mass_kg + across)
-        return np.array([vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega])
+            s = self.settings
+            blend = min(1.0, max(z[3], 0.0) / s.blend_speed_mps)
+            along, across = slope_acceleration(push[2], z[2])
+            rates[3] += push[0] / s.mass_kg + along
+            rates[4] += blend * (push[1] / s.mass_kg + across)
+        return rates
 
     def _advance(self, tau: float, delta_cmd: float) -> State:
         self._integrate(tau, delta_cmd, self._h, self.settings.substeps, None)

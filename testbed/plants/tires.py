@@ -99,3 +99,19 @@ def cornering_stiffness(
         tau=float(tau),
         steer_to_rad=float(steer_to_rad),
     )
+
+
+def fiala_force(slip: np.ndarray, stiffness: np.ndarray, peak: float) -> np.ndarray:
+    """The lateral force of an axle at slip angle ``slip`` (rad), N: Fiala's brush tire with cornering stiffness
+    ``stiffness`` (N/rad) and peak force ``peak`` = mu F_z (N); ``peak`` <= 0 is the linear tire -C alpha.
+
+    With z = tan(alpha) and z_s = 3 peak / C: F = -C z (1 - |z| / z_s + z^2 / (3 z_s^2)) for |z| < z_s, and
+    -peak sign(alpha) beyond (the whole contact patch slides). Vectorized over the arrays' shapes.
+    """
+    slip = np.asarray(slip, dtype=float)
+    if peak <= 0:
+        return -stiffness * slip
+    z = np.tan(slip)
+    zs = 3.0 * peak / np.maximum(stiffness, 1e-9)
+    a = np.minimum(np.abs(z) / zs, 1.0)
+    return np.where(a < 1.0, -stiffness * z * (1.0 - a + a * a / 3.0), -peak * np.sign(z))
