@@ -88,5 +88,18 @@ def test_cornering_stiffness_is_identified_and_checked_against_autodrives(report
     bicycle = json.loads(capsys.readouterr().out)
     assert bicycle["cornering_stiffness_npr"] == pytest.approx({"front": 22.48, "rear": 22.48}, rel=0.05)
     assert bicycle["checks"]["cornering"] is True and bicycle["cornering"]["samples"] > 300
-    assert cli.main(["calibrate", "--plant", "dynamic-bicycle", "--set", "front_stiffness_nprad=40", "--set", "rear_stiffness_nprad=40"]) == 0
+    assert (
+        cli.main(
+            [
+                "calibrate",
+                "--plant",
+                "dynamic-bicycle",
+                "--set",
+                "front_stiffness_nprad=40",
+                "--set",
+                "rear_stiffness_nprad=40",
+            ]
+        )
+        == 0
+    )
     assert "OUT" in capsys.readouterr().out.split("cornering stiffness")[1].splitlines()[1]

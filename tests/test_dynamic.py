@@ -58,6 +58,7 @@ def test_identification_recovers_a_known_dynamic_bicycle() -> None:
         rear_stiffness_nprad=8.0,
         rear_stiffness_per_mps=90.0,
         tire_mu=0.45,
+        substeps=5,
         speed_map_tau=(0.5, 1.0),
         speed_map_mps=(1.5, 3.0),
     )
@@ -100,3 +101,39 @@ def test_identification_without_vy_says_so_in_one_line() -> None:
     with pytest.raises(DataError, match="no vy column") as error:
         identify_dynamic_bicycle([old])
     assert "\n" not in str(error.value)
+
+
+def test_dynamic_nmpc_step_matches_slsqp_on_the_same_nlp(fast_car) -> None:
+    """One NLP (from a state on the limit skidpad, the reference a wider circle) solved by the SQP on OSQP to
+    convergence and by scipy's SLSQP over the same single-shooting inputs and bounds: the same optimum."""
+    from scipy.optimize import minimize
+
+    from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
+
+    car, _ = fast_car
+    settings = DynamicNMPCSettings(horizon=10, real_time=False, max_iterations=50, step_tolerance=1e-9)
+    controller = DynamicBicycleNMPC(car, settings)
+    x = np.array([0.0, 0.0, 0.0, 1.4, 0.3, 2.5, -0.05])
+    controller.reset(x, np.array([0.45, 0.3]))
+    t = np.arange(1, 11) / 30.0
+    radius, speed = 0.7, 1.5
+    heading = speed * t / radius
+    reference = np.column_stack([radius * np.sin(heading), radius * (1 - np.cos(heading)), heading, np.full(10, speed)])
+    plan = controller.step(x, reference)
+    assert not plan.fallback
+    s0 = np.array([0.0, 0.0, 0.0, 1.4, -0.05, 2.5])
+    planned = controller._inputs.copy()  # (v_cmd, delta): the plan in the NLP's own variables
+    controller.reset(x, np.array([0.45, 0.3]))  # u_-1 as it was when the step solved
+    ours = controller.objective(s0, planned, reference)
+    bounds = [(-controller.v_max, controller.v_max), (-settings.steer_max, settings.steer_max)] * 10
+    guess = np.tile([float(controller.speed_map.speed(0.45)), 0.3], 10)
+    result = minimize(
+        lambda u: controller.objective(s0, u.reshape(10, 2), reference),
+        guess,
+        method="SLSQP",
+        bounds=bounds,
+        options={"ftol": 1e-12, "maxiter": 500},
+    )
+    assert result.success
+    assert ours == pytest.approx(result.fun, rel=1e-3)
+    np.testing.assert_allclose(controller.objective(s0, result.x.reshape(10, 2), reference), result.fun)

@@ -33,6 +33,8 @@ from testbed.koopman.lifting.registry import describe_dictionaries, make_diction
 from testbed.outputs.figures import campaign_overview, prediction_figure
 from testbed.outputs.recording import recording
 from testbed.plants.calibration import calibrate_plant
+from testbed.plants.dynamic import DynamicBicycleSettings
+from testbed.plants.identify import identify_dynamic_bicycle
 from testbed.plants.kinematic import BicycleSettings, identify_bicycle
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile
@@ -229,7 +231,11 @@ def track_run(args: argparse.Namespace) -> int:
     if args.controller in MODEL_INPUTS and model is None:
         raise ConfigError(f"--controller {args.controller} needs --model MODEL.npz")
     reference = Trajectory.from_parquet(args.reference)
-    bicycle = identify_bicycle(load_dataset(*args.bicycle_data)) if args.bicycle_data else BicycleSettings()
+    data = load_dataset(*args.bicycle_data) if args.bicycle_data else None
+    bicycle = identify_bicycle(data) if data is not None else BicycleSettings()
+    car = None
+    if args.controller == "dynamic-bicycle":
+        car = identify_dynamic_bicycle(data)[0] if data is not None else DynamicBicycleSettings()
     out = Path(args.out)
     run_id = reference.run_id or Path(args.reference).stem
     name = f"{args.controller}-{run_id}"
@@ -246,7 +252,7 @@ def track_run(args: argparse.Namespace) -> int:
         if args.rrd
         else contextlib.nullcontext()
     ) as recorder:
-        closed = track(args.controller, model, bicycle, reference, recorder=recorder, **options)
+        closed = track(args.controller, model, bicycle, reference, recorder=recorder, car=car, **options)
     closed.to_parquet(out / f"{name}.parquet")
     metrics = closed.metrics()
     write_text_atomic(out / f"{name}.json", json.dumps(metrics))

@@ -214,8 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument(
         "--controller",
         required=True,
-        help=f"{', '.join(CONTROLLERS)}: an LMPC on --model's Koopman model (bilinear or linear inputs) or the "
-        "kinematic-bicycle NMPC",
+        help=f"{', '.join(CONTROLLERS)}: an LMPC on --model's Koopman model (bilinear or linear inputs), the "
+        "kinematic-bicycle NMPC or the dynamic-bicycle NMPC",
     )
     track.add_argument("--model", default=None, metavar="MODEL.npz", help="Koopman model (for the Koopman LMPCs)")
     track.add_argument("--reference", required=True, metavar="RUN.parquet", help="the run to follow")
@@ -224,7 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=None,
         metavar="DATA",
-        help="identify the bicycle's tau -> v map from these runs' straight runs (default: the table)",
+        help="identify the bicycle's tau -> v map from these runs' straight runs, and for dynamic-bicycle its tires "
+        "from their turning runs (default: the table; Nigel's figures with linear tires)",
     )
     track.add_argument("--rrd", action="store_true", help="also write a Rerun recording")
     track.add_argument("--seed", type=int, default=0, help="seed of the realism profile's draws (default 0)")

@@ -28,6 +28,9 @@ QUADRATURE_NODES = 4
 class Discretization:
     """The discrete bicycle map f over one period (module docstring), vectorized over leading axes.
 
+    ``n_states``, ``a_mask`` and ``b_mask`` (the structural nonzeros of A = df/ds and B = df/du) are what the
+    NMPC's sparse QP is laid out by.
+
     Args:
         bicycle: the model's parameters (wheelbase, speed lag; dt is the period of its control rate).
         quadrature_nodes: Gauss-Legendre nodes of the position quadrature, 1..10.
@@ -44,6 +47,11 @@ class Discretization:
         self.decay = math.exp(-dt / lag)
         self.area = lag * (1.0 - self.decay)
         self._speed_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    n_states = N_STATES
+    # rows x, y, theta, v; columns s or (v_cmd, delta)
+    a_mask = np.array([[1, 0, 1, 1], [0, 1, 1, 1], [0, 0, 1, 1], [0, 0, 0, 1]], dtype=bool)
+    b_mask = np.array([[1, 1], [1, 1], [1, 1], [1, 0]], dtype=bool)
 
     def _nodes(self, s: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
         v, vc = s[..., 3], u[..., 0]

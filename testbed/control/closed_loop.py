@@ -256,12 +256,23 @@ def run_closed_loop(
         PhysicsDivergenceError: the plant diverged (a controller that loses the car entirely).
     """
 
-    def decide(observation: Observation, window: np.ndarray) -> Plan:
+    exact = realism is None or realism.is_ideal
+    lateral = getattr(controller, "state_size", 5) == 7
+
+    def given(observation: Observation) -> np.ndarray:
+        """(x, y, theta, v, delta), and for a controller that takes them omega and v_y (the truth's v_y under
+        ``ideal``; NaN where no sensor measures it)."""
         seen = observation.seen
-        return controller.step(np.array([seen[0], seen[1], seen[2], seen[3], seen[5]]), window)
+        state = [seen[0], seen[1], seen[2], seen[3], seen[5]]
+        if lateral:
+            state += [seen[4], observation.truth.vy if exact else math.nan]
+        return np.array(state)
+
+    def decide(observation: Observation, window: np.ndarray) -> Plan:
+        return controller.step(given(observation), window)
 
     def start(observation: Observation, v0: float) -> None:
-        controller.reset(observation.seen[[0, 1, 2, 3, 5]], neutral_input(v0))
+        controller.reset(given(observation), neutral_input(v0))
 
     loop = _Drive(plant, followed(reference), realism, seed, start_offset, controller.horizon, controller.lookahead)
     return loop.run(controller.name, controller.describe(), start, decide, recorder)

@@ -61,9 +61,6 @@ from testbed.plants.kinematic import BicycleSettings
 
 SOLVED = "solved"
 """Status of a successful step (and OSQP's status text of a successful QP)."""
-# Structural nonzeros of A_k = df/ds and B_k = df/du (rows x, y, theta, v; columns s or (v_cmd, delta)).
-_A_MASK = np.array([[1, 0, 1, 1], [0, 1, 1, 1], [0, 0, 1, 1], [0, 0, 0, 1]], dtype=bool)
-_B_MASK = np.array([[1, 1], [1, 1], [1, 1], [1, 0]], dtype=bool)
 _ARMIJO = 1e-4
 _NEGLIGIBLE = 1e-8
 """A predicted decrease below this times (1 + J) is rounding: a failed line search then means converged."""
@@ -190,24 +187,26 @@ class BicycleNMPC:
         self.delay_steps = round(settings.delay_s / dt) if settings.compensate_delay else 0
         self.lookahead = h + self.delay_steps
         self.speed_map = bicycle.speed_map()
-        self._model = Discretization(bicycle, settings.quadrature_nodes)
-        self._q = np.asarray(settings.q, dtype=float)
+        self._model = self._make_model()
+        self._n = n_x = self._model.n_states
+        self._a_mask, self._b_mask = self._model.a_mask, self._model.b_mask
+        self._q = np.concatenate([np.asarray(settings.q, dtype=float), np.zeros(n_x - N_STATES)])
         self._rate = np.asarray(settings.r, dtype=float) / dt**2
         self.v_max = float(self.speed_map.speed(vehicle.THROTTLE_MAX))
         self._u_max = np.array([self.v_max, settings.steer_max])
-        n_s, n_u = N_STATES * h, N_INPUTS * h
+        n_s, n_u = n_x * h, N_INPUTS * h
         diff = sparse.eye(n_u) - sparse.eye(n_u, k=-N_INPUTS)
         self._p_uu = 2.0 * (diff.T @ sparse.diags(np.tile(self._rate, h)) @ diff).toarray()
         hessian = sparse.block_diag([sparse.diags(np.tile(2.0 * self._q, h)), sparse.csc_matrix(self._p_uu)])
         # constraint matrix: entries in the order of self._values, permuted once into CSC order
         rows, cols = [np.arange(n_s)], [np.arange(n_s)]
-        ai, aj = np.nonzero(_A_MASK)
-        bi, bj = np.nonzero(_B_MASK)
+        ai, aj = np.nonzero(self._a_mask)
+        bi, bj = np.nonzero(self._b_mask)
         for k in range(1, h):
-            rows.append(N_STATES * k + ai)
-            cols.append(N_STATES * (k - 1) + aj)
+            rows.append(n_x * k + ai)
+            cols.append(n_x * (k - 1) + aj)
         for k in range(h):
-            rows.append(N_STATES * k + bi)
+            rows.append(n_x * k + bi)
             cols.append(n_s + N_INPUTS * k + bj)
         rows.append(n_s + np.arange(n_u))
         cols.append(n_s + np.arange(n_u))
@@ -228,7 +227,29 @@ class BicycleNMPC:
             **settings.osqp_settings(),
         )
         self.sqp_iterations = 0
-        self.reset(np.zeros(5), np.zeros(N_INPUTS))
+        self.reset(np.zeros(self.state_size), np.zeros(N_INPUTS))
+
+    state_size = 5
+    """Entries of the state ``step`` takes: (x, y, theta, v, delta)."""
+
+    def _make_model(self) -> Any:
+        """The prediction model: ``step``, ``rollout``, ``linearize``, ``n_states`` and the Jacobians' masks."""
+        return Discretization(self.bicycle, self.settings.quadrature_nodes)
+
+    def _initial_state(self, x: np.ndarray) -> np.ndarray:
+        """The model state the plan starts from, given ``step``'s measured state."""
+        return x[:N_STATES].copy()
+
+    def objective(self, s0: np.ndarray, inputs: np.ndarray, reference: np.ndarray) -> float:
+        """The NLP's cost J of planning ``inputs`` (v_cmd, delta) ``(H, 2)`` from model state ``s0`` against
+        ``reference`` ``(H, 4)`` (steps 1..H), with the last applied input as u_-1 (module docstring)."""
+        states = self._model.rollout(np.asarray(s0, dtype=float), np.asarray(inputs, dtype=float))
+        return float(self._cost(states[1:], inputs, self._padded(np.asarray(reference, dtype=float))))
+
+    def _padded(self, reference: np.ndarray) -> np.ndarray:
+        """The reference (..., 4) widened to the model's states (zero weight on the extra ones)."""
+        extra = np.zeros((*reference.shape[:-1], self._n - N_STATES))
+        return np.concatenate([reference, extra], axis=-1)
 
     def describe(self) -> dict[str, Any]:
         """The settings and, under ``"bicycle"``, the model's, JSON-ready."""
@@ -247,8 +268,11 @@ class BicycleNMPC:
             InputError: wrong shapes or non-finite values.
         """
         x0, u0 = np.asarray(x0, dtype=float), np.asarray(u0, dtype=float)
-        if x0.shape != (5,) or u0.shape != (N_INPUTS,) or not (np.isfinite(x0).all() and np.isfinite(u0).all()):
-            raise InputError(f"BicycleNMPC.reset: x0 must be finite (5,) and u0 finite (2,), got {x0!r}, {u0!r}")
+        size = self.state_size
+        if x0.shape != (size,) or u0.shape != (N_INPUTS,) or not (np.isfinite(x0[:5]).all() and np.isfinite(u0).all()):
+            raise InputError(
+                f"{type(self).__name__}.reset: x0 must be finite ({size},) and u0 finite (2,), got {x0!r}, {u0!r}"
+            )
         command = np.array([float(self.speed_map.speed(u0[0])), u0[1]])
         self._u_prev = np.clip(command, -self._u_max, self._u_max)
         self._sent = collections.deque([self._u_prev.copy()] * self.delay_steps, maxlen=self.delay_steps or None)
@@ -258,7 +282,7 @@ class BicycleNMPC:
     def _restart(self, inputs: np.ndarray) -> None:
         """Warm start from ``inputs`` (H, 2) with zero duals."""
         self._inputs = inputs
-        self._dual = np.zeros((N_STATES + N_INPUTS) * self.horizon)
+        self._dual = np.zeros((self._n + N_INPUTS) * self.horizon)
 
     def step(self, x: np.ndarray, reference: np.ndarray) -> Plan:
         """Solve the NLP from the measured state and return the plan (or the fallback plan).
@@ -284,25 +308,25 @@ class BicycleNMPC:
         start = time.perf_counter()
         h = self.horizon
         x = np.asarray(x, dtype=float)
-        if x.shape != (5,) or np.shape(reference) != (self.lookahead, N_STATES):
+        if x.shape != (self.state_size,) or np.shape(reference) != (self.lookahead, N_STATES):
             raise InputError(
-                f"BicycleNMPC.step: x must have shape (5,) and reference ({self.lookahead}, 4), got {x.shape} and "
-                f"{np.shape(reference)}"
+                f"{type(self).__name__}.step: x must have shape ({self.state_size},) and reference "
+                f"({self.lookahead}, 4), got {x.shape} and {np.shape(reference)}"
             )
         ref = np.array(reference, dtype=float)[self.delay_steps :]
-        if not (np.isfinite(x).all() and np.isfinite(ref).all()):
-            raise InputError(f"BicycleNMPC.step: the state {x.tolist()} or the reference is not finite")
-        s0 = x[:N_STATES].copy()
+        if not (np.isfinite(x[:5]).all() and np.isfinite(ref).all()):
+            raise InputError(f"{type(self).__name__}.step: the state {x.tolist()} or the reference is not finite")
+        s0 = self._initial_state(x)
         for u in self._sent if self.delay_steps else ():  # the commands sent but not yet applied
             s0 = self._model.step(s0, u)
         turns = turns_between(s0[2], ref[0, 2])
         if turns:
             ref[:, 2] += turns * math.tau
-        n_s = N_STATES * h
+        n_s = self._n * h
         shifted = np.vstack([self._inputs[1:], self._inputs[-1:]])
-        dyn, box = self._dual[:n_s].reshape(h, N_STATES), self._dual[n_s:].reshape(h, N_INPUTS)
+        dyn, box = self._dual[:n_s].reshape(h, self._n), self._dual[n_s:].reshape(h, N_INPUTS)
         dual = np.concatenate([dyn[1:].ravel(), dyn[-1], box[1:].ravel(), box[-1]])
-        inputs, states, status, iterations = self._sqp(s0, shifted, dual, ref)
+        inputs, states, status, iterations = self._sqp(s0, shifted, dual, self._padded(ref))
         fallback = inputs is None
         if fallback:
             self.failures += 1
@@ -316,10 +340,11 @@ class BicycleNMPC:
             self._sent.append(inputs[0].copy())
         tau = np.clip(self.speed_map.throttle(inputs[:, 0]), -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
         applied = np.column_stack([tau, inputs[:, 1]])
+        self._planned = states
         return Plan(
             u=applied[0].copy(),
             inputs=applied,
-            states=states,
+            states=states[:, :N_STATES],
             status=status,
             iterations=iterations,
             solve_time_s=time.perf_counter() - start,
@@ -338,7 +363,7 @@ class BicycleNMPC:
         """SQP from the guess ``inputs``; (inputs (H, 2) or None on failure, states (H+1, 4), status, OSQP
         iterations). Iterates are rollouts (defects zero), so the merit is the cost itself."""
         settings, h = self.settings, self.horizon
-        n_s = N_STATES * h
+        n_s = self._n * h
         zeros = np.zeros(n_s + N_INPUTS * h)
         bound = np.tile(self._u_max, h)
         lower, upper = np.zeros(n_s + N_INPUTS * h), np.zeros(n_s + N_INPUTS * h)
@@ -349,8 +374,8 @@ class BicycleNMPC:
         for iteration in range(1 if settings.real_time else settings.max_iterations):
             self.sqp_iterations = iteration + 1
             _, a, b = self._model.linearize(states[:-1], inputs)
-            self._values[self._a_slots] = -a[1:, _A_MASK].ravel()
-            self._values[self._b_slots] = -b[:, _B_MASK].ravel()
+            self._values[self._a_slots] = -a[1:, self._a_mask].ravel()
+            self._values[self._b_slots] = -b[:, self._b_mask].ravel()
             grad_u = self._p_uu @ inputs.ravel()
             grad_u[:N_INPUTS] -= 2.0 * self._rate * self._u_prev
             grad = np.concatenate([(2.0 * self._q * (states[1:] - ref)).ravel(), grad_u])

@@ -2,7 +2,8 @@
 
 Controllers: ``koopman`` (the LMPC on a Koopman model with bilinear inputs: an LTV-MPC), ``koopman-linear``
 (the LMPC on the paper's linear-input model, eq. 18-19) and ``bicycle`` (the kinematic-bicycle NMPC on an
-identified ``BicycleSettings``). ``--controller-set`` pairs reach their settings dataclasses
+identified ``BicycleSettings``) and ``dynamic-bicycle`` (the NMPC on an identified dynamic bicycle,
+``testbed.control.dynamic_nmpc``). ``--controller-set`` pairs reach their settings dataclasses
 (``LMPCSettings``, ``NMPCSettings``): a plain ``KEY=VALUE`` sets the field on every controller of the run
 that has it, ``NAME.KEY=VALUE`` on controller ``NAME`` only; tuple fields take comma lists
 (``q=1e4,1e4,100,10``).
@@ -15,20 +16,27 @@ from typing import Any
 
 from testbed.config import from_mapping, settable_fields
 from testbed.control.closed_loop import ClosedLoopResult, PlanSink, run_closed_loop
+from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
 from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
 from testbed.control.plan import Controller
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
 from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import RealismProfile
 
-CONTROLLERS = ("koopman", "koopman-linear", "bicycle")
-"""Table 2's controllers: LMPC on the bilinear-input Koopman model, LMPC on the paper's linear-input one,
-and the kinematic-bicycle NMPC."""
-SETTINGS_TYPES: Mapping[str, type] = {"koopman": LMPCSettings, "koopman-linear": LMPCSettings, "bicycle": NMPCSettings}
+CONTROLLERS = ("koopman", "koopman-linear", "bicycle", "dynamic-bicycle")
+"""The controllers: LMPC on the bilinear-input Koopman model, LMPC on the paper's linear-input one (Table 2's),
+the kinematic-bicycle NMPC (the paper's baseline) and the dynamic-bicycle NMPC."""
+SETTINGS_TYPES: Mapping[str, type] = {
+    "koopman": LMPCSettings,
+    "koopman-linear": LMPCSettings,
+    "bicycle": NMPCSettings,
+    "dynamic-bicycle": DynamicNMPCSettings,
+}
 """The settings dataclass of each controller."""
 MODEL_INPUTS = {"koopman": "bilinear", "koopman-linear": "linear"}
 """The input lifting of the Koopman model each Koopman controller is meant for."""
@@ -81,10 +89,15 @@ def controller_settings(
 
 
 def make_controller(
-    name: str, model: KoopmanEDMDc | None, bicycle: BicycleSettings | None, settings: Any = None
+    name: str,
+    model: KoopmanEDMDc | None,
+    bicycle: BicycleSettings | None,
+    settings: Any = None,
+    car: DynamicBicycleSettings | None = None,
 ) -> Controller:
-    """The tracking controller ``name``: an LMPC on ``model`` (``koopman``, ``koopman-linear``) or the NMPC on
-    the identified ``bicycle`` (``bicycle``; the published table if None), with ``settings`` (defaults if None).
+    """The tracking controller ``name``: an LMPC on ``model`` (``koopman``, ``koopman-linear``), the NMPC on
+    the identified ``bicycle`` (``bicycle``; the published table if None) or on the identified dynamic bicycle
+    ``car`` (``dynamic-bicycle``; Nigel's figures with linear tires if None), with ``settings`` (defaults if None).
 
     Raises:
         ConfigError: unknown controller, a Koopman controller without a model, or settings of the wrong type.
@@ -95,6 +108,8 @@ def make_controller(
         raise ConfigError(f"controller {name}: settings must be {expected.__name__}, got {type(settings).__name__}")
     if name == "bicycle":
         return BicycleNMPC(bicycle, settings)
+    if name == "dynamic-bicycle":
+        return DynamicBicycleNMPC(car, settings)
     if model is None:
         raise ConfigError(f"--controller {name} needs --model MODEL.npz")
     return KoopmanLMPC(model, settings)
@@ -113,6 +128,7 @@ def track(
     seed: int = 0,
     start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
     recorder: PlanSink | None = None,
+    car: DynamicBicycleSettings | None = None,
 ) -> ClosedLoopResult:
     """Track ``reference`` with controller ``controller_name`` (``make_controller``) on the registered plant
     ``plant_name`` with ``plant_settings``, under ``realism`` seeded by ``seed``, starting ``start_offset`` off
@@ -123,7 +139,7 @@ def track(
         DataError: a reference at another sample period than the plant's.
         PhysicsDivergenceError: the plant diverged.
     """
-    controller = make_controller(controller_name, model, bicycle, settings)
+    controller = make_controller(controller_name, model, bicycle, settings, car)
     plant = make_plant(plant_name, plant_settings)
     return run_closed_loop(
         plant, controller, reference, realism=realism, seed=seed, start_offset=start_offset, recorder=recorder
