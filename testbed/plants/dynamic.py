@@ -3,9 +3,10 @@
 State at the centre of gravity: position, yaw theta, body velocities (v_x, v_y), yaw rate omega, and the
 steering angle delta (slew-limited exactly like the servo). With slip angles
 alpha_f = atan2(v_y + l_f omega, v_x) - delta and alpha_r = atan2(v_y - l_r omega, v_x), lateral tire
-forces F = fiala(alpha, C(v_x), mu F_z) per axle (the rear's mu scaled by ``rear_mu_ratio``) (``testbed.plants.tires.fiala_force``; linear, -C alpha,
-when ``tire_mu`` is 0), each axle's cornering stiffness C(v_x) = C_0 + C_1 |v_x| (MuJoCo's contact behaves like
-C_1 > 0, ``models/README.md``), static loads F_z,f = m g l_r / L and F_z,r = m g l_f / L, and the longitudinal
+forces F = fiala(alpha, C(v_x), mu F_z) per axle (``testbed.plants.tires.fiala_force``; the rear's mu
+scaled by ``rear_mu_ratio``; linear, -C alpha, when ``tire_mu`` is 0), each axle's cornering stiffness
+C(v_x) = C_0 + C_1 |v_x| (MuJoCo's contact behaves like C_1 > 0, ``models/README.md``), static loads
+F_z,f = m g l_r / L and F_z,r = m g l_f / L, and the longitudinal
 speed following the tau -> v map with a first-order lag:
 
     v_x' = (v_ss(tau) - v_x) / T_v + omega v_y
