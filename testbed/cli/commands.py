@@ -24,7 +24,7 @@ from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
-from testbed.files import write_text_atomic
+from testbed.files import json_ready, write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.evaluate import evaluate_models, example_predictions
 from testbed.koopman.lie.derive import derivation_report, derive
@@ -39,6 +39,7 @@ from testbed.plants.kinematic import BicycleSettings, identify_bicycle
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile
 from testbed.studies.fidelity.study import FidelitySettings, run_fidelity
+from testbed.studies.regime import RegimeConfig, run_regime
 from testbed.studies.reproduce import ReproduceSettings, reproduce
 
 
@@ -294,6 +295,25 @@ def reproduce_paper(args: argparse.Namespace) -> int:
             print(f"  {name:9s} {path}")
         if settings.rrd:
             print(f"  open a recording with: rerun {Path(args.out) / 'tracking' / 'koopman'}/<run_id>.seed0.rrd")
+    return 0
+
+
+def regime(args: argparse.Namespace) -> int:
+    if args.seeds < 1 or args.workers < 1:
+        raise ConfigError(f"--seeds and --workers must be >= 1, got {args.seeds} and {args.workers}")
+    config = RegimeConfig(
+        out=Path(args.out),
+        quick=args.quick,
+        realism=load_profile(args.realism),
+        seeds=args.seeds,
+        workers=args.workers,
+        record=not args.no_rrd,
+    )
+    report = run_regime(config, say=_say(args) or (lambda message: None))
+    if args.json:
+        print(json.dumps(json_ready(report["cells"])))
+    else:
+        print((Path(args.out) / "regime.md").read_text(), end="")
     return 0
 
 

@@ -259,6 +259,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
 
+    regime = command(
+        "regime",
+        commands.regime,
+        "the regime map: the fast car over speed x mu with the Koopman, kinematic and dynamic controllers",
+        REALISM,
+        _out("DIR", "output folder (default runs/regime)", default="runs/regime"),
+        JSON,
+    )
+    regime.add_argument("--quick", action="store_true", help="one cell per maneuver (the tests run it)")
+    regime.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    regime.add_argument(
+        "--seeds", type=int, default=1, help="seeds 0 .. N-1 of the realism draws per reference (default 1)"
+    )
+    regime.add_argument("--no-rrd", action="store_true", help="skip the recordings of the tracking runs")
+
     fidelity = command(
         "fidelity",
         commands.fidelity,

@@ -121,6 +121,7 @@ class ClosedLoopResult:
             "failed": failure is not None,
             "failure": failure,
             "max_pos_error_m": float(np.hypot(e[:, 0], e[:, 1]).max()) if len(e) else 0.0,
+            "max_theta_error_rad": float(np.abs(e[:, 2]).max()) if len(e) else 0.0,
             "solve_ms": {
                 "median": float(np.median(ms)),
                 "p95": float(np.percentile(ms, 95)),

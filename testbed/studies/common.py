@@ -77,11 +77,13 @@ def run_key(
     realism: RealismProfile | None = None,
     seed: int = 0,
     start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    plant_settings: dict[str, Any] | None = None,
 ) -> str:
-    """SHA-256 of a ``controller_key``, the plant's name and settings, the reference's samples and, where they
-    differ from the plain loop, the realism profile and seed and the start offset."""
+    """SHA-256 of a ``controller_key``, the plant's name and settings (``plant_settings`` over its preset), the
+    reference's samples and, where they differ from the plain loop, the realism profile and seed and the start
+    offset."""
     digest = hashlib.sha256()
-    settings = dataclasses.asdict(parse_settings(plant, {}))
+    settings = dataclasses.asdict(parse_settings(plant, dict(plant_settings or {})))
     how: list[Any] = [controller, plant, settings]
     if realism is not None and not realism.is_ideal:
         how += [realism.to_dict(), int(seed)]

@@ -27,6 +27,7 @@ from testbed.errors import InputError, PhysicsDivergenceError, SolverError, firs
 from testbed.files import write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.recording import recording
+from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import RealismProfile
@@ -48,6 +49,8 @@ class Job:
         start_offset: (forward, leftward, heading) start offset, [m, m, rad].
         path: the run's ``.parquet``. record: also write its ``.rrd``.
         key: what the result is computed from (module docstring).
+        plant, plant_settings: the registered plant driven and its settings over the preset.
+        car: the dynamic-bicycle NMPC's identified model (None for the others).
     """
 
     method: str
@@ -62,18 +65,40 @@ class Job:
     path: str
     record: bool
     key: str
+    plant: str = PLANT
+    plant_settings: dict[str, Any] = dataclasses.field(default_factory=dict)
+    car: DynamicBicycleSettings | None = None
 
 
-def method_key(controller: str, model: KoopmanEDMDc | None, bicycle: BicycleSettings, settings: Any) -> str:
+def method_key(
+    controller: str, model: KoopmanEDMDc | None, bicycle: BicycleSettings, settings: Any, car: Any = None
+) -> str:
     """``controller_key`` of the controller a method runs (``"replay"`` for the replay)."""
     if controller == "replay":
         return "replay"
-    return controller_key(make_controller(controller, model, bicycle, settings), model)
+    return controller_key(make_controller(controller, model, bicycle, settings, car), model)
 
 
-def job_key(controller_fingerprint: str, reference: Trajectory, realism: RealismProfile, seed: int, offset: Any) -> str:
+def job_key(
+    controller_fingerprint: str,
+    reference: Trajectory,
+    realism: RealismProfile,
+    seed: int,
+    offset: Any,
+    *,
+    plant: str = PLANT,
+    plant_settings: dict[str, Any] | None = None,
+) -> str:
     """The key of a job (module docstring)."""
-    return run_key(controller_fingerprint, reference, PLANT, realism=realism, seed=seed, start_offset=offset)
+    return run_key(
+        controller_fingerprint,
+        reference,
+        plant,
+        realism=realism,
+        seed=seed,
+        start_offset=offset,
+        plant_settings=plant_settings,
+    )
 
 
 def job_path(folder: Path, method: str, reference: Trajectory, seed: int) -> Path:
@@ -102,7 +127,8 @@ def run_job(job: Job) -> dict[str, Any]:
     try:
         with opened as recorder:
             if job.controller == "replay":
-                result = replay_reference(make_plant(PLANT), job.reference, recorder=recorder, **options)
+                plant = make_plant(job.plant, job.plant_settings)
+                result = replay_reference(plant, job.reference, recorder=recorder, **options)
             else:
                 result = track(
                     job.controller,
@@ -111,10 +137,15 @@ def run_job(job: Job) -> dict[str, Any]:
                     job.reference,
                     settings=job.settings,
                     recorder=recorder,
+                    plant_name=job.plant,
+                    plant_settings=job.plant_settings,
+                    car=job.car,
                     **options,
                 )
     except (PhysicsDivergenceError, InputError, SolverError) as error:  # a failed run, not a failed study
-        metrics = dict.fromkeys(("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m"), None)
+        metrics = dict.fromkeys(
+            ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "max_theta_error_rad"), None
+        )
         metrics |= {
             "steps": 0,
             "failures": 0,
@@ -168,7 +199,7 @@ def run_jobs(
         else:
             results[i] = found
     say(f"      {len(jobs)} tracking runs: {len(results)} reused, {len(todo)} to run on {workers} workers")
-    todo.sort(key=lambda i: -len(jobs[i].reference.t) * (3.0 if jobs[i].controller == "bicycle" else 1.0))
+    todo.sort(key=lambda i: -len(jobs[i].reference.t) * (3.0 if "bicycle" in jobs[i].controller else 1.0))
     if not todo:
         return [results[i] for i in range(len(jobs))]
     start, tenths = time.perf_counter(), 0

@@ -1,0 +1,257 @@
+"""The regime map: where in (speed, mu) each controller tracks the fast car, and where it loses it.
+
+``run_regime`` drives the built-in ``fast`` campaign (``nigel-fast`` over mu = 1.0, 0.6, 0.4, 0.2), and for each
+mu fits and identifies every controller's model on that mu's runs at the training speeds (0.3, 0.75, 1.25,
+1.75, 2.25 m/s): the Koopman model (``lie`` dictionary, bilinear inputs) for the LTV-MPC, the kinematic bicycle
+(tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``). It then tracks
+the held-out references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s; both steering
+amplitudes, counter-clockwise) that no training run shares, with each controller on the plant of their cell,
+under the realism profile and seeds asked for.
+
+A cell is (mu, speed, maneuver, controller). A run is *lost* when the car was ever more than ``LOST_M`` from the
+reference or its heading more than pi/2 off (a spin), when the plant diverged, or when most of its steps fell
+back to the previous plan; ``lost_fraction`` counts those, and the cell's ``pos_mse`` (x and y MSEs summed, m^2)
+and ``theta_mse`` average the runs that were not lost (None when every run was); ``pos_mse_ci95`` is the
+bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``). A reference whose own
+car slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip there.
+
+Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``runs/mu<mu>/<controller>/``
+(each tracking run's Parquet, metrics JSON and recording), ``regime.json``, ``regime.md`` and
+``regime_<controller>.png``. Everything is reused when its inputs did not change (``testbed.studies.tracking``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from testbed.data.dataset import Dataset, load_dataset
+from testbed.data.trajectory import Trajectory
+from testbed.driving.campaign import run_campaign
+from testbed.driving.spec import CampaignSpec, load_spec, parse_spec
+from testbed.files import json_ready, write_text_atomic
+from testbed.outputs.regime_map import regime_heatmap
+from testbed.plants.identify import identify_dynamic_bicycle
+from testbed.plants.kinematic import identify_bicycle
+from testbed.realism.profile import RealismProfile, load_profile
+from testbed.studies.common import fit_or_reuse
+from testbed.studies.regime_report import CONTROLLERS, summarize
+from testbed.studies.table2 import bootstrap_ci
+from testbed.studies.tracking import Job, job_key, job_path, method_key, run_jobs
+
+PLANT = "nigel-fast"
+"""The plant of the map."""
+SPEEDS = (0.5, 1.0, 1.5, 2.0)
+"""The map's speed levels, m/s: the held-out references' speeds."""
+MUS = (1.0, 0.6, 0.4, 0.2)
+"""The map's friction levels."""
+MANEUVERS = ("skidpad", "slalom")
+"""The maneuvers tracked in every cell."""
+LOST_M = 0.5
+"""A run ever this far from the reference lost the car, m."""
+SPIN_RAD = math.pi / 2
+"""A run whose heading was ever this far off the reference's spun."""
+SLIDING_RAD = 0.3
+"""A reference whose own sideslip exceeded this (rad) was driven past the grip of its plant."""
+QUICK_SPEC = {
+    "name": "fast-quick",
+    "root_seed": 2026,
+    "plant": PLANT,
+    "variants": {"mu": [0.4]},
+    "maneuvers": [
+        {"maneuver": "straight", "grid": {"tau": [0.2, 0.6, 1.0]}, "duration_s": 3},
+        {
+            "maneuver": "skidpad",
+            "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.3]},
+            "duration_s": 4,
+        },
+        {
+            "maneuver": "slalom",
+            "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.3]},
+            "params": {"frequency_radps": 2.0},
+            "duration_s": 4,
+        },
+    ],
+}
+"""``--quick``: one cell (mu = 0.4, 1.5 m/s) of each maneuver, trained at 1.25 and 1.75 m/s, 4 s runs."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RegimeConfig:
+    """What ``run_regime`` runs (module docstring).
+
+    Attributes:
+        out: the output folder. quick: the one-cell map (``QUICK_SPEC``). realism: the profile (``ideal`` if None).
+        seeds: tracking seeds per reference (under ``ideal`` a run does not depend on its seed: use 1).
+        workers: worker processes. record: write a recording of every tracking run.
+        controllers: the controllers compared (``CONTROLLERS``).
+    """
+
+    out: Path
+    quick: bool = False
+    realism: RealismProfile | None = None
+    seeds: int = 1
+    workers: int = 2
+    record: bool = True
+    controllers: tuple[str, ...] = CONTROLLERS
+
+    def spec(self) -> CampaignSpec:
+        return parse_spec(QUICK_SPEC) if self.quick else load_spec("fast")
+
+    def speeds(self) -> tuple[float, ...]:
+        return (1.5,) if self.quick else SPEEDS
+
+
+def _speed(run: Trajectory) -> float | None:
+    value = run.meta.get("params", {}).get("speed_mps")
+    return float(value) if isinstance(value, int | float) and value > 0 else None
+
+
+def _split(runs: Dataset, mu: float, speeds: tuple[float, ...]) -> tuple[Dataset, list[Trajectory]]:
+    """The training runs (not at a map speed) and the references of ``mu``."""
+    mine = [r for r in runs if r.meta.get("variant", {}).get("mu") == mu]
+    held = [r for r in mine if _speed(r) in speeds]
+    train = runs.select(run_ids=[r.run_id for r in mine if _speed(r) not in speeds])
+    references = [
+        r for r in held if r.meta.get("maneuver") in MANEUVERS and r.meta["params"].get("direction", "ccw") == "ccw"
+    ]
+    return train, sorted(references, key=lambda r: r.run_id)
+
+
+def _sideslip(run: Trajectory) -> float:
+    if run.vy is None:
+        return 0.0
+    return float(np.abs(np.arctan2(run.vy, np.maximum(np.abs(run.states[:, 3]), 0.05))).max())
+
+
+def lost(metrics: dict[str, Any]) -> bool:
+    """Whether a tracking run lost the car (module docstring)."""
+    if not metrics.get("steps") or metrics.get("max_pos_error_m") is None:
+        return True
+    mostly = metrics.get("failed") and "fell back" in str(metrics.get("failure"))
+    return bool(mostly or metrics["max_pos_error_m"] > LOST_M or metrics.get("max_theta_error_rad", 0.0) > SPIN_RAD)
+
+
+def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) the map (module docstring); returns what ``regime.json`` holds."""
+    start = time.perf_counter()
+    out = Path(config.out)
+    realism = config.realism or load_profile("ideal")
+    spec = config.spec()
+    say(f"[1/4] campaign {spec.name}: {len(spec.runs)} runs on {PLANT}")
+    run_campaign(spec, out / "campaign", workers=config.workers)
+    runs = load_dataset(out / "campaign")
+    mus = tuple(spec.variants.get("mu", [1.0]))
+    say("[2/4] fits per mu: Koopman (lie, bilinear), kinematic bicycle, dynamic bicycle")
+    jobs: list[Job] = []
+    cells: list[tuple[float, Trajectory, str]] = []
+    models: dict[str, Any] = {}
+    for mu in mus:
+        train, references = _split(runs, mu, config.speeds())
+        koopman = fit_or_reuse(out / "models" / f"koopman_mu{mu:g}.npz", "lie", "bilinear", train, 0)
+        bicycle = identify_bicycle(train)
+        car, fit = identify_dynamic_bicycle(train)
+        models[f"{mu:g}"] = {"dynamic_bicycle": dataclasses.asdict(car), "tire_fit": fit.to_dict()}
+        for controller in config.controllers:
+            model = koopman if controller.startswith("koopman") else None
+            fingerprint = method_key(controller, model, bicycle, None, car)
+            for reference in references:
+                for seed in range(config.seeds):
+                    plant_settings = {"mu": mu}
+                    folder = out / "runs" / f"mu{mu:g}"
+                    jobs.append(
+                        Job(
+                            method=controller,
+                            controller=controller,
+                            model_path=str(out / "models" / f"koopman_mu{mu:g}.npz") if model else None,
+                            bicycle=bicycle,
+                            settings=None,
+                            reference=reference,
+                            seed=seed,
+                            realism=realism,
+                            start_offset=(0.0, 0.0, 0.0),
+                            path=str(job_path(folder, controller, reference, seed)),
+                            record=config.record,
+                            key=job_key(
+                                fingerprint,
+                                reference,
+                                realism,
+                                seed,
+                                (0.0, 0.0, 0.0),
+                                plant=PLANT,
+                                plant_settings=plant_settings,
+                            ),
+                            plant=PLANT,
+                            plant_settings=plant_settings,
+                            car=car,
+                        )
+                    )
+                    cells.append((mu, reference, controller))
+    say(f"[3/4] tracking: {len(jobs)} runs ({len(config.controllers)} controllers, {config.seeds} seed(s))")
+    results = run_jobs(jobs, workers=config.workers, say=say)
+    say("[4/4] regime.json, regime.md, heatmaps")
+    table = _cells(cells, results)
+    report = {
+        "plant": PLANT,
+        "realism": realism.name,
+        "seeds": config.seeds,
+        "quick": config.quick,
+        "speeds_mps": list(config.speeds()),
+        "mus": list(mus),
+        "controllers": list(config.controllers),
+        "lost_m": LOST_M,
+        "models": models,
+        "cells": table,
+        "wall_s": time.perf_counter() - start,
+    }
+    write_text_atomic(out / "regime.json", json.dumps(json_ready(report), indent=1))
+    write_text_atomic(out / "regime.md", summarize(report))
+    for controller in config.controllers:
+        regime_heatmap(table, controller, out / f"regime_{controller}.png", speeds=config.speeds(), mus=mus)
+    say(f"done in {time.perf_counter() - start:.0f} s: {out / 'regime.md'}")
+    return report
+
+
+def _cells(cells: list[tuple[float, Trajectory, str]], results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (mu, speed, maneuver, controller) (module docstring)."""
+    groups: dict[tuple[float, float, str, str], list[tuple[Trajectory, dict[str, Any]]]] = {}
+    for (mu, reference, controller), metrics in zip(cells, results, strict=True):
+        key = (mu, _speed(reference) or 0.0, reference.meta["maneuver"], controller)
+        groups.setdefault(key, []).append((reference, metrics))
+    rows = []
+    for (mu, speed, maneuver, controller), members in sorted(groups.items()):
+        by_reference: dict[str, list[dict[str, Any]]] = {}
+        for reference, metrics in members:
+            by_reference.setdefault(reference.run_id, []).append(metrics)
+        grid = np.array(
+            [[math.nan if lost(m) else m["x_mse"] + m["y_mse"] for m in runs] for runs in by_reference.values()]
+        )
+        theta = [m["theta_mse"] for _, m in members if not lost(m)]
+        is_lost = [lost(m) for _, m in members]
+        interval = bootstrap_ci(grid)
+        rows.append(
+            {
+                "plant": PLANT,
+                "mu": mu,
+                "speed_mps": speed,
+                "maneuver": maneuver,
+                "controller": controller,
+                "pos_mse": float(np.nanmean(grid)) if np.isfinite(grid).any() else None,
+                "theta_mse": float(np.mean(theta)) if theta else None,
+                "pos_mse_ci95": list(interval) if interval else None,
+                "lost_fraction": float(np.mean(is_lost)),
+                "n_runs": len(members),
+                "references": sorted(by_reference),
+                "references_sliding": sum(_sideslip(r) > SLIDING_RAD for r in {id(r): r for r, _ in members}.values()),
+                "fallbacks": int(sum(m.get("failures") or 0 for _, m in members)),
+                "solve_ms_median": float(np.median([m["solve_ms"]["median"] for _, m in members])),
+            }
+        )
+    return rows

@@ -1,0 +1,131 @@
+"""``regime.md``: the regime map's summary, every sentence generated from the cells of ``regime.json``.
+
+The task, the trivial baseline and the spread are stated first; then, per maneuver, a table of (mu, speed)
+with each controller's position MSE (lost runs counted apart), and the answers to the paper's question: where
+the Koopman LTV-MPC beats the kinematic NMPC, where the dynamic NMPC is best, and where every controller loses
+the car.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+CONTROLLERS = ("koopman", "bicycle", "dynamic-bicycle")
+"""The map's controllers: the LTV-MPC on the Koopman model (``lie``, bilinear), the kinematic-bicycle NMPC (the
+paper's baseline) and the dynamic-bicycle NMPC."""
+LABELS = {"koopman": "Koopman LTV-MPC", "bicycle": "kinematic NMPC", "dynamic-bicycle": "dynamic NMPC"}
+
+
+def _fmt(cell: dict[str, Any] | None) -> str:
+    if cell is None:
+        return "-"
+    if cell["pos_mse"] is None:
+        return f"lost {cell['n_runs']}/{cell['n_runs']}"
+    text = f"{cell['pos_mse']:.2e}"
+    lost = round(cell["lost_fraction"] * cell["n_runs"])
+    return text + (f" (lost {lost}/{cell['n_runs']})" if lost else "")
+
+
+def _ok(cell: dict[str, Any] | None) -> bool:
+    return cell is not None and cell["pos_mse"] is not None and cell["lost_fraction"] == 0
+
+
+def summarize(report: dict[str, Any]) -> str:
+    """The markdown summary of a regime report (module docstring)."""
+    cells = {(c["mu"], c["speed_mps"], c["maneuver"], c["controller"]): c for c in report["cells"]}
+    controllers = report["controllers"]
+    mus, speeds = report["mus"], report["speeds_mps"]
+    maneuvers = sorted({c["maneuver"] for c in report["cells"]})
+    n_refs = {(c["mu"], c["speed_mps"], c["maneuver"]): len(c["references"]) for c in report["cells"]}
+    lines = [
+        f"# Regime map: {report['plant']} under `{report['realism']}`",
+        "",
+        "Task: track held-out runs of the fast car (skidpads and slaloms at the map's speeds, both steering "
+        "amplitudes, driven by the scripted driver on the same floor) from their first state, with each "
+        "controller's model fitted or identified on that floor's runs at other speeds. Score: position MSE "
+        "(m^2) of the runs that kept the car; a run is lost beyond "
+        f"{report['lost_m']} m or a heading error over 90 degrees (counted, never scored). "
+        f"{max(n_refs.values()) if n_refs else 0} reference(s) per cell x {report['seeds']} seed(s); "
+        "`pos_mse_ci95` in regime.json is the bootstrap interval over them. Trivial baselines: replaying the "
+        "reference's recorded inputs scores 0 under `ideal` (the plant is deterministic), holding still loses "
+        "every moving reference.",
+        "",
+    ]
+    for maneuver in maneuvers:
+        lines += [
+            f"## {maneuver}",
+            "",
+            "| mu | speed m/s | " + " | ".join(LABELS.get(c, c) for c in controllers) + " |",
+        ]
+        lines.append("|---|---|" + "---|" * len(controllers))
+        for mu in mus:
+            for speed in speeds:
+                row = [_fmt(cells.get((mu, speed, maneuver, c))) for c in controllers]
+                sliding = max(
+                    (
+                        cells[(mu, speed, maneuver, c)]["references_sliding"]
+                        for c in controllers
+                        if (mu, speed, maneuver, c) in cells
+                    ),
+                    default=0,
+                )
+                mark = " *" if sliding else ""
+                lines.append(f"| {mu:g} | {speed:g}{mark} | " + " | ".join(row) + " |")
+        lines += ["", "\\* a reference there slid beyond 0.3 rad of sideslip: its own car was past the grip.", ""]
+    lines += ["## Answers", ""]
+    lines += _answers(cells, mus, speeds, maneuvers, controllers)
+    return "\n".join(lines) + "\n"
+
+
+def _answers(cells: dict, mus: list, speeds: list, maneuvers: list, controllers: list) -> list[str]:
+    out = []
+    grid = [(mu, s, m) for m in maneuvers for mu in mus for s in speeds]
+
+    def where(test) -> str:
+        hits = [f"{m} mu={mu:g} {s:g} m/s" for mu, s, m in grid if test(mu, s, m)]
+        return ", ".join(hits) if hits else "nowhere"
+
+    def cell(mu, s, m, c):
+        return cells.get((mu, s, m, c))
+
+    def better(a: str, b: str):
+        def test(mu, s, m) -> bool:
+            x, y = cell(mu, s, m, a), cell(mu, s, m, b)
+            if not _ok(x):
+                return False
+            return not _ok(y) or x["pos_mse"] < y["pos_mse"]
+
+        return test
+
+    if "koopman" in controllers and "bicycle" in controllers:
+        out.append(
+            f"- The Koopman LTV-MPC beats the kinematic NMPC (keeps the car with a lower MSE, or keeps it where "
+            f"the NMPC loses it) at: {where(better('koopman', 'bicycle'))}."
+        )
+        out.append(f"- The kinematic NMPC beats the Koopman LTV-MPC at: {where(better('bicycle', 'koopman'))}.")
+    if "dynamic-bicycle" in controllers:
+
+        def best_dynamic(mu, s, m) -> bool:
+            d = cell(mu, s, m, "dynamic-bicycle")
+            if not _ok(d):
+                return False
+            others = [cell(mu, s, m, c) for c in controllers if c != "dynamic-bicycle"]
+            return all(not _ok(o) or d["pos_mse"] < o["pos_mse"] for o in others)
+
+        out.append(f"- The dynamic NMPC is the best of all at: {where(best_dynamic)}.")
+
+    def all_lost(mu, s, m) -> bool:
+        present = [cell(mu, s, m, c) for c in controllers if cell(mu, s, m, c) is not None]
+        return bool(present) and all(c["lost_fraction"] == 1 for c in present)
+
+    out.append(f"- Every controller loses the car at: {where(all_lost)}.")
+    if "bicycle" in controllers:
+        for m in maneuvers:
+            for mu in mus:
+                series = [cell(mu, s, m, "bicycle") for s in speeds]
+                values = [f"{c['pos_mse']:.1e}" if _ok(c) else "lost" for c in series if c is not None]
+                out.append(
+                    f"- Kinematic NMPC, {m}, mu={mu:g}, by speed {', '.join(f'{s:g}' for s in speeds)}: "
+                    f"{', '.join(values)}."
+                )
+    return out
