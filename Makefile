@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench koopman docs clean
+.PHONY: run test lint bench koopman docs regime clean
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
 BILINEAR := lie lie-paper lie-tower dubins
@@ -64,6 +64,13 @@ docs: koopman run
 	cp runs/fidelity/fidelity.png docs/fidelity.png
 	cp runs/fidelity/fidelity_closed_loop.png docs/fidelity_closed_loop.png
 	cp runs/fidelity/fidelity.md docs/fidelity.md
+	$(MAKE) regime
+
+## regime: the regime map of the fast car over speed x mu (testbed regime), copied into docs/
+regime: $(STAMP)
+	$(BIN)/testbed regime --out runs/regime
+	cp runs/regime/regime.md docs/regime.md
+	cp runs/regime/regime_*.png docs/
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

@@ -137,3 +137,20 @@ def test_dynamic_nmpc_step_matches_slsqp_on_the_same_nlp(fast_car) -> None:
     assert result.success
     assert ours == pytest.approx(result.fun, rel=1e-3)
     np.testing.assert_allclose(controller.objective(s0, result.x.reshape(10, 2), reference), result.fun)
+
+
+def test_without_a_measured_vy_the_dynamic_nmpc_uses_its_own_prediction(fast_car) -> None:
+    from testbed.control.dynamic_nmpc import DynamicBicycleNMPC
+
+    controller = DynamicBicycleNMPC(fast_car[0])
+    x = np.array([0.0, 0.0, 0.0, 1.5, 0.3, 2.0, -0.04])
+    controller.reset(x, np.array([0.5, 0.3]))
+    t = np.arange(1, 21) / 30.0
+    reference = np.column_stack([1.5 * t, np.zeros(20), np.zeros(20), np.full(20, 1.5)])
+    plan = controller.step(x, reference)
+    assert plan.states.shape == (21, 4), "the plan reports (x, y, theta, v) like every controller's"
+    unmeasured = x.copy()
+    unmeasured[6] = np.nan
+    predicted = controller._planned[1, 4]
+    assert controller._initial_state(unmeasured)[4] == predicted != 0.0
+    assert controller._initial_state(x)[4] == -0.04

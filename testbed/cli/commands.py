@@ -151,7 +151,14 @@ def fit(args: argparse.Namespace) -> int:
         except ValueError:
             raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
     train, test = load_dataset(*args.data).split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
-    model = KoopmanEDMDc(dictionary, ridge=ridge, seed=args.seed, inputs=args.inputs, raw_theta=not args.no_raw_theta)
+    model = KoopmanEDMDc(
+        dictionary,
+        ridge=ridge,
+        seed=args.seed,
+        inputs=args.inputs,
+        raw_theta=not args.no_raw_theta,
+        lateral=args.lateral,
+    )
     model.fit(train)
     model.save(out)
     result = {

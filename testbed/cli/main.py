@@ -173,6 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="drop the raw heading from the lift (cos and sin only; not with bilinear inputs)",
     )
+    fit.add_argument(
+        "--lateral",
+        action="store_true",
+        help="also lift the yaw rate and the lateral velocity (omega, vy, vy cos theta, vy sin theta): for the "
+        "fast car; needs runs with a vy column",
+    )
     fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
     fit.add_argument(
         "--test-fraction", type=float, default=0.2, help="share of runs (of throttle levels, by condition) held out"

@@ -224,9 +224,15 @@ class KoopmanLMPC:
         cols = np.repeat(np.arange(h * m), np.arange(1, h * m + 1))  # the full upper triangle, column-major
         self._triu = (np.concatenate([np.arange(j + 1) for j in range(h * m)]), cols)
         self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, h * m + 1))])
-        self.reset(np.zeros(5), np.zeros(m))
+        # a lateral model lifts (x, y, theta, v, delta, omega, vy): where vy is not measured (NaN) the controller
+        # uses the model's own one-step prediction of it from the previous step
+        self.state_size = int(getattr(model, "n_state", 5))
+        self._vy_feature = list(model.feature_names_).index("vy") if self.state_size == 7 else None
+        self._predicted_vy = 0.0
+        self.reset(np.zeros(self.state_size), np.zeros(m))
         if self.bilinear:
-            z0 = np.asarray(model.lift(np.array([_NOMINAL_STATE])), dtype=float)[0]
+            nominal = np.array([(*_NOMINAL_STATE, 0.0, 0.0)[: self.state_size]])
+            z0 = np.asarray(model.lift(nominal), dtype=float)[0]
             px = self._linearize(z0, np.tile(_NOMINAL_INPUT, h))[0]
         else:
             a, b = lm.a, lm.b
@@ -262,16 +268,19 @@ class KoopmanLMPC:
         """Forget the previous plan: plan to hold ``u0`` and use it as u_-1 of the first step's rate penalty.
 
         Args:
-            x0: the initial state (x, y, theta, v, delta), shape ``(5,)`` (checked, otherwise unused).
+            x0: the initial state (x, y, theta, v, delta), shape ``(5,)``, and for a lateral model omega and vy
+                after it, shape ``(7,)`` (checked, otherwise unused; vy may be NaN: not measured).
             u0: the input held before the first step (tau, delta_cmd), shape ``(2,)``, ``[-, rad]``.
 
         Raises:
             InputError: wrong shapes or non-finite values.
         """
         x0, u0 = np.asarray(x0, dtype=float), np.asarray(u0, dtype=float)
-        if x0.shape != (5,) or u0.shape != (N_INPUTS,) or not (np.isfinite(x0).all() and np.isfinite(u0).all()):
-            raise InputError(f"KoopmanLMPC.reset: x0 must be finite (5,) and u0 finite (2,), got {x0!r}, {u0!r}")
+        size = self.state_size
+        if x0.shape != (size,) or u0.shape != (N_INPUTS,) or not (np.isfinite(x0[:6]).all() and np.isfinite(u0).all()):
+            raise InputError(f"KoopmanLMPC.reset: x0 must be finite ({size},) and u0 finite (2,), got {x0!r}, {u0!r}")
         self._u_prev = u0.copy()
+        self._predicted_vy = 0.0
         self._sent = collections.deque([u0.copy()] * self.delay_steps, maxlen=self.delay_steps or None)
         self._plan = np.tile(u0, self.horizon)
         self._dual = np.zeros(self.horizon * N_INPUTS)
@@ -280,7 +289,8 @@ class KoopmanLMPC:
         """Solve eq. 19 from the measured state and return the plan (or the fallback plan).
 
         Args:
-            x: measured state (x, y, theta, v, delta), shape ``(5,)``, ``[m, m, rad (unwrapped), m/s, rad]``.
+            x: measured state (x, y, theta, v, delta), shape ``(5,)``, ``[m, m, rad (unwrapped), m/s, rad]``;
+                for a lateral model (``state_size`` 7) omega and vy after it, vy NaN where it is not measured.
             reference: (x, y, theta, v) at steps 1 .. H + ``delay_steps`` (``lookahead`` rows), shape
                 ``(lookahead, 4)``, theta unwrapped; not modified. With delay compensation the plan starts
                 ``delay_steps`` ahead and follows the last H rows.
@@ -294,12 +304,14 @@ class KoopmanLMPC:
         """
         start = time.perf_counter()
         plan = self._plan.take(self._shift)
-        x = np.asarray(x, dtype=float)
-        if x.shape != (5,) or np.shape(reference) != (self.lookahead, N_REFERENCE):
+        x = np.array(x, dtype=float)
+        if x.shape != (self.state_size,) or np.shape(reference) != (self.lookahead, N_REFERENCE):
             raise InputError(
-                f"KoopmanLMPC.step: x must have shape (5,) and reference ({self.lookahead}, 4), got {x.shape} and "
-                f"{np.shape(reference)}"
+                f"KoopmanLMPC.step: x must have shape ({self.state_size},) and reference ({self.lookahead}, 4), got "
+                f"{x.shape} and {np.shape(reference)}"
             )
+        if self._vy_feature is not None and not math.isfinite(x[6]):
+            x[6] = self._predicted_vy
         ref = np.asarray(reference, dtype=float)[self.delay_steps :]
         pose = anchor(self.settings.frame, x, ref)
         if pose is not None:
@@ -323,6 +335,8 @@ class KoopmanLMPC:
         else:  # OSQP meets the bounds to its tolerance; the plan meets them exactly
             plan, self._dual = np.minimum(np.maximum(primal, self._bounds[0]), self._bounds[1]), dual
         self._plan, self._u_prev = plan, plan[:N_INPUTS]
+        if self._vy_feature is not None:
+            self._predicted_vy = float(self._m.step(self._ahead(self._lift(x)), plan[:N_INPUTS])[self._vy_feature])
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
         outputs = (s_aff + s_u @ plan).reshape(self.horizon + 1, self._m.n_out)
@@ -365,8 +379,10 @@ class KoopmanLMPC:
         """(P values or None if constant, g, s_aff, s_u): predicted outputs = s_aff + s_u U, ``(n_out (H + 1),)``;
         ``x`` and the H reference rows ``ref`` already in the planning frame."""
         h, lm = self.horizon, self._m
-        if x.shape != (5,) or ref.shape != (h, N_REFERENCE):
-            raise InputError(f"KoopmanLMPC.step: x must have shape (5,) and reference rows (H, 4), got {ref.shape}")
+        if x.shape != (self.state_size,) or ref.shape != (h, N_REFERENCE):
+            raise InputError(
+                f"KoopmanLMPC.step: x must have shape ({self.state_size},) and reference rows (H, 4), got {ref.shape}"
+            )
         z0 = self._ahead(self._lift(x))
         turns = turns_between(x[2], ref[0, 2])
         if turns:

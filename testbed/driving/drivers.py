@@ -53,10 +53,21 @@ class SpeedHold:
     """A throttle foot holding ``target_mps``: tau = kp e + ki integral(e), e = target(t) - v, clipped to the
     throttle range with the integral held while clipped (no wind-up); kp = ``gain`` / target,
     ki = ``gain`` / (target ``time_s``) in throttle per m/s: a step of the target's size asks for ``gain``.
-    The target rises from 0 at ``accel_mps2`` (a driver who floors it on ice spins the wheels and the car)."""
+    The target rises from 0 at ``accel_mps2`` (a driver who floors it on ice spins the wheels and the car). With
+    ``noise`` > 0 the foot wavers: band-limited noise (first-order low-pass of white noise, corner ``noise_hz``,
+    standard deviation ``noise``) is added to the throttle, drawn from ``rng``."""
 
     def __init__(
-        self, target_mps: float, period: float, *, gain: float = 0.5, time_s: float = 0.25, accel_mps2: float = 1.0
+        self,
+        target_mps: float,
+        period: float,
+        *,
+        gain: float = 0.5,
+        time_s: float = 0.25,
+        accel_mps2: float = 1.0,
+        noise: float = 0.0,
+        noise_hz: float = 1.0,
+        rng: np.random.Generator | None = None,
     ) -> None:
         self.target = float(target_mps)
         self._period = period
@@ -65,12 +76,18 @@ class SpeedHold:
         self._ramp = accel_mps2 * period
         self._now = 0.0
         self._integral = 0.0
+        self._noise, self._wobble, self._rng = noise, 0.0, rng or np.random.default_rng(0)
+        self._decay = math.exp(-math.tau * noise_hz * period)
 
     def throttle(self, v: float) -> float:
         self._now = min(self.target, self._now + self._ramp)
         error = self._now - v
         integral = self._integral + self._ki * error * self._period
         tau = self._kp * error + integral
+        if self._noise:
+            a = self._decay
+            self._wobble = a * self._wobble + math.sqrt(1 - a * a) * self._noise * self._rng.standard_normal()
+            tau += self._wobble
         limit = vehicle.THROTTLE_MAX
         if -limit < tau < limit:
             self._integral = integral

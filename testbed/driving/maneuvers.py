@@ -5,7 +5,9 @@ A maneuver is a frozen, validated parameter set; ``driver(seed, control_period)`
 control step k from the state at its start. Open-loop maneuvers ignore the state; the eight's and the lane
 change's drivers follow a track with human-like imperfections. At speed (the fast car), ``speed_mps`` > 0
 replaces the constant throttle ``tau`` by a driver's foot holding that speed (``SpeedHold``) on the skidpad,
-the slalom, the eight and the lane change; 0 keeps ``tau`` (and the run's parameters as they were written
+the slalom, the eight and the lane change, its throttle wavering by ``foot_noise`` (a human foot is no cruise
+control, and a model fitted on a cruise control's data cannot tell the throttle's effect from the speed's);
+0 keeps ``tau`` (and the run's parameters as they were written
 before speeds existed). Turn direction: ``"ccw"`` turns left (delta > 0) first,
 ``"cw"`` right. ``MANEUVERS`` registers every maneuver by name; ``make_maneuver`` builds one from a
 mapping (CLI ``K=V`` pairs or a TOML table), refusing unknown keys and out-of-range values.
@@ -67,10 +69,11 @@ class Maneuver:
         raise NotImplementedError
 
     def to_dict(self) -> dict[str, Any]:
-        """Parameters, JSON-ready (``speed_mps`` only where it is set)."""
+        """Parameters, JSON-ready (``speed_mps`` and ``foot_noise`` only where they are set)."""
         values = dataclasses.asdict(self)
-        if not values.get("speed_mps", 1.0):
-            del values["speed_mps"]
+        for quiet in ("speed_mps", "foot_noise"):
+            if not values.get(quiet, 1.0):
+                del values[quiet]
         return values
 
     def _speed(self) -> float:
@@ -79,10 +82,14 @@ class Maneuver:
         held = getattr(self, "speed_mps", 0.0)
         return held if held > 0 else max(float(vehicle.SpeedMap().speed(abs(self.tau))), 1e-3)
 
-    def _foot(self, period: float) -> SpeedHold | None:
-        """The speed-holding foot of a run at ``speed_mps``, or None at constant throttle."""
+    def _foot(self, period: float, seed: int = 0) -> SpeedHold | None:
+        """The speed-holding foot of a run at ``speed_mps`` (wavering by ``foot_noise``, seeded), or None at
+        constant throttle."""
         held = getattr(self, "speed_mps", 0.0)
-        return SpeedHold(held, period) if held > 0 else None
+        if held <= 0:
+            return None
+        rng = np.random.default_rng([seed, 0xF007])
+        return SpeedHold(held, period, noise=getattr(self, "foot_noise", 0.0), rng=rng)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -106,12 +113,14 @@ class Skidpad(Maneuver):
     delta: float = 0.3142
     direction: str = "ccw"
     speed_mps: float = 0.0
+    foot_noise: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD)
         _check_direction(self.direction)
         _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
+        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
 
     def default_duration(self) -> float:
         """One full circle at the table speed plus 3 s to settle, at most 120 s."""
@@ -121,7 +130,7 @@ class Skidpad(Maneuver):
 
     def driver(self, seed: int, control_period: float) -> Driver:
         delta = _check_direction(self.direction) * self.delta
-        return OpenLoop(lambda t: (self.tau, delta), control_period, self._foot(control_period))
+        return OpenLoop(lambda t: (self.tau, delta), control_period, self._foot(control_period, seed))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -134,6 +143,7 @@ class Slalom(Maneuver):
     frequency_radps: float = 1.0
     lead_in_s: float = 0.0
     speed_mps: float = 0.0
+    foot_noise: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -142,6 +152,7 @@ class Slalom(Maneuver):
         _check_range("frequency_radps", self.frequency_radps, 0.0, 20.0, open_lo=True)
         _check_range("lead_in_s", self.lead_in_s, 0.0, 600.0)
         _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
+        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
 
     def default_duration(self) -> float:
         """Four periods after the lead-in."""
@@ -155,7 +166,7 @@ class Slalom(Maneuver):
                 return self.tau, 0.0
             return self.tau, amplitude * math.sin(math.pi / 2 + self.frequency_radps * (t - self.lead_in_s))
 
-        return OpenLoop(profile, control_period, self._foot(control_period))
+        return OpenLoop(profile, control_period, self._foot(control_period, seed))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -255,10 +266,12 @@ class Eight(Maneuver):
     noise_hz: float = 0.5
     gain_per_m: float = 5.0
     speed_mps: float = 0.0
+    foot_noise: float = 0.0
 
     def __post_init__(self) -> None:
         _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
         _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
+        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
         _check_direction(self.direction)
         _check_range("lobe_m", self.lobe_m, 0.3, 20.0)
         _check_range("laps", self.laps, 0.0, 100.0, open_lo=True)
@@ -292,7 +305,7 @@ def _path_driver(maneuver: Any, track: tracks.Track, seed: int, period: float) -
         reaction_s=maneuver.reaction_s,
         noise_rad=maneuver.noise_rad,
         noise_hz=maneuver.noise_hz,
-        speed=maneuver._foot(period),
+        speed=maneuver._foot(period, seed),
         preview=getattr(maneuver, "speed_mps", 0.0) > 0,  # a driver at speed looks ahead
     )
 
@@ -309,6 +322,7 @@ class LaneChange(Maneuver):
     tau: float = 0.6
     direction: str = "ccw"
     speed_mps: float = 0.0
+    foot_noise: float = 0.0
     scale: float = tracks.NIGEL_SCALE
     run_out_m: float = 1.0
     reaction_s: float = 0.15
@@ -320,6 +334,7 @@ class LaneChange(Maneuver):
         _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
         _check_direction(self.direction)
         _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
+        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
         _check_range("scale", self.scale, 1.0, 100.0)
         _check_range("run_out_m", self.run_out_m, 0.0, 100.0)
         _check_range("reaction_s", self.reaction_s, 0.0, 2.0)

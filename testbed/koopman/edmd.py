@@ -35,6 +35,7 @@ from testbed.files import json_ready, write_atomic
 from testbed.koopman.inputs import INPUT_LIFTINGS, input_names, n_lifted_inputs
 from testbed.koopman.lifting.base import STATE_NAMES
 from testbed.koopman.lifting.heading import WithoutRawTheta
+from testbed.koopman.lifting.lateral import LATERAL_STATE_NAMES, WithLateral
 from testbed.koopman.lifting.registry import dictionary_from_dict
 from testbed.koopman.lstsq import Accumulator, CVResult, Layout, dictionary_name, rollout, solve
 from testbed.koopman.model_file import MODEL_FORMAT, read_model_file
@@ -42,9 +43,9 @@ from testbed.koopman.snapshots import (
     STATE_COLUMNS,
     RunLog,
     dictionary_sample,
-    lift_state,
     pieces,
     positive_int,
+    run_state,
     windows,
 )
 
@@ -71,6 +72,8 @@ class KoopmanEDMDc:
         raw_theta: keep the raw (unwrapped) heading in the lift; False drops it, so the heading enters only
             through the dictionary's cos(theta) and sin(theta) (which it must have), and theta and theta + 2 pi
             lift alike. C is then regressed (eq. 10).
+        lateral: also lift the yaw rate and the lateral velocity (``testbed.koopman.lifting.lateral``): the model
+            lifts states (x, y, theta, v, delta, omega, vy), shape ``(n, 7)``, and fits only on runs with ``vy``.
 
     Attributes (after ``fit`` or ``load``):
         A_: shape ``(N, N)``. B_: shape ``(N, 2)``. C_: shape ``(5, N)``.
@@ -97,6 +100,7 @@ class KoopmanEDMDc:
         dictionary_samples: int = 100_000,
         inputs: str = "linear",
         raw_theta: bool = True,
+        lateral: bool = False,
     ) -> None:
         for method in ("fit", "transform", "to_dict"):
             if not callable(getattr(dictionary, method, None)):
@@ -118,11 +122,14 @@ class KoopmanEDMDc:
             raise ConfigError(f"KoopmanEDMDc: inputs must be one of {', '.join(INPUT_LIFTINGS)}, got {inputs!r}")
         if not isinstance(raw_theta, bool):
             raise ConfigError(f"KoopmanEDMDc: raw_theta must be a bool, got {raw_theta!r}")
+        if not isinstance(lateral, bool):
+            raise ConfigError(f"KoopmanEDMDc: lateral must be a bool, got {lateral!r}")
         if not raw_theta and inputs == "bilinear":
             raise ConfigError("KoopmanEDMDc: raw_theta=False needs inputs 'linear' or 'generic' (phi needs theta)")
         self.dictionary = dictionary
         self.inputs = inputs
-        self.raw_theta = raw_theta
+        self.raw_theta, self.lateral = raw_theta, lateral
+        self.n_state = len(LATERAL_STATE_NAMES) if lateral else len(STATE_NAMES)
         self.ridge = ridge if ridge == "cv" else float(ridge)
         self.ridge_grid = tuple(sorted(grid))
         self.cv_folds, self.cv_horizon, self.cv_stride, self.cv_columns = cv_folds, cv_horizon, cv_stride, columns
@@ -159,14 +166,15 @@ class KoopmanEDMDc:
             runs = tuple(runs)
         sample, runs = dictionary_sample(runs, self.dictionary_samples)
         fitted = copy.deepcopy(self.dictionary).fit(sample)
-        dictionary = fitted if self.raw_theta else WithoutRawTheta(fitted)
+        dictionary = _lift_map(fitted, self.raw_theta, self.lateral)
         names = [str(name) for name in dictionary.feature_names]
-        lifted = np.asarray(dictionary.transform(sample[:64]), dtype=np.float64)
+        probe = np.pad(sample[:64], ((0, 0), (0, self.n_state - 5)))
+        lifted = np.asarray(dictionary.transform(probe), dtype=np.float64)
         n_features = int(dictionary.n_features)
-        if lifted.shape != (len(sample[:64]), n_features) or len(names) != n_features:
+        if lifted.shape != (len(probe), n_features) or len(names) != n_features:
             raise ConfigError(
                 f"KoopmanEDMDc: dictionary {dictionary_name(dictionary)!r}: transform gave shape {lifted.shape} for "
-                f"{len(sample[:64])} states, n_features is {n_features}, {len(names)} feature_names"
+                f"{len(probe)} states, n_features is {n_features}, {len(names)} feature_names"
             )
         selects = n_features >= 5 and np.allclose(lifted[:, :5], sample[:64], rtol=1e-12, atol=1e-12)
         layout = Layout(n_features, n_lifted_inputs(self.inputs, n_features), 0 if selects else 5)
@@ -176,7 +184,7 @@ class KoopmanEDMDc:
             ridge = cv.ridge
         else:
             total, ridge = Accumulator(dictionary, layout, self.chunk_size, self.inputs), self.ridge
-            for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs):
+            for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral):
                 total.add(piece)
             total.finish()
         if total.n == 0:
@@ -207,7 +215,7 @@ class KoopmanEDMDc:
         fold = np.empty(len(runs), dtype=int)
         fold[np.random.default_rng(self.seed).permutation(len(runs))] = np.arange(len(runs)) % n_folds
         folds = [Accumulator(dictionary, layout, self.chunk_size, self.inputs) for _ in range(n_folds)]
-        for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs):
+        for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral):
             folds[fold[piece.index]].add(piece)
         for accumulator in folds:
             accumulator.finish()
@@ -219,7 +227,7 @@ class KoopmanEDMDc:
         count = np.zeros(n_folds)
         columns = list(self.cv_columns)
         for index, run in enumerate(runs):
-            x, u = lift_state(run.states), np.asarray(run.inputs, dtype=np.float64)
+            x, u = run_state(run, self.lateral), np.asarray(run.inputs, dtype=np.float64)
             x0, uw, truth = windows(x, u, self.cv_horizon, self.cv_stride)
             if not len(x0):
                 continue
@@ -257,19 +265,19 @@ class KoopmanEDMDc:
 
     # ----------------------------------------------------------------------------------------- predict
     def lift(self, x: np.ndarray) -> np.ndarray:
-        """psi(x): states of shape ``(n, 5)`` to lifted states of shape ``(n, N)``."""
+        """psi(x): states of shape ``(n, 5)`` (``(n, 7)`` for a lateral model) to lifted states ``(n, N)``."""
         self._check_fitted("lift")
         x = np.asarray(x, dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != len(STATE_NAMES):
-            raise InputError(f"KoopmanEDMDc.lift: x must have shape (n, 5), got {x.shape}")
+        if x.ndim != 2 or x.shape[1] != self.n_state:
+            raise InputError(f"KoopmanEDMDc.lift: x must have shape (n, {self.n_state}), got {x.shape}")
         return np.asarray(self._lift_map.transform(x), dtype=np.float64)
 
     def lift_one(self, x: np.ndarray) -> np.ndarray:
         """psi(x) of one state, shape ``(5,)`` -> ``(N,)``: ``lift(x[None])[0]``, on the dictionary's
         one-state path (a controller lifts one measured state per step)."""
         self._check_fitted("lift_one")
-        if np.shape(x) != (len(STATE_NAMES),):
-            raise InputError(f"KoopmanEDMDc.lift_one: x must have shape (5,), got {np.shape(x)}")
+        if np.shape(x) != (self.n_state,):
+            raise InputError(f"KoopmanEDMDc.lift_one: x must have shape ({self.n_state},), got {np.shape(x)}")
         one = getattr(self._lift_map, "transform_one", None)  # a dictionary of our own kind has it
         if one is None:
             return self.lift(np.reshape(x, (1, -1)))[0]
@@ -286,8 +294,10 @@ class KoopmanEDMDc:
             Predicted states, shape ``(H + 1, 5)``; row 0 is C psi(x0).
         """
         x0, u = np.asarray(x0, dtype=np.float64), np.asarray(u, dtype=np.float64)
-        if x0.shape != (len(STATE_NAMES),) or u.ndim != 2:
-            raise InputError(f"KoopmanEDMDc.predict: x0 must have shape (5,) and u (H, 2), got {x0.shape}, {u.shape}")
+        if x0.shape != (self.n_state,) or u.ndim != 2:
+            raise InputError(
+                f"KoopmanEDMDc.predict: x0 must have shape ({self.n_state},) and u (H, 2), got {x0.shape}, {u.shape}"
+            )
         return self.predict_batch(x0[None], u[None])[0]
 
     def predict_batch(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -305,9 +315,10 @@ class KoopmanEDMDc:
         """
         self._check_fitted("predict")
         x0, u = np.asarray(x0, dtype=np.float64), np.asarray(u, dtype=np.float64)
-        if x0.ndim != 2 or x0.shape[1] != len(STATE_NAMES) or u.ndim != 3 or u.shape[::2] != (len(x0), 2):
+        if x0.ndim != 2 or x0.shape[1] != self.n_state or u.ndim != 3 or u.shape[::2] != (len(x0), 2):
             raise InputError(
-                f"KoopmanEDMDc.predict: x0 must have shape (W, 5) and u (W, H, 2), got {x0.shape}, {u.shape}"
+                f"KoopmanEDMDc.predict: x0 must have shape (W, {self.n_state}) and u (W, H, 2), got {x0.shape}, "
+                f"{u.shape}"
             )
         if not (np.isfinite(x0).all() and np.isfinite(u).all()):
             raise InputError("KoopmanEDMDc.predict: x0 and u must be finite")
@@ -332,6 +343,7 @@ class KoopmanEDMDc:
                 "dictionary": self.dictionary_.to_dict(),
                 "feature_names": self.feature_names_,
                 "state_names": list(STATE_NAMES),
+                **({"lift_state_names": list(LATERAL_STATE_NAMES)} if self.lateral else {}),
                 "input_names": list(input_names(self.inputs, self.feature_names_)),
                 "dt": self.dt_,
                 "normalization": {
@@ -354,6 +366,7 @@ class KoopmanEDMDc:
                     "dictionary_samples": self.dictionary_samples,
                     "inputs": self.inputs,
                     "raw_theta": self.raw_theta,
+                    **({"lateral": True} if self.lateral else {}),
                 },
             }
         )
@@ -395,8 +408,7 @@ class KoopmanEDMDc:
         except (ValueError, TypeError, KeyError, AttributeError) as error:
             raise DataError(f"{path}: meta 'dictionary' cannot be rebuilt ({first_line(error)})") from None
         settings = meta.get("settings") if isinstance(meta.get("settings"), dict) else {}
-        raw_theta = settings.get("raw_theta", True)
-        lift_map = dictionary if raw_theta is not False else WithoutRawTheta(dictionary)
+        lift_map = _lift_map(dictionary, settings.get("raw_theta", True) is not False, settings.get("lateral") is True)
         if lift_map.n_features != arrays["A"].shape[0]:
             raise DataError(f"{path}: the dictionary has {lift_map.n_features} features but A is {arrays['A'].shape}")
         known = (
@@ -410,6 +422,7 @@ class KoopmanEDMDc:
             "chunk_size",
             "inputs",
             "raw_theta",
+            "lateral",
         )
         try:
             model = cls(dictionary, **{"ridge": meta["ridge"], **{k: settings[k] for k in known if k in settings}})
@@ -426,3 +439,9 @@ class KoopmanEDMDc:
         except (KeyError, TypeError, ValueError) as error:
             raise DataError(f"{path}: meta 'fit_metrics.cv' is malformed ({first_line(error)})") from None
         return model
+
+
+def _lift_map(fitted: Any, raw_theta: bool, lateral: bool) -> Any:
+    """The lift of a fitted dictionary: without the raw heading, with the lateral motion, as the model asks."""
+    lift = fitted if raw_theta else WithoutRawTheta(fitted)
+    return WithLateral(lift) if lateral else lift

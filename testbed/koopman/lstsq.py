@@ -142,7 +142,7 @@ class Accumulator:
         rows[r:, n : n + m] = lift_inputs("generic", x, u, z[current]) if self.inputs == "generic" else u
         rows[r:, n + m : 2 * n + m] = z[following]
         if self.layout.n_state:
-            rows[r:, 2 * n + m :] = x[current]
+            rows[r:, 2 * n + m :] = x[current][:, : self.layout.n_state]
         self.r = _r_factor(rows)
         self.n += k
 

@@ -75,6 +75,24 @@ def lift_state(states: np.ndarray, *, state_columns: Sequence[int] = STATE_COLUM
     return states[..., list(state_columns)]
 
 
+def run_state(run: Trajectory, lateral: bool = False) -> np.ndarray:
+    """The state a model lifts from ``run``: ``lift_state`` of its states, and with ``lateral`` its yaw rate and
+    lateral velocity after them (``testbed.koopman.lifting.lateral.LATERAL_STATE_NAMES``), shape ``(n, 5 or 7)``.
+
+    Raises:
+        DataError: ``lateral`` and a run without a ``vy`` column (written before vy was logged).
+    """
+    x = lift_state(run.states)
+    if not lateral:
+        return x
+    if run.vy is None:
+        raise DataError(
+            f"run {run.run_id!r}: no vy column (written before vy was logged); a lateral model needs it: run the "
+            "campaign again"
+        )
+    return np.column_stack([x, run.states[:, 4], run.vy])
+
+
 def snapshot_pairs(
     runs: Iterable[Trajectory], *, state_columns: Sequence[int] = STATE_COLUMNS, chunk_size: int | None = None
 ) -> Iterator[SnapshotPairs]:
@@ -155,8 +173,10 @@ def pieces(
     state_columns: Sequence[int],
     seen: RunLog | None = None,
     inputs: str = "linear",
+    lateral: bool = False,
 ) -> Iterator[Piece]:
-    """Each run in pieces of at most ``chunk_size`` pairs (consecutive pieces share one state)."""
+    """Each run in pieces of at most ``chunk_size`` pairs (consecutive pieces share one state); with ``lateral``
+    the states are ``run_state``'s seven columns."""
     seen = seen if seen is not None else RunLog()
     for index, run in enumerate(runs):
         check_run(index, run)
@@ -168,7 +188,7 @@ def pieces(
             seen.dt = run.dt
         elif not abs(run.dt - seen.dt) <= _DT_RTOL * seen.dt:
             raise DataError(f"run {run_id!r}: sample period {run.dt:.6g} s, the first run's is {seen.dt:.6g} s")
-        x = lift_state(run.states, state_columns=state_columns)
+        x = run_state(run, True) if lateral else lift_state(run.states, state_columns=state_columns)
         u = np.asarray(run.inputs, dtype=np.float64)
         check_finite(run_id, x, u)
         seen.run_ids[run_id] = None

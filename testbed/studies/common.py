@@ -28,16 +28,19 @@ TRACKED = ("skidpad", "slalom", "eight")
 
 
 def fit_or_reuse(
-    path: Path, lifting: str, inputs: str, train: Dataset, seed: int, *, raw_theta: bool = True
+    path: Path, lifting: str, inputs: str, train: Dataset, seed: int, *, raw_theta: bool = True, lateral: bool = False
 ) -> KoopmanEDMDc:
     """The model at ``path`` if it has this dictionary, inputs and heading and was fit on exactly ``train``'s runs;
     else a new fit (ridge by cross-validation, ``seed``), saved to ``path``."""
     if path.exists():
         model = KoopmanEDMDc.load(path)
         same = model.meta()["dictionary"]["name"] == lifting and model.inputs == inputs
-        if same and model.raw_theta == raw_theta and sorted(model.train_runs_) == sorted(train.run_ids):
+        same = same and model.raw_theta == raw_theta and model.lateral == lateral
+        if same and sorted(model.train_runs_) == sorted(train.run_ids):
             return model
-    model = KoopmanEDMDc(make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs, raw_theta=raw_theta)
+    model = KoopmanEDMDc(
+        make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs, raw_theta=raw_theta, lateral=lateral
+    )
     model.fit(train)
     model.save(path)
     return model

@@ -2,8 +2,9 @@
 
 ``run_regime`` drives the built-in ``fast`` campaign (``nigel-fast`` over mu = 1.0, 0.6, 0.4, 0.2), and for each
 mu fits and identifies every controller's model on that mu's runs at the training speeds (0.3, 0.75, 1.25,
-1.75, 2.25 m/s): the Koopman model (``lie`` dictionary, bilinear inputs) for the LTV-MPC, the kinematic bicycle
-(tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``). It then tracks
+1.75, 2.25 m/s): two Koopman models for the LTV-MPC (the paper's ``lie`` dictionary with bilinear inputs, and the
+same with the lateral features of ``KoopmanEDMDc(lateral=True)``, planning in the car's frame), the kinematic
+bicycle (tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``). It then tracks
 the held-out references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s; both steering
 amplitudes, counter-clockwise) that no training run shares, with each controller on the plant of their cell,
 under the realism profile and seeds asked for.
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.control.registry import controller_settings
 from testbed.data.dataset import Dataset, load_dataset
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
@@ -54,6 +56,8 @@ MUS = (1.0, 0.6, 0.4, 0.2)
 """The map's friction levels."""
 MANEUVERS = ("skidpad", "slalom")
 """The maneuvers tracked in every cell."""
+KOOPMAN = {"koopman": (False, "world"), "koopman-lateral": (True, "car")}
+"""Each Koopman method's model (lateral or not) and the frame its LTV-MPC plans in."""
 LOST_M = 0.5
 """A run ever this far from the reference lost the car, m."""
 SPIN_RAD = math.pi / 2
@@ -70,12 +74,13 @@ QUICK_SPEC = {
         {
             "maneuver": "skidpad",
             "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.3]},
+            "params": {"foot_noise": 0.1},
             "duration_s": 4,
         },
         {
             "maneuver": "slalom",
             "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.3]},
-            "params": {"frequency_radps": 2.0},
+            "params": {"frequency_radps": 2.0, "foot_noise": 0.1},
             "duration_s": 4,
         },
     ],
@@ -149,35 +154,42 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
     run_campaign(spec, out / "campaign", workers=config.workers)
     runs = load_dataset(out / "campaign")
     mus = tuple(spec.variants.get("mu", [1.0]))
-    say("[2/4] fits per mu: Koopman (lie, bilinear), kinematic bicycle, dynamic bicycle")
+    say("[2/4] fits per mu: Koopman (lie, bilinear; and with the lateral features), kinematic and dynamic bicycle")
     jobs: list[Job] = []
     cells: list[tuple[float, Trajectory, str]] = []
     models: dict[str, Any] = {}
     for mu in mus:
         train, references = _split(runs, mu, config.speeds())
-        koopman = fit_or_reuse(out / "models" / f"koopman_mu{mu:g}.npz", "lie", "bilinear", train, 0)
+        koopman = {}
+        for method, (lateral, _) in KOOPMAN.items():
+            path = out / "models" / f"{method}_mu{mu:g}.npz"
+            koopman[method] = (path, fit_or_reuse(path, "lie", "bilinear", train, 0, lateral=lateral))
         bicycle = identify_bicycle(train)
         car, fit = identify_dynamic_bicycle(train)
         models[f"{mu:g}"] = {"dynamic_bicycle": dataclasses.asdict(car), "tire_fit": fit.to_dict()}
-        for controller in config.controllers:
-            model = koopman if controller.startswith("koopman") else None
-            fingerprint = method_key(controller, model, bicycle, None, car)
+        for method in config.controllers:
+            path, model = koopman.get(method, (None, None))
+            controller = "koopman" if model is not None else method
+            settings = controller_settings({}, [controller], realism=realism)[controller]  # delay-aware defaults
+            if model is not None:
+                settings = dataclasses.replace(settings, frame=KOOPMAN[method][1])
+            fingerprint = method_key(controller, model, bicycle, settings, car)
             for reference in references:
                 for seed in range(config.seeds):
                     plant_settings = {"mu": mu}
                     folder = out / "runs" / f"mu{mu:g}"
                     jobs.append(
                         Job(
-                            method=controller,
+                            method=method,
                             controller=controller,
-                            model_path=str(out / "models" / f"koopman_mu{mu:g}.npz") if model else None,
+                            model_path=str(path) if model is not None else None,
                             bicycle=bicycle,
-                            settings=None,
+                            settings=settings,
                             reference=reference,
                             seed=seed,
                             realism=realism,
                             start_offset=(0.0, 0.0, 0.0),
-                            path=str(job_path(folder, controller, reference, seed)),
+                            path=str(job_path(folder, method, reference, seed)),
                             record=config.record,
                             key=job_key(
                                 fingerprint,
@@ -193,7 +205,7 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
                             car=car,
                         )
                     )
-                    cells.append((mu, reference, controller))
+                    cells.append((mu, reference, method))
     say(f"[3/4] tracking: {len(jobs)} runs ({len(config.controllers)} controllers, {config.seeds} seed(s))")
     results = run_jobs(jobs, workers=config.workers, say=say)
     say("[4/4] regime.json, regime.md, heatmaps")

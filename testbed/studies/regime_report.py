@@ -10,10 +10,17 @@ from __future__ import annotations
 
 from typing import Any
 
-CONTROLLERS = ("koopman", "bicycle", "dynamic-bicycle")
-"""The map's controllers: the LTV-MPC on the Koopman model (``lie``, bilinear), the kinematic-bicycle NMPC (the
-paper's baseline) and the dynamic-bicycle NMPC."""
-LABELS = {"koopman": "Koopman LTV-MPC", "bicycle": "kinematic NMPC", "dynamic-bicycle": "dynamic NMPC"}
+CONTROLLERS = ("koopman", "koopman-lateral", "bicycle", "dynamic-bicycle")
+"""The map's controllers: the LTV-MPC on the paper's Koopman model (``lie``, bilinear inputs, planning in the
+world frame), the LTV-MPC on the Koopman model at speed (the same dictionary with the lateral features
+omega, vy, vy cos(theta), vy sin(theta), planning in the car's frame), the kinematic-bicycle NMPC (the paper's
+baseline) and the dynamic-bicycle NMPC."""
+LABELS = {
+    "koopman": "Koopman LTV-MPC",
+    "koopman-lateral": "Koopman LTV-MPC, lateral",
+    "bicycle": "kinematic NMPC",
+    "dynamic-bicycle": "dynamic NMPC",
+}
 
 
 def _fmt(cell: dict[str, Any] | None) -> str:

@@ -1,0 +1,67 @@
+"""The regime map: ``regime --quick`` writes its cells, summary and heatmaps from one run, resumes without
+tracking again, and counts a lost run as lost."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from testbed.cli import main as cli
+from testbed.studies.regime import LOST_M, lost
+
+KEYS = {
+    "plant",
+    "mu",
+    "speed_mps",
+    "maneuver",
+    "controller",
+    "pos_mse",
+    "theta_mse",
+    "pos_mse_ci95",
+    "lost_fraction",
+    "n_runs",
+}
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("regime") / "out"
+    assert cli.main(["regime", "--quick", "--no-rrd", "--out", str(out)]) == 0
+    return out
+
+
+def test_quick_regime_writes_every_cell_its_summary_and_a_heatmap_per_controller(quick: Path) -> None:
+    report = json.loads((quick / "regime.json").read_text())
+    cells = report["cells"]
+    assert {(c["maneuver"], c["controller"]) for c in cells} == {
+        (m, c) for m in ("skidpad", "slalom") for c in ("koopman", "koopman-lateral", "bicycle", "dynamic-bicycle")
+    }
+    for cell in cells:
+        assert KEYS <= set(cell) and cell["plant"] == "nigel-fast" and cell["mu"] == 0.4
+        assert cell["speed_mps"] == 1.5 and cell["n_runs"] == 1
+        assert (cell["pos_mse"] is None) == (cell["lost_fraction"] == 1.0)
+    summary = (quick / "regime.md").read_text()
+    assert "## Answers" in summary and "Every controller loses the car at:" in summary
+    for controller in ("koopman", "koopman-lateral", "bicycle", "dynamic-bicycle"):
+        assert (quick / f"regime_{controller}.png").stat().st_size > 5000
+    # the dynamic NMPC's identified tires are in the report
+    assert report["models"]["0.4"]["dynamic_bicycle"]["tire_mu"] == pytest.approx(0.4, rel=0.2)
+
+
+def test_quick_regime_resumes_without_tracking_again(quick: Path, capsys) -> None:
+    before = (quick / "regime.json").read_text()
+    assert cli.main(["regime", "--quick", "--no-rrd", "--out", str(quick)]) == 0
+    err = capsys.readouterr().err
+    assert "8 reused, 0 to run" in err
+    assert json.loads(before)["cells"] == json.loads((quick / "regime.json").read_text())["cells"]
+
+
+def test_a_run_far_off_or_spun_or_never_started_is_lost() -> None:
+    fine = {"steps": 240, "max_pos_error_m": 0.1, "max_theta_error_rad": 0.2, "failed": False, "failure": None}
+    assert not lost(fine)
+    assert lost(fine | {"max_pos_error_m": LOST_M + 0.01})
+    assert lost(fine | {"max_theta_error_rad": 1.6})
+    assert lost(fine | {"steps": 0, "max_pos_error_m": None})
+    assert lost(fine | {"failed": True, "failure": "200 of 240 steps fell back to the previous plan"})
