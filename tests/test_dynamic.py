@@ -154,3 +154,26 @@ def test_without_a_measured_vy_the_dynamic_nmpc_uses_its_own_prediction(fast_car
     predicted = controller._planned[1, 4]
     assert controller._initial_state(unmeasured)[4] == predicted != 0.0
     assert controller._initial_state(x)[4] == -0.04
+
+
+def test_track_cli_runs_the_dynamic_nmpc_identified_from_a_campaign(tmp_path, capsys) -> None:
+    import json
+
+    from testbed.cli import main as cli
+
+    spec = tmp_path / "fast.toml"
+    spec.write_text(
+        'name = "f"\nplant = "nigel-fast"\n[[maneuvers]]\nmaneuver = "straight"\ngrid = { tau = [0.3, 0.6] }\n'
+        'duration_s = 2\n[[maneuvers]]\nmaneuver = "skidpad"\n'
+        "grid = { speed_mps = [0.75, 1.0, 1.25], delta = [0.15, 0.3] }\nduration_s = 3\n"
+    )
+    assert cli.main(["campaign", str(spec), "--out", str(tmp_path / "data")]) == 0
+    reference = tmp_path / "data" / "data" / "skidpad_speed_mps1_delta0.3.parquet"
+    args = ["track", "--controller", "dynamic-bicycle", "--reference", str(reference), "--plant", "nigel-fast"]
+    args += ["--bicycle-data", str(tmp_path / "data"), "--out", str(tmp_path / "track"), "--json"]
+    capsys.readouterr()
+    assert cli.main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["controller"] == "dynamic-bicycle" and not result["failed"]
+    assert result["controller_settings"]["car"]["tire_mu"] == pytest.approx(0.4, rel=0.25)
+    assert result["x_mse"] + result["y_mse"] < 1e-3
