@@ -315,6 +315,7 @@ def regime(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         workers=args.workers,
         record=not args.no_rrd,
+        steer_rad=args.steer,
     )
     report = run_regime(config, say=_say(args) or (lambda message: None))
     if args.json:

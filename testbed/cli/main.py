@@ -279,6 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--seeds", type=int, default=1, help="seeds 0 .. N-1 of the realism draws per reference (default 1)"
     )
     regime.add_argument("--no-rrd", action="store_true", help="skip the recordings of the tracking runs")
+    regime.add_argument(
+        "--steer",
+        type=float,
+        default=0.15,
+        choices=(0.15, 0.3),
+        help="the references' steering amplitude, rad (default 0.15; 0.3 doubles the lateral demand)",
+    )
 
     fidelity = command(
         "fidelity",

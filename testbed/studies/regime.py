@@ -4,10 +4,16 @@
 mu fits and identifies every controller's model on that mu's runs at the training speeds (0.3, 0.75, 1.25,
 1.75, 2.25 m/s): two Koopman models for the LTV-MPC (the paper's ``lie`` dictionary with bilinear inputs, and the
 same with the lateral features of ``KoopmanEDMDc(lateral=True)``, planning in the car's frame), the kinematic
-bicycle (tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``). It then tracks
-the held-out references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s; both steering
-amplitudes, counter-clockwise) that no training run shares, with each controller on the plant of their cell,
-under the realism profile and seeds asked for.
+bicycle (tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``).
+
+Every controller's input-rate weights were chosen for Nigel at 0.27 m/s; the fast car's throttle is 11 times
+stronger. Before the map, each controller's weights are scaled by each factor of ``TUNE_SCALES`` and tried on
+*training* runs (skidpads and slaloms at ``TUNE_SPEEDS`` on ``TUNE_MUS``); the factor with the fewest lost runs,
+then the lowest MSE, is the controller's for the whole map (``regime.json`` ``tuning``). The map then tracks the
+held-out references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s) with steering
+amplitude ``steer_rad`` (0.15 rad: a lateral acceleration v^2 tan(delta) / L of 0.03 to 0.44 g over the
+speeds; ``--steer 0.3`` doubles it), both directions, that no training run shares, with each controller on the
+plant of their cell, under the realism profile and seeds asked for.
 
 A cell is (mu, speed, maneuver, controller). A run is *lost* when the car was ever more than ``LOST_M`` from the
 reference or its heading more than pi/2 off (a spin), when the plant diverged, or when most of its steps fell
@@ -62,6 +68,13 @@ LOST_M = 0.5
 """A run ever this far from the reference lost the car, m."""
 SPIN_RAD = math.pi / 2
 """A run whose heading was ever this far off the reference's spun."""
+TUNE_SPEEDS = (1.25, 1.75)
+"""The speeds of the runs the input-rate weights are tuned on: training speeds, never a map speed."""
+TUNE_MUS = (1.0, 0.4)
+"""The floors they are tuned on."""
+TUNE_SCALES = (1.0, 10.0, 100.0)
+"""The factors tried on each controller's input-rate weights (``NMPCSettings.r``, ``LMPCSettings.p``: chosen
+for Nigel at 0.27 m/s; the fast car's throttle is 11 times stronger)."""
 SLIDING_RAD = 0.3
 """A reference whose own sideslip exceeded this (rad) was driven past the grip of its plant."""
 QUICK_SPEC = {
@@ -73,14 +86,14 @@ QUICK_SPEC = {
         {"maneuver": "straight", "grid": {"tau": [0.2, 0.6, 1.0]}, "duration_s": 3},
         {
             "maneuver": "skidpad",
-            "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.3]},
-            "params": {"foot_noise": 0.1},
+            "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.15, 0.3]},
+            "params": {"foot_noise": 0.04},
             "duration_s": 4,
         },
         {
             "maneuver": "slalom",
-            "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.3]},
-            "params": {"frequency_radps": 2.0, "foot_noise": 0.1},
+            "grid": {"speed_mps": [1.25, 1.5, 1.75], "delta": [0.15, 0.3]},
+            "params": {"frequency_radps": 2.0, "foot_noise": 0.04},
             "duration_s": 4,
         },
     ],
@@ -97,6 +110,7 @@ class RegimeConfig:
         seeds: tracking seeds per reference (under ``ideal`` a run does not depend on its seed: use 1).
         workers: worker processes. record: write a recording of every tracking run.
         controllers: the controllers compared (``CONTROLLERS``).
+        steer_rad: the references' steering amplitude (the fast campaign has 0.15 and 0.3 rad).
     """
 
     out: Path
@@ -106,6 +120,7 @@ class RegimeConfig:
     workers: int = 2
     record: bool = True
     controllers: tuple[str, ...] = CONTROLLERS
+    steer_rad: float = 0.15
 
     def spec(self) -> CampaignSpec:
         return parse_spec(QUICK_SPEC) if self.quick else load_spec("fast")
@@ -113,21 +128,36 @@ class RegimeConfig:
     def speeds(self) -> tuple[float, ...]:
         return (1.5,) if self.quick else SPEEDS
 
+    def tune_speeds(self) -> tuple[float, ...]:
+        return (1.25,) if self.quick else TUNE_SPEEDS
+
+    def tune_scales(self) -> tuple[float, ...]:
+        return (1.0, 100.0) if self.quick else TUNE_SCALES
+
 
 def _speed(run: Trajectory) -> float | None:
     value = run.meta.get("params", {}).get("speed_mps")
     return float(value) if isinstance(value, int | float) and value > 0 else None
 
 
-def _split(runs: Dataset, mu: float, speeds: tuple[float, ...]) -> tuple[Dataset, list[Trajectory]]:
-    """The training runs (not at a map speed) and the references of ``mu``."""
-    mine = [r for r in runs if r.meta.get("variant", {}).get("mu") == mu]
-    held = [r for r in mine if _speed(r) in speeds]
-    train = runs.select(run_ids=[r.run_id for r in mine if _speed(r) not in speeds])
-    references = [
-        r for r in held if r.meta.get("maneuver") in MANEUVERS and r.meta["params"].get("direction", "ccw") == "ccw"
+def _training(runs: Dataset, mu: float, speeds: tuple[float, ...]) -> Dataset:
+    """The runs of ``mu`` that are not at a map speed (the straights included)."""
+    return runs.select(
+        run_ids=[r.run_id for r in runs if r.meta.get("variant", {}).get("mu") == mu and _speed(r) not in speeds]
+    )
+
+
+def _references(runs: Dataset, mu: float, speeds: tuple[float, ...], steer: float) -> list[Trajectory]:
+    """The skidpads and slaloms of ``mu`` at ``speeds`` with amplitude ``steer``, both directions."""
+    chosen = [
+        r
+        for r in runs
+        if r.meta.get("variant", {}).get("mu") == mu
+        and r.meta.get("maneuver") in MANEUVERS
+        and _speed(r) in speeds
+        and abs(float(r.meta["params"].get("delta", 0.0)) - steer) < 1e-9
     ]
-    return train, sorted(references, key=lambda r: r.run_id)
+    return sorted(chosen, key=lambda r: r.run_id)
 
 
 def _sideslip(run: Trajectory) -> float:
@@ -150,75 +180,63 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
     out = Path(config.out)
     realism = config.realism or load_profile("ideal")
     spec = config.spec()
-    say(f"[1/4] campaign {spec.name}: {len(spec.runs)} runs on {PLANT}")
+    say(f"[1/5] campaign {spec.name}: {len(spec.runs)} runs on {PLANT}")
     run_campaign(spec, out / "campaign", workers=config.workers)
     runs = load_dataset(out / "campaign")
     mus = tuple(spec.variants.get("mu", [1.0]))
-    say("[2/4] fits per mu: Koopman (lie, bilinear; and with the lateral features), kinematic and dynamic bicycle")
-    jobs: list[Job] = []
-    cells: list[tuple[float, Trajectory, str]] = []
+    say("[2/5] fits per mu: Koopman (lie, bilinear; and with the lateral features), kinematic and dynamic bicycle")
+    fitted: dict[float, dict[str, Any]] = {}
     models: dict[str, Any] = {}
     for mu in mus:
-        train, references = _split(runs, mu, config.speeds())
+        train = _training(runs, mu, config.speeds())
         koopman = {}
         for method, (lateral, _) in KOOPMAN.items():
             path = out / "models" / f"{method}_mu{mu:g}.npz"
             koopman[method] = (path, fit_or_reuse(path, "lie", "bilinear", train, 0, lateral=lateral))
         bicycle = identify_bicycle(train)
         car, fit = identify_dynamic_bicycle(train)
+        fitted[mu] = {"koopman": koopman, "bicycle": bicycle, "car": car}
         models[f"{mu:g}"] = {"dynamic_bicycle": dataclasses.asdict(car), "tire_fit": fit.to_dict()}
+    scales = config.tune_scales()
+    tune_mus = tuple(mu for mu in TUNE_MUS if mu in mus) or mus[:1]
+    validation = {mu: _references(runs, mu, config.tune_speeds(), config.steer_rad) for mu in tune_mus}
+    say(
+        f"[3/5] tuning the input-rate weights (x{', x'.join(f'{k:g}' for k in scales)}) on training runs at "
+        f"{', '.join(f'{v:g}' for v in config.tune_speeds())} m/s, mu {', '.join(f'{m:g}' for m in tune_mus)}"
+    )
+    tune_jobs, tune_cells = [], []
+    for mu, references in validation.items():
         for method in config.controllers:
-            path, model = koopman.get(method, (None, None))
-            controller = "koopman" if model is not None else method
-            settings = controller_settings({}, [controller], realism=realism)[controller]  # delay-aware defaults
-            if model is not None:
-                settings = dataclasses.replace(settings, frame=KOOPMAN[method][1])
-            fingerprint = method_key(controller, model, bicycle, settings, car)
-            for reference in references:
-                for seed in range(config.seeds):
-                    plant_settings = {"mu": mu}
-                    folder = out / "runs" / f"mu{mu:g}"
-                    jobs.append(
-                        Job(
-                            method=method,
-                            controller=controller,
-                            model_path=str(path) if model is not None else None,
-                            bicycle=bicycle,
-                            settings=settings,
-                            reference=reference,
-                            seed=seed,
-                            realism=realism,
-                            start_offset=(0.0, 0.0, 0.0),
-                            path=str(job_path(folder, method, reference, seed)),
-                            record=config.record,
-                            key=job_key(
-                                fingerprint,
-                                reference,
-                                realism,
-                                seed,
-                                (0.0, 0.0, 0.0),
-                                plant=PLANT,
-                                plant_settings=plant_settings,
-                            ),
-                            plant=PLANT,
-                            plant_settings=plant_settings,
-                            car=car,
-                        )
-                    )
-                    cells.append((mu, reference, method))
-    say(f"[3/4] tracking: {len(jobs)} runs ({len(config.controllers)} controllers, {config.seeds} seed(s))")
+            for scale in scales:
+                made = _jobs(config, realism, fitted[mu], mu, method, scale, references, out / "tune" / f"mu{mu:g}")
+                tune_jobs += made
+                tune_cells += [(method, scale)] * len(made)
+    tune_results = run_jobs(tune_jobs, workers=config.workers, say=say)
+    tuning = _tuning(config.controllers, scales, tune_cells, tune_results)
+    say("      chosen: " + ", ".join(f"{m} x{t['chosen_scale']:g}" for m, t in tuning.items()))
+    jobs, cells = [], []
+    for mu in mus:
+        references = _references(runs, mu, config.speeds(), config.steer_rad)
+        for method in config.controllers:
+            scale = tuning[method]["chosen_scale"]
+            made = _jobs(config, realism, fitted[mu], mu, method, scale, references, out / "runs" / f"mu{mu:g}")
+            jobs += made
+            cells += [(mu, job.reference, method) for job in made]
+    say(f"[4/5] tracking: {len(jobs)} runs ({len(config.controllers)} controllers, {config.seeds} seed(s))")
     results = run_jobs(jobs, workers=config.workers, say=say)
-    say("[4/4] regime.json, regime.md, heatmaps")
+    say("[5/5] regime.json, regime.md, heatmaps")
     table = _cells(cells, results)
     report = {
         "plant": PLANT,
         "realism": realism.name,
         "seeds": config.seeds,
         "quick": config.quick,
+        "steer_rad": config.steer_rad,
         "speeds_mps": list(config.speeds()),
         "mus": list(mus),
         "controllers": list(config.controllers),
         "lost_m": LOST_M,
+        "tuning": tuning,
         "models": models,
         "cells": table,
         "wall_s": time.perf_counter() - start,
@@ -229,6 +247,76 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
         regime_heatmap(table, controller, out / f"regime_{controller}.png", speeds=config.speeds(), mus=mus)
     say(f"done in {time.perf_counter() - start:.0f} s: {out / 'regime.md'}")
     return report
+
+
+def _jobs(
+    config: RegimeConfig,
+    realism: RealismProfile,
+    fitted: dict[str, Any],
+    mu: float,
+    method: str,
+    scale: float,
+    references: list[Trajectory],
+    folder: Path,
+) -> list[Job]:
+    """The tracking jobs of one method, its input-rate weights scaled by ``scale``, on ``references``."""
+    path, model = fitted["koopman"].get(method, (None, None))
+    controller = "koopman" if model is not None else method
+    settings = controller_settings({}, [controller], realism=realism)[controller]  # delay-aware defaults
+    if model is not None:
+        settings = dataclasses.replace(settings, frame=KOOPMAN[method][1], p=tuple(scale * w for w in settings.p))
+    else:
+        settings = dataclasses.replace(settings, r=tuple(scale * w for w in settings.r))
+    fingerprint = method_key(controller, model, fitted["bicycle"], settings, fitted["car"])
+    plant_settings = {"mu": mu}
+    name = method if scale == 1 else f"{method}@x{scale:g}"
+    jobs = []
+    for reference in references:
+        for seed in range(config.seeds):
+            key = job_key(
+                fingerprint, reference, realism, seed, (0.0, 0.0, 0.0), plant=PLANT, plant_settings=plant_settings
+            )
+            jobs.append(
+                Job(
+                    method=name,
+                    controller=controller,
+                    model_path=str(path) if model is not None else None,
+                    bicycle=fitted["bicycle"],
+                    settings=settings,
+                    reference=reference,
+                    seed=seed,
+                    realism=realism,
+                    start_offset=(0.0, 0.0, 0.0),
+                    path=str(job_path(folder, name, reference, seed)),
+                    record=config.record and folder.parent.name == "runs",
+                    key=key,
+                    plant=PLANT,
+                    plant_settings=plant_settings,
+                    car=fitted["car"],
+                )
+            )
+    return jobs
+
+
+def _tuning(
+    controllers: tuple[str, ...], scales: tuple[float, ...], cells: list[tuple[str, float]], results: list[dict]
+) -> dict[str, Any]:
+    """Per controller, each scale's lost runs and mean position MSE of the rest on the validation runs, and the
+    chosen scale: fewest lost, then lowest MSE."""
+    tuning: dict[str, Any] = {}
+    for method in controllers:
+        rows = {}
+        for scale in scales:
+            mine = [m for (c, k), m in zip(cells, results, strict=True) if c == method and k == scale]
+            kept = [m["x_mse"] + m["y_mse"] for m in mine if not lost(m)]
+            rows[f"{scale:g}"] = {
+                "lost": sum(lost(m) for m in mine),
+                "runs": len(mine),
+                "pos_mse": float(np.mean(kept)) if kept else None,
+            }
+        best = min(scales, key=lambda k: (rows[f"{k:g}"]["lost"], rows[f"{k:g}"]["pos_mse"] or math.inf))
+        tuning[method] = {"scales": rows, "chosen_scale": best}
+    return tuning
 
 
 def _cells(cells: list[tuple[float, Trajectory, str]], results: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -47,9 +47,12 @@ def summarize(report: dict[str, Any]) -> str:
     lines = [
         f"# Regime map: {report['plant']} under `{report['realism']}`",
         "",
-        "Task: track held-out runs of the fast car (skidpads and slaloms at the map's speeds, both steering "
-        "amplitudes, driven by the scripted driver on the same floor) from their first state, with each "
-        "controller's model fitted or identified on that floor's runs at other speeds. Score: position MSE "
+        "Task: track held-out runs of the fast car (skidpads and slaloms at the map's speeds, steering amplitude "
+        f"{report.get('steer_rad', 0.15):g} rad, both directions, driven by the scripted driver on the same floor) "
+        "from their first state, with each controller's model fitted or identified on that floor's runs at other "
+        "speeds, and its input-rate weights scaled by the factor that did best on training runs ("
+        + ", ".join(f"{LABELS.get(m, m)} x{t['chosen_scale']:g}" for m, t in report.get("tuning", {}).items())
+        + "). Score: position MSE "
         "(m^2) of the runs that kept the car; a run is lost beyond "
         f"{report['lost_m']} m or a heading error over 90 degrees (counted, never scored). "
         f"{max(n_refs.values()) if n_refs else 0} reference(s) per cell x {report['seeds']} seed(s); "
@@ -81,6 +84,22 @@ def summarize(report: dict[str, Any]) -> str:
         lines += ["", "\\* a reference there slid beyond 0.3 rad of sideslip: its own car was past the grip.", ""]
     lines += ["## Answers", ""]
     lines += _answers(cells, mus, speeds, maneuvers, controllers)
+    lines += ["", "## The dynamic bicycle identified on each floor", ""]
+    lines += [
+        "Fitted to that floor's training runs (`identify_dynamic_bicycle`): the Fiala tire's cornering stiffness "
+        "C = C_0 + C_1 |v_x| per axle, mu from the undriven front axle's force plateau, the fit's residual RMS.",
+        "",
+        "| mu (floor) | C_1 front N/rad per m/s | C_1 rear | C_0 front N/rad | C_0 rear | mu fitted | RMS front N | "
+        "RMS rear N | samples |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for mu, model in report.get("models", {}).items():
+        car, fit = model["dynamic_bicycle"], model["tire_fit"]
+        lines.append(
+            f"| {mu} | {car['front_stiffness_per_mps']:.0f} | {car['rear_stiffness_per_mps']:.0f} | "
+            f"{car['front_stiffness_nprad']:.1f} | {car['rear_stiffness_nprad']:.1f} | {car['tire_mu']:.3f} | "
+            f"{fit['rms_front_n']:.2f} | {fit['rms_rear_n']:.2f} | {fit['samples']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
