@@ -55,5 +55,5 @@ def regime_heatmap(
     if image is not None:
         fig.colorbar(image, ax=list(axes), label="position MSE, m^2")
     path = Path(path)
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi, bbox_inches="tight"))
     return path

@@ -123,12 +123,19 @@ def _answers(cells: dict, mus: list, speeds: list, maneuvers: list, controllers:
 
         return test
 
-    if "koopman" in controllers and "bicycle" in controllers:
+    for koopman in [c for c in controllers if c.startswith("koopman")] if "bicycle" in controllers else []:
+        label = LABELS.get(koopman, koopman)
         out.append(
-            f"- The Koopman LTV-MPC beats the kinematic NMPC (keeps the car with a lower MSE, or keeps it where "
-            f"the NMPC loses it) at: {where(better('koopman', 'bicycle'))}."
+            f"- The {label} beats the kinematic NMPC (keeps the car with a lower MSE, or keeps it where the NMPC "
+            f"loses it) at: {where(better(koopman, 'bicycle'))}."
         )
-        out.append(f"- The kinematic NMPC beats the Koopman LTV-MPC at: {where(better('bicycle', 'koopman'))}.")
+        out.append(f"- The kinematic NMPC beats the {label} at: {where(better('bicycle', koopman))}.")
+    if {"koopman", "koopman-lateral"} <= set(controllers):
+        out.append(
+            "- The lateral Koopman model beats the paper's Koopman model at: "
+            f"{where(better('koopman-lateral', 'koopman'))}; the paper's beats it at: "
+            f"{where(better('koopman', 'koopman-lateral'))}."
+        )
     if "dynamic-bicycle" in controllers:
 
         def best_dynamic(mu, s, m) -> bool:
