@@ -50,7 +50,8 @@ def regime_heatmap(
         ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
         ax.set_yticks(range(len(mus)), [f"{m:g}" for m in mus])
         ax.set_xlabel("speed, m/s")
-        ax.set_ylabel("mu")
+        if ax is axes[0]:
+            ax.set_ylabel("mu")
         ax.set_title(f"{controller}: {maneuver}")
     if image is not None:
         fig.colorbar(image, ax=list(axes), label="position MSE, m^2")
