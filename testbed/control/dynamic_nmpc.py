@@ -38,10 +38,7 @@ _EPS = 1e-6
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class DynamicNMPCSettings(NMPCSettings):
     """``NMPCSettings`` with the dynamic model's integration; by default one SQP iteration per step (real-time
-    iteration) on one RK4 step per period. Measured on nigel-fast at mu = 0.4, tracking the held-out slalom at
-    1.5 m/s, delta 0.3: this tracks it (position MSE 4.6e-4 m^2, no fallback, 4.7 s for 8 s); two RK4 substeps
-    per period make OSQP report "maximum iterations reached" or "solved inaccurate" in 10 of 240 steps and lose
-    the car, and SQP to convergence takes 3x the time with 6 fallbacks.
+    iteration) on one RK4 step per period (why: ``docs/notes.md``).
 
     Attributes:
         model_substeps: RK4 steps per control period of the prediction model.

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -78,9 +79,10 @@ def figure_eight(
         n: number of polyline points.
     """
     u = 1.5 * math.pi + np.arange(n) * (math.tau / n)
-    den = 1.0 + np.sin(u) ** 2
-    x = lobe_m * np.cos(u) / den
-    y = lobe_m * np.sin(u) * np.cos(u) / den
+    sin_u, cos_u = _libm(math.sin, u), _libm(math.cos, u)
+    den = 1.0 + sin_u**2
+    x = lobe_m * cos_u / den
+    y = lobe_m * sin_u * cos_u / den
     # heading of the lemniscate at u = 3 pi / 2 is -pi / 4; rotate so it matches the start heading
     x0, y0, theta0 = start
     rotation = theta0 + math.pi / 4
@@ -93,12 +95,19 @@ def figure_eight(
     return _track_from_points(xy)
 
 
+def _libm(function: Any, *arrays: np.ndarray) -> np.ndarray:
+    """``function`` (of ``math``) element by element: the C library's result, the same on every x86-64 machine,
+    where numpy's vectorized sin, cos and arctan2 take CPU-specific SIMD paths (SVML on AVX-512) whose last bits
+    differ, and a campaign would then not be bit-identical across machines."""
+    return np.array([function(*values) for values in zip(*(a.tolist() for a in arrays), strict=True)])
+
+
 def _track_from_points(xy: np.ndarray) -> Track:
     forward = np.roll(xy, -1, axis=0) - xy
-    seg = np.hypot(forward[:, 0], forward[:, 1])
+    seg = _libm(math.hypot, forward[:, 0], forward[:, 1])
     s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
     central = np.roll(xy, -1, axis=0) - np.roll(xy, 1, axis=0)
-    heading = np.unwrap(np.arctan2(central[:, 1], central[:, 0]))
+    heading = np.unwrap(_libm(math.atan2, central[:, 1], central[:, 0]))
     # curvature = d heading / d s by central differences on the closed curve
     dh = np.roll(heading, -1) - np.roll(heading, 1)
     dh = wrap_angle(dh)
@@ -123,10 +132,10 @@ def lane_change(
     u = np.arange(0.0, ends[-1] + spacing_m / 2, spacing_m)
     lateral = np.zeros_like(u)
     out = (u > ends[0]) & (u <= ends[1])
-    lateral[out] = offset * (1 - np.cos(math.pi * (u[out] - ends[0]) / lengths[1])) / 2
+    lateral[out] = offset * (1 - _libm(math.cos, math.pi * (u[out] - ends[0]) / lengths[1])) / 2
     lateral[(u > ends[1]) & (u <= ends[2])] = offset
     back = (u > ends[2]) & (u <= ends[3])
-    lateral[back] = offset * (1 + np.cos(math.pi * (u[back] - ends[2]) / lengths[3])) / 2
+    lateral[back] = offset * (1 + _libm(math.cos, math.pi * (u[back] - ends[2]) / lengths[3])) / 2
     x0, y0, theta0 = start
     c, s_ = math.cos(theta0), math.sin(theta0)
     xy = np.column_stack([x0 + c * u - s_ * lateral, y0 + s_ * u + c * lateral])
@@ -135,8 +144,8 @@ def lane_change(
 
 def open_track(xy: np.ndarray) -> Track:
     """An open track through the points ``xy``, shape ``(n, 2)``: arc length, heading and curvature at each."""
-    seg = np.hypot(*np.diff(xy, axis=0).T)
+    seg = _libm(math.hypot, *np.diff(xy, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    heading = np.unwrap(np.arctan2(np.gradient(xy[:, 1]), np.gradient(xy[:, 0])))
+    heading = np.unwrap(_libm(math.atan2, np.gradient(xy[:, 1]), np.gradient(xy[:, 0])))
     curvature = np.gradient(heading, s)
     return Track(xy=xy, s=s, heading=heading, curvature=curvature, length=float(s[-1]), closed=False)
