@@ -93,6 +93,19 @@ def test_identified_dynamic_bicycle_holds_mujocos_skidpad_radius_at_the_limit(fa
     kinematic = 0.1415 / np.tan(0.3)
     assert mujoco > 1.25 * kinematic, "the case is beyond the kinematic regime"
     assert model == pytest.approx(mujoco, rel=0.05)
+    # the NMPC's own prediction model (one RK4 step per period) at 1.5 m/s and the steering angle held: the speed
+    # command that holds 1.5 m/s in the turn is found by fixed-point iteration (the turn adds omega v_y to v_x')
+    from testbed.control.dynamic_nmpc import DynamicDiscretization, DynamicNMPCSettings
+
+    predictor = DynamicDiscretization(settings, DynamicNMPCSettings().model_substeps)
+    command = 1.5
+    for _ in range(8):
+        held = predictor.rollout(np.array([0.0, 0.0, 0.0, 1.5, 0.0, 0.0]), np.tile([command, 0.3], (240, 1)))
+        command += 1.5 - held[-1, 3]
+    steady = held[-60:]
+    assert steady[:, 3] == pytest.approx(1.5, abs=0.01)
+    nmpc = float(np.hypot(steady[:, 3], steady[:, 4]).mean() / steady[:, 5].mean())
+    assert nmpc == pytest.approx(mujoco, rel=0.05)
 
 
 def test_identification_without_vy_says_so_in_one_line() -> None:
