@@ -65,3 +65,16 @@ def test_a_run_far_off_or_spun_or_never_started_is_lost() -> None:
     assert lost(fine | {"max_theta_error_rad": 1.6})
     assert lost(fine | {"steps": 0, "max_pos_error_m": None})
     assert lost(fine | {"failed": True, "failure": "200 of 240 steps fell back to the previous plan"})
+
+
+def test_quick_regime_under_a_realism_profile_logs_and_tracks_through_the_loop(tmp_path: Path) -> None:
+    out = tmp_path / "paper"
+    assert cli.main(["regime", "--quick", "--no-rrd", "--realism", "paper", "--out", str(out)]) == 0
+    report = json.loads((out / "regime.json").read_text())
+    assert report["realism"] == "paper"
+    manifest = json.loads((out / "campaign" / "manifest.json").read_text())
+    assert manifest["spec"]["realism"]["name"] == "paper", "the models are fitted on data logged through the loop"
+    dynamic = [c for c in report["cells"] if c["controller"] == "dynamic-bicycle"]
+    assert dynamic and all(c["n_runs"] == 1 for c in dynamic)
+    # vy is not measured under the profile: the dynamic NMPC runs on its own prediction of it and keeps the car
+    assert all(c["lost_fraction"] == 0 and c["pos_mse"] < 1e-2 for c in dynamic)

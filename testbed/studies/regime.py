@@ -13,7 +13,9 @@ then the lowest MSE, is the controller's for the whole map (``regime.json`` ``tu
 held-out references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s) with steering
 amplitude ``steer_rad`` (0.15 rad: a lateral acceleration v^2 tan(delta) / L of 0.03 to 0.44 g over the
 speeds; ``--steer 0.3`` doubles it), both directions, that no training run shares, with each controller on the
-plant of their cell, under the realism profile and seeds asked for.
+plant of their cell, under the realism profile and seeds asked for. Under a profile the campaign is logged
+through the same loop (as Table 2's): the models are fitted on measured states; the logs' ``vy`` is the true
+one (a motion-capture-grade velocity), while the controllers see no vy and predict their own.
 
 A cell is (mu, speed, maneuver, controller). A run is *lost* when the car was ever more than ``LOST_M`` from the
 reference or its heading more than pi/2 off (a spin), when the plant diverged, or when most of its steps fell
@@ -179,8 +181,8 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
     start = time.perf_counter()
     out = Path(config.out)
     realism = config.realism or load_profile("ideal")
-    spec = config.spec()
-    say(f"[1/5] campaign {spec.name}: {len(spec.runs)} runs on {PLANT}")
+    spec = config.spec().with_realism(None if realism.is_ideal else realism)  # logged through the same loop
+    say(f"[1/5] campaign {spec.name} ({realism.name}): {len(spec.runs)} runs on {PLANT}")
     run_campaign(spec, out / "campaign", workers=config.workers)
     runs = load_dataset(out / "campaign")
     mus = tuple(spec.variants.get("mu", [1.0]))
