@@ -24,9 +24,10 @@ and ``theta_mse`` average the runs that were not lost (None when every run was);
 bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``). A reference whose own
 car slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip there.
 
-Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tune/`` (the tuning runs), ``runs/mu<mu>/<controller>[@x<scale>]/``
-(each tracking run's Parquet, metrics JSON and recording; the folder names the weights' factor), ``regime.json``, ``regime.md`` and
-``regime_<controller>.png``. Everything is reused when its inputs did not change (``testbed.studies.tracking``).
+Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tune/`` (the tuning
+runs), ``runs/mu<mu>/<controller>[@x<scale>]/`` (each tracking run's Parquet, metrics JSON and recording; the
+folder names the weights' factor), ``regime.json``, ``regime.md`` and ``regime_<controller>.png``. Everything is
+reused when its inputs did not change (``testbed.studies.tracking``).
 """
 
 from __future__ import annotations
