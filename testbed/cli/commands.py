@@ -17,6 +17,7 @@ from typing import Any
 
 from testbed.control.registry import MODEL_INPUTS, check_controller, controller_settings, track
 from testbed.data.dataset import load_dataset
+from testbed.data.importer import import_logs as import_recorded_logs
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
 from testbed.driving.executors import dask_executor
@@ -117,6 +118,16 @@ def simulate_run(args: argparse.Namespace) -> int:
     else:
         also = f" and {args.rrd}" if args.rrd else ""
         print(f"wrote {out} ({result['steps']} steps, {result['duration_s']:.2f} s){also}")
+    return 0
+
+
+def import_logs(args: argparse.Namespace) -> int:
+    runs = import_recorded_logs(args.mapping, args.out)
+    rows = sum(len(r.t) for r in runs)
+    if args.json:
+        print(json.dumps({"runs": len(runs), "rows": rows, "out": str(args.out)}))
+    else:
+        print(f"imported {len(runs)} runs, {rows} rows into {args.out} (each run's choices: metadata 'import')")
     return 0
 
 

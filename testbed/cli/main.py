@@ -149,6 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
 
+    imported = command(
+        "import",
+        commands.import_logs,
+        "turn recorded logs (CSV, Parquet) into a dataset directory, as a mapping file says",
+        _out("DIR", "dataset directory to write", required=True),
+        JSON,
+    )
+    imported.add_argument("mapping", metavar="MAPPING.toml", help="which column of which file is which signal")
+
     fit = command(
         "fit",
         commands.fit,
