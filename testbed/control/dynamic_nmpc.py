@@ -69,24 +69,28 @@ class DynamicDiscretization:
         self._substeps = substeps
         self._lr = car.cg_to_rear_m
 
+    def _moved(self, state: np.ndarray, sign: float) -> np.ndarray:
+        """The rear-axle state moved to the CG (``sign`` 1) or the CG state back to the rear axle (-1)."""
+        out = np.array(state, dtype=float)
+        lr = sign * self._lr
+        out[..., 0] += lr * np.cos(state[..., 2])
+        out[..., 1] += lr * np.sin(state[..., 2])
+        out[..., 4] += lr * state[..., 5]
+        return out
+
+    def _advance(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The CG state one period later under ``u`` held."""
+        v_cmd, delta = u[..., 0], u[..., 1]
+        for _ in range(self._substeps):
+            z = rk4_step(lambda _t, zz: dynamic_rates(zz, v_cmd, delta, self.car), 0.0, z, self._h)
+        return z
+
     def step(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """f(s, u): the rear-axle state one period later, shape ``broadcast(s, u)[:-1] + (6,)``."""
         s, u = np.asarray(s, dtype=float), np.asarray(u, dtype=float)
         shape = np.broadcast_shapes(s.shape[:-1], u.shape[:-1])
         s, u = np.broadcast_to(s, (*shape, N_DYNAMIC)), np.broadcast_to(u, (*shape, N_INPUTS))
-        theta = s[..., 2]
-        z = s.copy()
-        z[..., 0] += self._lr * np.cos(theta)
-        z[..., 1] += self._lr * np.sin(theta)
-        z[..., 4] += self._lr * s[..., 5]
-        v_cmd, delta = u[..., 0], u[..., 1]
-        for _ in range(self._substeps):
-            z = rk4_step(lambda _t, zz: dynamic_rates(zz, v_cmd, delta, self.car), 0.0, z, self._h)
-        out = z.copy()
-        out[..., 0] -= self._lr * np.cos(z[..., 2])
-        out[..., 1] -= self._lr * np.sin(z[..., 2])
-        out[..., 4] -= self._lr * z[..., 5]
-        return out
+        return self._moved(self._advance(self._moved(s, 1.0), u), -1.0)
 
     def linearize(self, s: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(f(s, u), A, B) by forward differences, every step of ``s`` ``(..., 6)``, ``u`` ``(..., 2)`` at once."""
@@ -110,10 +114,10 @@ class DynamicDiscretization:
         s0, u = np.asarray(s0, dtype=float), np.asarray(u, dtype=float)
         shape = np.broadcast_shapes(s0.shape[:-1], u.shape[:-2])
         out = np.empty((*shape, u.shape[-2] + 1, N_DYNAMIC))
-        out[..., 0, :] = s0
+        out[..., 0, :] = self._moved(s0, 1.0)  # integrated at the CG, moved back to the rear axle once
         for k in range(u.shape[-2]):
-            out[..., k + 1, :] = self.step(out[..., k, :], u[..., k, :])
-        return out
+            out[..., k + 1, :] = self._advance(out[..., k, :], u[..., k, :])
+        return self._moved(out, -1.0)
 
 
 class DynamicBicycleNMPC(BicycleNMPC):

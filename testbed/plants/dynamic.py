@@ -31,7 +31,7 @@ import numpy as np
 from testbed.car import vehicle
 from testbed.errors import ConfigError
 from testbed.plants.base import GRAVITY_MPS2, Plant, State, rk4_step, slope_acceleration, validate_reset
-from testbed.plants.tires import fiala_force
+from testbed.plants.tires import ARRAY_MATH, SCALAR_MATH, fiala
 
 _NONNEGATIVE = ("front_stiffness_per_mps", "rear_stiffness_per_mps", "tire_mu")
 
@@ -95,37 +95,49 @@ class DynamicBicycleSettings:
         """The tau <-> v_ss map of ``speed_map_tau`` and ``speed_map_mps``."""
         return vehicle.SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
 
+    def loads(self) -> tuple[float, float]:
+        """Each axle's static load F_z (front, rear), N."""
+        per_m = self.mass_kg * GRAVITY_MPS2 / (self.cg_to_front_m + self.cg_to_rear_m)
+        return per_m * self.cg_to_rear_m, per_m * self.cg_to_front_m
+
     def peaks(self) -> tuple[float, float]:
         """Each axle's peak lateral force mu F_z (front, rear), N; 0 for linear tires."""
-        load = self.mass_kg * GRAVITY_MPS2 / (self.cg_to_front_m + self.cg_to_rear_m)
-        rear = self.tire_mu * self.rear_mu_ratio
-        return self.tire_mu * load * self.cg_to_rear_m, rear * load * self.cg_to_front_m
+        front, rear = self.loads()
+        return self.tire_mu * front, self.tire_mu * self.rear_mu_ratio * rear
+
+
+def rates(
+    theta: Any, vx: Any, vy: Any, omega: Any, v_target: Any, delta: Any, settings: DynamicBicycleSettings, lib: Any
+) -> tuple[Any, ...]:
+    """The module docstring's ODE and blend, written once over ``lib`` (``testbed.plants.tires.SCALAR_MATH`` on
+    floats for the plant, ``ARRAY_MATH`` on arrays for ``dynamic_rates``): the six derivatives of the CG state."""
+    s = settings
+    lf, lr = s.cg_to_front_m, s.cg_to_rear_m
+    speed = abs(vx)
+    peak_f, peak_r = s.peaks()
+    alpha_f = lib.atan2(vy + lf * omega, vx) - delta
+    alpha_r = lib.atan2(vy - lr * omega, vx)
+    ff = fiala(alpha_f, s.front_stiffness_nprad + s.front_stiffness_per_mps * speed, peak_f, lib)
+    fr = fiala(alpha_r, s.rear_stiffness_nprad + s.rear_stiffness_per_mps * speed, peak_r, lib)
+    cos_d = lib.cos(delta)
+    blend = lib.clip(vx / s.blend_speed_mps, 0.0, 1.0)  # reversing: kinematic
+    omega_kin = vx * lib.tan(delta) / (lf + lr)
+    dvy = blend * ((ff * cos_d + fr) / s.mass_kg - omega * vx) + (1 - blend) * (lr * omega_kin - vy) / s.speed_lag_s
+    domega = (
+        blend * (lf * ff * cos_d - lr * fr) / s.yaw_inertia_kgm2 + (1 - blend) * (omega_kin - omega) / s.speed_lag_s
+    )
+    c, si = lib.cos(theta), lib.sin(theta)
+    dvx = (v_target - vx) / s.speed_lag_s + omega * vy
+    return vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega
 
 
 def dynamic_rates(
     z: np.ndarray, v_target: np.ndarray, delta: np.ndarray, settings: DynamicBicycleSettings
 ) -> np.ndarray:
     """dz/dt of the CG state z = (x, y, theta, v_x, v_y, omega), shape ``(..., 6)``, at speed target ``v_target``
-    and steering angle ``delta`` (broadcast against z's leading axes); the module docstring's ODE and blend."""
-    s = settings
-    theta, vx, vy, omega = z[..., 2], z[..., 3], z[..., 4], z[..., 5]
-    lf, lr = s.cg_to_front_m, s.cg_to_rear_m
-    speed = np.abs(vx)
-    peak_f, peak_r = s.peaks()
-    alpha_f = np.arctan2(vy + lf * omega, vx) - delta
-    alpha_r = np.arctan2(vy - lr * omega, vx)
-    ff = fiala_force(alpha_f, s.front_stiffness_nprad + s.front_stiffness_per_mps * speed, peak_f)
-    fr = fiala_force(alpha_r, s.rear_stiffness_nprad + s.rear_stiffness_per_mps * speed, peak_r)
-    cos_d = np.cos(delta)
-    blend = np.clip(vx / s.blend_speed_mps, 0.0, 1.0)  # reversing: kinematic
-    omega_kin = vx * np.tan(delta) / (lf + lr)
-    dvy = blend * ((ff * cos_d + fr) / s.mass_kg - omega * vx) + (1 - blend) * (lr * omega_kin - vy) / s.speed_lag_s
-    domega = (
-        blend * (lf * ff * cos_d - lr * fr) / s.yaw_inertia_kgm2 + (1 - blend) * (omega_kin - omega) / s.speed_lag_s
-    )
-    c, si = np.cos(theta), np.sin(theta)
-    dvx = (v_target - vx) / s.speed_lag_s + omega * vy
-    return np.stack([vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega], axis=-1)
+    and steering angle ``delta`` (broadcast against z's leading axes): ``rates`` on arrays."""
+    out = rates(z[..., 2], z[..., 3], z[..., 4], z[..., 5], v_target, delta, settings, ARRAY_MATH)
+    return np.stack(np.broadcast_arrays(*out), axis=-1)
 
 
 class DynamicBicyclePlant(Plant):
@@ -165,14 +177,14 @@ class DynamicBicyclePlant(Plant):
         self, z: np.ndarray, v_target: float, delta: float, push: tuple[float, float, float] | None = None
     ) -> np.ndarray:
         """dz/dt; ``push``: (F_x, F_y, slope) on the CG, the body-frame force (N) and the road's slope (rad)."""
-        rates = dynamic_rates(z, v_target, delta, self.settings)
+        derivatives = np.array(rates(*z[2:].tolist(), v_target, delta, self.settings, SCALAR_MATH))
         if push is not None:  # the tires hold the car against a lateral push only when they roll
             s = self.settings
             blend = min(1.0, max(z[3], 0.0) / s.blend_speed_mps)
             along, across = slope_acceleration(push[2], z[2])
-            rates[3] += push[0] / s.mass_kg + along
-            rates[4] += blend * (push[1] / s.mass_kg + across)
-        return rates
+            derivatives[3] += push[0] / s.mass_kg + along
+            derivatives[4] += blend * (push[1] / s.mass_kg + across)
+        return derivatives
 
     def _advance(self, tau: float, delta_cmd: float) -> State:
         self._integrate(tau, delta_cmd, self._h, self.settings.substeps, None)

@@ -117,8 +117,7 @@ def identify_dynamic_bicycle(
         control_rate_hz=kinematic.control_rate_hz,
     )
     data = axle_samples(runs, base)
-    load = base.mass_kg * 9.81 / (base.cg_to_front_m + base.cg_to_rear_m)
-    fz_f, fz_r = load * base.cg_to_rear_m, load * base.cg_to_front_m
+    fz_f, fz_r = base.loads()
 
     def front_residuals(p: np.ndarray) -> np.ndarray:
         c0, c1, mu = p

@@ -101,6 +101,17 @@ def cornering_stiffness(
     )
 
 
+def fiala(slip: Any, stiffness: Any, peak: float, lib: Any) -> Any:
+    """``fiala_force`` written once over ``lib`` (``ARRAY_MATH`` on arrays, ``SCALAR_MATH`` on floats)."""
+    if peak <= 0:
+        return -stiffness * slip
+    z = lib.tan(slip)
+    zs = 3.0 * peak / lib.maximum(stiffness, 1e-9)
+    a = lib.minimum(abs(z) / zs, 1.0)
+    # z itself below z_s; z_s with z's sign beyond, where the bracket is 1/3 and the force -peak sign(z)
+    return -stiffness * lib.copysign(lib.minimum(abs(z), zs), z) * (1.0 - a + a * a / 3.0)
+
+
 def fiala_force(slip: np.ndarray, stiffness: np.ndarray, peak: float) -> np.ndarray:
     """The lateral force of an axle at slip angle ``slip`` (rad), N: Fiala's brush tire with cornering stiffness
     ``stiffness`` (N/rad) and peak force ``peak`` = mu F_z (N); ``peak`` <= 0 is the linear tire -C alpha.
@@ -108,10 +119,29 @@ def fiala_force(slip: np.ndarray, stiffness: np.ndarray, peak: float) -> np.ndar
     With z = tan(alpha) and z_s = 3 peak / C: F = -C z (1 - |z| / z_s + z^2 / (3 z_s^2)) for |z| < z_s, and
     -peak sign(alpha) beyond (the whole contact patch slides). Vectorized over the arrays' shapes.
     """
-    slip = np.asarray(slip, dtype=float)
-    if peak <= 0:
-        return -stiffness * slip
-    z = np.tan(slip)
-    zs = 3.0 * peak / np.maximum(stiffness, 1e-9)
-    a = np.minimum(np.abs(z) / zs, 1.0)
-    return np.where(a < 1.0, -stiffness * z * (1.0 - a + a * a / 3.0), -peak * np.sign(z))
+    return fiala(np.asarray(slip, dtype=float), np.asarray(stiffness, dtype=float), peak, ARRAY_MATH)
+
+
+class SCALAR_MATH:
+    """The functions ``fiala`` and ``testbed.plants.dynamic`` need, on floats."""
+
+    atan2, tan, cos, sin, copysign = math.atan2, math.tan, math.cos, math.sin, math.copysign
+
+    @staticmethod
+    def minimum(a: float, b: float) -> float:
+        return a if a < b else b
+
+    @staticmethod
+    def maximum(a: float, b: float) -> float:
+        return a if a > b else b
+
+    @staticmethod
+    def clip(x: float, low: float, high: float) -> float:
+        return low if x < low else high if x > high else x
+
+
+class ARRAY_MATH:
+    """The same functions on numpy arrays."""
+
+    atan2, tan, cos, sin, copysign = np.arctan2, np.tan, np.cos, np.sin, np.copysign
+    minimum, maximum, clip = np.minimum, np.maximum, np.clip
