@@ -336,7 +336,7 @@ class KoopmanLMPC:
             plan, self._dual = np.minimum(np.maximum(primal, self._bounds[0]), self._bounds[1]), dual
         self._plan, self._u_prev = plan, plan[:N_INPUTS]
         if self._vy_feature is not None:
-            self._predicted_vy = float(self._m.step(self._ahead(self._lift(x)), plan[:N_INPUTS])[self._vy_feature])
+            self._predicted_vy = float(self._m.step(self._z0, plan[:N_INPUTS])[self._vy_feature])
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
         outputs = (s_aff + s_u @ plan).reshape(self.horizon + 1, self._m.n_out)
@@ -383,7 +383,7 @@ class KoopmanLMPC:
             raise InputError(
                 f"KoopmanLMPC.step: x must have shape ({self.state_size},) and reference rows (H, 4), got {ref.shape}"
             )
-        z0 = self._ahead(self._lift(x))
+        z0 = self._z0 = self._ahead(self._lift(x))  # kept: a lateral model predicts vy from it after the solve
         turns = turns_between(x[2], ref[0, 2])
         if turns:
             ref = ref.copy()

@@ -211,7 +211,8 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
     for mu, references in validation.items():
         for method in config.controllers:
             for scale in scales:
-                made = _jobs(config, realism, fitted[mu], mu, method, scale, references, out / "tune" / f"mu{mu:g}")
+                folder = out / "tune" / f"mu{mu:g}"
+                made = _jobs(config, realism, fitted[mu], mu, method, scale, references, folder, record=False)
                 tune_jobs += made
                 tune_cells += [(method, scale)] * len(made)
     tune_results = run_jobs(tune_jobs, workers=config.workers, say=say)
@@ -222,7 +223,8 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
         references = _references(runs, mu, config.speeds(), config.steer_rad)
         for method in config.controllers:
             scale = tuning[method]["chosen_scale"]
-            made = _jobs(config, realism, fitted[mu], mu, method, scale, references, out / "runs" / f"mu{mu:g}")
+            folder = out / "runs" / f"mu{mu:g}"
+            made = _jobs(config, realism, fitted[mu], mu, method, scale, references, folder, record=config.record)
             jobs += made
             cells += [(mu, job.reference, method) for job in made]
     say(f"[4/5] tracking: {len(jobs)} runs ({len(config.controllers)} controllers, {config.seeds} seed(s))")
@@ -261,8 +263,11 @@ def _jobs(
     scale: float,
     references: list[Trajectory],
     folder: Path,
+    *,
+    record: bool,
 ) -> list[Job]:
-    """The tracking jobs of one method, its input-rate weights scaled by ``scale``, on ``references``."""
+    """The tracking jobs of one method, its input-rate weights scaled by ``scale``, on ``references`` (recorded
+    with ``record``)."""
     path, model = fitted["koopman"].get(method, (None, None))
     controller = "koopman" if model is not None else method
     settings = controller_settings({}, [controller], realism=realism)[controller]  # delay-aware defaults
@@ -291,7 +296,7 @@ def _jobs(
                     realism=realism,
                     start_offset=(0.0, 0.0, 0.0),
                     path=str(job_path(folder, name, reference, seed)),
-                    record=config.record and folder.parent.name == "runs",
+                    record=record,
                     key=key,
                     plant=PLANT,
                     plant_settings=plant_settings,
