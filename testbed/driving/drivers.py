@@ -49,6 +49,21 @@ class OpenLoop:
         return (tau if self._speed is None else self._speed.throttle(state.v)), delta
 
 
+class LowPassNoise:
+    """Band-limited noise: white noise of standard deviation ``std`` through a first-order low-pass of corner
+    ``corner_hz``, sampled every ``period`` s from ``rng`` (x+ = a x + sqrt(1 - a^2) std e, a = e^(-2 pi f_c T))."""
+
+    def __init__(self, std: float, corner_hz: float, period: float, rng: np.random.Generator) -> None:
+        self.std, self.value, self._rng = std, 0.0, rng
+        self._decay = math.exp(-math.tau * corner_hz * period)
+
+    def draw(self) -> float:
+        """The next sample."""
+        a = self._decay
+        self.value = a * self.value + math.sqrt(1 - a * a) * self.std * self._rng.standard_normal()
+        return self.value
+
+
 class SpeedHold:
     """A throttle foot holding ``target_mps``: tau = kp e + ki integral(e), e = target(t) - v, clipped to the
     throttle range with the integral held while clipped (no wind-up); kp = ``gain`` / target,
@@ -76,18 +91,15 @@ class SpeedHold:
         self._ramp = accel_mps2 * period
         self._now = 0.0
         self._integral = 0.0
-        self._noise, self._wobble, self._rng = noise, 0.0, rng or np.random.default_rng(0)
-        self._decay = math.exp(-math.tau * noise_hz * period)
+        self._wobble = LowPassNoise(noise, noise_hz, period, rng or np.random.default_rng(0)) if noise else None
 
     def throttle(self, v: float) -> float:
         self._now = min(self.target, self._now + self._ramp)
         error = self._now - v
         integral = self._integral + self._ki * error * self._period
         tau = self._kp * error + integral
-        if self._noise:
-            a = self._decay
-            self._wobble = a * self._wobble + math.sqrt(1 - a * a) * self._noise * self._rng.standard_normal()
-            tau += self._wobble
+        if self._wobble is not None:
+            tau += self._wobble.draw()
         limit = vehicle.THROTTLE_MAX
         if -limit < tau < limit:
             self._integral = integral
@@ -127,13 +139,10 @@ class PathDriver:
         self._track = track
         self._preview = reaction_s if preview else 0.0
         self._tau = tau
-        self._rng = rng
         self._index = 0
         self._k_y = vehicle.WHEELBASE_M * gain_per_m**2
         self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * vehicle.WHEELBASE_M)
-        self._decay = math.exp(-math.tau * noise_hz * period)
-        self._noise_rad = noise_rad
-        self._noise = 0.0
+        self._noise = LowPassNoise(noise_rad, noise_hz, period, rng)
         self._queue: collections.deque[float] = collections.deque([0.0] * round(reaction_s / period))
         self._speed = speed
 
@@ -162,9 +171,7 @@ class PathDriver:
         wanted = (
             math.atan(vehicle.WHEELBASE_M * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
         )
-        a = self._decay
-        self._noise = a * self._noise + math.sqrt(1 - a * a) * self._noise_rad * self._rng.standard_normal()
         limit = vehicle.STEER_MAX_RAD
-        self._queue.append(min(max(wanted + self._noise, -limit), limit))  # a hand stops at full lock
+        self._queue.append(min(max(wanted + self._noise.draw(), -limit), limit))  # a hand stops at full lock
         tau = self._tau if self._speed is None else self._speed.throttle(state.v)
         return tau, self._queue.popleft()

@@ -69,27 +69,44 @@ class Maneuver:
         raise NotImplementedError
 
     def to_dict(self) -> dict[str, Any]:
-        """Parameters, JSON-ready (``speed_mps`` and ``foot_noise`` only where they are set)."""
-        values = dataclasses.asdict(self)
+        """Parameters, JSON-ready."""
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AtSpeed(Maneuver):
+    """A maneuver that may be driven at a held speed: ``speed_mps`` > 0 replaces the constant throttle by a
+    driver's foot holding it (``SpeedHold``), wavering by ``foot_noise`` (module docstring)."""
+
+    speed_mps: float = 0.0
+    foot_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
+        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Parameters, JSON-ready; ``speed_mps`` and ``foot_noise`` only where they are set (the runs written
+        before speeds existed keep their parameters)."""
+        values = super().to_dict()
         for quiet in ("speed_mps", "foot_noise"):
-            if not values.get(quiet, 1.0):
+            if not values[quiet]:
                 del values[quiet]
         return values
 
     def _speed(self) -> float:
         """The speed the run is driven at: ``speed_mps`` where set, else the table's steady speed at this
         throttle, m/s."""
-        held = getattr(self, "speed_mps", 0.0)
+        held = self.speed_mps
         return held if held > 0 else max(float(vehicle.SpeedMap().speed(abs(self.tau))), 1e-3)
 
-    def _foot(self, period: float, seed: int = 0) -> SpeedHold | None:
-        """The speed-holding foot of a run at ``speed_mps`` (wavering by ``foot_noise``, seeded), or None at
-        constant throttle."""
-        held = getattr(self, "speed_mps", 0.0)
-        if held <= 0:
+    def _foot(self, period: float, seed: int) -> SpeedHold | None:
+        """The speed-holding foot of a run at ``speed_mps`` (seeded), or None at constant throttle."""
+        if self.speed_mps <= 0:
             return None
         rng = np.random.default_rng([seed, 0xF007])
-        return SpeedHold(held, period, noise=getattr(self, "foot_noise", 0.0), rng=rng)
+        return SpeedHold(self.speed_mps, period, noise=self.foot_noise, rng=rng)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -106,21 +123,17 @@ class Straight(Maneuver):
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class Skidpad(Maneuver):
+class Skidpad(AtSpeed):
     """Constant throttle and steering: a circle of radius about L / tan(delta)."""
 
     name = "skidpad"
     delta: float = 0.3142
     direction: str = "ccw"
-    speed_mps: float = 0.0
-    foot_noise: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_range("delta", self.delta, 0.0, vehicle.STEER_MAX_RAD)
         _check_direction(self.direction)
-        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
-        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
 
     def default_duration(self) -> float:
         """One full circle at the table speed plus 3 s to settle, at most 120 s."""
@@ -134,7 +147,7 @@ class Skidpad(Maneuver):
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class Slalom(Maneuver):
+class Slalom(AtSpeed):
     """The paper's slalom: delta = delta_lim * sin(pi/2 + w t) after an optional straight lead-in."""
 
     name = "slalom"
@@ -142,8 +155,6 @@ class Slalom(Maneuver):
     direction: str = "ccw"
     frequency_radps: float = 1.0
     lead_in_s: float = 0.0
-    speed_mps: float = 0.0
-    foot_noise: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -151,8 +162,6 @@ class Slalom(Maneuver):
         _check_direction(self.direction)
         _check_range("frequency_radps", self.frequency_radps, 0.0, 20.0, open_lo=True)
         _check_range("lead_in_s", self.lead_in_s, 0.0, 600.0)
-        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
-        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
 
     def default_duration(self) -> float:
         """Four periods after the lead-in."""
@@ -246,39 +255,62 @@ class Fishhook(Maneuver):
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class Eight(Maneuver):
-    """A scripted human driving the figure-eight track (``tracks.figure_eight``) at constant throttle.
+class PathFollowing(AtSpeed):
+    """A scripted human driving a track (``track()``), the eight's and the lane change's driver
+    (``PathDriver``): curvature feedforward plus feedback on the lateral and heading errors to the track's
+    nearest point (spatial natural frequency ``gain_per_m``, damping 0.8, the same at every speed), reacting
+    ``reaction_s`` late, with band-limited steering noise (standard deviation ``noise_rad``, corner
+    ``noise_hz``) seeded per run; at speed it looks one reaction time ahead."""
 
-    Steering: curvature feedforward atan(L kappa) plus feedback on the lateral and heading errors to
-    the track's nearest point (spatial natural frequency ``gain_per_m``, damping 0.8, the same at every
-    speed); the driver reacts ``reaction_s`` late and adds band-limited noise (first-order low-pass of
-    white noise, standard deviation ``noise_rad``, corner ``noise_hz``), seeded per run, so repeated laps
-    differ slightly but stay on the track.
-    """
-
-    name = "eight"
     tau: float = 0.6
     direction: str = "ccw"
-    lobe_m: float = 1.0
-    laps: float = 1.1
     reaction_s: float = 0.15
     noise_rad: float = 0.02
     noise_hz: float = 0.5
     gain_per_m: float = 5.0
-    speed_mps: float = 0.0
-    foot_noise: float = 0.0
 
     def __post_init__(self) -> None:
         _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
-        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
-        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
+        super().__post_init__()
         _check_direction(self.direction)
-        _check_range("lobe_m", self.lobe_m, 0.3, 20.0)
-        _check_range("laps", self.laps, 0.0, 100.0, open_lo=True)
         _check_range("reaction_s", self.reaction_s, 0.0, 2.0)
         _check_range("noise_rad", self.noise_rad, 0.0, 0.2)
         _check_range("noise_hz", self.noise_hz, 0.0, 15.0, open_lo=True)
         _check_range("gain_per_m", self.gain_per_m, 0.0, 50.0, open_lo=True)
+
+    def track(self) -> tracks.Track:
+        """The track the driver follows."""
+        raise NotImplementedError
+
+    def driver(self, seed: int, control_period: float) -> Driver:
+        return PathDriver(
+            self.track(),
+            tau=self.tau,
+            rng=np.random.default_rng(seed),
+            period=control_period,
+            gain_per_m=self.gain_per_m,
+            reaction_s=self.reaction_s,
+            noise_rad=self.noise_rad,
+            noise_hz=self.noise_hz,
+            speed=self._foot(control_period, seed),
+            preview=self.speed_mps > 0,  # a driver at speed looks ahead
+        )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Eight(PathFollowing):
+    """The scripted human (``PathFollowing``) driving the figure-eight track (``tracks.figure_eight``) at
+    constant throttle or a held speed; the noise is seeded per run, so repeated laps differ slightly but stay
+    on the track."""
+
+    name = "eight"
+    lobe_m: float = 1.0
+    laps: float = 1.1
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_range("lobe_m", self.lobe_m, 0.3, 20.0)
+        _check_range("laps", self.laps, 0.0, 100.0, open_lo=True)
 
     def track(self) -> tracks.Track:
         """The track this eight follows."""
@@ -291,27 +323,9 @@ class Eight(Maneuver):
         """``laps`` laps at the table speed, plus the launch."""
         return self.laps * 5.2441 * self.lobe_m / self._speed() + 1.0
 
-    def driver(self, seed: int, control_period: float) -> Driver:
-        return _path_driver(self, self.track(), seed, control_period)
-
-
-def _path_driver(maneuver: Any, track: tracks.Track, seed: int, period: float) -> PathDriver:
-    return PathDriver(
-        track,
-        tau=maneuver.tau,
-        rng=np.random.default_rng(seed),
-        period=period,
-        gain_per_m=maneuver.gain_per_m,
-        reaction_s=maneuver.reaction_s,
-        noise_rad=maneuver.noise_rad,
-        noise_hz=maneuver.noise_hz,
-        speed=maneuver._foot(period, seed),
-        preview=getattr(maneuver, "speed_mps", 0.0) > 0,  # a driver at speed looks ahead
-    )
-
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LaneChange(Maneuver):
+class LaneChange(PathFollowing):
     """The ISO 3888-1 double lane change, scaled to the car (``tracks.lane_change``), driven at ``speed_mps``
     (or at throttle ``tau``) by the eight's scripted human, then straight on for ``run_out_m``.
 
@@ -319,28 +333,14 @@ class LaneChange(Maneuver):
     """
 
     name = "lane-change"
-    tau: float = 0.6
-    direction: str = "ccw"
-    speed_mps: float = 0.0
-    foot_noise: float = 0.0
+    noise_rad: float = 0.01
     scale: float = tracks.NIGEL_SCALE
     run_out_m: float = 1.0
-    reaction_s: float = 0.15
-    noise_rad: float = 0.01
-    noise_hz: float = 0.5
-    gain_per_m: float = 5.0
 
     def __post_init__(self) -> None:
-        _check_range("tau", self.tau, 0.0, vehicle.THROTTLE_MAX, open_lo=True)
-        _check_direction(self.direction)
-        _check_range("speed_mps", self.speed_mps, 0.0, 20.0)
-        _check_range("foot_noise", self.foot_noise, 0.0, 0.5)
+        super().__post_init__()
         _check_range("scale", self.scale, 1.0, 100.0)
         _check_range("run_out_m", self.run_out_m, 0.0, 100.0)
-        _check_range("reaction_s", self.reaction_s, 0.0, 2.0)
-        _check_range("noise_rad", self.noise_rad, 0.0, 0.2)
-        _check_range("noise_hz", self.noise_hz, 0.0, 15.0, open_lo=True)
-        _check_range("gain_per_m", self.gain_per_m, 0.0, 50.0, open_lo=True)
 
     def track(self) -> tracks.Track:
         """The course, from the origin along +x, its run-out included."""
@@ -354,9 +354,6 @@ class LaneChange(Maneuver):
     def default_duration(self) -> float:
         """The course and its run-out at the run's speed, plus the launch."""
         return (sum(tracks.ISO_3888_1_M) / self.scale + self.run_out_m) / self._speed() + 1.0
-
-    def driver(self, seed: int, control_period: float) -> Driver:
-        return _path_driver(self, self.track(), seed, control_period)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
