@@ -18,7 +18,6 @@ LATERAL_STATE_NAMES = ("x", "y", "theta", "v", "delta", "omega", "vy")
 """The state a lateral model lifts: the dictionary's five, then the yaw rate and the lateral velocity."""
 LATERAL_FEATURES = ("omega", "vy", "vy*cos(theta)", "vy*sin(theta)")
 """The features ``WithLateral`` appends."""
-VY = LATERAL_STATE_NAMES.index("vy")
 
 
 def lateral_features(X: np.ndarray) -> np.ndarray:
