@@ -29,7 +29,7 @@ def test_speed_follows_first_order_lag_to_the_speed_map() -> None:
 def test_skidpad_radius_is_exactly_l_over_tan_delta(delta: float) -> None:
     plant = KinematicBicyclePlant()
     plant.reset(v=0.1, delta=delta)
-    states = drive(plant, constant(float(vehicle.SpeedMap().throttle(0.1)), delta, 20.0))
+    states = drive(plant, constant(float(vehicle.NIGEL.speed_map().throttle(0.1)), delta, 20.0))
     assert fit_circle(states[:, :2]) == pytest.approx(vehicle.kinematic_radius(delta), rel=1e-7)
     assert states[-1, 4] == pytest.approx(0.1 * math.tan(delta) / vehicle.WHEELBASE_M, rel=1e-9)
 
@@ -42,7 +42,7 @@ def test_steering_ramps_at_the_slew_rate() -> None:
 
 
 def test_speed_map_round_trips_and_is_odd() -> None:
-    speed_map = vehicle.SpeedMap()
+    speed_map = vehicle.NIGEL.speed_map()
     tau = np.linspace(-1.2, 1.2, 49)
     np.testing.assert_allclose(speed_map.throttle(speed_map.speed(tau)), tau, atol=1e-12)
     np.testing.assert_allclose(speed_map.speed(vehicle.SPEED_TABLE_TAU), vehicle.SPEED_TABLE_MPS)

@@ -69,7 +69,7 @@ def test_model_is_the_bicycle_plant_without_the_servo() -> None:
     steps = 30
     inputs = np.repeat(u[:, None], steps, axis=1)
     inputs[..., 0] = rng.uniform(-0.26, 0.26, (8, steps))  # changes every step, within the plant's range
-    tau = vehicle.SpeedMap().throttle(inputs[..., 0])
+    tau = vehicle.NIGEL.speed_map().throttle(inputs[..., 0])
     plant = bicycle_rollout(np.column_stack([s, u[:, 1]]), np.stack([tau, inputs[..., 1]], axis=-1))
     mine = np.array([bicycle_predict(si, ui) for si, ui in zip(s, inputs, strict=True)])
     np.testing.assert_allclose(mine, plant[..., :4], rtol=0, atol=1e-9)
@@ -189,7 +189,7 @@ def test_sqp_reaches_the_optimum_scipy_finds(
 def _model_reference(seconds: float) -> tuple[np.ndarray, np.ndarray]:
     """A slalom-like run of the bicycle plant (speeding up, sinusoidal steering): states (n + 1, 5), inputs."""
     t = np.arange(round(seconds * 30)) / 30
-    tau = vehicle.SpeedMap().throttle(np.minimum(0.22, 0.05 + 0.2 * t))
+    tau = vehicle.NIGEL.speed_map().throttle(np.minimum(0.22, 0.05 + 0.2 * t))
     inputs = np.column_stack([tau, 0.3 * np.sin(2 * np.pi * 0.5 * t)])
     states = bicycle_rollout(np.array([[0.0, 0.0, 0.0, 0.05, 0.0]]), inputs[None])[0]
     return states, inputs

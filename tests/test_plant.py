@@ -103,7 +103,7 @@ def test_reset_to_pose_and_speed_starts_in_steady_motion(nigel: MujocoPlant) -> 
     state = nigel.reset(x=1.0, y=2.0, theta=2.5, v=v0)
     assert (state.x, state.y, state.theta, state.t) == pytest.approx((1.0, 2.0, 2.5, 0.0), abs=1e-9)
     assert state.v == pytest.approx(v0, abs=1e-6)
-    tau = float(vehicle.SpeedMap().throttle(v0))
+    tau = float(vehicle.NIGEL.speed_map().throttle(v0))
     states = drive(nigel, constant(tau, 0.0, 1.0))
     assert np.abs(states[:, 3] - v0).max() < 0.01 * v0, "the wheels must start spinning at the car's speed"
     assert states[-1, 2] == pytest.approx(2.5, abs=1e-4)

@@ -13,7 +13,6 @@ import math
 import mujoco
 import numpy as np
 
-from testbed.car import vehicle
 from testbed.errors import ConfigError
 
 
@@ -67,11 +66,11 @@ _JOINTS = (
     "front_left_spin",
     "front_right_spin",
 )
-_WHEEL_JOINTS = {  # spin joint: (x, y) of the wheel centre in the body frame, knuckle (None: rear)
-    "rear_left_spin": (0.0, vehicle.TRACK_M / 2, None),
-    "rear_right_spin": (0.0, -vehicle.TRACK_M / 2, None),
-    "front_left_spin": (vehicle.WHEELBASE_M, vehicle.TRACK_M / 2, "left"),
-    "front_right_spin": (vehicle.WHEELBASE_M, -vehicle.TRACK_M / 2, "right"),
+_WHEEL_JOINTS = {  # spin joint: the body whose position is the wheel centre's in the car's frame, knuckle (None: rear)
+    "rear_left_spin": ("rear_left_wheel", None),
+    "rear_right_spin": ("rear_right_wheel", None),
+    "front_left_spin": ("front_left_knuckle", "left"),
+    "front_right_spin": ("front_right_knuckle", "right"),
 }
 
 
@@ -111,6 +110,12 @@ class CarRig:
             side: model.eq_data[find(mujoco.mjtObj.mjOBJ_EQUALITY, f"ackermann_{side}")][:5].copy()
             for side in ("left", "right")
         }
+        self._wheels = {
+            joint: (*(float(c) for c in model.body_pos[find(mujoco.mjtObj.mjOBJ_BODY, body)][:2]), side)
+            for joint, (body, side) in _WHEEL_JOINTS.items()
+        }
+        self.wheelbase = float(model.body_pos[find(mujoco.mjtObj.mjOBJ_BODY, "steering_link")][0])
+        self.wheel_radius = float(model.geom_size[find(mujoco.mjtObj.mjOBJ_GEOM, "rear_left_tire")][0])
         self.rest_height, self.rest_tilt = self._settle(model)
 
     def _settle(self, model: mujoco.MjModel) -> tuple[float, np.ndarray]:
@@ -139,7 +144,7 @@ class CarRig:
         quat = np.empty(4)
         mujoco.mju_mulQuat(quat, yaw, self.rest_tilt)
         data.qpos[free + 3 : free + 7] = quat
-        omega = v * math.tan(delta) / vehicle.WHEELBASE_M
+        omega = v * math.tan(delta) / self.wheelbase
         dof = self._dof["chassis_free"]
         data.qvel[dof : dof + 3] = (v * math.cos(theta), v * math.sin(theta), 0.0)  # world frame
         data.qvel[dof + 3 : dof + 6] = (0.0, 0.0, omega)  # body frame
@@ -149,10 +154,10 @@ class CarRig:
         knuckle = dict(zip(("left", "right"), self.knuckle_angles_for(delta), strict=True))
         data.qpos[self._qpos["knuckle_left"]] = knuckle["left"]
         data.qpos[self._qpos["knuckle_right"]] = knuckle["right"]
-        for joint, (wx, wy, side) in _WHEEL_JOINTS.items():
+        for joint, (wx, wy, side) in self._wheels.items():
             heading = 0.0 if side is None else knuckle[side]
             rolling = (v - omega * wy) * math.cos(heading) + omega * wx * math.sin(heading)
-            data.qvel[self._dof[joint]] = rolling / vehicle.WHEEL_RADIUS_M
+            data.qvel[self._dof[joint]] = rolling / self.wheel_radius
         mujoco.mj_forward(model, data)
 
     def apply(self, data: mujoco.MjData, tau: float, delta_cmd: float, period: float) -> None:

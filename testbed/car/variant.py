@@ -18,6 +18,8 @@ import mujoco
 import numpy as np
 
 from testbed.car import vehicle
+from testbed.car.build import reshape
+from testbed.car.spec import VehicleSpec
 from testbed.errors import ConfigError
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
@@ -153,6 +155,14 @@ class NigelVariant:
         return dataclasses.asdict(self)
 
 
+def vehicle_defaults(car: VehicleSpec) -> dict[str, Any]:
+    """The variant fields that vehicle ``car`` sets (its friction, mass, tire width); none for Nigel, whose
+    figures are the variant's defaults."""
+    if car == vehicle.NIGEL:
+        return {}
+    return {"mu": car.mu, "mass_kg": car.mass_kg, "tire_width_m": car.tire_width_m}
+
+
 @functools.cache
 def wheel_assembly_mass() -> float:
     """Mass of everything the chassis carries (wheels, knuckles, steering link), kg, from the compiled scene."""
@@ -161,16 +171,20 @@ def wheel_assembly_mass() -> float:
     return float(model.body_subtreemass[chassis] - model.body_mass[chassis])
 
 
-def build_spec(variant: NigelVariant | None = None) -> mujoco.MjSpec:
-    """The scene's ``MjSpec`` with ``variant`` applied (not compiled)."""
-    variant = variant or NigelVariant()
+def build_spec(variant: NigelVariant | None = None, car: VehicleSpec | None = None) -> mujoco.MjSpec:
+    """The scene's ``MjSpec`` for vehicle ``car`` (Nigel if None; another is the template reshaped by
+    ``testbed.car.build.reshape``) with ``variant`` applied (not compiled)."""
+    car = car or vehicle.NIGEL
+    variant = variant or NigelVariant(**vehicle_defaults(car))
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+    if car != vehicle.NIGEL:
+        reshape(spec, car)
     spec.option.timestep = variant.physics_timestep
 
     for name in (*TIRE_GEOMS, "floor"):
         geom = spec.geom(name)
         geom.friction = [variant.mu, variant.scrub_m, 0.0]
-    radius = vehicle.WHEEL_RADIUS_M
+    radius = car.wheel_radius_m
     half_width = variant.tire_width_m / 2
     for name in TIRE_GEOMS:
         geom = spec.geom(name)
@@ -187,21 +201,22 @@ def build_spec(variant: NigelVariant | None = None) -> mujoco.MjSpec:
 
     chassis = spec.body("chassis")
     default_chassis_mass = chassis.mass
-    chassis_mass = variant.mass_kg - (vehicle.MASS_KG - default_chassis_mass)
+    chassis_mass = variant.mass_kg - (car.mass_kg - default_chassis_mass)
     scale = chassis_mass / default_chassis_mass
     chassis.mass = chassis_mass
     chassis.inertia = [i * scale for i in chassis.inertia]
 
-    motor = spec.actuator("drive_motor")
-    motor.gainprm[0] = variant.motor_gain
-    motor.gainprm[2] = -variant.motor_emf_damping
-    motor.biasprm[2] = -variant.motor_drag
+    if car.actuation == "throttle":  # a speed car's motor is its motor controller (``reshape``)
+        motor = spec.actuator("drive_motor")
+        motor.gainprm[0] = variant.motor_gain
+        motor.gainprm[2] = -variant.motor_emf_damping
+        motor.biasprm[2] = -variant.motor_drag
     if variant.suspension_hz > 0:
-        _suspend_chassis(spec, variant)
+        _suspend_chassis(spec, variant, car)
     return spec
 
 
-def _suspend_chassis(spec: mujoco.MjSpec, variant: NigelVariant) -> None:
+def _suspend_chassis(spec: mujoco.MjSpec, variant: NigelVariant, car: VehicleSpec) -> None:
     """Split ``chassis`` into the unsprung frame and a sprung body on heave, roll and pitch springs.
 
     Both parts keep the chassis' CG and share its inertia in proportion to their masses, so at rest the
@@ -246,8 +261,8 @@ def _suspend_chassis(spec: mujoco.MjSpec, variant: NigelVariant) -> None:
     )
     # roll about x, pitch about y; arm: a wheel corner's distance from the axis (half track, half wheelbase)
     hinges = (
-        (SUSPENSION_JOINTS[1], [1.0, 0.0, 0.0], sprung_inertia[0], vehicle.TRACK_M / 2),
-        (SUSPENSION_JOINTS[2], [0.0, 1.0, 0.0], sprung_inertia[1], vehicle.WHEELBASE_M / 2),
+        (SUSPENSION_JOINTS[1], [1.0, 0.0, 0.0], sprung_inertia[0], car.track_m / 2),
+        (SUSPENSION_JOINTS[2], [0.0, 1.0, 0.0], sprung_inertia[1], car.wheelbase_m / 2),
     )
     for name, axis, about_cg, arm in hinges:
         about_axis = about_cg + sprung_mass * height**2
@@ -270,9 +285,9 @@ def _suspend_chassis(spec: mujoco.MjSpec, variant: NigelVariant) -> None:
         body.add_geom(name=name, **fields)
 
 
-def load_model(variant: NigelVariant | None = None) -> mujoco.MjModel:
-    """Compile the Nigel scene with ``variant`` applied (the default variant if None)."""
-    return build_spec(variant).compile()
+def load_model(variant: NigelVariant | None = None, car: VehicleSpec | None = None) -> mujoco.MjModel:
+    """Compile the scene of vehicle ``car`` (Nigel if None) with ``variant`` applied (the default if None)."""
+    return build_spec(variant, car).compile()
 
 
 def model_hash(model: mujoco.MjModel) -> str:

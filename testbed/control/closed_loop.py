@@ -23,7 +23,8 @@ import numpy as np
 import pandas as pd
 
 from testbed.angles import wrap_angle
-from testbed.car.vehicle import THROTTLE_MAX, SpeedMap
+from testbed.car.spec import VehicleSpec
+from testbed.car.vehicle import NIGEL
 from testbed.control.plan import Controller, Plan
 from testbed.data.trajectory import Trajectory, write_parquet
 from testbed.driving.simulate import MeasurementSink, RunLogger
@@ -196,10 +197,11 @@ def check_reference(reference: Trajectory, dt: float, source: str) -> None:
         raise DataError(f"{source}: sample period {reference.dt:.6g} s, the controller runs at {dt:.6g} s")
 
 
-def neutral_input(v: float) -> np.ndarray:
-    """The input a controller starts from: the throttle the published tau -> v map gives for speed ``v``, and
-    straight steering, shape ``(2,)``."""
-    return np.array([float(np.clip(SpeedMap().throttle(v), -THROTTLE_MAX, THROTTLE_MAX)), 0.0])
+def neutral_input(v: float, car: VehicleSpec = NIGEL) -> np.ndarray:
+    """The input a controller starts from: the drive input whose steady speed is ``v`` (a throttle car's published
+    tau -> v map; a speed car's command ``v``), within the drive's range, and straight steering, shape ``(2,)``."""
+    low, high = car.drive_range
+    return np.array([float(np.clip(car.speed_map().throttle(v), low, high)), 0.0])
 
 
 def check_offset(offset: tuple[float, float, float]) -> None:
@@ -273,7 +275,7 @@ def run_closed_loop(
         return controller.step(given(observation), window)
 
     def start(observation: Observation, v0: float) -> None:
-        controller.reset(given(observation), neutral_input(v0))
+        controller.reset(given(observation), neutral_input(v0, plant.vehicle))
 
     loop = _Drive(plant, followed(reference), realism, seed, start_offset, controller.horizon, controller.lookahead)
     return loop.run(controller.name, controller.describe(), start, decide, recorder)

@@ -38,15 +38,22 @@ class OpenLoop:
     replaced by a ``SpeedHold`` of that speed."""
 
     def __init__(
-        self, profile: Callable[[float], tuple[float, float]], period: float, speed: SpeedHold | None = None
+        self,
+        profile: Callable[[float], tuple[float, float]],
+        period: float,
+        speed: SpeedHold | None = None,
+        drive: Callable[[float], float] | None = None,
     ) -> None:
         self._profile = profile
         self._period = period
         self._speed = speed
+        self._drive = drive
 
     def command(self, k: int, state: State) -> tuple[float, float]:
         tau, delta = self._profile(k * self._period)
-        return (tau if self._speed is None else self._speed.throttle(state.v)), delta
+        if self._speed is not None:
+            return self._speed.throttle(state.v), delta
+        return (tau if self._drive is None else self._drive(tau)), delta
 
 
 class LowPassNoise:
@@ -83,8 +90,12 @@ class SpeedHold:
         noise: float = 0.0,
         noise_hz: float = 1.0,
         rng: np.random.Generator | None = None,
+        command_speed: bool = False,
+        limit: float = vehicle.THROTTLE_MAX,
     ) -> None:
         self.target = float(target_mps)
+        self._command_speed = command_speed
+        self._limit = limit
         self._period = period
         self._kp = gain / self.target
         self._ki = gain / (self.target * time_s)
@@ -94,13 +105,17 @@ class SpeedHold:
         self._wobble = LowPassNoise(noise, noise_hz, period, rng or np.random.default_rng(0)) if noise else None
 
     def throttle(self, v: float) -> float:
+        """The drive input for measured speed ``v`` (m/s): a throttle, or the speed command."""
         self._now = min(self.target, self._now + self._ramp)
+        if self._command_speed:
+            wobble = 0.0 if self._wobble is None else self._wobble.draw()
+            return min(max(self._now + wobble, -self._limit), self._limit)
         error = self._now - v
         integral = self._integral + self._ki * error * self._period
         tau = self._kp * error + integral
         if self._wobble is not None:
             tau += self._wobble.draw()
-        limit = vehicle.THROTTLE_MAX
+        limit = self._limit
         if -limit < tau < limit:
             self._integral = integral
         return min(max(tau, -limit), limit)
@@ -120,6 +135,7 @@ class PathDriver:
         reaction_s: the driver's delay, s. noise_rad, noise_hz: the steering noise's std and corner frequency.
         speed: a ``SpeedHold`` for the throttle, or None.
         preview: steer for the pose one reaction time ahead (module docstring).
+        wheelbase, steer_max: the car's wheelbase (m) and steering range (rad).
     """
 
     def __init__(
@@ -135,13 +151,16 @@ class PathDriver:
         noise_hz: float,
         speed: SpeedHold | None = None,
         preview: bool = False,
+        wheelbase: float = vehicle.WHEELBASE_M,
+        steer_max: float = vehicle.STEER_MAX_RAD,
     ) -> None:
         self._track = track
+        self._wheelbase, self._steer_max = wheelbase, steer_max
         self._preview = reaction_s if preview else 0.0
         self._tau = tau
         self._index = 0
-        self._k_y = vehicle.WHEELBASE_M * gain_per_m**2
-        self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * vehicle.WHEELBASE_M)
+        self._k_y = wheelbase * gain_per_m**2
+        self._k_theta = 2 * 0.8 * math.sqrt(self._k_y * wheelbase)
         self._noise = LowPassNoise(noise_rad, noise_hz, period, rng)
         self._queue: collections.deque[float] = collections.deque([0.0] * round(reaction_s / period))
         self._speed = speed
@@ -169,9 +188,9 @@ class PathDriver:
         lateral = -math.sin(heading) * dx + math.cos(heading) * dy  # > 0: left of the track
         heading_error = math.remainder(theta - heading, math.tau)
         wanted = (
-            math.atan(vehicle.WHEELBASE_M * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
+            math.atan(self._wheelbase * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
         )
-        limit = vehicle.STEER_MAX_RAD
+        limit = self._steer_max
         self._queue.append(min(max(wanted + self._noise.draw(), -limit), limit))  # a hand stops at full lock
         tau = self._tau if self._speed is None else self._speed.throttle(state.v)
         return tau, self._queue.popleft()

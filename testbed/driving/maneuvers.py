@@ -25,6 +25,8 @@ import numpy as np
 import pandas as pd
 
 from testbed.car import vehicle
+from testbed.car.spec import VehicleSpec
+from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping
 from testbed.driving import tracks
 from testbed.driving.drivers import Driver, OpenLoop, PathDriver, SpeedHold
@@ -64,8 +66,9 @@ class Maneuver:
         """A duration that shows the maneuver's character, s."""
         return 20.0
 
-    def driver(self, seed: int, control_period: float) -> Driver:
-        """A fresh driver for one run."""
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
+        """A fresh driver for one run of vehicle ``car`` (whose drive input the normalized ``tau`` becomes:
+        ``VehicleSpec.scripted_drive``)."""
         raise NotImplementedError
 
     def to_dict(self) -> dict[str, Any]:
@@ -99,13 +102,17 @@ class AtSpeed(Maneuver):
         """The speed the run is driven at: ``speed_mps`` where set, else the table's steady speed at this
         throttle, m/s."""
         held = self.speed_mps
-        return held if held > 0 else max(float(vehicle.SpeedMap().speed(abs(self.tau))), 1e-3)
+        return held if held > 0 else max(NIGEL.steady_speed(abs(self.tau)), 1e-3)
 
-    def _foot(self, period: float, seed: int) -> SpeedHold | None:
-        """The speed-holding foot of a run at ``speed_mps`` (seeded), or None at constant throttle."""
+    def _foot(self, period: float, seed: int, car: VehicleSpec = NIGEL) -> SpeedHold | None:
+        """The speed-holding foot of a run at ``speed_mps`` (seeded), or None at constant throttle; a speed car's
+        foot commands the speed itself (its motor controller holds it)."""
         if self.speed_mps <= 0:
             return None
         rng = np.random.default_rng([seed, 0xF007])
+        if car.actuation == "speed":
+            noise = self.foot_noise * car.scripted_speed_mps
+            return SpeedHold(self.speed_mps, period, noise=noise, rng=rng, command_speed=True, limit=car.speed_max_mps)
         return SpeedHold(self.speed_mps, period, noise=self.foot_noise, rng=rng)
 
 
@@ -118,8 +125,8 @@ class Straight(Maneuver):
     def default_duration(self) -> float:
         return 10.0
 
-    def driver(self, seed: int, control_period: float) -> Driver:
-        return OpenLoop(lambda t: (self.tau, 0.0), control_period)
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
+        return OpenLoop(lambda t: (self.tau, 0.0), control_period, drive=car.scripted_drive)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -141,9 +148,11 @@ class Skidpad(AtSpeed):
             return 20.0
         return min(120.0, math.tau * vehicle.kinematic_radius(self.delta) / self._speed() + 3.0)
 
-    def driver(self, seed: int, control_period: float) -> Driver:
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         delta = _check_direction(self.direction) * self.delta
-        return OpenLoop(lambda t: (self.tau, delta), control_period, self._foot(control_period, seed))
+        return OpenLoop(
+            lambda t: (self.tau, delta), control_period, self._foot(control_period, seed, car), car.scripted_drive
+        )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -167,7 +176,7 @@ class Slalom(AtSpeed):
         """Four periods after the lead-in."""
         return self.lead_in_s + 4 * math.tau / self.frequency_radps
 
-    def driver(self, seed: int, control_period: float) -> Driver:
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         amplitude = _check_direction(self.direction) * self.delta
 
         def profile(t: float) -> tuple[float, float]:
@@ -175,7 +184,7 @@ class Slalom(AtSpeed):
                 return self.tau, 0.0
             return self.tau, amplitude * math.sin(math.pi / 2 + self.frequency_radps * (t - self.lead_in_s))
 
-        return OpenLoop(profile, control_period, self._foot(control_period, seed))
+        return OpenLoop(profile, control_period, self._foot(control_period, seed, car), car.scripted_drive)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -199,13 +208,13 @@ class RampSteer(Maneuver):
         """Lead-in, the ramp, and 3 s at the final angle."""
         return self.lead_in_s + self.delta / self.rate_radps + 3.0
 
-    def driver(self, seed: int, control_period: float) -> Driver:
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         sign = _check_direction(self.direction)
 
         def profile(t: float) -> tuple[float, float]:
             return self.tau, sign * min(self.delta, self.rate_radps * max(0.0, t - self.lead_in_s))
 
-        return OpenLoop(profile, control_period)
+        return OpenLoop(profile, control_period, drive=car.scripted_drive)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -231,7 +240,7 @@ class Fishhook(Maneuver):
     def default_duration(self) -> float:
         return self.lead_in_s + 3 * self.delta / self.steer_rate_radps + self.dwell_s + self.hold_s
 
-    def driver(self, seed: int, control_period: float) -> Driver:
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         sign = _check_direction(self.direction)
         ramp = self.delta / self.steer_rate_radps
         t1 = self.lead_in_s + ramp  # at +delta
@@ -251,7 +260,7 @@ class Fishhook(Maneuver):
                 angle = -self.delta
             return self.tau, sign * angle
 
-        return OpenLoop(profile, control_period)
+        return OpenLoop(profile, control_period, drive=car.scripted_drive)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -282,17 +291,19 @@ class PathFollowing(AtSpeed):
         """The track the driver follows."""
         raise NotImplementedError
 
-    def driver(self, seed: int, control_period: float) -> Driver:
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         return PathDriver(
             self.track(),
-            tau=self.tau,
+            tau=car.scripted_drive(self.tau),
+            wheelbase=car.wheelbase_m,
+            steer_max=car.steer_max_rad,
             rng=np.random.default_rng(seed),
             period=control_period,
             gain_per_m=self.gain_per_m,
             reaction_s=self.reaction_s,
             noise_rad=self.noise_rad,
             noise_hz=self.noise_hz,
-            speed=self._foot(control_period, seed),
+            speed=self._foot(control_period, seed, car),
             preview=self.speed_mps > 0,  # a driver at speed looks ahead
         )
 
@@ -399,7 +410,7 @@ class Replay(Maneuver):
         t = self.table()["t"].to_numpy()
         return float(t[-1] + (t[-1] - t[-2] if len(t) > 1 else 1.0 / 30.0))
 
-    def driver(self, seed: int, control_period: float) -> Driver:
+    def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         frame = self.table()
         times, tau, delta = (frame[c].to_numpy() for c in ("t", "tau", "delta_cmd"))
 

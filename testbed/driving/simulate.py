@@ -158,7 +158,7 @@ def simulate(
     period = plant.control_period
     n = max(2, round(duration / period))
     x0, y0, theta0 = maneuver.initial_pose()
-    driver = maneuver.driver(seed, period)
+    driver = maneuver.driver(seed, period, plant.vehicle)
     logger = RunLogger(n, period, sink=sink)
     extra: dict[str, Any] = {}
     seconds = n * period

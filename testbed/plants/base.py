@@ -14,6 +14,7 @@ range); the steering command is clipped to the steering range +-0.5236 rad and t
 from __future__ import annotations
 
 import abc
+import collections
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
@@ -21,7 +22,8 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from testbed.car import vehicle
+from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.errors import InputError
 
 STATE_NAMES = ("x", "y", "theta", "v", "omega", "delta")
@@ -83,13 +85,53 @@ class Plant(abc.ABC):
     preset: str
     """The registered name it was built by (``make_plant``); the type's name otherwise."""
 
-    def __init__(self, settings: Any):
+    def __init__(self, settings: Any, vehicle: VehicleSpec | None = None):
         self.settings = settings
+        self.vehicle = load_vehicle(vehicle)
         self.preset = self.name
         self.control_period = 1.0 / settings.control_rate_hz
         self._state = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._last_input = (0.0, 0.0)
         self._restart_clock()
+        self._applied = (0.0, 0.0)
+        self._pending: collections.deque[tuple[float, float, float]] = collections.deque()
+
+    @staticmethod
+    def vehicle_settings(car: VehicleSpec) -> dict[str, Any]:
+        """The plant settings that vehicle ``car`` sets over the settings type's defaults (which are Nigel's)."""
+        return {}
+
+    def _hold_actuators(self, delta: float) -> None:
+        """At reset: nothing in flight; until the first command arrives the actuators hold no drive and
+        ``delta`` (the vehicle's latency)."""
+        self._applied = (0.0, delta)
+        self._pending.clear()
+
+    def _actuate(self, pieces: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        """The (drive, servo target, duration) the actuators see over the commanded ``pieces`` (starting at
+        ``_clock``): the servo's gain and offset applied, and each command taking effect ``latency_s`` after it
+        was issued (the pieces split where a delayed command arrives). ``pieces`` as they are for an ideal
+        vehicle."""
+        spec = self.vehicle
+        if spec.ideal_actuators:
+            return pieces
+        targeted = [(u, spec.servo_target(d), duration) for u, d, duration in pieces]
+        if spec.latency_s == 0:
+            return targeted
+        out: list[tuple[float, float, float]] = []
+        start = self._clock
+        for u, d, duration in targeted:
+            self._pending.append((start + spec.latency_s, u, d))
+            end, cursor = start + duration, start
+            while self._pending and self._pending[0][0] < end - 1e-12:
+                arrival, *applied = self._pending.popleft()
+                if arrival > cursor + 1e-12:
+                    out.append((*self._applied, arrival - cursor))
+                    cursor = arrival
+                self._applied = (applied[0], applied[1])
+            out.append((*self._applied, end - cursor))
+            start = end
+        return out
 
     @abc.abstractmethod
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
@@ -109,7 +151,8 @@ class Plant(abc.ABC):
         raise NotImplementedError(f"plant {self.name} implements neither _advance_for nor _advance_schedule")
 
     def saturate(self, tau: float, delta_cmd: float) -> tuple[float, float]:
-        """(tau, delta_cmd) clipped to the actuators' ranges, [-1, 1] and +-0.5236 rad.
+        """(tau, delta_cmd) clipped to the vehicle's ranges (Nigel's: [-1, 1] and +-0.5236 rad); ``tau`` is the
+        drive input of the vehicle's kind (a throttle, or a speed command in m/s).
 
         Raises:
             InputError: if an input is NaN or infinite.
@@ -121,8 +164,10 @@ class Plant(abc.ABC):
                 f"plant {self.name}: inputs must be finite, got tau={tau!r}, delta_cmd={delta_cmd!r} "
                 f"at t={self._state.t:.4f} s"
             )
-        tau = min(max(tau, -vehicle.THROTTLE_MAX), vehicle.THROTTLE_MAX)
-        delta_cmd = min(max(delta_cmd, -vehicle.STEER_MAX_RAD), vehicle.STEER_MAX_RAD)
+        low, high = self.vehicle.drive_range
+        steer = self.vehicle.steer_max_rad
+        tau = min(max(tau, low), high)
+        delta_cmd = min(max(delta_cmd, -steer), steer)
         return tau, delta_cmd
 
     def advance(
@@ -178,7 +223,7 @@ class Plant(abc.ABC):
                 f"slope_rad={slope_rad!r}"
             )
         self._clock = self._state.t
-        end = self._advance_schedule(checked, force, slope)
+        end = self._advance_schedule(self._actuate(checked), force, slope)
         self._last_input = checked[-1][:2]
         self._origin, self._steps = self._clock, 0
         self._state = State(self._clock, *end)
@@ -210,6 +255,11 @@ class Plant(abc.ABC):
             InputError: if an input is NaN or infinite.
             PhysicsDivergenceError: if the simulation diverged.
         """
+        if not self.vehicle.ideal_actuators:
+            t = self._state.t + self.control_period
+            self.advance(tau, delta_cmd, self.control_period)
+            self._state = dataclasses.replace(self._state, t=t)
+            return self._state
         tau, delta_cmd = self.saturate(tau, delta_cmd)
         self._last_input = (tau, delta_cmd)
         self._steps += 1
@@ -274,16 +324,19 @@ class Plant(abc.ABC):
 
     def describe(self) -> dict[str, Any]:
         """Plant name and settings, JSON-ready (for run metadata)."""
-        return {"plant": self.name, "preset": self.preset, "settings": dataclasses.asdict(self.settings)}
+        described = {"plant": self.name, "preset": self.preset, "settings": dataclasses.asdict(self.settings)}
+        if self.vehicle != NIGEL:  # Nigel's runs read as they did before vehicles were data
+            described["vehicle"] = self.vehicle.to_dict()
+        return described
 
 
-def validate_reset(**values: float) -> None:
+def validate_reset(steer_max_rad: float = NIGEL.steer_max_rad, **values: float) -> None:
     """Raise ``InputError`` unless every reset value is finite and delta is within the steering range."""
     for label, value in values.items():
         if not math.isfinite(value):
             raise InputError(f"reset: {label} must be finite, got {value!r}")
-    if abs(values["delta"]) > vehicle.STEER_MAX_RAD:
-        raise InputError(f"reset: delta must be within +-{vehicle.STEER_MAX_RAD} rad, got {values['delta']}")
+    if abs(values["delta"]) > steer_max_rad:
+        raise InputError(f"reset: delta must be within +-{steer_max_rad} rad, got {values['delta']}")
 
 
 def slope_acceleration(slope_rad: float, theta: float) -> tuple[float, float]:

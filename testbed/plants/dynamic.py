@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 
 from testbed.car import vehicle
+from testbed.car.spec import SpeedMap, VehicleSpec, load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.errors import ConfigError
 from testbed.plants.base import GRAVITY_MPS2, Plant, State, rk4_step, slope_acceleration, validate_reset
 from testbed.plants.tires import ARRAY_MATH, SCALAR_MATH, fiala
@@ -91,9 +93,9 @@ class DynamicBicycleSettings:
         except ValueError as error:
             raise ConfigError(f"dynamic-bicycle setting speed_map: {error}") from None
 
-    def speed_map(self) -> vehicle.SpeedMap:
+    def speed_map(self) -> SpeedMap:
         """The tau <-> v_ss map of ``speed_map_tau`` and ``speed_map_mps``."""
-        return vehicle.SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
+        return SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
 
     def loads(self) -> tuple[float, float]:
         """Each axle's static load F_z (front, rear), N."""
@@ -107,10 +109,19 @@ class DynamicBicycleSettings:
 
 
 def rates(
-    theta: Any, vx: Any, vy: Any, omega: Any, v_target: Any, delta: Any, settings: DynamicBicycleSettings, lib: Any
+    theta: Any,
+    vx: Any,
+    vy: Any,
+    omega: Any,
+    v_target: Any,
+    delta: Any,
+    settings: DynamicBicycleSettings,
+    lib: Any,
+    accel_max: float = math.inf,
 ) -> tuple[Any, ...]:
     """The module docstring's ODE and blend, written once over ``lib`` (``testbed.plants.tires.SCALAR_MATH`` on
-    floats for the plant, ``ARRAY_MATH`` on arrays for ``dynamic_rates``): the six derivatives of the CG state."""
+    floats for the plant, ``ARRAY_MATH`` on arrays for ``dynamic_rates``): the six derivatives of the CG state;
+    a speed car's motor controller clips the speed lag's acceleration to ``accel_max``."""
     s = settings
     lf, lr = s.cg_to_front_m, s.cg_to_rear_m
     speed = abs(vx)
@@ -127,7 +138,10 @@ def rates(
         blend * (lf * ff * cos_d - lr * fr) / s.yaw_inertia_kgm2 + (1 - blend) * (omega_kin - omega) / s.speed_lag_s
     )
     c, si = lib.cos(theta), lib.sin(theta)
-    dvx = (v_target - vx) / s.speed_lag_s + omega * vy
+    pull = (v_target - vx) / s.speed_lag_s
+    if accel_max != math.inf:
+        pull = lib.clip(pull, -accel_max, accel_max)
+    dvx = pull + omega * vy
     return vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega
 
 
@@ -146,26 +160,49 @@ class DynamicBicyclePlant(Plant):
     name = "dynamic-bicycle"
     settings_type = DynamicBicycleSettings
 
-    def __init__(self, settings: DynamicBicycleSettings | None = None):
-        settings = settings or DynamicBicycleSettings()
-        super().__init__(settings)
+    def __init__(self, settings: DynamicBicycleSettings | None = None, vehicle: VehicleSpec | None = None):
+        car = load_vehicle(vehicle)
+        settings = settings or DynamicBicycleSettings(**self.vehicle_settings(car))
+        super().__init__(settings, car)
         self.speed_map = settings.speed_map()
         self._h = self.control_period / settings.substeps
         self._wheelbase = settings.cg_to_front_m + settings.cg_to_rear_m
+        self._accel_max = self.vehicle.accel_max_mps2
         self._z = np.zeros(6)  # x_cg, y_cg, theta, v_x, v_y, omega
         self._delta = 0.0
         self.reset()
 
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
-        validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
+        validate_reset(self.vehicle.steer_max_rad, x=x, y=y, theta=theta, v=v, delta=delta)
         lr = self.settings.cg_to_rear_m
         omega = v * math.tan(delta) / self._wheelbase
         self._z = np.array([x + lr * math.cos(theta), y + lr * math.sin(theta), theta, v, lr * omega, omega])
         self._delta = delta
         self._last_input = (0.0, delta)
+        self._hold_actuators(delta)
         self._restart_clock()
         self._state = self._observe()
         return self._state
+
+    @staticmethod
+    def vehicle_settings(car: VehicleSpec) -> dict[str, Any]:
+        """The settings vehicle ``car`` sets (mass, inertia, CG, tires with its friction, speed lag and table; a
+        speed car's map is the identity); none for Nigel, whose figures are the defaults."""
+        if car == NIGEL:
+            return {}
+        table = (car.speed_table_tau, car.speed_table_mps) if car.actuation == "throttle" else ((1.0,), (1.0,))
+        return {
+            "mass_kg": car.mass_kg,
+            "yaw_inertia_kgm2": car.yaw_inertia_kgm2,
+            "cg_to_front_m": car.cg_to_front_axle_m,
+            "cg_to_rear_m": car.cg_to_rear_axle_m,
+            "front_stiffness_nprad": car.cornering_stiffness_nprad[0],
+            "rear_stiffness_nprad": car.cornering_stiffness_nprad[1],
+            "tire_mu": car.mu,
+            "speed_lag_s": car.speed_lag_s,
+            "speed_map_tau": table[0],
+            "speed_map_mps": table[1],
+        }
 
     def _observe(self) -> State:
         xc, yc, theta, vx, vy, omega = self._z.tolist()
@@ -177,7 +214,7 @@ class DynamicBicyclePlant(Plant):
         self, z: np.ndarray, v_target: float, delta: float, push: tuple[float, float, float] | None = None
     ) -> np.ndarray:
         """dz/dt; ``push``: (F_x, F_y, slope) on the CG, the body-frame force (N) and the road's slope (rad)."""
-        derivatives = np.array(rates(*z[2:].tolist(), v_target, delta, self.settings, SCALAR_MATH))
+        derivatives = np.array(rates(*z[2:].tolist(), v_target, delta, self.settings, SCALAR_MATH, self._accel_max))
         if push is not None:  # the tires hold the car against a lateral push only when they roll
             s = self.settings
             blend = min(1.0, max(z[3], 0.0) / s.blend_speed_mps)
@@ -203,8 +240,8 @@ class DynamicBicyclePlant(Plant):
         self, tau: float, delta_cmd: float, h: float, substeps: int, push: tuple[float, float, float] | None
     ) -> None:
         """``substeps`` RK4 steps of ``h`` s with the steering slew-limited exactly, onto ``_z`` and ``_delta``."""
-        v_target = float(self.speed_map.speed(tau))
-        rate = vehicle.STEER_SLEW_RADPS * h
+        v_target = float(self.speed_map.speed(tau)) if self.vehicle.actuation == "throttle" else tau
+        rate = self.vehicle.steer_slew_radps * h
         z = self._z
         for _ in range(substeps):
             d0 = self._delta

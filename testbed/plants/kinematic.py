@@ -23,6 +23,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from testbed.car import vehicle
+from testbed.car.spec import SpeedMap, VehicleSpec, load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.errors import ConfigError
 from testbed.plants.base import Plant, State, rk4_step, slope_acceleration, validate_reset
 
@@ -62,9 +64,9 @@ class BicycleSettings:
         except ValueError as error:
             raise ConfigError(f"bicycle setting speed_map: {error}") from None
 
-    def speed_map(self) -> vehicle.SpeedMap:
+    def speed_map(self) -> SpeedMap:
         """The tau <-> v_ss map of ``speed_map_tau`` and ``speed_map_mps``."""
-        return vehicle.SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
+        return SpeedMap(np.array(self.speed_map_tau, dtype=float), np.array(self.speed_map_mps, dtype=float))
 
 
 class KinematicBicyclePlant(Plant):
@@ -77,19 +79,35 @@ class KinematicBicyclePlant(Plant):
     name = "kinematic-bicycle"
     settings_type = BicycleSettings
 
-    def __init__(self, settings: BicycleSettings | None = None):
-        settings = settings or BicycleSettings()
-        super().__init__(settings)
+    def __init__(self, settings: BicycleSettings | None = None, vehicle: VehicleSpec | None = None):
+        car = load_vehicle(vehicle)
+        settings = settings or BicycleSettings(**self.vehicle_settings(car))
+        super().__init__(settings, car)
         self.speed_map = settings.speed_map()
         self._h = self.control_period / settings.substeps
         self.reset()
 
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
-        validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
+        validate_reset(self.vehicle.steer_max_rad, x=x, y=y, theta=theta, v=v, delta=delta)
         self._last_input = (0.0, delta)
+        self._hold_actuators(delta)
         self._restart_clock()
         self._state = State(0.0, x, y, theta, v, v * math.tan(delta) / self.settings.wheelbase_m, delta)
         return self._state
+
+    @staticmethod
+    def vehicle_settings(car: VehicleSpec) -> dict[str, Any]:
+        """The settings vehicle ``car`` sets (wheelbase, speed lag, its speed table; a speed car's map is the
+        identity, its commands being speeds); none for Nigel, whose figures are the defaults."""
+        if car == NIGEL:
+            return {}
+        table = (car.speed_table_tau, car.speed_table_mps) if car.actuation == "throttle" else ((1.0,), (1.0,))
+        return {
+            "wheelbase_m": car.wheelbase_m,
+            "speed_lag_s": car.speed_lag_s,
+            "speed_map_tau": table[0],
+            "speed_map_mps": table[1],
+        }
 
     def _advance(self, tau: float, delta_cmd: float) -> State:
         return State(self._time(), *self._integrate(tau, delta_cmd, self.control_period, self.settings.substeps, 0.0))
@@ -101,7 +119,7 @@ class KinematicBicyclePlant(Plant):
         accelerate it, a_x = F_x / m - g sin(slope) cos(theta) (theta at the interval's start), which moves the
         speed lag's target by a_x T_v."""
         along, _ = slope_acceleration(slope, self._state.theta)
-        extra = force[0] / vehicle.MASS_KG + along
+        extra = force[0] / self.vehicle.mass_kg + along
         return self._integrate(tau, delta_cmd, duration, self.substeps_for(duration, self._h), extra)
 
     def _integrate(
@@ -111,10 +129,13 @@ class KinematicBicyclePlant(Plant):
         longitudinal ``acceleration`` (m/s^2) on the speed."""
         s = self._state
         inv_l = 1.0 / self.settings.wheelbase_m
-        v_target = float(self.speed_map.speed(tau))
+        car = self.vehicle
+        v_target = float(self.speed_map.speed(tau)) if car.actuation == "throttle" else tau
         if acceleration:
             v_target += acceleration * self.settings.speed_lag_s
-        speed, steer = _closed_form(s.v, s.delta, v_target, delta_cmd, self.settings.speed_lag_s)
+        speed, steer = _closed_form(
+            s.v, s.delta, v_target, delta_cmd, self.settings.speed_lag_s, car.steer_slew_radps, car.accel_max_mps2
+        )
 
         def rates(tau_s: float, pose: np.ndarray) -> np.ndarray:
             v = speed(tau_s)
@@ -132,14 +153,23 @@ class KinematicBicyclePlant(Plant):
         return {**super().describe(), "speed_map": self.speed_map.to_dict()}
 
 
-def _closed_form(v0: float, delta0: float, v_target: float, delta_cmd: float, lag: float) -> tuple[Any, Any]:
-    """(v(s), delta(s)) over one control period from its start (s in seconds): the first-order speed lag and
-    the steering angle ramping at the slew rate until it reaches the command."""
-    rate = math.copysign(vehicle.STEER_SLEW_RADPS, delta_cmd - delta0)
-    reach = abs(delta_cmd - delta0) / vehicle.STEER_SLEW_RADPS
+def _closed_form(
+    v0: float, delta0: float, v_target: float, delta_cmd: float, lag: float, slew: float, accel_max: float = math.inf
+) -> tuple[Any, Any]:
+    """(v(s), delta(s)) over one control period from its start (s in seconds): the first-order speed lag, its
+    acceleration clipped to ``accel_max`` (a ramp at the limit while (v_target - v) / lag exceeds it, then the
+    lag), and the steering angle ramping at the slew rate until it reaches the command."""
+    rate = math.copysign(slew, delta_cmd - delta0)
+    reach = abs(delta_cmd - delta0) / slew
+    gap = v_target - v0
+    ramp = (abs(gap) - accel_max * lag) / accel_max if math.isfinite(accel_max) else 0.0
 
     def speed(s: float) -> float:
-        return v_target + (v0 - v_target) * math.exp(-s / lag)
+        if ramp <= 0:
+            return v_target + (v0 - v_target) * math.exp(-s / lag)
+        if s <= ramp:
+            return v0 + math.copysign(accel_max, gap) * s
+        return v_target - math.copysign(accel_max * lag, gap) * math.exp(-(s - ramp) / lag)
 
     def steer(s: float) -> float:
         return delta_cmd if s >= reach else delta0 + rate * s

@@ -15,7 +15,8 @@ import mujoco
 
 from testbed.angles import unwrap_next
 from testbed.car.rig import CarReadout, CarRig
-from testbed.car.variant import NigelVariant, load_model, model_hash
+from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.variant import NigelVariant, load_model, model_hash, vehicle_defaults
 from testbed.errors import PhysicsDivergenceError
 from testbed.plants.base import Plant, State, validate_reset
 
@@ -52,11 +53,12 @@ class MujocoPlant(Plant):
     name = "nigel"
     settings_type = NigelVariant
 
-    def __init__(self, variant: NigelVariant | None = None):
-        variant = variant or NigelVariant()
-        super().__init__(variant)
+    def __init__(self, variant: NigelVariant | None = None, vehicle: VehicleSpec | None = None):
+        car = load_vehicle(vehicle)
+        variant = variant or NigelVariant(**vehicle_defaults(car))
+        super().__init__(variant, car)
         _route_mujoco_warnings()
-        self.model = load_model(variant)
+        self.model = load_model(variant, self.vehicle)
         self.data = mujoco.MjData(self.model)
         self.substeps = variant.substeps
         self.timestep = float(self.model.opt.timestep)
@@ -66,11 +68,17 @@ class MujocoPlant(Plant):
         self._gravity = self.model.opt.gravity.copy()
         self.reset()
 
+    @staticmethod
+    def vehicle_settings(car: VehicleSpec) -> dict[str, Any]:
+        """The variant fields vehicle ``car`` sets (``vehicle_defaults``)."""
+        return vehicle_defaults(car)
+
     def reset(self, *, x: float = 0.0, y: float = 0.0, theta: float = 0.0, v: float = 0.0, delta: float = 0.0) -> State:
-        validate_reset(x=x, y=y, theta=theta, v=v, delta=delta)
+        validate_reset(self.vehicle.steer_max_rad, x=x, y=y, theta=theta, v=v, delta=delta)
         self._rig.place(self.model, self.data, x=x, y=y, theta=theta, v=v, delta=delta)
         self._warning_count = self._divergence_warnings()
         self._last_input = (0.0, delta)
+        self._hold_actuators(delta)
         self._restart_clock()
         read = self._rig.read(self.data)
         self._state = State(0.0, read.x, read.y, theta, read.v, read.omega, read.delta, read.v_lateral)
@@ -141,7 +149,7 @@ class MujocoPlant(Plant):
             and abs(read.v) < _SPEED_LIMIT_MPS
         ):
             raise PhysicsDivergenceError(
-                f"plant nigel diverged at t={max(self._time(), self._clock):.4f} s "
+                f"plant {self.name} ({self.vehicle.name}) diverged at t={max(self._time(), self._clock):.4f} s "
                 f"(tau={tau}, delta_cmd={delta_cmd}, variant={self.settings.to_dict()}); "
                 "the simulation is unstable: use a smaller timestep or milder motor constants"
             )

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from testbed.car import vehicle
+from testbed.car.spec import VehicleSpec, load_vehicle
 from testbed.config import from_mapping
 from testbed.errors import ConfigError
 from testbed.plants.base import Plant
@@ -19,7 +20,8 @@ from testbed.plants.kinematic import KinematicBicyclePlant
 from testbed.plants.mujoco import MujocoPlant
 
 PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
-    "nigel": ("nigel", {}, "the calibrated Nigel car in MuJoCo"),
+    "nigel": ("nigel", {}, "the calibrated Nigel car in MuJoCo (with --vehicle: that vehicle's car)"),
+    "mujoco": ("nigel", {}, "the vehicle's car in MuJoCo (the same plant as nigel; reads better with --vehicle)"),
     "nigel-mu0.2": ("nigel", {"mu": 0.2}, "tire and floor friction 0.2"),
     "nigel-mu1.0": ("nigel", {"mu": 1.0}, "tire and floor friction 1.0"),
     "nigel-dt1ms": ("nigel", {"timestep": 0.001}, "physics timestep 1 ms (33 substeps of 1.0101 ms)"),
@@ -51,9 +53,9 @@ PLANT_TYPES: Mapping[str, type[Plant]] = {
 """The plant types by name (each preset of ``PRESETS`` builds one of these)."""
 
 
-def parse_settings(plant: str, pairs: Mapping[str, Any]) -> Any:
-    """Settings of registered plant ``plant`` (a ``PRESETS`` name) with ``pairs`` applied over its preset;
-    string values are converted to the field's type.
+def parse_settings(plant: str, pairs: Mapping[str, Any], vehicle: VehicleSpec | None = None) -> Any:
+    """Settings of registered plant ``plant`` (a ``PRESETS`` name) for ``vehicle`` (Nigel if None): the
+    vehicle's figures, then the preset, then ``pairs``; string values are converted to the field's type.
 
     Raises:
         ConfigError: unknown plant, unknown field, or a value of the wrong type or range.
@@ -61,16 +63,21 @@ def parse_settings(plant: str, pairs: Mapping[str, Any]) -> Any:
     if plant not in PRESETS:
         raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(PRESETS)}")
     kind, preset, _ = PRESETS[plant]
-    return from_mapping(PLANT_TYPES[kind].settings_type, {**preset, **pairs}, f"plant {plant}")
+    base = PLANT_TYPES[kind].vehicle_settings(load_vehicle(vehicle))
+    return from_mapping(PLANT_TYPES[kind].settings_type, {**base, **preset, **pairs}, f"plant {plant}")
 
 
-def make_plant(name: str = "nigel", settings: Mapping[str, Any] | None = None) -> Plant:
-    """Build the registered plant ``name`` with ``settings`` (field: value; strings are converted).
+def make_plant(
+    name: str = "nigel", settings: Mapping[str, Any] | None = None, vehicle: str | VehicleSpec | None = None
+) -> Plant:
+    """Build the registered plant ``name`` for ``vehicle`` (a built-in name, a spec file or a spec; Nigel if
+    None) with ``settings`` (field: value; strings are converted).
 
     Raises:
-        ConfigError: unknown plant or invalid settings.
+        ConfigError: unknown plant or vehicle, or invalid settings.
     """
-    parsed = parse_settings(name, dict(settings or {}))
-    plant = PLANT_TYPES[PRESETS[name][0]](parsed)
+    car = load_vehicle(vehicle)
+    parsed = parse_settings(name, dict(settings or {}), car)
+    plant = PLANT_TYPES[PRESETS[name][0]](parsed, car)
     plant.preset = name
     return plant
