@@ -127,7 +127,11 @@ BAD = [
         "non-numeric",
         "field 'y'",
     ),
-    ('vehicle = "tank"\n[[files]]\nglob = "m/s.csv"\ncolumns = { x = "a" }\n', "unknown vehicle 'tank'", "mapping"),
+    (
+        'vehicle = "tank"\n[[files]]\nglob = "m/s.csv"\ncolumns = { x = "a" }\n',
+        "vehicle 'tank': no such file, and not a built-in vehicle",
+        "mapping",
+    ),
 ]
 
 

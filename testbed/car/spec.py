@@ -290,6 +290,23 @@ class VehicleSpec:
         del values["source"]
         return {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in values.items()}
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "vehicle") -> VehicleSpec:
+        """The spec ``to_dict`` wrote (e.g. a run's metadata ``vehicle``).
+
+        Raises:
+            ConfigError: naming ``where`` and the field.
+        """
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: a vehicle must be an object of spec fields, got {type(data).__name__}")
+        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        if values.get("accel_max_mps2", 0.0) is None:
+            values["accel_max_mps2"] = math.inf
+        try:
+            return cls(**values)
+        except TypeError as error:
+            raise ConfigError(f"{where}: {error}") from None
+
     def replace(self, **changes: Any) -> VehicleSpec:
         """A copy with ``changes`` applied (checked)."""
         return dataclasses.replace(self, **changes)
@@ -382,7 +399,9 @@ def _load(text: str) -> VehicleSpec:
     if not path.suffix and (BUILTIN_DIR / f"{text}.toml").is_file():
         path = BUILTIN_DIR / f"{text}.toml"
     if not path.is_file():
-        raise ConfigError(f"vehicle {text!r}: no such file, and not a built-in vehicle ({', '.join(builtin_vehicles())})")
+        raise ConfigError(
+            f"vehicle {text!r}: no such file, and not a built-in vehicle ({', '.join(builtin_vehicles())})"
+        )
     try:
         document = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:

@@ -73,5 +73,3 @@ def ackermann_angles(
 def kinematic_radius(delta: float, wheelbase: float = WHEELBASE_M) -> float:
     """Turning radius of the rear-axle centre of a kinematic bicycle, L / tan(delta), m."""
     return wheelbase / np.tan(abs(delta))
-
-

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from testbed.car.spec import load_vehicle
+from testbed.cli.progress import ProgressBar
 from testbed.control.registry import MODEL_INPUTS, check_controller, controller_settings, track
 from testbed.data.dataset import load_dataset
 from testbed.data.importer import import_logs as import_recorded_logs
@@ -94,7 +96,7 @@ def simulate_run(args: argparse.Namespace) -> int:
         maneuver = make_maneuver("replay", {"path": args.inputs})
     else:
         maneuver = make_maneuver(args.maneuver, parse_assignments(args.param, "--param"))
-    plant = make_plant(args.plant, parse_assignments(args.set))
+    plant = make_plant(args.plant, parse_assignments(args.set), args.vehicle)
     out = Path(args.out)
     if out.suffix != ".parquet":
         raise ConfigError(f"--out must name a .parquet file, got {args.out!r}")
@@ -151,7 +153,6 @@ def dataset(args: argparse.Namespace) -> int:
 
 
 def fit(args: argparse.Namespace) -> int:
-    dictionary = make_dictionary(args.lifting, **parse_assignments(args.param, "--param"))
     out = Path(args.out)
     if out.suffix != ".npz":
         raise ConfigError(f"--out must name a .npz file, got {args.out!r}")
@@ -161,7 +162,13 @@ def fit(args: argparse.Namespace) -> int:
             ridge = float(ridge)
         except ValueError:
             raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
-    train, test = load_dataset(*args.data).split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
+    data = load_dataset(*args.data)
+    train, test = data.split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
+    car = data.vehicle()
+    params = parse_assignments(args.param, "--param")
+    if "wheelbase" in make_dictionary(args.lifting).to_dict().get("params", {}):  # the data's car by default
+        params = {"wheelbase": car.wheelbase_m, **params}
+    dictionary = make_dictionary(args.lifting, **params)
     model = KoopmanEDMDc(
         dictionary,
         ridge=ridge,
@@ -169,6 +176,7 @@ def fit(args: argparse.Namespace) -> int:
         inputs=args.inputs,
         raw_theta=not args.no_raw_theta,
         lateral=args.lateral,
+        wheelbase=car.wheelbase_m,
     )
     model.fit(train)
     model.save(out)
@@ -262,6 +270,7 @@ def track_run(args: argparse.Namespace) -> int:
         "settings": settings[args.controller],
         "plant_name": args.plant,
         "plant_settings": parse_assignments(args.set),
+        "vehicle": load_vehicle(args.vehicle),
         "realism": realism,
         "seed": args.seed,
         "start_offset": offset,
@@ -379,6 +388,7 @@ def lifting(args: argparse.Namespace) -> int:
 
 def campaign(args: argparse.Namespace) -> int:
     spec = load_spec(args.config).with_realism(None if args.realism is None else load_profile(args.realism))
+    spec = spec.with_vehicle(args.vehicle)
     out = Path(args.out) if args.out else Path("runs") / spec.name
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
@@ -409,34 +419,3 @@ def campaign(args: argparse.Namespace) -> int:
         if overview:
             print(f"  overview  {overview}")
     return 0 if result.failed == 0 else 1
-
-
-class ProgressBar:
-    """Runs done, failures and ETA on one line (redrawn on a terminal, a line per 10 % otherwise)."""
-
-    def __init__(self, stream: Any):
-        self._stream = stream
-        self._tty = stream.isatty()
-        self._last_decile = -1
-        self._start_done: int | None = None
-
-    def __call__(self, done: int, total: int, failed: int, elapsed: float) -> None:
-        fraction = done / total if total else 1.0
-        if self._start_done is None:
-            self._start_done = done
-        rate = (done - self._start_done) / elapsed if elapsed > 0 else 0.0
-        eta = (total - done) / rate if rate > 0 else float("nan")
-        bar = "#" * int(30 * fraction) + "." * (30 - int(30 * fraction))
-        eta_text = "--:--" if eta != eta else f"{int(eta) // 60}:{int(eta) % 60:02d}"
-        line = f"[{bar}] {done}/{total} runs, {failed} failed, ETA {eta_text}"
-        if self._tty:
-            self._stream.write("\r" + line)
-            self._stream.flush()
-        elif int(10 * fraction) > self._last_decile:
-            self._last_decile = int(10 * fraction)
-            self._stream.write(line + "\n")
-
-    def finish(self) -> None:
-        """End the bar's line on a terminal."""
-        if self._tty:
-            self._stream.write("\n")

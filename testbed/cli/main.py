@@ -35,8 +35,11 @@ def _parent(*options: tuple[tuple[str, ...], dict[str, Any]]) -> argparse.Argume
 
 
 JSON = _parent((("--json",), {"action": "store_true", "help": "print one JSON object; no progress"}))
+VEHICLE_HELP = "vehicle: a built-in (nigel, f1tenth) or a vehicle spec file (default: nigel)"
+VEHICLE = _parent((("--vehicle",), {"default": None, "metavar": "NAME|FILE.toml", "help": VEHICLE_HELP}))
 PLANT = _parent(
     (("--plant",), {"default": "nigel", "help": "registered plant name (default: nigel)"}),
+    (("--vehicle",), {"default": None, "metavar": "NAME|FILE.toml", "help": VEHICLE_HELP}),
     (
         ("--set",),
         {
@@ -326,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
         "campaign",
         commands.campaign,
         "run a campaign of maneuvers (TOML file or built-in name)",
+        VEHICLE,
         REALISM,
         _out("DIR", "campaign directory (default runs/<name>)"),
         JSON,

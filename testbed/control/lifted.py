@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.car.vehicle import WHEELBASE_M
 from testbed.control.plan import is_real
 from testbed.errors import ConfigError
 from testbed.koopman.inputs import INPUT_LIFTINGS, lift_inputs, n_lifted_inputs, phi_jacobians, phi_one
@@ -41,6 +42,7 @@ class LiftedModel:
         sincos: the heading is tracked through cos and sin (the lift has no raw theta).
         theta_v: the rows giving (theta, v) from z, shape ``(2, N)`` (phi's state dependence), and whether they
             select z[2:4] (``selects``).
+        wheelbase: the car's L in the bilinear input map, m.
     """
 
     a: np.ndarray
@@ -52,6 +54,7 @@ class LiftedModel:
     sincos: bool
     theta_v: np.ndarray
     selects: bool
+    wheelbase: float = WHEELBASE_M
 
     @property
     def n_out(self) -> int:
@@ -64,7 +67,7 @@ class LiftedModel:
         if self.kind == "generic":
             return self.a @ z + self.b @ lift_inputs("generic", z, u, z)
         theta, v = (float(z[2]), float(z[3])) if self.selects else (self.theta_v @ z).tolist()
-        return self.a @ z + self.b @ np.array(phi_one(float(u[0]), float(u[1]), theta, v))
+        return self.a @ z + self.b @ np.array(phi_one(float(u[0]), float(u[1]), theta, v, self.wheelbase))
 
     def linearize(self, z0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The rollout z_bar from ``z0`` under inputs ``u`` (H, 2) and the model's Jacobians along it.
@@ -90,10 +93,10 @@ class LiftedModel:
             row = rows[k]
             row[:n] = zbar[k]
             theta, v = (float(row[2]), float(row[3])) if self.selects else (self.theta_v @ row[:n]).tolist()
-            row[n:] = phi_one(taus[k], deltas[k], theta, v)
+            row[n:] = phi_one(taus[k], deltas[k], theta, v, self.wheelbase)
             np.dot(ab, row, out=zbar[k + 1])
             theta_v[k] = theta, v
-        jx, ju = phi_jacobians(theta_v[:, 0], theta_v[:, 1], u)
+        jx, ju = phi_jacobians(theta_v[:, 0], theta_v[:, 1], u, self.wheelbase)
         return zbar, self.a + (self.b @ jx) @ self.theta_v, self.b @ ju
 
     def tracked(self, reference: np.ndarray) -> np.ndarray:
@@ -153,7 +156,10 @@ def check_model(model: Any) -> LiftedModel:
     else:
         outputs = np.ascontiguousarray(c[:N_REFERENCE])
     selects = n >= 4 and np.array_equal(c[2:4], np.eye(2, n, 2))
-    return LiftedModel(a, b, c, float(dt), kind, outputs, sincos, np.ascontiguousarray(c[2:4]), bool(selects))
+    wheelbase = float(getattr(model, "wheelbase", WHEELBASE_M))
+    return LiftedModel(
+        a, b, c, float(dt), kind, outputs, sincos, np.ascontiguousarray(c[2:4]), bool(selects), wheelbase
+    )
 
 
 def condensed_gamma(outputs: np.ndarray, a_k: np.ndarray, b_k: np.ndarray) -> np.ndarray:

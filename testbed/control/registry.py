@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from testbed.car.spec import VehicleSpec
 from testbed.config import from_mapping, settable_fields
 from testbed.control.closed_loop import ClosedLoopResult, PlanSink, run_closed_loop
 from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
@@ -129,10 +130,12 @@ def track(
     start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
     recorder: PlanSink | None = None,
     car: DynamicBicycleSettings | None = None,
+    vehicle: VehicleSpec | None = None,
 ) -> ClosedLoopResult:
     """Track ``reference`` with controller ``controller_name`` (``make_controller``) on the registered plant
-    ``plant_name`` with ``plant_settings``, under ``realism`` seeded by ``seed``, starting ``start_offset`` off
-    the reference's first pose (``run_closed_loop``); ``recorder`` receives every step and plan.
+    ``plant_name`` of ``vehicle`` (Nigel if None) with ``plant_settings``, under ``realism`` seeded by ``seed``,
+    starting ``start_offset`` off the reference's first pose (``run_closed_loop``); ``recorder`` receives every
+    step and plan.
 
     Raises:
         ConfigError: as ``make_controller`` and ``make_plant``.
@@ -140,7 +143,7 @@ def track(
         PhysicsDivergenceError: the plant diverged.
     """
     controller = make_controller(controller_name, model, bicycle, settings, car)
-    plant = make_plant(plant_name, plant_settings)
+    plant = make_plant(plant_name, plant_settings, vehicle)
     return run_closed_loop(
         plant, controller, reference, realism=realism, seed=seed, start_offset=start_offset, recorder=recorder
     )

@@ -24,10 +24,12 @@ import numpy as np
 import pandas as pd
 
 from testbed.angles import wrap_angle
+from testbed.car.spec import VehicleSpec
+from testbed.car.vehicle import NIGEL
 from testbed.data.manifest import MANIFEST_NAME, read_manifest_runs
 from testbed.data.splits import held_out_run_ids
-from testbed.data.trajectory import COLUMNS, Trajectory
-from testbed.errors import DataError
+from testbed.data.trajectory import COLUMNS, Trajectory, columns_for
+from testbed.errors import ConfigError, DataError
 
 UNKNOWN_MANEUVER = "unknown"
 _DT_RTOL = 1e-6  # the relative tolerance validate_frame allows within a run
@@ -99,6 +101,25 @@ class Dataset:
         counts = ", ".join(f"{name}: {n}" for name, n in self.maneuver_counts().items())
         return f"Dataset({len(self)} runs, dt={self.dt:.6g} s, {{{counts}}})"
 
+    def vehicle(self) -> VehicleSpec:
+        """The vehicle the runs were driven with (their metadata's ``vehicle``; Nigel's runs have none).
+
+        Raises:
+            DataError: runs of different vehicles (naming two), or a malformed ``vehicle``.
+        """
+        found: dict[str, tuple[VehicleSpec, str]] = {}
+        for run, source in zip(self.runs, self.sources, strict=True):
+            raw = run.meta.get("vehicle")
+            try:
+                car = NIGEL if raw is None else VehicleSpec.from_dict(raw, f"{source}: metadata 'vehicle'")
+            except ConfigError as error:
+                raise DataError(str(error)) from None
+            found.setdefault(car.name, (car, run.run_id))
+            if found[car.name][0] != car or len(found) > 1:
+                (a, (_, ra)), (b, (_, rb)) = next(iter(found.items())), (car.name, (car, run.run_id))
+                raise DataError(f"dataset: runs of different vehicles: {ra!r} ({a}) and {rb!r} ({b})")
+        return next(iter(found.values()))[0] if found else NIGEL
+
     @property
     def run_ids(self) -> tuple[str, ...]:
         """Each run's id, in order."""
@@ -168,7 +189,7 @@ class Dataset:
             if self.runs
             else np.empty((0, len(COLUMNS)))
         )
-        frame = pd.DataFrame(values, columns=list(COLUMNS))
+        frame = pd.DataFrame(values, columns=list(columns_for(self.runs[0].meta) if self.runs else COLUMNS))
         frame.insert(0, "maneuver", np.repeat(np.array(self.maneuvers, dtype=object), lengths))
         frame.insert(0, "run_id", np.repeat(np.array(self.run_ids, dtype=object), lengths))
         return frame

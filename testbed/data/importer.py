@@ -2,7 +2,8 @@
 
 A mapping (TOML) names, per file of a run, which column is which canonical signal::
 
-    vehicle = "nigel"                         # the vehicle whose inputs the logs hold (throttle: tau, delta_cmd)
+    vehicle = "nigel"                         # the vehicle (name or spec file): its inputs are what the logs hold
+                                              # (nigel: tau, delta_cmd; f1tenth: speed_cmd, delta_cmd)
     rate_hz = 30.0                            # the sample rate (files without a time column; the resampled grid)
     [[files]]
     glob = "measurement_*/trajectory.csv"     # one run per matched parent directory
@@ -21,6 +22,9 @@ them by index, and files that differ in length by one sample (states often inclu
 the shorter. It derives omega from theta where it is missing, takes delta as the held command where it is
 missing, and writes every such choice into the run's metadata (``import``). Nothing is written until every run
 of the mapping has been read and checked: a bad mapping or file exits with one line naming the file and field.
+
+ROS 2 bags are read too: an entry with ``topic = "/odom"`` maps signals to field paths of that topic's messages
+(``testbed.data.rosbag``), its glob matches bags, and each bag is one run made of all the topics mapped from it.
 """
 
 from __future__ import annotations
@@ -36,18 +40,19 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.data.manifest import MANIFEST_FORMAT, MANIFEST_NAME, write_manifest
+from testbed.data.rosbag import STAMPS, is_bag, read_topic
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, DataError, first_line
 
-SIGNALS = ("t", "x", "y", "theta", "v", "omega", "delta", "vy", "tau", "delta_cmd")
-"""The canonical signals a mapping may name."""
-REQUIRED = ("x", "y", "theta", "v", "tau", "delta_cmd")
-"""The signals every run must have."""
+SIGNALS = ("t", "x", "y", "theta", "v", "omega", "delta", "vy", "tau", "speed_cmd", "delta_cmd")
+"""The canonical signals a mapping may name (``tau`` for a throttle car, ``speed_cmd`` for a speed car)."""
+REQUIRED_STATES = ("x", "y", "theta", "v")
+"""The states every run must have; with the vehicle's inputs (``VehicleSpec.input_names``), all it must have."""
 STATE_SIGNALS = ("x", "y", "theta", "v", "omega", "delta", "vy")
-INPUT_SIGNALS = ("tau", "delta_cmd")
-VEHICLES = ("nigel",)
-"""The vehicles whose logs can be imported (their input kind: throttle and steering command)."""
+INPUT_SIGNALS = ("tau", "speed_cmd", "delta_cmd")
 UNITS = {
     "m": 1.0,
     "mm": 1e-3,
@@ -66,7 +71,7 @@ UNITS = {
     "1": 1.0,
 }
 """Unit names and their factor to the canonical unit (m, rad, s, m/s, rad/s; tau is unitless)."""
-_FILE_KEYS = {"glob", "header", "columns", "units", "delimiter"}
+_FILE_KEYS = {"glob", "header", "columns", "units", "delimiter", "topic", "stamp"}
 _TOP_KEYS = {"vehicle", "rate_hz", "files"}
 
 
@@ -75,9 +80,6 @@ def _check_mapping(document: Mapping[str, Any], where: str) -> tuple[float | Non
     unknown = set(document) - _TOP_KEYS
     if unknown:
         raise ConfigError(f"{where}: unknown key {sorted(unknown)[0]!r}; valid keys: {', '.join(sorted(_TOP_KEYS))}")
-    vehicle = document.get("vehicle", "nigel")
-    if vehicle not in VEHICLES:
-        raise ConfigError(f"{where}: unknown vehicle {vehicle!r}; valid vehicles: {', '.join(VEHICLES)}")
     rate = document.get("rate_hz")
     if rate is not None and not (isinstance(rate, int | float) and not isinstance(rate, bool) and rate > 0):
         raise ConfigError(f"{where}: 'rate_hz' must be a positive number, got {rate!r}")
@@ -91,6 +93,18 @@ def _check_mapping(document: Mapping[str, Any], where: str) -> tuple[float | Non
             raise ConfigError(f"{field}: unknown key {sorted(bad)[0]!r}; valid keys: {', '.join(sorted(_FILE_KEYS))}")
         if not isinstance(entry.get("glob"), str) or not entry["glob"]:
             raise ConfigError(f"{field}: 'glob' must be a non-empty string")
+        if "topic" in entry or "stamp" in entry:  # a ROS 2 bag's topic (testbed.data.rosbag)
+            columns = entry.get("columns")
+            if not isinstance(entry.get("topic"), str) or not entry["topic"]:
+                raise ConfigError(f"{field}: 'topic' must be a non-empty string (the bag's topic, e.g. \"/odom\")")
+            if entry.get("stamp", "header") not in STAMPS:
+                raise ConfigError(f"{field}: 'stamp' must be one of {', '.join(STAMPS)}, got {entry['stamp']!r}")
+            if "header" in entry or "delimiter" in entry:
+                raise ConfigError(f"{field}: 'header' and 'delimiter' are for tables, not for a topic")
+            if not isinstance(columns, dict) or not columns or not all(isinstance(c, str) for c in columns.values()):
+                raise ConfigError(f"{field}: 'columns' must be a table signal -> field path (a topic's fields)")
+            if "t" in columns or "t" in (entry.get("units") or {}):
+                raise ConfigError(f"{field}: a topic's time is its stamp (s); leave 't' out of columns and units")
         header = entry.get("header", True)
         if not isinstance(header, bool):
             raise ConfigError(f"{field}: 'header' must be true or false, got {header!r}")
@@ -113,6 +127,9 @@ def _check_mapping(document: Mapping[str, Any], where: str) -> tuple[float | Non
 
 def _read_file(path: Path, entry: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """The signals of one file, in canonical units (``DataError`` naming the file and the column)."""
+    if "topic" in entry:
+        scale = {signal: UNITS[unit] for signal, unit in (entry.get("units") or {}).items()}
+        return read_topic(path, entry["topic"], entry["columns"], stamp=entry.get("stamp"), scale=scale)
     header = entry.get("header", True)
     columns = entry["columns"]
     try:
@@ -152,28 +169,64 @@ def _read_file(path: Path, entry: Mapping[str, Any]) -> dict[str, np.ndarray]:
 
 
 def _runs(mapping: Path, files: list[dict[str, Any]]) -> dict[str, list[tuple[Path, dict[str, np.ndarray]]]]:
-    """Each run's files (one run per parent directory of a match), read."""
+    """Each run's files (one run per parent directory of a match; a topic's, one per bag, "<bag>:<topic>"), read."""
     runs: dict[str, list[tuple[Path, dict[str, np.ndarray]]]] = {}
+    bags: dict[str, Path] = {}
     for k, entry in enumerate(files):
-        matches = sorted(p for p in mapping.parent.glob(entry["glob"]) if p.is_file())
+        topic = entry.get("topic")
+        matches = sorted(p for p in mapping.parent.glob(entry["glob"]) if (is_bag(p) if topic else p.is_file()))
         if not matches:
-            raise DataError(f"{mapping}: files[{k}]: glob {entry['glob']!r} matches no file under {mapping.parent}")
+            kind = "ROS 2 bag (a directory with metadata.yaml or a .mcap file)" if topic else "file"
+            raise DataError(f"{mapping}: files[{k}]: glob {entry['glob']!r} matches no {kind} under {mapping.parent}")
         for path in matches:
-            parent = path.parent.relative_to(mapping.parent)
-            run_id = "_".join(parent.parts) if parent.parts else path.stem
+            if topic:  # one run per bag: the directory's name or the .mcap file's stem
+                run_id = path.name if path.is_dir() else path.stem
+            else:
+                parent = path.parent.relative_to(mapping.parent)
+                run_id = "_".join(parent.parts) if parent.parts else path.stem
             run_id = "".join(c if c.isalnum() or c in "-._" else "-" for c in run_id)
-            runs.setdefault(run_id, []).append((path, _read_file(path, entry)))
+            if topic and bags.setdefault(run_id, path) != path:
+                raise DataError(f"{mapping}: files[{k}]: bags {bags[run_id]} and {path} are both run {run_id!r}")
+            label = Path(f"{path}:{topic}") if topic else path
+            runs.setdefault(run_id, []).append((label, _read_file(path, entry)))
     return runs
 
 
-def _assemble(run_id: str, parts: list[tuple[Path, dict[str, np.ndarray]]], rate: float | None) -> Trajectory:
+def _vehicle(document: Mapping[str, Any], mapping: Path, where: str) -> VehicleSpec:
+    """The mapping's vehicle: a built-in name or a spec file (relative to the mapping's folder)."""
+    name = document.get("vehicle", "nigel")
+    if not isinstance(name, str):
+        raise ConfigError(f"{where}: 'vehicle' must be a vehicle name or spec file, got {name!r}")
+    beside = mapping.parent / name
+    try:
+        return load_vehicle(beside if Path(name).suffix and beside.is_file() else name)
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
+
+
+def _check_inputs(files: list[dict[str, Any]], car: VehicleSpec, where: str) -> None:
+    """A mapping may name only its vehicle's drive input (``ConfigError`` naming the file entry)."""
+    other = "tau" if car.drive_input == "speed_cmd" else "speed_cmd"
+    for k, entry in enumerate(files):
+        columns = entry["columns"]
+        if other in (columns if isinstance(columns, list) else list(columns)):
+            raise ConfigError(
+                f"{where}: files[{k}].columns: vehicle {car.name} is {car.actuation}-commanded: its drive input is "
+                f"{car.drive_input!r}, not {other!r}"
+            )
+
+
+def _assemble(
+    run_id: str, parts: list[tuple[Path, dict[str, np.ndarray]]], rate: float | None, car: VehicleSpec
+) -> Trajectory:
     """One run's trajectory from its files (module docstring), its import choices in ``meta["import"]``."""
     names = {s for _, signals in parts for s in signals if s != "t"}
-    missing = [s for s in REQUIRED if s not in names]
+    required = (*REQUIRED_STATES, *car.input_names)
+    missing = [s for s in required if s not in names]
     if missing:
         files = ", ".join(str(p) for p, _ in parts)
         raise DataError(
-            f"run {run_id!r} ({files}): no {missing[0]!r} signal in its files (required: {', '.join(REQUIRED)})"
+            f"run {run_id!r} ({files}): no {missing[0]!r} signal in its files (required: {', '.join(required)})"
         )
     choices: dict[str, Any] = {"files": [str(p) for p, _ in parts]}
     timed = [signals for _, signals in parts if "t" in signals]
@@ -229,8 +282,10 @@ def _assemble(run_id: str, parts: list[tuple[Path, dict[str, np.ndarray]]], rate
         merged["delta"] = merged["delta_cmd"].copy()
         choices["delta"] = "the held steering command (no measured steering angle)"
     states = np.column_stack([merged["x"], merged["y"], theta, merged["v"], merged["omega"], merged["delta"]])
-    inputs = np.column_stack([merged["tau"], merged["delta_cmd"]])
-    meta = {"run_id": run_id, "maneuver": "log", "import": choices}
+    inputs = np.column_stack([merged[car.drive_input], merged["delta_cmd"]])
+    meta: dict[str, Any] = {"run_id": run_id, "maneuver": "log", "import": choices}
+    if car != NIGEL:  # a Nigel log reads as Nigel's runs do
+        meta["vehicle"] = car.to_dict()
     return Trajectory(t=t, states=states, inputs=inputs, meta=meta, vy=merged.get("vy"))
 
 
@@ -249,7 +304,9 @@ def import_logs(mapping: str | Path, out: str | Path) -> list[Trajectory]:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"mapping {mapping}: invalid TOML ({first_line(error)})") from None
     rate, files = _check_mapping(document, f"mapping {mapping}")
-    runs = [_assemble(run_id, parts, rate) for run_id, parts in sorted(_runs(mapping, files).items())]
+    car = _vehicle(document, mapping, f"mapping {mapping}")
+    _check_inputs(files, car, f"mapping {mapping}")
+    runs = [_assemble(run_id, parts, rate, car) for run_id, parts in sorted(_runs(mapping, files).items())]
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")

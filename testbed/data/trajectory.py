@@ -2,7 +2,8 @@
 
 A run file has one row per control step with columns ``t, x, y, theta, v, omega, delta, tau,
 delta_cmd`` (float64, SI units): row k holds the state at t_k and the inputs applied over
-[t_k, t_k+1); ``tau`` is the throttle applied after saturation, ``delta_cmd`` the steering command
+[t_k, t_k+1); ``tau`` is the throttle applied after saturation (a speed-commanded vehicle's files have
+``speed_cmd``, m/s, in its place: ``drive_column``), ``delta_cmd`` the steering command
 (clipped to the range) before the slew limit, ``delta`` the actual angle. The run's metadata (run id,
 maneuver and parameters, seed, plant and variant, model hash, package version) is JSON in the Parquet
 schema metadata under the key ``testbed``.
@@ -45,6 +46,21 @@ VY_COLUMN = "vy"
 """The lateral velocity, m/s (``TRUE_VY_COLUMN`` under realism)."""
 TRUE_VY_COLUMN = "true_vy"
 METADATA_KEY = b"testbed"
+SPEED_COMMAND_COLUMN = "speed_cmd"
+"""A speed-commanded vehicle's drive input (m/s): its run files carry it where a throttle car's carry ``tau``."""
+
+
+def drive_column(meta: Any) -> str:
+    """The drive input's column for a run with metadata ``meta``: ``speed_cmd`` when its ``vehicle`` is
+    speed-commanded, else ``tau``."""
+    vehicle = meta.get("vehicle") if isinstance(meta, dict) else None
+    return SPEED_COMMAND_COLUMN if isinstance(vehicle, dict) and vehicle.get("actuation") == "speed" else "tau"
+
+
+def columns_for(meta: Any) -> tuple[str, ...]:
+    """``COLUMNS`` with the drive input named for the run's vehicle (``drive_column``)."""
+    drive = drive_column(meta)
+    return COLUMNS if drive == "tau" else tuple(drive if c == "tau" else c for c in COLUMNS)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -123,7 +139,7 @@ class Trajectory:
     def to_pandas(self) -> pd.DataFrame:
         """One row per control step, columns ``COLUMNS`` (then ``vy``, or ``TRUE_COLUMNS`` and ``true_vy``, and
         ``ESTIMATE_COLUMNS`` where the run has them); metadata in ``DataFrame.attrs['testbed']``."""
-        frame = pd.DataFrame(self.rows(), columns=list(COLUMNS))
+        frame = pd.DataFrame(self.rows(), columns=list(columns_for(self.meta)))
         if self.vy is not None and self.truth is None:
             frame[VY_COLUMN] = self.vy
         if self.truth is not None:
@@ -161,7 +177,8 @@ class Trajectory:
             raise DataError(f"{path}: metadata key 'testbed' is not valid JSON") from None
         frame = table.to_pandas()
         jitter = _period_range(meta)
-        validate_frame(frame, str(path), period_range=jitter)
+        columns = columns_for(meta)
+        validate_frame(frame, str(path), columns=columns, period_range=jitter)
         truth = estimates = None
         if TRUE_COLUMNS[0] in frame.columns:
             validate_frame(frame, str(path), columns=TRUE_COLUMNS, period_range=jitter)
@@ -174,7 +191,7 @@ class Trajectory:
             if column in frame.columns:
                 validate_frame(frame, str(path), columns=(column,))
                 vy = frame[column].to_numpy(dtype=float)
-        run = cls.from_rows(frame[list(COLUMNS)].to_numpy(dtype=float), meta)
+        run = cls.from_rows(frame[list(columns)].to_numpy(dtype=float), meta)
         return dataclasses.replace(run, truth=truth, estimates=estimates, vy=vy)
 
 

@@ -21,6 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from testbed._version import __version__
+from testbed.car.spec import VehicleSpec
 from testbed.data.manifest import MANIFEST_FORMAT, MANIFEST_NAME, read_manifest, write_manifest
 from testbed.data.trajectory import Trajectory
 from testbed.driving.maneuvers import make_maneuver
@@ -76,6 +77,7 @@ def execute_run(
     recorder: Recorder | None,
     campaign: str,
     realism: RealismProfile | None = None,
+    vehicle: VehicleSpec | None = None,
 ) -> dict:
     """Worker: simulate one run, write its Parquet file (and, with ``recorder``, its .rrd), report its status.
 
@@ -88,7 +90,7 @@ def execute_run(
     data_path = out_dir / "data" / f"{spec.run_id}.parquet"
     rrd_path = out_dir / "rrd" / f"{spec.run_id}.rrd"
     try:
-        the_plant = make_plant(plant, {**variant, **spec.variant})
+        the_plant = make_plant(plant, {**variant, **spec.variant}, vehicle)
         maneuver = make_maneuver(spec.maneuver, spec.params)
         meta: dict[str, Any] = {"campaign": campaign, **({"variant": spec.variant} if spec.variant else {})}
         with _recording(recorder, rrd_path, spec.run_id, maneuver) as sink:
@@ -182,7 +184,15 @@ def run_campaign(
     try:
         futures = {
             pool.submit(
-                execute_run, r.to_dict(), spec.plant, spec.variant, str(out), recorder, spec.name, spec.realism
+                execute_run,
+                r.to_dict(),
+                spec.plant,
+                spec.variant,
+                str(out),
+                recorder,
+                spec.name,
+                spec.realism,
+                spec.vehicle,
             ): r
             for r in todo
         }

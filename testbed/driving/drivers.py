@@ -187,9 +187,7 @@ class PathDriver:
         dx, dy = x - track.xy[i, 0], y - track.xy[i, 1]
         lateral = -math.sin(heading) * dx + math.cos(heading) * dy  # > 0: left of the track
         heading_error = math.remainder(theta - heading, math.tau)
-        wanted = (
-            math.atan(self._wheelbase * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
-        )
+        wanted = math.atan(self._wheelbase * track.curvature[i]) - self._k_y * lateral - self._k_theta * heading_error
         limit = self._steer_max
         self._queue.append(min(max(wanted + self._noise.draw(), -limit), limit))  # a hand stops at full lock
         tau = self._tau if self._speed is None else self._speed.throttle(state.v)

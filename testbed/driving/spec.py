@@ -5,6 +5,7 @@ A spec names a plant and variant, a root seed and groups of maneuvers with param
     name = "demo"
     root_seed = 7
     plant = "nigel"                 # optional, default nigel
+    vehicle = "f1tenth"             # optional, default nigel: a built-in vehicle or a vehicle spec file
     [variant]                       # optional plant settings
     mu = 0.4
     [[maneuvers]]
@@ -34,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.driving.maneuvers import MANEUVERS, make_maneuver
 from testbed.errors import ConfigError, InputError
 from testbed.plants.registry import parse_settings
@@ -41,7 +44,7 @@ from testbed.realism.profile import RealismProfile, load_profile
 
 BUILTIN_DIR = Path(__file__).resolve().parent / "campaigns"
 """Folder of the built-in campaign specs (``<name>.toml``)."""
-_TOP_KEYS = {"name", "root_seed", "plant", "variant", "variants", "maneuvers", "realism"}
+_TOP_KEYS = {"name", "root_seed", "plant", "vehicle", "variant", "variants", "maneuvers", "realism"}
 _GROUP_KEYS = {"maneuver", "grid", "params", "duration_s", "repeats"}
 
 
@@ -82,6 +85,7 @@ class CampaignSpec:
     runs: tuple[RunSpec, ...]
     realism: RealismProfile | None = None
     variants: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
+    vehicle: VehicleSpec = NIGEL
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as written (plant, variant, groups, the profile unless ``ideal``), JSON-ready; runs are
@@ -95,6 +99,8 @@ class CampaignSpec:
         }
         if self.variants:
             data["variants"] = self.variants
+        if self.vehicle != NIGEL:  # Nigel's campaigns read as they did before vehicles were data
+            data["vehicle"] = self.vehicle.to_dict()
         if self.realism is not None and not self.realism.is_ideal:
             data["realism"] = self.realism.to_dict()
         return data
@@ -102,6 +108,19 @@ class CampaignSpec:
     def with_realism(self, profile: RealismProfile | None) -> CampaignSpec:
         """The same campaign under ``profile`` (None keeps the spec's own)."""
         return self if profile is None else dataclasses.replace(self, realism=profile)
+
+    def with_vehicle(self, vehicle: str | Path | VehicleSpec | None) -> CampaignSpec:
+        """The same campaign on ``vehicle`` (a name, a spec file or a spec; None keeps the spec's own), its plant
+        settings checked for it.
+
+        Raises:
+            ConfigError: unknown vehicle, or settings the vehicle's plant refuses.
+        """
+        if vehicle is None:
+            return self
+        car = load_vehicle(vehicle)
+        parse_settings(self.plant, self.variant, car)
+        return dataclasses.replace(self, vehicle=car)
 
 
 def derive_seed(root_seed: int, run_id: str) -> int:
@@ -159,17 +178,21 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     plant = document.get("plant", "nigel")
     if not isinstance(plant, str):
         raise ConfigError(f"'plant' must be a string, got {plant!r}")
+    vehicle = document.get("vehicle", "nigel")
+    if not isinstance(vehicle, str):
+        raise ConfigError(f"'vehicle' must be a vehicle name or spec file, got {vehicle!r}")
+    car = load_vehicle(vehicle)
     variant = document.get("variant", {})
     if not isinstance(variant, dict):
         raise ConfigError(f"'variant' must be a table of plant settings, got {variant!r}")
-    parse_settings(plant, variant)
+    parse_settings(plant, variant, car)
     variants = document.get("variants", {})
     if not isinstance(variants, dict) or not all(isinstance(v, list) and v for v in variants.values()):
         raise ConfigError(f"'variants' must be a table of non-empty arrays of plant settings, got {variants!r}")
     points = [dict(zip(variants, values, strict=True)) for values in itertools.product(*variants.values())]
     for point in points:
         try:
-            parse_settings(plant, {**variant, **point})
+            parse_settings(plant, {**variant, **point}, car)
         except ConfigError as error:
             raise ConfigError(f"variants: {error}") from None
     groups = document.get("maneuvers")
@@ -201,6 +224,7 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
         runs=tuple(runs),
         realism=profile,
         variants={k: list(v) for k, v in variants.items()},
+        vehicle=car,
     )
 
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.car.vehicle import WHEELBASE_M
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, DataError, InputError, NotFittedError, first_line
 from testbed.files import json_ready, write_atomic
@@ -74,6 +75,8 @@ class KoopmanEDMDc:
             lift alike. C is then regressed (eq. 10).
         lateral: also lift the yaw rate and the lateral velocity (``testbed.koopman.lifting.lateral``): the model
             lifts states (x, y, theta, v, delta, omega, vy), shape ``(n, 7)``, and fits only on runs with ``vy``.
+        wheelbase: the car's L in the bilinear input map phi (m; Nigel's by default, and then not written to the
+            model file, which reads as before vehicles were data).
 
     Attributes (after ``fit`` or ``load``):
         A_: shape ``(N, N)``. B_: shape ``(N, 2)``. C_: shape ``(5, N)``.
@@ -101,6 +104,7 @@ class KoopmanEDMDc:
         inputs: str = "linear",
         raw_theta: bool = True,
         lateral: bool = False,
+        wheelbase: float = WHEELBASE_M,
     ) -> None:
         for method in ("fit", "transform", "to_dict"):
             if not callable(getattr(dictionary, method, None)):
@@ -124,11 +128,14 @@ class KoopmanEDMDc:
             raise ConfigError(f"KoopmanEDMDc: raw_theta must be a bool, got {raw_theta!r}")
         if not isinstance(lateral, bool):
             raise ConfigError(f"KoopmanEDMDc: lateral must be a bool, got {lateral!r}")
+        if not (isinstance(wheelbase, int | float) and math.isfinite(wheelbase) and wheelbase > 0):
+            raise ConfigError(f"KoopmanEDMDc: wheelbase must be a positive length in m, got {wheelbase!r}")
         if not raw_theta and inputs == "bilinear":
             raise ConfigError("KoopmanEDMDc: raw_theta=False needs inputs 'linear' or 'generic' (phi needs theta)")
         self.dictionary = dictionary
         self.inputs = inputs
         self.raw_theta, self.lateral = raw_theta, lateral
+        self.wheelbase = float(wheelbase)
         self.n_state = len(LATERAL_STATE_NAMES) if lateral else len(STATE_NAMES)
         self.ridge = ridge if ridge == "cv" else float(ridge)
         self.ridge_grid = tuple(sorted(grid))
@@ -184,7 +191,7 @@ class KoopmanEDMDc:
             ridge = cv.ridge
         else:
             total, ridge = Accumulator(dictionary, layout, self.chunk_size, self.inputs), self.ridge
-            for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral):
+            for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral, self.wheelbase):
                 total.add(piece)
             total.finish()
         if total.n == 0:
@@ -215,7 +222,7 @@ class KoopmanEDMDc:
         fold = np.empty(len(runs), dtype=int)
         fold[np.random.default_rng(self.seed).permutation(len(runs))] = np.arange(len(runs)) % n_folds
         folds = [Accumulator(dictionary, layout, self.chunk_size, self.inputs) for _ in range(n_folds)]
-        for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral):
+        for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral, self.wheelbase):
             folds[fold[piece.index]].add(piece)
         for accumulator in folds:
             accumulator.finish()
@@ -239,7 +246,7 @@ class KoopmanEDMDc:
                     sse[f, j] = math.inf
                     continue
                 with np.errstate(over="ignore", invalid="ignore"):
-                    predicted = rollout(model.A, model.B, model.C, z0, uw, self.inputs)
+                    predicted = rollout(model.A, model.B, model.C, z0, uw, self.inputs, self.wheelbase)
                     error = predicted[:, 1:, columns] - truth[:, 1:, columns]
                     sse[f, j] += float(np.sum(error**2))
         if not count.any():
@@ -322,7 +329,7 @@ class KoopmanEDMDc:
             )
         if not (np.isfinite(x0).all() and np.isfinite(u).all()):
             raise InputError("KoopmanEDMDc.predict: x0 and u must be finite")
-        return rollout(self.A_, self.B_, self.C_, self.lift(x0), u, self.inputs)
+        return rollout(self.A_, self.B_, self.C_, self.lift(x0), u, self.inputs, self.wheelbase)
 
     def spectral_radius(self) -> float:
         """max |eig(A_)|: above 1, the lifted model's free response grows."""
@@ -367,6 +374,7 @@ class KoopmanEDMDc:
                     "inputs": self.inputs,
                     "raw_theta": self.raw_theta,
                     **({"lateral": True} if self.lateral else {}),
+                    **({"wheelbase": self.wheelbase} if self.wheelbase != WHEELBASE_M else {}),
                 },
             }
         )
@@ -411,19 +419,8 @@ class KoopmanEDMDc:
         lift_map = _lift_map(dictionary, settings.get("raw_theta", True) is not False, settings.get("lateral") is True)
         if lift_map.n_features != arrays["A"].shape[0]:
             raise DataError(f"{path}: the dictionary has {lift_map.n_features} features but A is {arrays['A'].shape}")
-        known = (
-            "ridge",
-            "ridge_grid",
-            "cv_folds",
-            "cv_horizon",
-            "cv_stride",
-            "cv_columns",
-            "seed",
-            "chunk_size",
-            "inputs",
-            "raw_theta",
-            "lateral",
-        )
+        known = ("ridge", "ridge_grid", "cv_folds", "cv_horizon", "cv_stride", "cv_columns", "seed", "chunk_size")
+        known += ("inputs", "raw_theta", "lateral", "wheelbase")
         try:
             model = cls(dictionary, **{"ridge": meta["ridge"], **{k: settings[k] for k in known if k in settings}})
         except ConfigError as error:

@@ -18,6 +18,8 @@ import numpy as np
 import pandas as pd
 
 from testbed.angles import wrap_angle
+from testbed.car.spec import VehicleSpec
+from testbed.car.vehicle import NIGEL
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
@@ -37,12 +39,13 @@ class Predictor(Protocol):
 
 @dataclasses.dataclass(frozen=True)
 class BicyclePredictor:
-    """The kinematic bicycle as a batch predictor."""
+    """The kinematic bicycle of vehicle ``car`` as a batch predictor."""
 
     settings: BicycleSettings
+    car: VehicleSpec = NIGEL
 
     def predict_batch(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return bicycle_rollout(x0, u, self.settings)
+        return bicycle_rollout(x0, u, self.settings, self.car)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -258,7 +261,7 @@ def evaluate_models(
     if len(test) == 0:
         raise ConfigError("no held-out runs: every run of DATA was used to fit the model")
     training = dataset.select(run_ids=[r for r in dataset.run_ids if r in train])
-    bicycle = BicyclePredictor(identify_bicycle(training if len(training) else dataset))
+    bicycle = BicyclePredictor(identify_bicycle(training if len(training) else dataset), dataset.vehicle())
     horizons = tuple(float(h) for h in horizons_s)
 
     def scored(name: str, source: str, predictor: Predictor) -> ModelScores:

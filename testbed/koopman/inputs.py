@@ -54,14 +54,17 @@ def n_lifted_inputs(kind: str, n_features: int) -> int:
     return {"linear": 2, "bilinear": len(BILINEAR_NAMES)}.get(kind, 2 + 2 * n_features)
 
 
-def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType) -> tuple[Any, ...]:
-    """phi's components from (tau, delta_cmd, theta, v), with ``lib``'s tan, cos and sin (numpy or math)."""
-    w = v * lib.tan(delta_cmd) / WHEELBASE_M
+def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType, wheelbase: float) -> tuple[Any, ...]:
+    """phi's components from (tau, delta_cmd, theta, v), with ``lib``'s tan, cos and sin (numpy or math), for a
+    car of wheelbase ``wheelbase`` (m)."""
+    w = v * lib.tan(delta_cmd) / wheelbase
     c, s = lib.cos(theta), lib.sin(theta)
     return tau, delta_cmd, w, tau * c, tau * s, w * v * c, w * v * s
 
 
-def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+def lift_inputs(
+    kind: str, x: np.ndarray, u: np.ndarray, z: np.ndarray | None = None, wheelbase: float = WHEELBASE_M
+) -> np.ndarray:
     """The inputs as the model takes them: ``u`` itself, phi(x, u), or (u, u_1 z, u_2 z).
 
     Args:
@@ -69,6 +72,7 @@ def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray, z: np.ndarray | None = 
         x: states (x, y, theta, v, delta), shape ``(..., 5)``.
         u: inputs (tau, delta_cmd), shape ``(..., 2)``.
         z: the lifted states, shape ``(..., N)`` (``"generic"`` only).
+        wheelbase: the car's L in phi's w, m (Nigel's by default).
 
     Returns:
         shape ``(..., m)`` with m = ``n_lifted_inputs(kind, N)``.
@@ -79,20 +83,23 @@ def lift_inputs(kind: str, x: np.ndarray, u: np.ndarray, z: np.ndarray | None = 
         if z is None:
             raise ValueError("lift_inputs: generic inputs need the lifted state z")
         return np.concatenate([u, u[..., :1] * z, u[..., 1:] * z], axis=-1)
-    return np.stack(_phi(u[..., 0], u[..., 1], x[..., 2], x[..., 3], np), axis=-1)
+    return np.stack(_phi(u[..., 0], u[..., 1], x[..., 2], x[..., 3], np, wheelbase), axis=-1)
 
 
-def phi_one(tau: float, delta_cmd: float, theta: float, v: float) -> tuple[float, ...]:
+def phi_one(tau: float, delta_cmd: float, theta: float, v: float, wheelbase: float = WHEELBASE_M) -> tuple[float, ...]:
     """phi(x, u) of one state and input, on floats: the 7 components of ``BILINEAR_NAMES``."""
-    return _phi(tau, delta_cmd, theta, v, math)
+    return _phi(tau, delta_cmd, theta, v, math, wheelbase)
 
 
-def phi_jacobians(theta: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def phi_jacobians(
+    theta: np.ndarray, v: np.ndarray, u: np.ndarray, wheelbase: float = WHEELBASE_M
+) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of phi(x, u) along a trajectory.
 
     Args:
         theta: headings, shape ``(H,)``, rad. v: speeds, shape ``(H,)``, m/s.
         u: inputs (tau, delta_cmd), shape ``(H, 2)``, ``[-, rad]``.
+        wheelbase: the car's L, m.
 
     Returns:
         (d phi / d(theta, v), d phi / d(tau, delta_cmd)), each of shape ``(H, 7, 2)`` (phi depends on the
@@ -100,7 +107,7 @@ def phi_jacobians(theta: np.ndarray, v: np.ndarray, u: np.ndarray) -> tuple[np.n
     """
     tau, delta = u[:, 0], u[:, 1]
     cos, sin = np.cos(theta), np.sin(theta)
-    kappa, dkappa = np.tan(delta) / WHEELBASE_M, 1.0 / (WHEELBASE_M * np.cos(delta) ** 2)
+    kappa, dkappa = np.tan(delta) / wheelbase, 1.0 / (wheelbase * np.cos(delta) ** 2)
     w = v * kappa
     jx, ju = np.zeros((len(tau), 7, 2)), np.zeros((len(tau), 7, 2))
     jx[:, 3, 0], jx[:, 4, 0], jx[:, 5, 0], jx[:, 6, 0] = -tau * sin, tau * cos, -w * v * sin, w * v * cos

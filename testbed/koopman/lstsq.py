@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 import scipy.linalg
 
+from testbed.car.vehicle import WHEELBASE_M
 from testbed.errors import DataError
 from testbed.files import json_ready
 from testbed.koopman.inputs import lift_inputs
@@ -84,14 +85,21 @@ class Layout(NamedTuple):
 
 
 def rollout(
-    a: np.ndarray, b: np.ndarray, c: np.ndarray, z: np.ndarray, u: np.ndarray, inputs: str = "linear"
+    a: np.ndarray,
+    b: np.ndarray,
+    c: np.ndarray,
+    z: np.ndarray,
+    u: np.ndarray,
+    inputs: str = "linear",
+    wheelbase: float = WHEELBASE_M,
 ) -> np.ndarray:
-    """x_k = C z_k with z_k+1 = A z_k + B phi(x_k, u_k), for a batch: z (W, N), u (W, H, 2) -> (W, H + 1, n)."""
+    """x_k = C z_k with z_k+1 = A z_k + B phi(x_k, u_k), for a batch: z (W, N), u (W, H, 2) -> (W, H + 1, n);
+    ``wheelbase``: phi's L, m."""
     out = np.empty((len(z), u.shape[1] + 1, c.shape[0]))
     at, bt, ct = a.T, b.T, c.T
     out[:, 0] = z @ ct
     for k in range(u.shape[1]):
-        z = z @ at + lift_inputs(inputs, out[:, k], u[:, k], z) @ bt
+        z = z @ at + lift_inputs(inputs, out[:, k], u[:, k], z, wheelbase) @ bt
         out[:, k + 1] = z @ ct
     return out
 

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from testbed.car.vehicle import WHEELBASE_M
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, DataError, InputError
 from testbed.koopman.inputs import lift_inputs
@@ -174,9 +175,10 @@ def pieces(
     seen: RunLog | None = None,
     inputs: str = "linear",
     lateral: bool = False,
+    wheelbase: float = WHEELBASE_M,
 ) -> Iterator[Piece]:
     """Each run in pieces of at most ``chunk_size`` pairs (consecutive pieces share one state); with ``lateral``
-    the states are ``run_state``'s seven columns."""
+    the states are ``run_state``'s seven columns; ``wheelbase`` is the input map's L."""
     seen = seen if seen is not None else RunLog()
     for index, run in enumerate(runs):
         check_run(index, run)
@@ -196,7 +198,7 @@ def pieces(
         for a in range(0, n - 1, step):
             b = min(a + step, n - 1)
             # generic inputs multiply the lifted state: the accumulator lifts them with it
-            lifted = u[a:b] if inputs == "generic" else lift_inputs(inputs, x[a:b], u[a:b])
+            lifted = u[a:b] if inputs == "generic" else lift_inputs(inputs, x[a:b], u[a:b], wheelbase=wheelbase)
             yield Piece(index, run_id, x[a : b + 1], lifted)
 
 

@@ -177,9 +177,12 @@ def _closed_form(
     return speed, steer
 
 
-def bicycle_rollout(initial: np.ndarray, inputs: np.ndarray, settings: BicycleSettings | None = None) -> np.ndarray:
+def bicycle_rollout(
+    initial: np.ndarray, inputs: np.ndarray, settings: BicycleSettings | None = None, car: VehicleSpec = NIGEL
+) -> np.ndarray:
     """The kinematic-bicycle plant's equations for many runs at once: the same integration as
-    ``KinematicBicyclePlant``, elementwise over the batch.
+    ``KinematicBicyclePlant`` of vehicle ``car`` (its ranges, slew rate, servo gain and offset; a speed car's
+    acceleration limit), elementwise over the batch; the actuation latency is not modelled here.
 
     Args:
         initial: initial states (x, y, theta, v, delta), shape ``(w, 5)``, ``[m, m, rad, m/s, rad]``.
@@ -196,11 +199,14 @@ def bicycle_rollout(initial: np.ndarray, inputs: np.ndarray, settings: BicycleSe
     h = period / settings.substeps
     inv_l = 1.0 / settings.wheelbase_m
     lag = settings.speed_lag_s
-    slew = vehicle.STEER_SLEW_RADPS
+    slew = car.steer_slew_radps
     inputs = np.asarray(inputs, dtype=float)
-    tau = np.clip(inputs[..., 0], -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
-    command = np.clip(inputs[..., 1], -vehicle.STEER_MAX_RAD, vehicle.STEER_MAX_RAD)
-    v_targets = speed_map.speed(tau)
+    tau = np.clip(inputs[..., 0], *car.drive_range)
+    command = np.clip(inputs[..., 1], -car.steer_max_rad, car.steer_max_rad)
+    if not (car.steer_gain == 1.0 and car.steer_offset_rad == 0.0):
+        command = np.clip(car.steer_gain * command + car.steer_offset_rad, -car.steer_max_rad, car.steer_max_rad)
+    v_targets = speed_map.speed(tau) if car.actuation == "throttle" else tau
+    limit = car.accel_max_mps2
     out = np.empty((inputs.shape[0], inputs.shape[1] + 1, 5))
     out[:, 0] = initial
     pose = np.array(initial[:, :3], dtype=float).T  # (3, w): x, y, theta
@@ -209,18 +215,36 @@ def bicycle_rollout(initial: np.ndarray, inputs: np.ndarray, settings: BicycleSe
         v_target, d_cmd = v_targets[:, k], command[:, k]
         rate = np.copysign(slew, d_cmd - d0)
         reach = np.abs(d_cmd - d0) / slew
+        speed = _speed_law(v0, v_target, lag, limit)
 
-        def rates(s: float, y: np.ndarray, v0=v0, d0=d0, v_target=v_target, d_cmd=d_cmd, rate=rate, reach=reach):
-            v = v_target + (v0 - v_target) * math.exp(-s / lag)
+        def rates(s: float, y: np.ndarray, speed=speed, d0=d0, d_cmd=d_cmd, rate=rate, reach=reach):
+            v = speed(s)
             steer = np.where(s >= reach, d_cmd, d0 + rate * s)
             return np.stack([v * np.cos(y[2]), v * np.sin(y[2]), v * np.tan(steer) * inv_l])
 
         for j in range(settings.substeps):
             pose = rk4_step(rates, j * h, pose, h)
-        v0 = v_target + (v0 - v_target) * math.exp(-period / lag)
+        v0 = speed(period)
         d0 = np.where(period >= reach, d_cmd, d0 + rate * period)
         out[:, k + 1] = np.column_stack([pose.T, v0, d0])
     return out
+
+
+def _speed_law(v0: np.ndarray, v_target: np.ndarray, lag: float, limit: float) -> Any:
+    """v(s) over a control period for a batch: the first-order lag, its acceleration clipped to ``limit`` (the
+    elementwise form of ``_closed_form``'s speed)."""
+    if not math.isfinite(limit):
+        return lambda s: v_target + (v0 - v_target) * math.exp(-s / lag)
+    gap = v_target - v0
+    ramp = (np.abs(gap) - limit * lag) / limit
+    sign = np.sign(gap)
+
+    def speed(s: float) -> np.ndarray:
+        lagging = v_target + (v0 - v_target) * math.exp(-s / lag)
+        ramping = np.where(s <= ramp, v0 + sign * limit * s, v_target - sign * limit * lag * np.exp(-(s - ramp) / lag))
+        return np.where(ramp > 0, ramping, lagging)
+
+    return speed
 
 
 class Run(Protocol):
@@ -246,12 +270,31 @@ def crossing_time(t: np.ndarray, values: np.ndarray, level: float) -> float:
     return float(t[k - 1] + (level - values[k - 1]) / (values[k] - values[k - 1]) * (t[k] - t[k - 1]))
 
 
+def speed_lag_from_runs(runs: Iterable[Run], low_s: float = 0.01, high_s: float = 5.0) -> float:
+    """A speed car's lag T from its logs: v_k+1 - v_k = (1 - e^(-dt / T)) (speed_cmd_k - v_k) by least squares
+    over every sample (one row per step), clipped to [``low_s``, ``high_s``], s."""
+    num = den = 0.0
+    dt = math.nan
+    for run in runs:
+        dt = run.dt
+        v, command = run.states[:, 3], run.inputs[:, 0]
+        error = command[:-1] - v[:-1]
+        num += float(np.dot(np.diff(v), error))
+        den += float(np.dot(error, error))
+    share = num / den if den > 0 else math.nan
+    if not (0 < share < 1):
+        return high_s if not share > 0 else low_s
+    return float(min(max(-dt / math.log(1 - share), low_s), high_s))
+
+
 def identify_bicycle(runs: Iterable[Run], *, control_rate_hz: float | None = None) -> BicycleSettings:
     """Kinematic-bicycle settings with the tau -> v map and speed lag identified from straight runs.
 
     For each straight run (maneuver "straight", constant positive throttle, from rest): v_ss is the mean
     speed over its last 20 %; the lag is the time to ``RISE_FRACTION`` of v_ss (the median over the runs).
-    With no straight runs, the published table and a 0.1 s lag are used.
+    With no straight runs, the published table and a 0.1 s lag are used. Runs of a speed-commanded vehicle (their
+    metadata's ``vehicle``; ``speed_lag_from_runs``) need no straights: the map is the identity and the lag is
+    fitted to every sample; the wheelbase is the vehicle's.
 
     Args:
         runs: logged runs (a ``Dataset`` or trajectories); only the straight ones are used.
@@ -260,6 +303,15 @@ def identify_bicycle(runs: Iterable[Run], *, control_rate_hz: float | None = Non
     Returns:
         the settings; their ``speed_map_*`` hold the identified points.
     """
+    runs = list(runs)
+    raw = runs[0].meta.get("vehicle") if runs else None
+    if isinstance(raw, dict) and raw.get("actuation") == "speed":
+        car = VehicleSpec.from_dict(raw)
+        rate = control_rate_hz or 1.0 / runs[0].dt
+        return BicycleSettings(
+            **{**KinematicBicyclePlant.vehicle_settings(car), "speed_lag_s": speed_lag_from_runs(runs)},
+            control_rate_hz=rate,
+        )
     points: dict[float, float] = {}
     lags = []
     dt = None
