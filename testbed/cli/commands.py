@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from testbed.car.spec import load_vehicle
+from testbed.cli.fidelity_logs import fidelity_logs
+from testbed.cli.logs import calibrate_to_logs_command, uses_logs
 from testbed.cli.progress import ProgressBar
 from testbed.control.registry import MODEL_INPUTS, check_controller, controller_settings, track
 from testbed.data.dataset import load_dataset
@@ -84,6 +86,8 @@ def _say(args: argparse.Namespace) -> Any:
 
 
 def calibrate(args: argparse.Namespace) -> int:
+    if uses_logs(args):
+        return calibrate_to_logs_command(args)
     report = calibrate_plant(args.plant, parse_assignments(args.set))
     print(json.dumps(report.to_dict()) if args.json else report.to_text())
     return 0
@@ -346,6 +350,8 @@ def regime(args: argparse.Namespace) -> int:
 
 
 def fidelity(args: argparse.Namespace) -> int:
+    if args.logs is not None:
+        return fidelity_logs(args)
     plants = tuple(p.strip() for p in args.plants.split(",")) if args.plants is not None else None
     settings = FidelitySettings(
         out=Path(args.out),

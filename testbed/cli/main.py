@@ -114,12 +114,33 @@ def build_parser() -> argparse.ArgumentParser:
         chosen.set_defaults(handler=handler)
         return chosen
 
-    command(
+    calibrate = command(
         "calibrate",
         commands.calibrate,
-        "drive a plant through the calibration experiments; print measured against target",
+        "drive a plant through the calibration experiments; print measured against target (--to-logs: fit a "
+        "vehicle spec to logged runs)",
         PLANT,
         JSON,
+    )
+    calibrate.add_argument(
+        "--to-logs",
+        default=None,
+        metavar="DIR",
+        help="fit the vehicle (--vehicle, default the logs' own) to the logged runs in DIR (a `testbed import` "
+        "dataset): steering gain, offset, latency, drive lag and speed table, a bound on mu; needs --out",
+    )
+    calibrate.add_argument(
+        "--out", default=None, metavar="FILE.toml", help="with --to-logs: the fitted vehicle spec to write"
+    )
+    calibrate.add_argument(
+        "--seed", type=int, default=None, help="with --to-logs: seed of the fit/validation split of the runs (0)"
+    )
+    calibrate.add_argument(
+        "--validation-fraction",
+        type=float,
+        default=None,
+        metavar="F",
+        help="with --to-logs: share of the runs held out to validate the fit (default 0.3)",
     )
 
     simulate = command(
@@ -310,6 +331,15 @@ def build_parser() -> argparse.ArgumentParser:
         JSON,
     )
     fidelity.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
+    fidelity.add_argument(
+        "--logs",
+        default=None,
+        metavar="DIR",
+        help="sim-to-real instead: replay the logs of dataset DIR (testbed import) on the vehicle's plants and "
+        "score them against the logs (plants default: nigel, kinematic-bicycle, dynamic-bicycle)",
+    )
+    fidelity.add_argument("--vehicle", default=None, metavar="NAME|FILE.toml", help="with --logs: " + VEHICLE_HELP)
+    fidelity.add_argument("--no-rrd", action="store_true", help="with --logs: no recordings")
     fidelity.add_argument(
         "--plants",
         default=None,
