@@ -91,7 +91,7 @@ def test_speed_car_kinematic_plant_follows_the_speed_law_integrated_finely() -> 
     speeds = [plant.step(5.0, 0.0).v for _ in range(30)]
     lag, limit, h = F1TENTH.speed_lag_s, F1TENTH.accel_max_mps2, plant.control_period / 4000
     v, fine = 0.0, []
-    for k in range(30):
+    for _ in range(30):
         for _ in range(4000):
             v += h * min(max((5.0 - v) / lag, -limit), limit)
         fine.append(v)
@@ -154,8 +154,13 @@ def test_servo_gain_and_offset_set_the_circle() -> None:
 def test_speed_car_logs_without_omega_delta_or_tau_import_fit_and_evaluate(tmp_path: Path, capsys) -> None:
     root = tmp_path / "logs"
     for k, (name, params) in enumerate(
-        [("straight", {"tau": 0.8}), ("skidpad", {"tau": 0.6, "delta": 0.3}), ("slalom", {"tau": 0.9})]
-        + [("skidpad", {"tau": 0.9, "delta": 0.2, "direction": "cw"}), ("slalom", {"tau": 0.5, "delta": 0.2})]
+        [
+            ("straight", {"tau": 0.8}),
+            ("skidpad", {"tau": 0.6, "delta": 0.3}),
+            ("slalom", {"tau": 0.9}),
+            ("skidpad", {"tau": 0.9, "delta": 0.2, "direction": "cw"}),
+            ("slalom", {"tau": 0.5, "delta": 0.2}),
+        ]
     ):
         run = simulate(
             make_plant("kinematic-bicycle", vehicle="f1tenth"), make_maneuver(name, params), duration_s=6.0, seed=k
