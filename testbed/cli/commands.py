@@ -40,7 +40,7 @@ from testbed.outputs.recording import recording
 from testbed.plants.calibration import calibrate_plant
 from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.identify import identify_dynamic_bicycle
-from testbed.plants.kinematic import BicycleSettings, identify_bicycle
+from testbed.plants.kinematic import BicycleSettings, KinematicBicyclePlant, identify_bicycle
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile
 from testbed.studies.fidelity.study import FidelitySettings, run_fidelity
@@ -256,14 +256,19 @@ def track_run(args: argparse.Namespace) -> int:
     check_controller(args.controller)
     realism = load_profile(args.realism)
     pairs = parse_assignments(args.controller_set, "--controller-set")
-    settings = controller_settings(pairs, [args.controller], realism=realism)
+    car_spec = load_vehicle(args.vehicle)
+    settings = controller_settings(pairs, [args.controller], realism=realism, vehicle=car_spec)
     offset = _offset(args.start_offset)
     model = KoopmanEDMDc.load(args.model) if args.model else None
     if args.controller in MODEL_INPUTS and model is None:
         raise ConfigError(f"--controller {args.controller} needs --model MODEL.npz")
     reference = Trajectory.from_parquet(args.reference)
     data = load_dataset(*args.bicycle_data) if args.bicycle_data else None
-    bicycle = identify_bicycle(data) if data is not None else BicycleSettings()
+    bicycle = (
+        identify_bicycle(data)
+        if data is not None
+        else BicycleSettings(**KinematicBicyclePlant.vehicle_settings(car_spec))
+    )
     car = None
     if args.controller == "dynamic-bicycle":
         car = identify_dynamic_bicycle(data)[0] if data is not None else DynamicBicycleSettings()
@@ -274,7 +279,7 @@ def track_run(args: argparse.Namespace) -> int:
         "settings": settings[args.controller],
         "plant_name": args.plant,
         "plant_settings": parse_assignments(args.set),
-        "vehicle": load_vehicle(args.vehicle),
+        "vehicle": car_spec,
         "realism": realism,
         "seed": args.seed,
         "start_offset": offset,

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.car.vehicle import THROTTLE_MAX
 from testbed.control.bicycle import N_INPUTS
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
 from testbed.errors import ConfigError
@@ -131,7 +132,12 @@ class DynamicBicycleNMPC(BicycleNMPC):
     name = "dynamic-bicycle"
     state_size = 7
 
-    def __init__(self, car: DynamicBicycleSettings | None = None, settings: DynamicNMPCSettings | None = None) -> None:
+    def __init__(
+        self,
+        car: DynamicBicycleSettings | None = None,
+        settings: DynamicNMPCSettings | None = None,
+        drive_max: float = THROTTLE_MAX,
+    ) -> None:
         self.car = car or DynamicBicycleSettings()
         kinematic = BicycleSettings(
             wheelbase_m=self.car.cg_to_front_m + self.car.cg_to_rear_m,
@@ -140,7 +146,7 @@ class DynamicBicycleNMPC(BicycleNMPC):
             speed_map_tau=self.car.speed_map_tau,
             speed_map_mps=self.car.speed_map_mps,
         )
-        super().__init__(kinematic, settings or DynamicNMPCSettings())
+        super().__init__(kinematic, settings or DynamicNMPCSettings(), drive_max)
 
     def _make_model(self) -> DynamicDiscretization:
         return DynamicDiscretization(self.car, self.settings.model_substeps)

@@ -172,7 +172,8 @@ class BicycleNMPC:
         bicycle: the model's settings.
         settings: the settings.
         speed_map: the tau <-> v_ss map that turns v_cmd into the applied throttle.
-        v_max: the speed-command bound, |v_cmd| <= v_max: the map's speed at full throttle, m/s.
+        v_max: the speed-command bound, |v_cmd| <= v_max: the map's speed at full drive ``drive_max`` (the
+            vehicle's full throttle, or a speed car's top commanded speed), m/s.
         failures: steps that fell back to the shifted previous plan since the last ``reset``.
         sqp_iterations: SQP iterations of the last step (``Plan.iterations`` counts OSQP iterations).
         solver: the OSQP problem, set up once (for inspection; ``step`` owns its data).
@@ -180,8 +181,14 @@ class BicycleNMPC:
 
     name = "bicycle"
 
-    def __init__(self, bicycle: BicycleSettings | None = None, settings: NMPCSettings | None = None) -> None:
+    def __init__(
+        self,
+        bicycle: BicycleSettings | None = None,
+        settings: NMPCSettings | None = None,
+        drive_max: float = vehicle.THROTTLE_MAX,
+    ) -> None:
         self.bicycle = bicycle = bicycle or BicycleSettings()
+        self.drive_max = drive_max
         self.settings = settings = settings or NMPCSettings()
         self.horizon, self.dt = h, dt = settings.horizon, 1.0 / bicycle.control_rate_hz
         self.delay_steps = round(settings.delay_s / dt) if settings.compensate_delay else 0
@@ -192,7 +199,7 @@ class BicycleNMPC:
         self._a_mask, self._b_mask = self._model.a_mask, self._model.b_mask
         self._q = np.concatenate([np.asarray(settings.q, dtype=float), np.zeros(n_x - N_STATES)])
         self._rate = np.asarray(settings.r, dtype=float) / dt**2
-        self.v_max = float(self.speed_map.speed(vehicle.THROTTLE_MAX))
+        self.v_max = float(self.speed_map.speed(drive_max))
         self._u_max = np.array([self.v_max, settings.steer_max])
         n_s, n_u = n_x * h, N_INPUTS * h
         diff = sparse.eye(n_u) - sparse.eye(n_u, k=-N_INPUTS)
@@ -338,7 +345,7 @@ class BicycleNMPC:
         self._u_prev = inputs[0].copy()
         if self.delay_steps:
             self._sent.append(inputs[0].copy())
-        tau = np.clip(self.speed_map.throttle(inputs[:, 0]), -vehicle.THROTTLE_MAX, vehicle.THROTTLE_MAX)
+        tau = np.clip(self.speed_map.throttle(inputs[:, 0]), -self.drive_max, self.drive_max)
         applied = np.column_stack([tau, inputs[:, 1]])
         self._planned = states
         return Plan(

@@ -14,7 +14,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from testbed.car.spec import VehicleSpec
+from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping, settable_fields
 from testbed.control.closed_loop import ClosedLoopResult, PlanSink, run_closed_loop
 from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
@@ -50,7 +51,11 @@ def check_controller(name: str) -> None:
 
 
 def controller_settings(
-    pairs: Mapping[str, Any], controllers: Sequence[str], *, realism: RealismProfile | None = None
+    pairs: Mapping[str, Any],
+    controllers: Sequence[str],
+    *,
+    realism: RealismProfile | None = None,
+    vehicle: VehicleSpec = NIGEL,
 ) -> dict[str, Any]:
     """Each controller's settings with ``pairs`` applied (``--controller-set``; see the module docstring).
 
@@ -59,6 +64,7 @@ def controller_settings(
         controllers: the controllers of the run, names of ``CONTROLLERS``.
         realism: the profile the controllers will run under: their ``delay_s`` defaults to the delay it puts
             between a measurement and its command's effect (``RealismProfile.controller_delay_s``).
+        vehicle: the car they drive: the input bounds default to its ranges (Nigel's are the settings' own).
 
     Returns:
         controller name -> its settings (``LMPCSettings`` or ``NMPCSettings``).
@@ -84,9 +90,21 @@ def controller_settings(
             chosen[name][field] = value
     delay = realism.controller_delay_s() if realism is not None else 0.0
     return {
-        name: from_mapping(SETTINGS_TYPES[name], {"delay_s": delay, **values}, f"--controller-set ({name})")
+        name: from_mapping(
+            SETTINGS_TYPES[name], {"delay_s": delay, **_bounds(name, vehicle), **values}, f"--controller-set ({name})"
+        )
         for name, values in chosen.items()
     }
+
+
+def _bounds(name: str, vehicle: VehicleSpec) -> dict[str, Any]:
+    """Controller ``name``'s input bounds for ``vehicle`` (none for Nigel: the settings' defaults are its own)."""
+    if vehicle == NIGEL:
+        return {}
+    if SETTINGS_TYPES[name] is LMPCSettings:
+        low, high = vehicle.drive_range
+        return {"u_min": (low, -vehicle.steer_max_rad), "u_max": (high, vehicle.steer_max_rad)}
+    return {"steer_max": vehicle.steer_max_rad}
 
 
 def make_controller(
@@ -95,6 +113,7 @@ def make_controller(
     bicycle: BicycleSettings | None,
     settings: Any = None,
     car: DynamicBicycleSettings | None = None,
+    vehicle: VehicleSpec = NIGEL,
 ) -> Controller:
     """The tracking controller ``name``: an LMPC on ``model`` (``koopman``, ``koopman-linear``), the NMPC on
     the identified ``bicycle`` (``bicycle``; the published table if None) or on the identified dynamic bicycle
@@ -107,10 +126,11 @@ def make_controller(
     expected = SETTINGS_TYPES[name]
     if settings is not None and not isinstance(settings, expected):
         raise ConfigError(f"controller {name}: settings must be {expected.__name__}, got {type(settings).__name__}")
+    drive_max = vehicle.drive_range[1]
     if name == "bicycle":
-        return BicycleNMPC(bicycle, settings)
+        return BicycleNMPC(bicycle, settings, drive_max)
     if name == "dynamic-bicycle":
-        return DynamicBicycleNMPC(car, settings)
+        return DynamicBicycleNMPC(car, settings, drive_max)
     if model is None:
         raise ConfigError(f"--controller {name} needs --model MODEL.npz")
     return KoopmanLMPC(model, settings)
@@ -142,8 +162,9 @@ def track(
         DataError: a reference at another sample period than the plant's.
         PhysicsDivergenceError: the plant diverged.
     """
-    controller = make_controller(controller_name, model, bicycle, settings, car)
-    plant = make_plant(plant_name, plant_settings, vehicle)
+    car_spec = load_vehicle(vehicle)
+    controller = make_controller(controller_name, model, bicycle, settings, car, car_spec)
+    plant = make_plant(plant_name, plant_settings, car_spec)
     return run_closed_loop(
         plant, controller, reference, realism=realism, seed=seed, start_offset=start_offset, recorder=recorder
     )
