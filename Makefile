@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench koopman docs regime clean
+.PHONY: run test lint bench koopman docs regime sim2real clean
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
 BILINEAR := lie lie-paper lie-tower dubins
@@ -49,6 +49,10 @@ koopman: $(STAMP)
 	cp runs/koopman/prediction.png docs/koopman_prediction.png
 	cp runs/table1/overview.png docs/table1_overview.png
 
+## sim2real: a planted "real car"'s logs, calibration to them, fidelity before/after (docs/sim-to-real.md)
+sim2real: $(STAMP)
+	$(BIN)/python scripts/sim_to_real_demo.py --out runs/sim-to-real --docs docs/sim-to-real.md
+
 ## docs: regenerate every figure and table the README shows (docs/)
 docs: koopman run
 	cp runs/reproduce/figure2.png docs/figure2.png
@@ -65,6 +69,7 @@ docs: koopman run
 	cp runs/fidelity/fidelity_closed_loop.png docs/fidelity_closed_loop.png
 	cp runs/fidelity/fidelity.md docs/fidelity.md
 	$(MAKE) regime
+	$(MAKE) sim2real
 
 ## regime: the regime map of the fast car over speed x mu (testbed regime), copied into docs/
 regime: $(STAMP)

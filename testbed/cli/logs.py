@@ -1,0 +1,61 @@
+"""``testbed calibrate --to-logs DIR --out V-fit.toml``: a vehicle spec fitted to logged runs
+(``testbed.studies.calibrate_logs``; docs/calibrate-to-logs.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from testbed.car.spec import load_vehicle
+from testbed.data.dataset import load_dataset
+from testbed.errors import ConfigError
+from testbed.files import write_text_atomic
+from testbed.studies.calibrate_logs import calibrate_to_logs
+
+LOG_OPTIONS = ("to_logs", "out", "seed", "validation_fraction")
+"""The ``calibrate`` options that belong to ``--to-logs`` (None when not given)."""
+
+
+def uses_logs(args: argparse.Namespace) -> bool:
+    """Whether ``calibrate`` was given any of the ``--to-logs`` options (then ``calibrate_to_logs_command`` runs)."""
+    return any(getattr(args, name, None) is not None for name in LOG_OPTIONS)
+
+
+def calibrate_to_logs_command(args: argparse.Namespace) -> int:
+    """Fit the vehicle (``--vehicle``, default the logs' own) to the runs in ``--to-logs``, write the fitted spec to
+    ``--out`` (atomically) and print the fitted values and the validation residuals (``--json``: one object).
+
+    Raises:
+        ConfigError: options without ``--to-logs``, no ``--out``, an ``--out`` that is a directory or not a
+            ``.toml`` file, ``--set``, a seed below 0 or a fraction outside (0, 1) (all before any work); a vehicle
+            of another actuation kind than the logs'.
+        DataError: no dataset in ``--to-logs``; runs too short or not moving.
+    """
+    if args.to_logs is None:
+        raise ConfigError("--out, --seed and --validation-fraction belong to --to-logs DIR (fitting a vehicle to logs)")
+    if args.out is None:
+        raise ConfigError("--to-logs needs --out FILE.toml: where the fitted vehicle spec goes")
+    out = Path(args.out)
+    if out.is_dir():
+        raise ConfigError(f"--out {args.out!r} is a directory; name the .toml file to write")
+    if out.suffix != ".toml":
+        raise ConfigError(f"--out must name a .toml file (a vehicle spec), got {args.out!r}")
+    if args.set:
+        raise ConfigError("--set configures a plant; --to-logs fits the vehicle to logs and drives no plant")
+    seed = 0 if args.seed is None else args.seed
+    if seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {seed}")
+    fraction = 0.3 if args.validation_fraction is None else args.validation_fraction
+    if not 0 < fraction < 1:
+        raise ConfigError(f"--validation-fraction must be in (0, 1), got {fraction}")
+    data = load_dataset(args.to_logs)
+    vehicle = data.vehicle() if args.vehicle is None else load_vehicle(args.vehicle)
+    result = calibrate_to_logs(data, vehicle, seed=seed, validation_fraction=fraction)
+    write_text_atomic(out, result.spec.to_toml())
+    if args.json:
+        print(json.dumps({**result.to_dict(), "out": str(out)}))
+    else:
+        print(result.to_text())
+        print(f"wrote {out} (vehicle {result.spec.name})")
+    return 0
