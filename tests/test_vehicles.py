@@ -193,3 +193,11 @@ def test_speed_car_logs_without_omega_delta_or_tau_import_fit_and_evaluate(tmp_p
     result = json.loads(capsys.readouterr().out)
     assert result["bicycle"]["1.0"]["pos_rmse_m"] < 0.05  # the baseline knows the car: its lag from the logs
     assert math.isfinite(result["horizons"]["1.0"]["pos_rmse_m"])
+
+
+def test_plant_calibration_of_another_vehicle_is_refused_in_one_line(capsys) -> None:
+    assert cli.main(["calibrate", "--vehicle", "f1tenth"]) == 2
+    message = capsys.readouterr().err.strip()
+    assert len(message.splitlines()) == 1 and "--to-logs" in message
+    assert cli.main(["simulate", "--vehicle", "tank", "--maneuver", "straight", "--out", "x.parquet"]) == 2
+    assert "not a built-in vehicle (f1tenth, nigel)" in capsys.readouterr().err

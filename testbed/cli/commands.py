@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from testbed.car.spec import load_vehicle
+from testbed.car.vehicle import NIGEL
 from testbed.cli.fidelity_logs import fidelity_logs
 from testbed.cli.logs import calibrate_to_logs_command, uses_logs
 from testbed.cli.progress import ProgressBar
@@ -88,6 +89,11 @@ def _say(args: argparse.Namespace) -> Any:
 def calibrate(args: argparse.Namespace) -> int:
     if uses_logs(args):
         return calibrate_to_logs_command(args)
+    if args.vehicle is not None and load_vehicle(args.vehicle) != NIGEL:
+        raise ConfigError(
+            f"--vehicle {args.vehicle}: the calibration experiments measure a plant against Nigel's published figures; "
+            "calibrate another vehicle to its logs with --to-logs DIR"
+        )
     report = calibrate_plant(args.plant, parse_assignments(args.set))
     print(json.dumps(report.to_dict()) if args.json else report.to_text())
     return 0
