@@ -57,6 +57,11 @@ _HOMES = {
     "simulate": "testbed.driving.simulate",
     "split": "testbed.data.dataset",
     "track": "testbed.control.registry",
+    "VehicleSpec": "testbed.car.spec",
+    "load_vehicle": "testbed.car.spec",
+    "import_logs": "testbed.data.importer",
+    "log_fidelity": "testbed.studies.sim_to_real",
+    "calibrate_to_logs": "testbed.studies.calibrate_logs",
 }
 """Where each name of the whole-flow API lives; it is imported from there on first use."""
 
@@ -100,11 +105,16 @@ __all__ = [
     "SolverError",
     "State",
     "Trajectory",
+    "VehicleSpec",
     "__version__",
+    "calibrate_to_logs",
     "identify_bicycle",
+    "import_logs",
     "load_dataset",
     "load_model",
     "load_spec",
+    "load_vehicle",
+    "log_fidelity",
     "make_controller",
     "make_dictionary",
     "make_maneuver",
