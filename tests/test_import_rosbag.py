@@ -149,6 +149,7 @@ def test_bags_import_one_run_each_resampled_unwrapped_and_held(bags, tmp_path: P
         truth = np.column_stack([np.interp(grid + stamps["start"], run.t, run.states[:, k]) for k in range(6)])
         assert truth[-1, 2] > 3 * math.pi  # the bags' yaw wrapped; the imported theta must not
         np.testing.assert_allclose(imported.states[:, :3], truth[:, :3], atol=1e-3)  # x, y, theta (unwrapped)
+        assert choices["theta"] == "unwrapped"  # the quaternion gives the wrapped yaw
         np.testing.assert_allclose(imported.states[:, 3], truth[:, 3], atol=2e-2)  # v: its slope changes every step
         np.testing.assert_allclose(imported.states[:, 4], truth[:, 4], atol=2e-2)  # omega: measured, not derived
         np.testing.assert_allclose(imported.states[:, 5], truth[:, 5], atol=2e-3)  # delta: the bag's own type, deg

@@ -255,6 +255,8 @@ def _assemble(
                     merged[name] = values[index]
                 else:
                     series = np.unwrap(values) if name == "theta" else values
+                    if name == "theta" and not np.array_equal(series, values):
+                        choices["theta"] = "unwrapped"
                     merged[name] = np.interp(grid, t, series)
         t = grid - grid[0]
     else:
