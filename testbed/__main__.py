@@ -1,7 +1,5 @@
 """``python -m testbed``: the ``testbed`` command."""
 
-import sys
+from testbed.cli import run
 
-from testbed.cli.main import main
-
-sys.exit(main())
+run()

@@ -30,6 +30,19 @@ class NotFittedError(ValueError, AttributeError):
     """An estimator (lifting dictionary, Koopman model) is used before ``fit`` or ``load``, as in scikit-learn."""
 
 
+class FolderLockedError(ConfigError):
+    """An output folder is held by another live process (``testbed.locks.FolderLock``)."""
+
+
+class Interrupted(BaseException):
+    """The command was stopped by a signal (SIGINT: exit 130, SIGTERM: exit 143); ``progress`` says what was
+    finished. A ``BaseException``, like ``KeyboardInterrupt``, so that ``except Exception`` lets it through."""
+
+    def __init__(self, signal_name: str, status: int, progress: str = "") -> None:
+        super().__init__(f"interrupted by {signal_name}" + (f": {progress}" if progress else ""))
+        self.signal_name, self.status, self.progress = signal_name, status, progress
+
+
 def first_line(error: BaseException) -> str:
     """The first line of an exception's message (its type's name if it has none), for one-line reports."""
     text = str(error).strip()

@@ -5,6 +5,7 @@ compensation wins some of it back; failed runs fail; bad profiles exit 2 naming 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -23,6 +24,8 @@ from testbed.realism.profile import RealismProfile, load_profile
 from testbed.studies.common import run_key
 
 GOLDEN = Path(__file__).parent / "data" / "quick_sha256.json"
+GOLDEN_DATA = Path(__file__).parent / "data" / "quick_data_sha256.json"
+"""The quick campaign's numbers (columns and values, no metadata) as the code wrote them before fingerprints."""
 """SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed
 and regenerated once, when run files gained their ``vy`` column (every other column was checked equal)."""
 
@@ -51,6 +54,14 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_ideal_writes_exactly_what_the_code_wrote_before_profiles(quick: Path, tmp_path: Path) -> None:
     manifest = json.loads((quick / "manifest.json").read_text())
     assert {r["run_id"]: r["sha256"] for r in manifest["runs"]} == json.loads(GOLDEN.read_text())
+    # the numbers alone, whatever the metadata (the files changed when run fingerprints were added; these not)
+    data = {}
+    for path in sorted((quick / "data").glob("*.parquet")):
+        frame = pd.read_parquet(path)
+        digest = hashlib.sha256(",".join(frame.columns).encode())
+        digest.update(np.ascontiguousarray(frame.to_numpy(dtype=float)).tobytes())
+        data[path.stem] = digest.hexdigest()
+    assert data == json.loads(GOLDEN_DATA.read_text())
     status, _ = _json(["campaign", "quick", "--realism", "ideal", "--out", tmp_path / "ideal"])
     assert status == 0
     again = json.loads((tmp_path / "ideal" / "manifest.json").read_text())
@@ -205,7 +216,7 @@ def test_track_starts_off_the_reference_and_comes_back(quick: Path, model: Path,
     argv = ["track", "--controller", "koopman", "--model", model, "--reference", path, "--out", tmp_path / "o"]
     status, metrics = _json([*argv, "--start-offset", "0,0.1,0.1"])
     assert status == 0 and not metrics["failed"] and metrics["start_offset"] == [0.0, 0.1, 0.1]
-    run = Trajectory.from_parquet(tmp_path / "o" / f"koopman-{reference.run_id}.parquet")
+    run = Trajectory.from_parquet(tmp_path / "o" / f"{metrics['name']}.parquet")
     x0, y0, theta0 = reference.states[0, :3]
     np.testing.assert_allclose(
         run.states[0, :3], [x0 - 0.1 * np.sin(theta0), y0 + 0.1 * np.cos(theta0), theta0 + 0.1], atol=1e-9

@@ -9,25 +9,23 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from testbed.car.spec import load_vehicle
 from testbed.car.vehicle import NIGEL
+from testbed.cli import track_command
+from testbed.cli.arguments import parse_assignments, parse_offset
 from testbed.cli.fidelity_logs import fidelity_logs
 from testbed.cli.logs import calibrate_to_logs_command, uses_logs
 from testbed.cli.progress import ProgressBar
-from testbed.control.registry import MODEL_INPUTS, check_controller, controller_settings, track
 from testbed.data.dataset import load_dataset
 from testbed.data.importer import import_logs as import_recorded_logs
-from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
 from testbed.driving.executors import dask_executor
 from testbed.driving.maneuvers import make_maneuver
-from testbed.driving.simulate import simulate
+from testbed.driving.simulate import check_run, simulate
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
 from testbed.files import json_ready, write_text_atomic
@@ -39,46 +37,11 @@ from testbed.koopman.lifting.registry import describe_dictionaries, make_diction
 from testbed.outputs.figures import campaign_overview, prediction_figure
 from testbed.outputs.recording import recording
 from testbed.plants.calibration import calibrate_plant
-from testbed.plants.dynamic import DynamicBicycleSettings
-from testbed.plants.identify import identify_dynamic_bicycle
-from testbed.plants.kinematic import BicycleSettings, KinematicBicyclePlant, identify_bicycle
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile
 from testbed.studies.fidelity.study import FidelitySettings, run_fidelity
 from testbed.studies.regime import RegimeConfig, run_regime
 from testbed.studies.reproduce import ReproduceSettings, reproduce
-
-
-def parse_assignments(pairs: Sequence[str], option: str = "--set") -> dict[str, str]:
-    """``["K=V", ...]`` to ``{K: V}``.
-
-    Raises:
-        ConfigError: if an item has no ``=`` or an empty key.
-    """
-    out: dict[str, str] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(f"{option} expects KEY=VALUE, got {pair!r}")
-        out[key.strip()] = value.strip()
-    return out
-
-
-def _offset(text: str | None) -> tuple[float, float, float]:
-    """``--start-offset DX,DY,DTHETA`` as numbers ((0, 0, 0) if not given).
-
-    Raises:
-        ConfigError: not three numbers.
-    """
-    if text is None:
-        return 0.0, 0.0, 0.0
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise ConfigError(f"--start-offset expects DX,DY,DTHETA (three numbers, m, m, rad), got {text!r}")
-    return values  # type: ignore[return-value]
 
 
 def _say(args: argparse.Namespace) -> Any:
@@ -115,6 +78,7 @@ def simulate_run(args: argparse.Namespace) -> int:
     run_id = out.stem
     realism = load_profile(args.realism)
     options = {"duration_s": args.duration, "seed": args.seed, "run_id": run_id, "realism": realism}
+    check_run(plant, maneuver, duration_s=args.duration, seed=args.seed, realism=realism)  # before the recording
     if args.rrd is not None:
         track_xy = maneuver.track().xy if hasattr(maneuver, "track") else None
         with recording(Path(args.rrd), run_id=run_id, track_xy=track_xy) as recorder:
@@ -259,59 +223,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
 
 def track_run(args: argparse.Namespace) -> int:
-    check_controller(args.controller)
-    realism = load_profile(args.realism)
-    pairs = parse_assignments(args.controller_set, "--controller-set")
-    car_spec = load_vehicle(args.vehicle)
-    settings = controller_settings(pairs, [args.controller], realism=realism, vehicle=car_spec)
-    offset = _offset(args.start_offset)
-    model = KoopmanEDMDc.load(args.model) if args.model else None
-    if args.controller in MODEL_INPUTS and model is None:
-        raise ConfigError(f"--controller {args.controller} needs --model MODEL.npz")
-    reference = Trajectory.from_parquet(args.reference)
-    data = load_dataset(*args.bicycle_data) if args.bicycle_data else None
-    bicycle = (
-        identify_bicycle(data)
-        if data is not None
-        else BicycleSettings(**KinematicBicyclePlant.vehicle_settings(car_spec))
-    )
-    car = None
-    if args.controller == "dynamic-bicycle":
-        car = identify_dynamic_bicycle(data)[0] if data is not None else DynamicBicycleSettings()
-    out = Path(args.out)
-    run_id = reference.run_id or Path(args.reference).stem
-    name = f"{args.controller}-{run_id}"
-    options = {
-        "settings": settings[args.controller],
-        "plant_name": args.plant,
-        "plant_settings": parse_assignments(args.set),
-        "vehicle": car_spec,
-        "realism": realism,
-        "seed": args.seed,
-        "start_offset": offset,
-    }
-    with (
-        recording(out / f"{name}.rrd", run_id=name, reference_xy=reference.states[:, :2])
-        if args.rrd
-        else contextlib.nullcontext()
-    ) as recorder:
-        closed = track(args.controller, model, bicycle, reference, recorder=recorder, car=car, **options)
-    closed.to_parquet(out / f"{name}.parquet")
-    metrics = closed.metrics()
-    write_text_atomic(out / f"{name}.json", json.dumps(metrics))
-    if args.json:
-        print(json.dumps(metrics))
-    else:
-        ms = metrics["solve_ms"]
-        print(
-            f"{args.controller} tracking {run_id}: x-MSE {metrics['x_mse']:.3e} m^2, y-MSE {metrics['y_mse']:.3e} "
-            f"m^2, theta-MSE {metrics['theta_mse']:.3e} rad^2 (true state), {metrics['failures']} fallbacks of "
-            f"{metrics['steps']} steps; step time median {ms['median']:.2f} ms, p99 {ms['p99']:.2f} ms; wrote {out}"
-        )
-    if metrics["failed"]:
-        print(f"testbed track: failed: {metrics['failure']}", file=sys.stderr)
-        return 1
-    return 0
+    return track_command.track_run(args)
 
 
 def reproduce_paper(args: argparse.Namespace) -> int:
@@ -326,7 +238,7 @@ def reproduce_paper(args: argparse.Namespace) -> int:
         rrd=not args.no_rrd,
         controller_set=parse_assignments(args.controller_set, "--controller-set"),
         realism=load_profile(args.realism),
-        start_offset=_offset(args.start_offset),
+        start_offset=parse_offset(args.start_offset),
     )
     result = reproduce(settings, progress=_say(args))
     if args.json:
@@ -418,6 +330,7 @@ def campaign(args: argparse.Namespace) -> int:
             workers=args.workers,
             recorder=recording if args.rrd else None,
             progress=progress,
+            overwrite=args.overwrite,
         )
     if progress:
         progress.finish()

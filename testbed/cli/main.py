@@ -1,7 +1,8 @@
 """The ``testbed`` command line: a thin layer over the Python API (DESIGN.md §8).
 
-Exit status: 0 ok, 2 bad usage, configuration or input (a one-line message naming what is wrong),
-1 runtime failure (divergence, solver failure). ``--json`` prints one JSON object on stdout.
+Exit status: 0 ok, 2 bad usage, configuration or input, or a file-system fault (a one-line message naming what
+is wrong: the option, field or path), 1 runtime failure (divergence, solver failure). ``--json`` prints one JSON
+object on stdout.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ from typing import Any
 
 from testbed._version import __version__
 from testbed.cli import commands
+from testbed.cli.checks import check_arguments, describe_os_error
+from testbed.cli.guard import add_wait_options, run_guarded
+from testbed.control.closed_loop import MOSTLY
 from testbed.control.registry import CONTROLLERS
 from testbed.driving.maneuvers import MANEUVERS
 from testbed.errors import ConfigError, DataError, InputError
@@ -268,6 +272,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     track.add_argument("--rrd", action="store_true", help="also write a Rerun recording")
     track.add_argument("--seed", type=int, default=0, help="seed of the realism profile's draws (default 0)")
+    track.add_argument(
+        "--max-fallback-share",
+        type=float,
+        default=MOSTLY,
+        metavar="SHARE",
+        help=f"the run failed (exit 1) if more than this share of its steps fell back to the previous plan "
+        f"(default {MOSTLY})",
+    )
+    track.add_argument(
+        "--name",
+        default=None,
+        help="name of the run's files in --out (default: <controller>-<reference>-<key of the controller, model, "
+        "plant, settings and loop>)",
+    )
 
     repro = command(
         "reproduce",
@@ -373,6 +391,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="run on a Dask cluster at ADDRESS; 'local' starts a LocalCluster on loopback",
     )
     campaign.add_argument("--rrd", action="store_true", help="stream a Rerun recording of every run")
+    campaign.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace run files in --out that another spec (or an older testbed) made, instead of exiting 2",
+    )
+    add_wait_options(sub.choices)
     return parser
 
 
@@ -380,11 +404,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``testbed`` command line; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    handler: Any = args.handler
     try:
-        return handler(args)
+        check_arguments(args)
+        return run_guarded(args, argv)
     except (ConfigError, InputError, DataError) as error:
         print(f"testbed {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a file-system fault: unwritable, wrong kind, disk full
+        print(f"testbed {args.command}: error: {describe_os_error(error, args)}", file=sys.stderr)
         return 2
     except RuntimeError as error:
         print(f"testbed {args.command}: failed: {error}", file=sys.stderr)

@@ -7,8 +7,10 @@ measurement, or the estimate) and the reference's (x, y, theta, v) samples over 
 clock (continued past the run's end along the arc the car was on: its last speed and yaw rate held); nothing
 else of the reference, not its recorded inputs: it starts from a neutral input, the throttle the reference's
 first speed implies through the published tau -> v map and straight steering. Scores are Table 2's: MSE of the
-true x, y and wrapped theta (and v) against the reference at the same (true) times. A run whose steps mostly
-fell back to the previous plan, or that was ever more than ``LOST_M`` from the reference, failed.
+true x, y and wrapped theta (and v) against the reference at the same (true) times. A run in which more than
+``max_fallback_share`` of the steps (``MOSTLY`` by default) fell back to the controller's previous plan, or that was
+ever more than ``LOST_M`` from the reference, failed: its scores are not a controller's. A fallback holds the
+controller's own previous plan (at the start, the neutral input), never an input of the reference.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ _REFERENCE_COLUMNS = (0, 1, 2, 3)
 LOST_M = 0.3
 """A tracking run that was ever this far from the reference (about a car length, m) lost the car."""
 MOSTLY = 0.5
-"""A tracking run in which more than this share of the steps fell back to the previous plan failed."""
+"""The default ``max_fallback_share``: a tracking run in which more than this share of the steps fell back to the
+previous plan failed."""
 
 
 class PlanSink(MeasurementSink, Protocol):
@@ -65,6 +68,7 @@ class ClosedLoopResult:
         iterations: each step's solver iterations, ``(n,)``.
         solve_time_s: each step's controller time, ``(n,)``, s.
         fallback: each step's fallback flag, ``(n,)``.
+        max_fallback_share: the share of fallback steps (in [0, 1]) above which the run failed.
     """
 
     controller: str
@@ -77,6 +81,7 @@ class ClosedLoopResult:
     iterations: np.ndarray
     solve_time_s: np.ndarray
     fallback: np.ndarray
+    max_fallback_share: float = MOSTLY
 
     def reference_states(self) -> np.ndarray:
         """The reference's (x, y, theta, v) at each row's true time, shape ``(n, 4)``: its own samples when the
@@ -93,10 +98,13 @@ class ClosedLoopResult:
         return e
 
     def failure(self) -> str | None:
-        """Why the run failed (mostly fallbacks, or the car lost), or None."""
-        steps = len(self.status)
-        if steps and self.fallback.sum() > MOSTLY * steps:
-            return f"{int(self.fallback.sum())} of {steps} steps fell back to the previous plan"
+        """Why the run failed (more than ``max_fallback_share`` of its steps fell back, or the car lost), or None."""
+        steps, share = len(self.status), self.max_fallback_share
+        if steps and self.fallback.sum() > share * steps:
+            return (
+                f"{int(self.fallback.sum())} of {steps} steps fell back to the previous plan "
+                f"(more than {share:.0%} of them: the solver did not drive the car)"
+            )
         e = self.errors()
         worst = float(np.hypot(e[:, 0], e[:, 1]).max()) if len(e) else 0.0
         if worst > LOST_M:
@@ -119,6 +127,7 @@ class ClosedLoopResult:
             "v_mse": float(np.mean(e[:, 3] ** 2)),
             "steps": len(self.status),
             "failures": int(self.fallback.sum()),
+            "max_fallback_share": self.max_fallback_share,
             "failed": failure is not None,
             "failure": failure,
             "max_pos_error_m": float(np.hypot(e[:, 0], e[:, 1]).max()) if len(e) else 0.0,
@@ -204,6 +213,28 @@ def neutral_input(v: float, car: VehicleSpec = NIGEL) -> np.ndarray:
     return np.array([float(np.clip(car.speed_map().throttle(v), low, high)), 0.0])
 
 
+def check_share(share: float, option: str = "max_fallback_share") -> None:
+    """Raise ``ConfigError`` naming ``option`` unless ``share`` is a number in [0, 1]."""
+    if not (isinstance(share, int | float) and not isinstance(share, bool) and 0.0 <= share <= 1.0):
+        raise ConfigError(f"{option} must be a number in [0, 1] (a share of the steps), got {share!r}")
+
+
+def check_period(controller: Controller, period: float) -> None:
+    """A controller that plans at a fixed step (``dt``, s: an LMPC its model's sample period, an NMPC its bicycle's
+    control rate) must plan at the plant's control period.
+
+    Raises:
+        ConfigError: naming both periods.
+    """
+    dt = getattr(controller, "dt", None)
+    if isinstance(dt, int | float) and abs(dt - period) > 1e-6 * period:
+        raise ConfigError(
+            f"controller {controller.name} plans with steps of {dt:.6g} s ({1 / dt:.4g} Hz), the plant runs at "
+            f"{period:.6g} s ({1 / period:.4g} Hz): use a model fitted on runs at the plant's rate, or set the "
+            "plant's control_rate_hz"
+        )
+
+
 def check_offset(offset: tuple[float, float, float]) -> None:
     """Raise ``ConfigError`` unless ``offset`` is three finite numbers (forward m, leftward m, heading rad)."""
     ok = isinstance(offset, tuple | list) and len(offset) == 3
@@ -242,6 +273,7 @@ def run_closed_loop(
     seed: int = 0,
     start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
     recorder: PlanSink | None = None,
+    max_fallback_share: float = MOSTLY,
 ) -> ClosedLoopResult:
     """Track ``reference`` (``followed``: its true path under realism) with ``controller`` on ``plant`` from the
     reference's initial state (module docstring).
@@ -254,10 +286,15 @@ def run_closed_loop(
         seed: the run's seed (the realism's noise, timing and gusts).
         start_offset: (forward, leftward, heading) offset of the start from the reference's first pose, [m, m, rad].
         recorder: receives every step, measurement and plan (a ``RunRecorder`` opened with the reference path).
+        max_fallback_share: the run failed if more than this share of its steps fell back (``failure``).
 
     Raises:
+        ConfigError: ``max_fallback_share`` not in [0, 1], or a controller planning at another period than the
+            plant's (``check_period``).
+        DataError: a reference at another sample period than the plant's.
         PhysicsDivergenceError: the plant diverged (a controller that loses the car entirely).
     """
+    check_share(max_fallback_share)
 
     exact = realism is None or realism.is_ideal
     lateral = getattr(controller, "state_size", 5) == 7
@@ -278,7 +315,9 @@ def run_closed_loop(
         controller.reset(given(observation), neutral_input(v0, plant.vehicle))
 
     loop = _Drive(plant, followed(reference), realism, seed, start_offset, controller.horizon, controller.lookahead)
-    return loop.run(controller.name, controller.describe(), start, decide, recorder)
+    check_period(controller, plant.control_period)
+    result = loop.run(controller.name, controller.describe(), start, decide, recorder)
+    return dataclasses.replace(result, max_fallback_share=float(max_fallback_share))
 
 
 REPLAY = "replay"

@@ -188,9 +188,11 @@ class KoopmanLMPC:
             is tracked through the lift's cos and sin, ``testbed.control.lifted``) and ``lift(x (n, 5)) ->
             (n, N)`` (and, if it has one, ``lift_one(x (5,)) -> (N,)``, used instead): a ``KoopmanEDMDc``.
         settings: controller and solver settings; defaults if None.
+        name: what the controller is called in results (``"koopman"``; the registry's name, e.g.
+            ``"koopman-linear"``).
 
     Attributes:
-        name: ``"koopman"``.
+        name: as given.
         horizon: H, steps.
         dt: the model's sample period, s.
         failures: solves that did not return ``"solved"`` since construction (each one fell back).
@@ -202,9 +204,8 @@ class KoopmanLMPC:
         SolverError: OSQP cannot set up the model's QP (values that overflow it).
     """
 
-    name = "koopman"
-
-    def __init__(self, model: Any, settings: LMPCSettings | None = None) -> None:
+    def __init__(self, model: Any, settings: LMPCSettings | None = None, *, name: str = "koopman") -> None:
+        self.name = name
         self.settings = settings = settings or LMPCSettings()
         self._m = lm = check_model(model)
         self.model, self.dt, self.horizon, self.failures = model, lm.dt, settings.horizon, 0

@@ -17,7 +17,7 @@ from typing import Any
 from testbed.car.spec import VehicleSpec, load_vehicle
 from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping, settable_fields
-from testbed.control.closed_loop import ClosedLoopResult, PlanSink, run_closed_loop
+from testbed.control.closed_loop import MOSTLY, ClosedLoopResult, PlanSink, run_closed_loop
 from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
 from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
@@ -133,7 +133,7 @@ def make_controller(
         return DynamicBicycleNMPC(car, settings, drive_max)
     if model is None:
         raise ConfigError(f"--controller {name} needs --model MODEL.npz")
-    return KoopmanLMPC(model, settings)
+    return KoopmanLMPC(model, settings, name=name)
 
 
 def track(
@@ -151,14 +151,16 @@ def track(
     recorder: PlanSink | None = None,
     car: DynamicBicycleSettings | None = None,
     vehicle: VehicleSpec | None = None,
+    max_fallback_share: float = MOSTLY,
 ) -> ClosedLoopResult:
     """Track ``reference`` with controller ``controller_name`` (``make_controller``) on the registered plant
     ``plant_name`` of ``vehicle`` (Nigel if None) with ``plant_settings``, under ``realism`` seeded by ``seed``,
     starting ``start_offset`` off the reference's first pose (``run_closed_loop``); ``recorder`` receives every
-    step and plan.
+    step and plan; the run failed if more than ``max_fallback_share`` of its steps fell back.
 
     Raises:
-        ConfigError: as ``make_controller`` and ``make_plant``.
+        ConfigError: as ``make_controller`` and ``make_plant``; a controller planning at another period than
+            the plant's; ``max_fallback_share`` not in [0, 1].
         DataError: a reference at another sample period than the plant's.
         PhysicsDivergenceError: the plant diverged.
     """
@@ -166,5 +168,12 @@ def track(
     controller = make_controller(controller_name, model, bicycle, settings, car, car_spec)
     plant = make_plant(plant_name, plant_settings, car_spec)
     return run_closed_loop(
-        plant, controller, reference, realism=realism, seed=seed, start_offset=start_offset, recorder=recorder
+        plant,
+        controller,
+        reference,
+        realism=realism,
+        seed=seed,
+        start_offset=start_offset,
+        recorder=recorder,
+        max_fallback_share=max_fallback_share,
     )

@@ -3,7 +3,8 @@
 ``manifest.json`` in a campaign directory holds the format tag ``MANIFEST_FORMAT``, the campaign's name,
 the package version, its spec, and one entry per run (``run_id``, ``status``, ``file``, ``sha256``,
 ``rows``, ...). ``read_manifest_runs`` reads the entries a dataset loader needs, checked field by field;
-``read_manifest`` reads the document as it is (for a campaign resuming); ``write_manifest`` writes it.
+``read_manifest`` reads the document for a campaign resuming, its shape checked (``RECOVER`` says what to do with
+one that is not a manifest); ``write_manifest`` writes it.
 """
 
 from __future__ import annotations
@@ -21,18 +22,53 @@ MANIFEST_FORMAT = "testbed-campaign/1"
 """The manifest's format tag (its ``format`` field)."""
 RUN_STATUSES = ("done", "failed", "pending")
 """A run entry's possible ``status``."""
+RECOVER = "move the whole folder away, or pass another --out"
+"""What to do with a campaign folder whose manifest cannot be read: without it the run files there cannot be told
+from another campaign's, so they are not adopted (moving only the manifest away would adopt them unchecked)."""
 
 
 def read_manifest(path: Path) -> dict[str, Any]:
-    """The manifest at ``path`` as written (not checked beyond being JSON).
+    """The manifest at ``path`` as written, its shape checked: a JSON object whose ``spec`` is an object, whose
+    ``runs`` is a list of objects with a string ``run_id``, and whose ``format`` (where present) is
+    ``MANIFEST_FORMAT``. The entries' other fields are the resuming campaign's to check against its files.
 
     Raises:
-        DataError: the file is not valid JSON.
+        DataError: ``"<path>: not a campaign manifest (<what is wrong>); <RECOVER>"``: unreadable, not JSON, or
+            of another shape.
     """
+
+    def refuse(problem: str) -> DataError:
+        return DataError(f"{path}: not a campaign manifest ({problem}); {RECOVER}")
+
     try:
-        return json.loads(Path(path).read_text())
-    except json.JSONDecodeError:
-        raise DataError(f"{path}: not valid JSON; move it away to start the campaign afresh") from None
+        document = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as error:
+        raise refuse(f"cannot read it: {error.strerror or error}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise refuse(f"not valid JSON: {error}") from None
+    if not isinstance(document, dict):
+        raise refuse(f"expected a JSON object, got {_json_type(document)}")
+    if "format" in document and document["format"] != MANIFEST_FORMAT:
+        raise refuse(f"field 'format' is {document['format']!r}, expected {MANIFEST_FORMAT!r}")
+    for field, kind in (("spec", dict), ("runs", list)):
+        if not isinstance(document.get(field), kind):
+            got = _json_type(document[field]) if field in document else "missing"
+            raise refuse(
+                f"field {field!r} must be {'an object' if kind is dict else 'a list of run entries'}, got {got}"
+            )
+    for k, entry in enumerate(document["runs"]):
+        if not isinstance(entry, dict):
+            raise refuse(f"field 'runs[{k}]' must be an object, got {_json_type(entry)}")
+        if not isinstance(entry.get("run_id"), str) or not entry["run_id"]:
+            got = repr(entry["run_id"]) if "run_id" in entry else "missing"
+            raise refuse(f"field 'runs[{k}].run_id' must be a non-empty string, got {got}")
+    return document
+
+
+def _json_type(value: Any) -> str:
+    """The JSON name of a parsed value's type (``array``, ``number``, ...)."""
+    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", type(None): "null"}
+    return names.get(type(value), "a number" if isinstance(value, int | float) else type(value).__name__)
 
 
 def write_manifest(path: Path, manifest: dict[str, Any]) -> None:

@@ -22,15 +22,18 @@ import numpy as np
 
 from testbed._version import __version__
 from testbed.car.spec import VehicleSpec
+from testbed.car.vehicle import NIGEL
 from testbed.data.manifest import MANIFEST_FORMAT, MANIFEST_NAME, read_manifest, write_manifest
-from testbed.data.trajectory import Trajectory
+from testbed.data.trajectory import Trajectory, read_metadata
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import StepSink, simulate
 from testbed.driving.spec import CampaignSpec, RunSpec
-from testbed.errors import ConfigError, DataError, InputError, PhysicsDivergenceError, first_line
-from testbed.files import cleanup_temporaries
+from testbed.errors import ConfigError, DataError, InputError, Interrupted, PhysicsDivergenceError, first_line
+from testbed.files import cleanup_temporaries, json_ready
+from testbed.locks import FolderLock
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import RealismProfile
+from testbed.signals import ignore_interrupts, spawning
 
 
 class Recorder(Protocol):
@@ -78,8 +81,10 @@ def execute_run(
     campaign: str,
     realism: RealismProfile | None = None,
     vehicle: VehicleSpec | None = None,
+    fingerprint: dict[str, Any] | None = None,
 ) -> dict:
-    """Worker: simulate one run, write its Parquet file (and, with ``recorder``, its .rrd), report its status.
+    """Worker: simulate one run, write its Parquet file (and, with ``recorder``, its .rrd), report its status;
+    ``fingerprint`` (``run_fingerprint``) goes into the file's metadata.
 
     Runs in a worker process; returns a manifest entry update. Divergence and bad inputs are reported as
     a failed run, not raised, so the campaign goes on.
@@ -93,6 +98,8 @@ def execute_run(
         the_plant = make_plant(plant, {**variant, **spec.variant}, vehicle)
         maneuver = make_maneuver(spec.maneuver, spec.params)
         meta: dict[str, Any] = {"campaign": campaign, **({"variant": spec.variant} if spec.variant else {})}
+        if fingerprint is not None:
+            meta["fingerprint"] = fingerprint
         with _recording(recorder, rrd_path, spec.run_id, maneuver) as sink:
             trajectory = simulate(
                 the_plant,
@@ -122,6 +129,38 @@ def execute_run(
         "rrd": f"rrd/{spec.run_id}.rrd" if recorder else None,
         "wall_s": time.perf_counter() - start,
     }
+
+
+def run_fingerprint(spec: CampaignSpec, run: RunSpec) -> dict[str, Any]:
+    """What a run file is made of, stored in its metadata (``fingerprint``): the plant and its settings, the
+    vehicle, the realism profile, the maneuver and all its parameters, the duration, the seed and the package
+    version. A file is adopted into a campaign only when its fingerprint is the run's."""
+    return json_ready(
+        {
+            "plant": spec.plant,
+            "settings": {**spec.variant, **run.variant},
+            "vehicle": spec.vehicle.name if spec.vehicle == NIGEL else spec.vehicle.to_dict(),
+            "realism": None if spec.realism is None or spec.realism.is_ideal else spec.realism.to_dict(),
+            "maneuver": run.maneuver,
+            "params": run.params,
+            "duration_s": run.duration_s,
+            "seed": run.seed,
+            "package_version": __version__,
+        }
+    )
+
+
+def first_difference(found: Any, wanted: Any, where: str = "") -> tuple[str, Any, Any] | None:
+    """The first field (dotted path) where ``found`` differs from ``wanted``, with both values; None if equal."""
+    if isinstance(found, dict) and isinstance(wanted, dict):
+        for key in sorted(set(found) | set(wanted)):
+            path = f"{where}.{key}" if where else key
+            if key not in found or key not in wanted:
+                return path, found.get(key), wanted.get(key)
+            if (difference := first_difference(found[key], wanted[key], path)) is not None:
+                return difference
+        return None
+    return None if found == wanted else (where or "fingerprint", found, wanted)
 
 
 def partial_path(path: Path) -> Path:
@@ -155,8 +194,10 @@ def run_campaign(
     workers: int = 1,
     recorder: Recorder | None = None,
     progress: ProgressFn | None = None,
+    overwrite: bool = False,
 ) -> CampaignResult:
-    """Run every run of ``spec`` that ``out`` does not already hold, verified.
+    """Run every run of ``spec`` that ``out`` does not already hold, verified (a run file is held only when its
+    fingerprint is the run's; ``overwrite`` replaces the files made otherwise instead of refusing them).
 
     Args:
         spec: the campaign.
@@ -168,11 +209,28 @@ def run_campaign(
         progress: called after each finished run.
 
     Raises:
-        ConfigError: ``out`` holds a different campaign (its manifest's spec differs).
+        ConfigError: ``out`` holds a different campaign (its manifest's spec differs), or a run file made for
+            another run (without ``overwrite``).
+        FolderLockedError: another live process holds ``out`` (``testbed.locks.FolderLock``).
     """
     start = time.perf_counter()
     out = Path(out)
-    manifest = _open_manifest(spec, out, recording=recorder is not None)
+    with FolderLock(out, f"run_campaign {spec.name}"):
+        return _run_locked(spec, out, executor, workers, recorder, progress, overwrite, start)
+
+
+def _run_locked(
+    spec: CampaignSpec,
+    out: Path,
+    executor: concurrent.futures.Executor | None,
+    workers: int,
+    recorder: Recorder | None,
+    progress: ProgressFn | None,
+    overwrite: bool,
+    start: float,
+) -> CampaignResult:
+    """``run_campaign``'s work, in the folder it holds."""
+    manifest = _open_manifest(spec, out, recording=recorder is not None, overwrite=overwrite)
     todo = [r for r in spec.runs if manifest["runs"][r.run_id]["status"] != "done"]
     todo.sort(key=lambda r: -r.duration_s)  # longest first: the pool's tail stays short
     done = len(spec.runs) - len(todo)
@@ -182,20 +240,22 @@ def run_campaign(
     own = executor is None and todo
     pool = process_pool(workers) if own else executor
     try:
-        futures = {
-            pool.submit(
-                execute_run,
-                r.to_dict(),
-                spec.plant,
-                spec.variant,
-                str(out),
-                recorder,
-                spec.name,
-                spec.realism,
-                spec.vehicle,
-            ): r
-            for r in todo
-        }
+        with spawning():  # the workers start on the first submissions
+            futures = {
+                pool.submit(
+                    execute_run,
+                    r.to_dict(),
+                    spec.plant,
+                    spec.variant,
+                    str(out),
+                    recorder,
+                    spec.name,
+                    spec.realism,
+                    spec.vehicle,
+                    run_fingerprint(spec, r),
+                ): r
+                for r in todo
+            }
         for future in concurrent.futures.as_completed(futures):
             entry = manifest["runs"][futures[future].run_id]
             try:
@@ -207,6 +267,12 @@ def run_campaign(
             write_manifest(out / MANIFEST_NAME, manifest)
             if progress:
                 progress(done, len(spec.runs), failed, time.perf_counter() - start)
+    except Interrupted as stop:
+        if own:
+            pool.shutdown(wait=False, cancel_futures=True)
+        finished = sum(entry["status"] == "done" for entry in manifest["runs"].values())
+        progress_text = f"{finished} of {len(spec.runs)} runs of campaign {spec.name} finished, kept in {out}"
+        raise Interrupted(stop.signal_name, stop.status, progress_text) from None
     finally:
         if own:
             pool.shutdown(wait=True, cancel_futures=True)
@@ -230,15 +296,24 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     """
     if workers < 1:
         raise ConfigError(f"'workers' must be >= 1, got {workers}")
-    return concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    return concurrent.futures.ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=ignore_interrupts
+    )
 
 
-def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool) -> dict[str, Any]:
+def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool, overwrite: bool = False) -> dict[str, Any]:
     """The manifest of ``out`` with every run's status checked against the files there.
 
-    A run counts as done only if its file exists and its SHA-256 matches the manifest (or, for a file
-    written by a run that was killed before the manifest was updated, if the file reads back as that
-    run). Stray temporary and partial files of killed writers are removed.
+    A run file is adopted only when its metadata's fingerprint is the run's (``run_fingerprint``); it counts as
+    done when its SHA-256 matches the manifest or, for a file written by a run that was killed before the
+    manifest was updated, when it reads back as a run file (``recovered`` in its entry). A file whose
+    fingerprint differs (another spec's, or an older testbed's without one) stops the campaign, naming the file
+    and the first differing field, unless ``overwrite`` (then it is replaced). Stray temporary and partial files
+    of killed writers are removed: the caller holds the folder's lock (``testbed.locks``), so no live writer
+    owns them.
+
+    Raises:
+        ConfigError: a manifest of another campaign, or a run file made for another run (without ``overwrite``).
     """
     path = out / MANIFEST_NAME
     for folder in (out, out / "data", out / "rrd"):
@@ -267,11 +342,14 @@ def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool) -> dict[st
         }
         previous = old_runs.get(run.run_id, {})
         data = out / entry["file"]
-        if data.exists():
+        own = previous.get("file") == entry["file"]  # this campaign's manifest lists the run
+        if data.exists() and _adoptable(data, run_fingerprint(spec, run), overwrite or own):
+            rrd = out / "rrd" / f"{run.run_id}.rrd"
             if previous.get("status") == "done" and previous.get("sha256") == file_sha256(data):
                 entry.update({k: previous.get(k) for k in ("status", "sha256", "rows", "rrd", "wall_s")})
-            elif (rows := _rows_if_written_by(data, run)) is not None:
-                entry.update(status="done", sha256=file_sha256(data), rows=rows)
+            elif (rows := _rows_if_written_by(data, run)) is not None:  # its manifest update was lost
+                entry.update(status="done", sha256=file_sha256(data), rows=rows, recovered=True)
+                entry["rrd"] = f"rrd/{run.run_id}.rrd" if rrd.exists() else None
             else:
                 data.unlink()
         if entry["status"] == "done" and recording and not (out / "rrd" / f"{run.run_id}.rrd").exists():
@@ -287,6 +365,35 @@ def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool) -> dict[st
     out.mkdir(parents=True, exist_ok=True)
     write_manifest(path, manifest)
     return manifest
+
+
+def _adoptable(path: Path, fingerprint: dict[str, Any], replace: bool) -> bool:
+    """Whether run file ``path`` was made by the run of ``fingerprint``; a file made otherwise is removed with
+    ``replace`` (returning False: ``--overwrite``, or a damaged or outdated file the campaign's own manifest
+    lists, which it repairs), else refused.
+
+    Raises:
+        ConfigError: naming the file and its first field that differs from the run's.
+    """
+    try:
+        found = read_metadata(path).get("fingerprint")
+    except DataError:
+        found = "unreadable"
+    difference = first_difference(found, fingerprint) if isinstance(found, dict) else None
+    if isinstance(found, dict) and difference is None:
+        return True
+    if replace:
+        path.unlink()
+        return False
+    if not isinstance(found, dict):
+        why = "it is not a readable run file" if found == "unreadable" else "it has no fingerprint (an older testbed's)"
+    else:
+        field, old, new = difference
+        why = f"its {field} is {old!r}, the spec's is {new!r}"
+    raise ConfigError(
+        f"{path} was not made by this campaign's run: {why}; pass --overwrite to replace such files, or use another "
+        "--out"
+    )
 
 
 def _rows_if_written_by(path: Path, run: RunSpec) -> int | None:

@@ -66,6 +66,10 @@ class Maneuver:
         """A duration that shows the maneuver's character, s."""
         return 20.0
 
+    def duration_source(self) -> str:
+        """What ``default_duration`` comes from, for messages about it."""
+        return f"the {self.name} maneuver's own duration"
+
     def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         """A fresh driver for one run of vehicle ``car`` (whose drive input the normalized ``tau`` becomes:
         ``VehicleSpec.scripted_drive``)."""
@@ -383,13 +387,17 @@ class Replay(Maneuver):
         """The validated inputs table.
 
         Raises:
-            InputError: missing file, missing column, non-numeric or non-finite value, non-increasing t.
+            InputError: missing or unreadable file, missing column, non-numeric or non-finite value, non-increasing t.
         """
         path = Path(self.path)
         try:
             frame = pd.read_csv(path)
         except FileNotFoundError:
             raise InputError(f"inputs file {path}: no such file") from None
+        except IsADirectoryError:
+            raise InputError(f"inputs file {path}: a directory, not a CSV file") from None
+        except OSError as error:
+            raise InputError(f"inputs file {path}: cannot read it ({error.strerror or first_line(error)})") from None
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
             raise InputError(f"inputs file {path}: not a CSV table ({first_line(error)})") from None
         for column in ("t", "tau", "delta_cmd"):
@@ -409,6 +417,9 @@ class Replay(Maneuver):
     def default_duration(self) -> float:
         t = self.table()["t"].to_numpy()
         return float(t[-1] + (t[-1] - t[-2] if len(t) > 1 else 1.0 / 30.0))
+
+    def duration_source(self) -> str:
+        return f"inputs file {self.path} (its last time and last step)"
 
     def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         frame = self.table()

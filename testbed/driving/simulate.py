@@ -23,6 +23,37 @@ from testbed.plants.base import Plant, State
 from testbed.realism.loop import Observation, RealismLoop
 from testbed.realism.profile import RealismProfile
 
+MAX_STEPS = 10_000_000
+"""The most control steps (rows) one run may have: 10 million rows hold 0.8 GB of the standard columns (more under
+realism), before the copies that writing, recording and fitting make."""
+ROW_BYTES = (len(COLUMNS) + 1) * 8
+"""Bytes of one logged row: the standard columns and the lateral velocity, float64."""
+
+
+def check_steps(duration_s: float, period_s: float, *, what: str = "'duration_s'") -> int:
+    """The number of control steps of a run of ``duration_s`` at period ``period_s``: round(duration / period),
+    at least 2.
+
+    Raises:
+        ConfigError: more than ``MAX_STEPS``; the message names ``what``, the steps and the memory they would take.
+    """
+    steps = max(2, round(duration_s / period_s))
+    if steps > MAX_STEPS:
+        rate = 1.0 / period_s
+        raise ConfigError(
+            f"{what}: {duration_s:g} s at {rate:g} Hz is {steps:.3g} control steps, whose rows would take "
+            f"{_size(steps * ROW_BYTES)}; a run has at most {MAX_STEPS:,} steps ({MAX_STEPS * period_s:,.0f} s "
+            f"at {rate:g} Hz)"
+        )
+    return steps
+
+
+def _size(n_bytes: float) -> str:
+    """``n_bytes`` in the largest binary unit below it, e.g. ``"2.2 TiB"``."""
+    units = ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB")
+    power = min(len(units) - 1, max(0, int(math.log(max(n_bytes, 1.0), 1024))))
+    return f"{n_bytes / 1024**power:.3g} {units[power]}"
+
 
 class StepSink(Protocol):
     """Receives each logged row as the run proceeds (``testbed.outputs.recording.RunRecorder`` is one)."""
@@ -118,6 +149,34 @@ class RunLogger:
         return dataclasses.replace(run, truth=self._truth[: self._k].copy(), estimates=estimates)
 
 
+def check_run(
+    plant: Plant,
+    maneuver: Maneuver,
+    *,
+    duration_s: float | None = None,
+    seed: int = 0,
+    realism: RealismProfile | None = None,
+) -> tuple[float, int]:
+    """The duration (s) and the number of control steps of ``simulate`` with these arguments, checked as
+    ``simulate`` checks them before it drives (a caller that opens outputs first checks with this).
+
+    Raises:
+        ConfigError: a negative seed; a non-positive duration, or one of more than ``MAX_STEPS`` control steps at
+            the plant's rate (or the realism profile's fastest).
+    """
+    if seed < 0:
+        raise ConfigError(f"'seed' must be an integer >= 0, got {seed}")
+    duration = maneuver.default_duration() if duration_s is None else float(duration_s)
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError(f"'duration_s' must be a positive number of seconds, got {duration_s}")
+    period = plant.control_period
+    what = "'duration_s'" if duration_s is not None else maneuver.duration_source()
+    n = check_steps(duration, period, what=what)
+    if realism is not None and realism.timing.rate_hz_range is not None:
+        check_steps(duration, 1.0 / max(realism.timing.rate_hz_range[1], 1.0 / period), what=what)
+    return duration, n
+
+
 def simulate(
     plant: Plant,
     maneuver: Maneuver,
@@ -142,21 +201,19 @@ def simulate(
         plant: the plant (reset here).
         maneuver: what to drive.
         duration_s: run length, s; the maneuver's default if None.
-        seed: seed of the maneuver's driver (only the eight's driver draws from it).
+        seed: seed of the maneuver's driver (only the eight's driver draws from it) and of the realism draws,
+            >= 0.
         run_id: id stored in the metadata.
         sink: receives every row as it is logged (e.g. a Rerun recorder).
         meta: extra metadata to store.
         realism: the realism profile (``ideal`` if None).
 
     Raises:
-        ConfigError: non-positive duration.
+        ConfigError: as ``check_run``, before anything runs.
         PhysicsDivergenceError, InputError: from the plant.
     """
-    duration = maneuver.default_duration() if duration_s is None else float(duration_s)
-    if not (math.isfinite(duration) and duration > 0):
-        raise ConfigError(f"'duration_s' must be a positive number of seconds, got {duration_s}")
+    duration, n = check_run(plant, maneuver, duration_s=duration_s, seed=seed, realism=realism)
     period = plant.control_period
-    n = max(2, round(duration / period))
     x0, y0, theta0 = maneuver.initial_pose()
     driver = maneuver.driver(seed, period, plant.vehicle)
     logger = RunLogger(n, period, sink=sink)

@@ -38,6 +38,7 @@ import numpy as np
 from testbed.car.spec import VehicleSpec, load_vehicle
 from testbed.car.vehicle import NIGEL
 from testbed.driving.maneuvers import MANEUVERS, make_maneuver
+from testbed.driving.simulate import check_steps
 from testbed.errors import ConfigError, InputError
 from testbed.plants.registry import parse_settings
 from testbed.realism.profile import RealismProfile, load_profile
@@ -106,8 +107,17 @@ class CampaignSpec:
         return data
 
     def with_realism(self, profile: RealismProfile | None) -> CampaignSpec:
-        """The same campaign under ``profile`` (None keeps the spec's own)."""
-        return self if profile is None else dataclasses.replace(self, realism=profile)
+        """The same campaign under ``profile`` (None keeps the spec's own).
+
+        Raises:
+            ConfigError: a run of more control steps than a run may have at the profile's fastest rate.
+        """
+        if profile is None:
+            return self
+        if profile.timing.rate_hz_range is not None:
+            for run in self.runs:
+                check_steps(run.duration_s, 1.0 / profile.timing.rate_hz_range[1], what=f"run {run.run_id!r}")
+        return dataclasses.replace(self, realism=profile)
 
     def with_vehicle(self, vehicle: str | Path | VehicleSpec | None) -> CampaignSpec:
         """The same campaign on ``vehicle`` (a name, a spec file or a spec; None keeps the spec's own), its plant
@@ -137,23 +147,36 @@ def builtin_names() -> list[str]:
 def load_spec(source: str | Path) -> CampaignSpec:
     """A campaign spec from a TOML file or a built-in name (``builtin_names()``).
 
+    A built-in's name is the built-in, whatever the working folder holds (a folder ``quick`` does not hide the
+    built-in ``quick``); a file of that name is read when given as a path (``./quick``).
+
     Raises:
-        ConfigError: a one-line message naming the file, the entry and the field that is wrong.
+        ConfigError: a one-line message naming the file, the entry and the field that is wrong; a ``source`` that
+            is a directory, no file and no built-in, or a file that cannot be read.
     """
     text_source = str(source)
     path = Path(text_source)
-    if not path.suffix and not path.exists() and (BUILTIN_DIR / f"{text_source}.toml").exists():
+    builtins = builtin_names()
+    if text_source in builtins:
         path = BUILTIN_DIR / f"{text_source}.toml"
-    if not path.is_file():
+    elif path.is_dir():
         raise ConfigError(
-            f"campaign {text_source!r}: no such file, and not a built-in campaign ({', '.join(builtin_names())})"
+            f"campaign {text_source!r}: a directory, not a campaign file; built-in campaigns: {', '.join(builtins)}"
         )
+    elif not path.exists():
+        raise ConfigError(
+            f"campaign {text_source!r}: no such file, and not a built-in campaign ({', '.join(builtins)})"
+        )
+    elif not path.is_file():
+        raise ConfigError(f"campaign {text_source!r}: not a regular file")
     try:
         document = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"campaign file {path}: invalid TOML: {error}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"campaign file {path}: not a text file") from None
+    except OSError as error:
+        raise ConfigError(f"campaign file {path}: cannot read it ({error.strerror or error})") from None
     try:
         return parse_spec(document, default_name=path.stem)
     except ConfigError as error:
@@ -164,7 +187,9 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     """Validate a campaign document (the parsed TOML) and expand its runs.
 
     Raises:
-        ConfigError: unknown key, wrong type, out-of-range value, unknown maneuver, duplicate run.
+        ConfigError: unknown key, wrong type, out-of-range value, unknown maneuver, duplicate run, a run of more
+            control steps than a run may have (``testbed.driving.simulate.check_steps``, at the plant's fastest
+            rate: the variants' and the realism profile's).
     """
     unknown = set(document) - _TOP_KEYS
     if unknown:
@@ -190,9 +215,10 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     if not isinstance(variants, dict) or not all(isinstance(v, list) and v for v in variants.values()):
         raise ConfigError(f"'variants' must be a table of non-empty arrays of plant settings, got {variants!r}")
     points = [dict(zip(variants, values, strict=True)) for values in itertools.product(*variants.values())]
+    rates_hz = []
     for point in points:
         try:
-            parse_settings(plant, {**variant, **point}, car)
+            rates_hz.append(parse_settings(plant, {**variant, **point}, car).control_rate_hz)
         except ConfigError as error:
             raise ConfigError(f"variants: {error}") from None
     groups = document.get("maneuvers")
@@ -203,12 +229,15 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     if realism is not None and not isinstance(realism, str | Mapping):
         raise ConfigError(f"'realism' must be a profile name or file, or a [realism] table, got {realism!r}")
     profile = None if realism is None else load_profile(realism)
+    if profile is not None and profile.timing.rate_hz_range is not None:
+        rates_hz.append(profile.timing.rate_hz_range[1])
+    period_s = 1.0 / max(rates_hz)
 
     runs: list[RunSpec] = []
     seen: set[str] = set()
     for index, group in enumerate(groups):
         where = f"maneuvers[{index}]"
-        for spec in _expand_group(group, where):
+        for spec in _expand_group(group, where, period_s):
             for point in points:
                 run_id = "_".join([spec[0], *(_label(k, v) for k, v in point.items())])
                 if run_id in seen:
@@ -228,7 +257,11 @@ def parse_spec(document: Mapping[str, Any], *, default_name: str = "campaign") -
     )
 
 
-def _expand_group(group: Mapping[str, Any], where: str) -> Iterator[tuple[str, str, dict[str, Any], float]]:
+def _expand_group(
+    group: Mapping[str, Any], where: str, period_s: float
+) -> Iterator[tuple[str, str, dict[str, Any], float]]:
+    """The runs of one group: (run id, maneuver, parameters, duration), each checked to fit in a run's control steps
+    at ``period_s``."""
     unknown = set(group) - _GROUP_KEYS
     if unknown:
         raise ConfigError(f"{where}: unknown key {sorted(unknown)[0]!r}; valid keys: {', '.join(sorted(_GROUP_KEYS))}")
@@ -267,6 +300,11 @@ def _expand_group(group: Mapping[str, Any], where: str) -> Iterator[tuple[str, s
         except (ConfigError, InputError) as error:
             raise ConfigError(f"{where}: {error}") from None
         seconds = maneuver.default_duration() if duration == "auto" else float(duration)
+        check_steps(
+            seconds,
+            period_s,
+            what=f"{where}: " + ("'duration_s'" if duration != "auto" else maneuver.duration_source()),
+        )
         label = "_".join([name, *(_label(k, v) for k, v in point.items())])
         for r in range(repeats):
             run_id = label if repeats == 1 else f"{label}_r{r}"

@@ -405,7 +405,8 @@ class KoopmanEDMDc:
         Raises:
             DataError: ``"<path>: <problem>"`` (one line) for an unreadable file, a missing array, an object
                 (pickled) array, a non-numeric or non-finite array, mismatched shapes, ``meta`` that is not a
-                JSON object with the required keys, or a dictionary that cannot be rebuilt or disagrees with A.
+                JSON object with the required keys, a dictionary that cannot be rebuilt or disagrees with A, or a
+                B whose width is not what the input lifting (``settings.inputs``) makes of (tau, delta_cmd).
         """
         path = Path(path)
         arrays, meta = read_model_file(path)

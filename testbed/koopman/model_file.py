@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from testbed.errors import DataError, first_line
+from testbed.koopman.inputs import INPUT_LIFTINGS, n_lifted_inputs
 from testbed.koopman.lifting.base import STATE_NAMES
 
 MODEL_FORMAT = "testbed-koopman/1"
@@ -97,6 +98,13 @@ def read_model_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
             raise DataError(f"{path}: {name} must have shape {expected} for A {a.shape}, got {arrays[name].shape}")
     arrays.setdefault("z_scale", np.ones(n))
     arrays.setdefault("u_scale", np.ones(n_inputs))
+    settings = meta.get("settings") if isinstance(meta.get("settings"), dict) else {}
+    kind = settings.get("inputs", "linear")
+    if kind in INPUT_LIFTINGS and b.shape[1] != n_lifted_inputs(kind, n):
+        raise DataError(
+            f"{path}: B has {b.shape[1]} input columns, but meta 'settings.inputs' {kind!r} lifts the inputs to "
+            f"{n_lifted_inputs(kind, n)}: the file's input lifting and its B disagree"
+        )
     del b, c
     checks = (
         ("dictionary", isinstance(meta["dictionary"], dict) and "name" in meta["dictionary"], "an object with 'name'"),

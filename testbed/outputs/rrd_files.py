@@ -84,8 +84,9 @@ def verify_rrd(path: str | Path, *, require_footer: bool = True) -> None:
             file of a killed run.
 
     Raises:
-        DataError: with the first line of the verifier's output, if the file fails (a file that is not
-            an RRD stream at all fails too, though the verifier itself passes it as "0 files verified").
+        DataError: with the first line of the verifier's output, if the file fails: a non-zero exit, an ERROR
+            line in its output whatever its exit status, or a file that is not an RRD stream at all (which the
+            verifier itself passes as "0 files verified").
         ConfigError: if the ``rerun`` executable is found neither beside ``sys.executable`` nor on PATH.
     """
     path = Path(path)
@@ -94,7 +95,8 @@ def verify_rrd(path: str | Path, *, require_footer: bool = True) -> None:
     command = [_rerun_executable(), "rrd", "verify", f"--check-footers={str(require_footer).lower()}", str(path)]
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     output = _strip_ansi(result.stderr + result.stdout)
-    if result.returncode != 0:
+    errors = [line for line in output.splitlines() if re.match(r"^\S*\s*ERROR\b|^\d{4}-\S+\s+ERROR\s", line)]
+    if result.returncode != 0 or errors:  # the verifier may print an ERROR and still exit 0: a failure either way
         raise DataError(f"{path}: rerun rrd verify failed: {_tool_message(output)}")
     if not re.search(r"^1 files? verified without error", output, flags=re.MULTILINE):
         raise DataError(f"{path}: not an RRD file (rerun rrd verify: {_tool_message(output)})")

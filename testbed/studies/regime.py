@@ -19,10 +19,12 @@ one (a motion-capture-grade velocity), while the controllers see no vy and predi
 
 A cell is (mu, speed, maneuver, controller). A run is *lost* when the car was ever more than ``LOST_M`` from the
 reference or its heading more than pi/2 off (a spin), when the plant diverged, or when most of its steps fell
-back to the previous plan; ``lost_fraction`` counts those, and the cell's ``pos_mse`` (x and y MSEs summed, m^2)
-and ``theta_mse`` average the runs that were not lost (None when every run was); ``pos_mse_ci95`` is the
-bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``). A reference whose own
-car slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip there.
+back to the previous plan; ``lost_fraction`` counts those (``failed`` counts the runs that failed by the closed
+loop's own rule, ``ClosedLoopResult.failure``, whose distance is Nigel's 0.3 m), and the cell's ``pos_mse`` (x
+and y MSEs summed, m^2) and ``theta_mse`` average the runs that were not lost (None when every run was);
+``pos_mse_ci95`` is the bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``). A
+reference whose own car slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip
+there.
 
 Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tune/`` (the tuning
 runs), ``runs/mu<mu>/<controller>[@x<scale>]/`` (each tracking run's Parquet, metrics JSON and recording; the
@@ -359,6 +361,7 @@ def _cells(cells: list[tuple[float, Trajectory, str]], results: list[dict[str, A
                 "references": sorted(by_reference),
                 "references_sliding": sum(_sideslip(r) > SLIDING_RAD for r in {id(r): r for r, _ in members}.values()),
                 "fallbacks": int(sum(m.get("failures") or 0 for _, m in members)),
+                "failed": sum(bool(m.get("failed")) for _, m in members),
                 "solve_ms_median": float(np.median([m["solve_ms"]["median"] for _, m in members])),
             }
         )

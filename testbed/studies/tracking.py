@@ -31,6 +31,7 @@ from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import RealismProfile
+from testbed.signals import spawning
 from testbed.studies.common import controller_key, run_key
 
 PLANT = "nigel"
@@ -207,7 +208,8 @@ def run_jobs(
         if pool is None:
             done: Any = ((i, run_job(jobs[i])) for i in todo)
         else:
-            futures = {pool.submit(run_job, jobs[i]): i for i in todo}
+            with spawning():  # the workers start on the first submissions
+                futures = {pool.submit(run_job, jobs[i]): i for i in todo}
             done = ((futures[f], f.result()) for f in concurrent.futures.as_completed(futures))
         for count, (i, metrics) in enumerate(done, 1):
             results[i] = metrics

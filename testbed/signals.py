@@ -1,0 +1,78 @@
+"""Stopping cleanly on SIGINT (Ctrl-C) and SIGTERM.
+
+``stop_on_signals`` (the ``testbed`` command installs it) turns either signal into ``Interrupted`` in the main
+process, after it has stopped the worker processes itself (a process pool's or a local Dask cluster's: every
+``multiprocessing`` child), so that nothing runs on after the command has gone and no worker prints a traceback.
+Workers ignore SIGINT (started under ``spawning``, and ``ignore_interrupts`` as a pool's initializer): a
+terminal's Ctrl-C reaches the whole process group, and it is the main process that decides what stops. The
+command catches ``Interrupted``, says in one line what was finished and how to resume, and exits 130 (SIGINT) or
+143 (SIGTERM).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import signal
+import threading
+from collections.abc import Iterator
+from types import FrameType
+
+from testbed.errors import Interrupted
+
+_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+_stopping = False
+
+
+def stop_workers() -> None:
+    """Terminate every ``multiprocessing`` child of this process (pool workers, a local Dask cluster's), and quiet
+    the loggers of the libraries that would report their loss."""
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    children = multiprocessing.active_children()
+    for child in children:
+        child.terminate()
+    for child in children:
+        child.join(timeout=5)
+        if child.is_alive():
+            child.kill()
+
+
+def _handle(number: int, frame: FrameType | None) -> None:
+    global _stopping
+    if _stopping:  # a second signal while stopping: the first one's cleanup goes on
+        return
+    _stopping = True
+    stop_workers()
+    raise Interrupted(signal.Signals(number).name, _STATUS[signal.Signals(number)])
+
+
+def stop_on_signals() -> None:
+    """Install the SIGINT and SIGTERM handlers (module docstring) in the main process; a signal the process was
+    started ignoring (SIGINT in a shell's background job) stays ignored."""
+    global _stopping
+    _stopping = False
+    for number in _STATUS:
+        if signal.getsignal(number) is not signal.SIG_IGN:
+            signal.signal(number, _handle)
+
+
+@contextlib.contextmanager
+def spawning() -> Iterator[None]:
+    """Ignore SIGINT while worker processes are started: a process started with SIGINT ignored keeps ignoring
+    it (Python installs its own handler only over the default), so a Ctrl-C that reaches a worker while it is
+    still starting up cannot end it with a traceback. The main process's handler is back on exit."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread handles signals
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def ignore_interrupts() -> None:
+    """A worker's initializer: ignore SIGINT (the main process stops the workers)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
