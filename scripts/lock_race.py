@@ -41,7 +41,10 @@ def main() -> None:
     good = 0
     for attempt in range(args.tries):
         out = args.out / f"try{attempt:02d}"
-        procs = [subprocess.Popen([*command, str(out)], stderr=subprocess.PIPE, text=True) for _ in range(2)]
+        procs = [
+            subprocess.Popen([*command, str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            for _ in range(2)
+        ]
         results = [(p.wait(), p.communicate()[1]) for p in procs]
         statuses = [status for status, _ in results]
         ok = sorted(statuses) == [0, 2]

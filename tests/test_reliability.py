@@ -133,23 +133,24 @@ def _alive(pid: int) -> bool:
     return stat.split(") ")[1][0] != "Z"  # a zombie is dead, waiting to be reaped
 
 
-@pytest.mark.parametrize(("how", "status"), [("term", 143), ("int", 130)])
+@pytest.mark.parametrize(("how", "status"), [("term", 143), ("int", 130), ("dask", 143)])
 def test_a_signal_stops_the_workers_and_says_in_one_line_what_was_done(how: str, status: int, tmp_path: Path) -> None:
     spec = tmp_path / "long.toml"
     spec.write_text(LONG)
     out = tmp_path / "stopped"
+    dask = ("--scheduler", "local") if how == "dask" else ()
     proc = subprocess.Popen(
-        _command("campaign", spec, "--out", out, "--workers", "2"),
+        _command("campaign", spec, "--out", out, "--workers", "2", *dask),
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
     )
     deadline = time.monotonic() + 60
-    while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
+    while (len(_children(proc.pid)) < 2 or not (out / "manifest.json").exists()) and time.monotonic() < deadline:
         time.sleep(0.1)
     time.sleep(1.0)
     workers = _children(proc.pid)
-    if how == "term":
+    if how in ("term", "dask"):
         proc.send_signal(signal.SIGTERM)
     else:
         os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole group
@@ -157,7 +158,8 @@ def test_a_signal_stops_the_workers_and_says_in_one_line_what_was_done(how: str,
     stderr = proc.communicate()[1]
     lines = [line for line in stderr.splitlines() if not line.startswith("[")]  # the progress bar's lines
     assert "Traceback" not in stderr and len(lines) == 1, stderr
-    assert f"interrupted by SIG{how.upper()}" in lines[0] and "runs of campaign long finished" in lines[0]
+    assert f"interrupted by SIG{'INT' if how == 'int' else 'TERM'}" in lines[0]
+    assert "runs of campaign long finished" in lines[0]
     assert "run the same command again to resume" in lines[0]
     time.sleep(0.5)
     assert not [w for w in workers if _alive(w)], "the workers stopped with the command"
