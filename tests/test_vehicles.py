@@ -201,3 +201,19 @@ def test_plant_calibration_of_another_vehicle_is_refused_in_one_line(capsys) -> 
     assert len(message.splitlines()) == 1 and "--to-logs" in message
     assert cli.main(["simulate", "--vehicle", "tank", "--maneuver", "straight", "--out", "x.parquet"]) == 2
     assert "not a built-in vehicle (f1tenth, nigel)" in capsys.readouterr().err
+
+
+def test_the_rl_environments_take_the_vehicle_and_its_inputs() -> None:
+    import gymnasium
+
+    from testbed.envs.dmc import load
+
+    env = gymnasium.make("testbed/Nigel-v0", vehicle="f1tenth")
+    np.testing.assert_array_equal(env.action_space.high, [F1TENTH.speed_max_mps, F1TENTH.steer_max_rad])
+    observation, _ = env.reset(seed=0)
+    for _ in range(30):
+        observation, *_ = env.step(np.array([2.0, 0.0]))
+    assert observation[3] > 1.5  # a speed command, held by the car's motor controller
+    spec = load(vehicle="f1tenth").action_spec()
+    assert spec.name == "speed_cmd,delta_cmd" and spec.minimum[0] == F1TENTH.speed_min_mps
+    assert load().action_spec().name == "tau,delta_cmd"

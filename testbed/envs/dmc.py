@@ -42,8 +42,8 @@ from dm_control import mujoco as dm_mujoco
 from dm_control.utils import rewards
 from dm_env import specs
 
-from testbed.car import vehicle
 from testbed.car.rig import CarRig
+from testbed.car.spec import VehicleSpec, load_vehicle
 from testbed.car.variant import NigelVariant
 from testbed.errors import ConfigError, InputError
 from testbed.plants.base import STATE_NAMES, State
@@ -215,9 +215,9 @@ class CruiseEnvironment(dm_env.Environment):
         return specs.BoundedArray(
             shape=(2,),
             dtype=np.float64,
-            name="tau,delta_cmd",
-            minimum=[-vehicle.THROTTLE_MAX, -vehicle.STEER_MAX_RAD],
-            maximum=[vehicle.THROTTLE_MAX, vehicle.STEER_MAX_RAD],
+            name=",".join(self.plant.vehicle.input_names),
+            minimum=[self.plant.vehicle.drive_range[0], -self.plant.vehicle.steer_max_rad],
+            maximum=[self.plant.vehicle.drive_range[1], self.plant.vehicle.steer_max_rad],
         )
 
     def observation_spec(self) -> collections.OrderedDict:
@@ -231,8 +231,9 @@ def load(
     target_speed: float = 0.2,
     random: int | np.random.RandomState | None = None,
     realism: str | Path | Mapping[str, Any] | RealismProfile | None = None,
+    vehicle: str | Path | VehicleSpec | None = None,
 ) -> CruiseEnvironment:
-    """The Nigel "cruise" environment.
+    """The "cruise" environment on the MuJoCo car of ``vehicle`` (Nigel if None).
 
     Args:
         variant: model variant (its control rate is the nominal control rate); default car if None.
@@ -241,6 +242,7 @@ def load(
         random: seed or ``np.random.RandomState`` the episodes' realism seeds are drawn from.
         realism: realism profile: a built-in name (``ideal``, ``paper``, ``harsh``), a TOML file, a mapping or a
             ``RealismProfile``; None is ``ideal``.
+        vehicle: the car: a built-in name, a spec file or a ``VehicleSpec`` (its action spec is the car's inputs).
 
     Returns:
         a ``CruiseEnvironment`` (the ``dm_env.Environment`` interface).
@@ -251,5 +253,9 @@ def load(
     profile = load_profile(realism)
     check_task(time_limit, target_speed)
     return CruiseEnvironment(
-        MujocoPlant(variant), profile, time_limit=time_limit, target_speed=target_speed, random=random
+        MujocoPlant(variant, load_vehicle(vehicle)),
+        profile,
+        time_limit=time_limit,
+        target_speed=target_speed,
+        random=random,
     )

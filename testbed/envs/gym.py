@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from testbed.car import vehicle
+from testbed.car.spec import VehicleSpec
 from testbed.envs.dmc import TIME_TOLERANCE_S, as_action, check_task, cruise_reward
 from testbed.errors import ConfigError
 from testbed.plants.registry import make_plant
@@ -51,6 +51,8 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     Args:
         plant: a registered plant (``testbed.plants.registry.PRESETS``).
+        vehicle: the car (a built-in name, a spec file or a ``VehicleSpec``; Nigel if None): the plant's and the
+            action space's (its drive input and steering range).
         realism: realism profile: a built-in name (``ideal``, ``paper``, ``harsh``), a TOML file, a mapping or a
             ``RealismProfile``; None is ``ideal``.
         target_speed: speed the reward asks for, m/s.
@@ -70,15 +72,19 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         target_speed: float = 0.2,
         time_limit_s: float = 30.0,
         render_mode: str | None = None,
+        vehicle: str | Path | VehicleSpec | None = None,
     ):
         if render_mode is not None:
             raise ConfigError(f"render_mode must be None (NigelEnv does not render), got {render_mode!r}")
         self.time_limit_s, self.target_speed = check_task(time_limit_s, target_speed)
         self.profile = load_profile(realism)
-        self.plant = make_plant(plant)
+        self.plant = make_plant(plant, vehicle=vehicle)
         self.render_mode = None
-        high = np.array([vehicle.THROTTLE_MAX, vehicle.STEER_MAX_RAD])
-        self.action_space = spaces.Box(low=-high, high=high, dtype=np.float64)
+        car = self.plant.vehicle
+        low, high = car.drive_range
+        self.action_space = spaces.Box(
+            low=np.array([low, -car.steer_max_rad]), high=np.array([high, car.steer_max_rad]), dtype=np.float64
+        )
         bound = np.array(OBSERVATION_HIGH)
         self.observation_space = spaces.Box(low=-bound, high=bound, dtype=np.float64)
         self._loop: RealismLoop | None = None
