@@ -33,6 +33,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/plant_speed.py
 	$(BIN)/python benchmarks/campaign_speed.py
+	$(BIN)/python benchmarks/rollout_speed.py
 	$(BIN)/python benchmarks/edmd_fit.py --max-samples 1e6
 	$(BIN)/python benchmarks/mpc_speed.py
 

@@ -1,50 +1,61 @@
-"""Per-step time of the Koopman MPC (testbed.mpc) against the same QP posed in CVXPY and solved by SCS.
+"""Per-step time of the Koopman MPCs (testbed.control.lmpc) against the same QPs posed in CVXPY and solved by SCS,
+of the bicycle NMPC, and the real-time factor of a recorded tracking run; every figure a ratio measured in this
+run, its anchor named.
 
 A closed loop of ``--steps`` steps (default 600 = 20 s at 30 Hz) on the kinematic-bicycle plant tracks a
-figure eight the same plant drove (``eight`` maneuver). The model is ``--model FILE`` (a ``testbed fit``
-output; ``inputs="bilinear"`` files run the LTV-MPC), else a synthetic lifted model: ``lie-tower``
-(N = 17, m = 2) fitted by EDMDc on six kinematic-bicycle runs (``--inputs`` picks linear or bilinear).
+figure eight the same plant drove (``eight`` maneuver), with H = ``--horizon`` (20). The models are ``--model
+FILE`` (``testbed fit`` outputs; each file's ``inputs`` says which MPC it runs), else synthetic lifted models:
+``lie-tower`` (N = 17) fitted by EDMDc on six kinematic-bicycle runs, with linear inputs (the paper's LMPC,
+eq. 18-19) and with the physics-informed input map (the LTV-MPC), as ``--inputs`` says (both by default). The
+LTV-MPC runs once per ``--hessian`` rule (``LMPCSettings.hessian``: exact and keep by default), every MPC warm-
+starting as ``--warm-start-from`` says (``LMPCSettings.warm_start_from``: the shifted plan by default).
 
-It prints, over the steps (median and p99, ms):
-  - the LMPC step (``Plan.solve_time_s``: lift + QP data + OSQP update + solve), from an uninstrumented run;
-  - its parts, from a second, instrumented run (wrappers add ~1 us each): the lift, the QP data (gradient,
-    and for a bilinear model the linearization and Hessian), the OSQP update and warm start, the solve;
-  - the same QPs (recorded from a first run) posed once in CVXPY with Parameters (1/2 |L U|^2 + g'U,
-    box bounds; L the Hessian's Cholesky factor, a Parameter when the Hessian changes) and solved by SCS
-    with the same tolerances and warm starts: per solve, parameter updates included (the lift and the
-    gradient are handed to it, so the comparison favours CVXPY); and once the time of building the
-    problem plus its first solve. The differences between their inputs say they solved the same problem
-    (to tolerance: at 1e-5 the weakly penalized late-horizon inputs stay loose, so the plan's largest gap
-    exceeds the applied input's).
-The LMPC loop and the CVXPY+SCS solves alternate over ``--rounds`` rounds, so that a busy spell of this
-shared machine slows both; the ratio CVXPY+SCS / LMPC is of the medians over all rounds, and each
-round's ratio is printed too.
-Targets (issue): LMPC median <= 0.5 ms, and >= 20x faster than CVXPY+SCS.
+For each MPC it prints, over the steps (median and p99, ms):
+  - the step (``Plan.solve_time_s``: lift + QP data + OSQP update + solve), from uninstrumented runs;
+  - its parts, from an instrumented run (wrappers add ~1 us each);
+  - the same QPs (recorded from a first run) posed once in CVXPY with Parameters (1/2 |L U|^2 + g'U, box
+    bounds; L the Hessian's Cholesky factor, a Parameter when the Hessian changes) and solved by SCS with the
+    same tolerances and warm starts, per solve, parameter updates included (the lift and the gradient are
+    handed to it, so the comparison favours CVXPY), and once its construction plus first solve;
+  - the speed-up, median CVXPY+SCS solve / median MPC step over all rounds (the MPC's loop and the SCS solves
+    alternate over ``--rounds`` rounds, so that a busy spell of this shared machine slows both), and each
+    round's;
+  - the tracking RMS error, and for a Hessian rule other than exact its MSE relative to exact's.
+Then the NMPC's step on the same loop (alternated with the others), as a ratio to CVXPY+SCS's median solve of the
+first MPC's QPs and to that MPC's step, and a 30 s tracking run of a MuJoCo eight on the MuJoCo plant, recorded to
+an .rrd, as simulated s per wall s, against the plant driving the reference itself (no controller, no recording).
+Targets (issue 16): the LTV-MPC >= 20x faster than CVXPY+SCS, the linear LMPC >= 40x.
 
-    python benchmarks/mpc_speed.py [--model runs/koopman/lie-tower.npz] [--inputs linear] [--steps 600]
-        [--rounds 5] [--json]
+    python benchmarks/mpc_speed.py [--inputs both|linear|bilinear] [--model FILE ...] [--hessian exact,keep]
+        [--warm-start-from plan|unconstrained] [--steps 600] [--rounds 5] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed import KinematicBicyclePlant, MujocoPlant, make_maneuver, simulate
 from testbed.control import lmpc as mpc
+from testbed.control.closed_loop import run_closed_loop
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
+from testbed.control.nmpc import BicycleNMPC
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.snapshots import lift_state
+from testbed.outputs.recording import RunRecorder
 
 TRAINING = (
     ("skidpad", {"delta": 0.2, "tau": 0.4}),
@@ -54,6 +65,8 @@ TRAINING = (
     ("eight", {"tau": 0.4}),
     ("straight", {"tau": 0.9}),
 )
+TARGETS = {"linear": 40.0, "bilinear": 20.0, "generic": 20.0}
+"""The speed-up over CVXPY+SCS the issue asks of each MPC."""
 
 
 def synthetic_model(inputs: str) -> KoopmanEDMDc:
@@ -63,7 +76,7 @@ def synthetic_model(inputs: str) -> KoopmanEDMDc:
     return KoopmanEDMDc(make_dictionary("lie-tower"), ridge=1e-8, inputs=inputs).fit(runs)
 
 
-def closed_loop(controller: KoopmanLMPC, target: np.ndarray, each: Callable | None = None) -> dict[str, np.ndarray]:
+def closed_loop(controller: Any, target: np.ndarray, each: Callable | None = None) -> dict[str, np.ndarray]:
     """The loop from rest at the target's first pose; ``each(controller, x, window)`` runs before each step."""
     plant = KinematicBicyclePlant()
     x = lift_state(plant.reset(x=target[0, 0], y=target[0, 1], theta=target[0, 2]).as_array())
@@ -88,7 +101,7 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
     controller = KoopmanLMPC(copy.deepcopy(model), settings)
     calls: dict[str, list[float]] = defaultdict(list)
 
-    def timed(obj: Any, method: str) -> None:
+    def timed(obj: Any, method: str) -> Callable[[], None]:
         original = getattr(obj, method)
 
         def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -98,17 +111,17 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
             return result
 
         setattr(obj, method, wrapper)  # on the instance (or module): each step calls each once
+        return lambda: setattr(obj, method, original)
 
     timed(controller, "_lift")  # the controller's lift of the measured state (the model's lift_one)
-    for method in ("update", "warm_start"):
-        timed(controller.solver, method)
-    original_solve = mpc.osqp_solve
-    timed(mpc, "osqp_solve")
+    timed(controller.solver, "warm_start")
+    restore = [timed(mpc, "osqp_update"), timed(mpc, "osqp_solve")]
     try:
         total = closed_loop(controller, target)["total"]
     finally:
-        mpc.osqp_solve = original_solve
-    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["update"], calls["warm_start"])}
+        for undo in restore:
+            undo()
+    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["osqp_update"], calls["warm_start"])}
     parts["solve"] = np.array(calls["osqp_solve"])
     parts["qp data"] = total - parts["lift"] - parts["update"] - parts["solve"]
     return parts
@@ -167,110 +180,170 @@ class CvxpyScs:
         return {"per_solve": np.array(times), "optimal": optimal, "input_gap": np.array(gaps)}
 
 
-def nmpc_and_tracking(model: Any, target: np.ndarray) -> dict[str, Any]:
-    """The bicycle NMPC's per-step time on the same loop, and a 30 s LMPC tracking run of a MuJoCo eight on
-    the MuJoCo plant, recorded to an .rrd, as a real-time factor (simulated s per wall s)."""
-    import tempfile
-    from pathlib import Path
+@dataclasses.dataclass
+class Case:
+    """One MPC measured: its label, model, settings and what the rounds gather."""
 
-    from testbed import MujocoPlant
-    from testbed.control.closed_loop import run_closed_loop
-    from testbed.control.nmpc import BicycleNMPC
-    from testbed.outputs.recording import RunRecorder
+    label: str
+    model: Any
+    settings: LMPCSettings
+    scs: CvxpyScs | None = None
+    steps: list[np.ndarray] = dataclasses.field(default_factory=list)
+    solves: list[np.ndarray] = dataclasses.field(default_factory=list)
+    rounds: list[float] = dataclasses.field(default_factory=list)
+    last: dict[str, Any] = dataclasses.field(default_factory=dict)
 
-    nmpc = closed_loop(BicycleNMPC(), target)
+
+def cases(args: argparse.Namespace) -> list[Case]:
+    """The MPCs to measure: one per model, an LTV-MPC once per ``--hessian`` rule."""
+    settings = LMPCSettings(horizon=args.horizon, warm_start_from=args.warm_start_from)
+    if args.model:
+        models = [(path, KoopmanEDMDc.load(path)) for path in args.model]
+    else:
+        kinds = ("linear", "bilinear") if args.inputs == "both" else (args.inputs,)
+        models = [(f"synthetic lie-tower ({kind})", synthetic_model(kind)) for kind in kinds]
+    out = []
+    for name, model in models:
+        warm = f"warm start from {args.warm_start_from}"
+        if model.inputs == "linear":
+            out.append(Case(f"LMPC, {name}, {warm}", model, settings))
+            continue
+        for rule in args.hessian.split(","):
+            chosen = dataclasses.replace(settings, hessian=rule)
+            out.append(Case(f"LTV-MPC, {name}, hessian={rule}, {warm}", model, chosen))
+    return out
+
+
+def tracking(model: Any, settings: LMPCSettings) -> dict[str, float]:
+    """A 30 s LMPC tracking run of a MuJoCo eight on the MuJoCo plant, recorded to an .rrd, and the plant driving
+    that reference itself, as real-time factors (simulated s per wall s)."""
+    start = time.perf_counter()
     reference = simulate(MujocoPlant(), make_maneuver("eight", {"tau": 0.8}), duration_s=30.0, seed=1)
+    plant_s = time.perf_counter() - start
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
         with RunRecorder(Path(folder) / "track.rrd", run_id="bench", reference_xy=reference.states[:, :2]) as rec:
-            run_closed_loop(MujocoPlant(), KoopmanLMPC(model), reference, recorder=rec)
+            run_closed_loop(MujocoPlant(), KoopmanLMPC(model, settings), reference, recorder=rec)
         wall = time.perf_counter() - start
-    return {"nmpc_step": stats(nmpc["total"]), "tracking_30s_realtime_factor": 30.0 / wall}
+    return {"tracking": 30.0 / wall, "plant": 30.0 / plant_s}
 
 
 def stats(values: np.ndarray) -> dict[str, float]:
     return {"median_ms": float(np.median(values) * 1e3), "p99_ms": float(np.percentile(values, 99) * 1e3)}
 
 
+def report_case(case: Case, exact_mse: float | None) -> dict[str, Any]:
+    steps, solves, last = np.concatenate(case.steps), np.concatenate(case.solves), case.last
+    gap, mse = last["scs"]["input_gap"], float(np.mean(last["loop"]["error"] ** 2))
+    iterations = last["loop"]["iterations"]
+    return {
+        "label": case.label,
+        "N": int(case.model.A_.shape[0]),
+        "inputs": case.model.inputs,
+        "target_speedup": TARGETS[case.model.inputs],
+        "step": stats(steps),
+        "parts": {key: stats(value) for key, value in last["parts"].items()},
+        "cvxpy_scs_solve": stats(solves),
+        "cvxpy_construction_and_first_solve_ms": case.scs.construction_s * 1e3,
+        "speedup_median": float(np.median(solves) / np.median(steps)),
+        "speedup_per_round": case.rounds,
+        "osqp_iterations": {"median": float(np.median(iterations)), "max": int(iterations.max())},
+        "solved": int(last["loop"]["solved"].sum()),
+        "steps": len(last["loop"]["total"]),
+        "hessian_updates": last["updates"],
+        "scs_optimal": last["scs"]["optimal"],
+        "input_gap": {"u0_median": float(np.median(gap[:, :2].max(axis=1))), "u0_max": float(gap[:, :2].max())},
+        "tracking_rms_mm": float(np.sqrt(mse) * 1e3),
+        "mse_relative_to_exact": None if exact_mse is None else mse / exact_mse - 1.0,
+    }
+
+
+def print_case(r: dict[str, Any]) -> None:
+    print(f"{r['label']}: N = {r['N']}, {r['steps']} steps")
+    print(f"  {'':36s}{'median ms':>11s}{'p99 ms':>10s}")
+    rows = [("step (lift+QP data+update+solve)", r["step"])]
+    rows += [(f"  {key}", value) for key, value in r["parts"].items()]
+    rows += [("CVXPY+SCS solve, same QPs", r["cvxpy_scs_solve"])]
+    for label, value in rows:
+        print(f"  {label:36s}{value['median_ms']:11.3f}{value['p99_ms']:10.3f}")
+    per_round = ", ".join(f"{x:.1f}" for x in r["speedup_per_round"])
+    print(
+        f"  speed-up over CVXPY+SCS (its median solve / the MPC's median step): {r['speedup_median']:.1f}x "
+        f"(target >= {r['target_speedup']:.0f}x); per round {per_round}"
+    )
+    iters, gap = r["osqp_iterations"], r["input_gap"]
+    print(
+        f"  OSQP iterations median {iters['median']:.0f}, max {iters['max']}; solved {r['solved']}/{r['steps']}; "
+        f"Hessian updates {r['hessian_updates']}; SCS optimal {r['scs_optimal']}/{r['steps']}; "
+        f"|u0_osqp - u0_scs| median {gap['u0_median']:.1e}, max {gap['u0_max']:.1e}"
+    )
+    relative = r["mse_relative_to_exact"]
+    vs = "" if relative is None else f"; MSE {relative:+.2e} relative to hessian=exact's"
+    print(f"  tracking RMS position error {r['tracking_rms_mm']:.3f} mm{vs}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", help="a model file (.npz) to load; default: a synthetic lie-tower fit")
-    parser.add_argument("--inputs", choices=("linear", "bilinear"), default="linear", help="synthetic model inputs")
+    parser.add_argument("--model", action="append", help="a model file (.npz); repeat for more; default: synthetic")
+    parser.add_argument("--inputs", choices=("both", "linear", "bilinear"), default="both", help="synthetic models")
+    parser.add_argument("--hessian", default="exact,keep", help="the LTV-MPC's Hessian rules, comma list")
+    parser.add_argument("--warm-start-from", choices=("plan", "unconstrained"), default="plan")
     parser.add_argument("--steps", type=int, default=600, help="closed-loop steps")
     parser.add_argument("--horizon", type=int, default=20, help="MPC horizon H")
-    parser.add_argument("--rounds", type=int, default=5, help="alternated LMPC / CVXPY+SCS measurement rounds")
+    parser.add_argument("--rounds", type=int, default=5, help="alternated measurement rounds")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
-    model = KoopmanEDMDc.load(args.model) if args.model else synthetic_model(args.inputs)
-    settings = LMPCSettings(horizon=args.horizon)
     eight = make_maneuver("eight", {"tau": 0.6, "laps": 3.0})
     target = lift_state(simulate(KinematicBicyclePlant(), eight, duration_s=(args.steps + 1) / 30).states)
-    KoopmanLMPC(model, settings).step(lift_state(np.zeros(6)), target[1 : 1 + args.horizon, :4])  # warm caches
-    scs = CvxpyScs(record_qps(model, settings, target), settings)
-    rounds, lmpc_steps, scs_solves = [], [], []
-    for _ in range(args.rounds):  # alternated, so that a busy spell of the machine slows both
-        plain = closed_loop(KoopmanLMPC(model, settings), target)
-        scs_run = scs.run(plain["inputs"])
-        lmpc_steps.append(plain["total"])
-        scs_solves.append(scs_run["per_solve"])
-        rounds.append(float(np.median(scs_run["per_solve"]) / np.median(plain["total"])))
-    parts = instrumented_parts(model, settings, target)
-    lmpc, per_solve = np.concatenate(lmpc_steps), np.concatenate(scs_solves)
-    report = {
-        "model": args.model or f"synthetic lie-tower ({args.inputs})",
-        "N": int(model.A_.shape[0]),
-        "inputs": model.inputs,
-        "horizon": args.horizon,
-        "steps": len(plain["total"]),
-        "rounds": args.rounds,
-        "lmpc_step": stats(lmpc),
-        "lmpc_parts": {key: stats(value) for key, value in parts.items()},
-        "osqp_iterations": {"median": float(np.median(plain["iterations"])), "max": int(plain["iterations"].max())},
-        "lmpc_solved": int(plain["solved"].sum()),
-        "tracking_rms_m": float(np.sqrt(np.mean(plain["error"] ** 2))),
-        "cvxpy_scs_solve": stats(per_solve),
-        "cvxpy_construction_and_first_solve_ms": scs.construction_s * 1e3,
-        "cvxpy_optimal": scs_run["optimal"],
-        "input_gap_osqp_vs_scs": {
-            "u0_median": float(np.median(scs_run["input_gap"][:, :2].max(axis=1))),
-            "u0_max": float(scs_run["input_gap"][:, :2].max()),
-            "plan_max": float(scs_run["input_gap"].max()),
-        },
-        "speedup_median": float(np.median(per_solve) / np.median(lmpc)),
-        "speedup_per_round": rounds,
-        **nmpc_and_tracking(model, target),
+    measured = cases(args)
+    for case in measured:
+        KoopmanLMPC(case.model, case.settings).step(lift_state(np.zeros(6)), target[1 : 1 + args.horizon, :4])
+        case.scs = CvxpyScs(record_qps(case.model, case.settings, target), case.settings)
+    nmpc_steps = []
+    for _ in range(args.rounds):  # alternated, so that a busy spell of the machine slows all
+        for case in measured:
+            controller = KoopmanLMPC(case.model, case.settings)
+            loop = closed_loop(controller, target)
+            scs = case.scs.run(loop["inputs"])
+            case.steps.append(loop["total"])
+            case.solves.append(scs["per_solve"])
+            case.rounds.append(float(np.median(scs["per_solve"]) / np.median(loop["total"])))
+            case.last = {"loop": loop, "scs": scs, "updates": controller.hessian.updates}
+        nmpc_steps.append(closed_loop(BicycleNMPC(), target)["total"])
+    exact_mse = {}
+    for case in measured:
+        case.last["parts"] = instrumented_parts(case.model, case.settings, target)
+        if case.settings.hessian == "exact":
+            exact_mse[id(case.model)] = float(np.mean(case.last["loop"]["error"] ** 2))
+    reports = [report_case(c, None if c.settings.hessian == "exact" else exact_mse.get(id(c.model))) for c in measured]
+    anchor = next((c for c in measured if c.model.inputs != "linear"), measured[0])  # Table 2's LTV-MPC
+    nmpc = np.concatenate(nmpc_steps)
+    speeds = tracking(anchor.model, anchor.settings)
+    summary = {
+        "anchor": anchor.label,
+        "nmpc_step": stats(nmpc),
+        "nmpc_vs_cvxpy_scs": float(np.median(np.concatenate(anchor.solves)) / np.median(nmpc)),
+        "nmpc_vs_mpc": float(np.median(nmpc) / np.median(np.concatenate(anchor.steps))),
+        "tracking_30s_realtime_factor": speeds["tracking"],
+        "plant_30s_realtime_factor": speeds["plant"],
     }
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps({"horizon": args.horizon, "rounds": args.rounds, "mpcs": reports, **summary}, indent=2))
         return
-    n = report["steps"]
+    print(f"H = {args.horizon}, {args.rounds} rounds; every ratio is of medians measured in this run")
+    for r in reports:
+        print_case(r)
+    s, nmpc = summary, summary["nmpc_step"]
+    print(f"NMPC (kinematic bicycle, SQP to convergence): median {nmpc['median_ms']:.3f}, p99 {nmpc['p99_ms']:.3f} ms")
     print(
-        f"model {report['model']}: N = {report['N']}, inputs {report['inputs']}, H = {args.horizon}, {n} steps, "
-        f"{args.rounds} rounds"
+        f"  CVXPY+SCS's median solve of the QPs of {s['anchor']} / the NMPC's median step: "
+        f"{s['nmpc_vs_cvxpy_scs']:.2f}x; the NMPC's / that MPC's median step: {s['nmpc_vs_mpc']:.1f}x"
     )
-    print(f"{'':34s}{'median ms':>11s}{'p99 ms':>10s}")
-    rows = [("LMPC step (lift+update+solve)", report["lmpc_step"])]
-    rows += [(f"  {key}", value) for key, value in report["lmpc_parts"].items()]
-    rows += [("CVXPY+SCS solve (params set)", report["cvxpy_scs_solve"])]
-    for label, value in rows:
-        print(f"{label:34s}{value['median_ms']:11.3f}{value['p99_ms']:10.3f}")
-    print(f"CVXPY construction + first solve: {report['cvxpy_construction_and_first_solve_ms']:.1f} ms")
-    per_round = ", ".join(f"{r:.1f}" for r in report["speedup_per_round"])
-    print(f"speedup (median CVXPY+SCS / median LMPC, all rounds): {report['speedup_median']:.1f}x (>= 20x)")
-    print(f"  per round: {per_round}")
-    iters = report["osqp_iterations"]
-    print(f"OSQP iterations median {iters['median']:.0f}, max {iters['max']}; solved {report['lmpc_solved']}/{n}")
-    gap = report["input_gap_osqp_vs_scs"]
-    print(f"SCS optimal {report['cvxpy_optimal']}/{n}; |u_osqp - u_scs| (eps {settings.eps_abs:g} for both):")
+    rtf, plant = s["tracking_30s_realtime_factor"], s["plant_30s_realtime_factor"]
+    print(f"30 s tracking on the MuJoCo plant, recorded to .rrd, {s['anchor']}:")
     print(
-        f"  applied input median {gap['u0_median']:.1e}, max {gap['u0_max']:.1e}; whole plan max {gap['plan_max']:.1e}"
-    )
-    print(f"tracking RMS position error {report['tracking_rms_m'] * 1e3:.2f} mm")
-    nmpc = report["nmpc_step"]
-    print(f"NMPC step (SQP to convergence): median {nmpc['median_ms']:.3f} ms, p99 {nmpc['p99_ms']:.3f} ms (<= 3 ms)")
-    print(
-        f"30 s tracking on the MuJoCo plant with recording: {report['tracking_30s_realtime_factor']:.1f}x real time"
-        " (>= 20x)"
+        f"  {rtf:.1f}x real time (simulated s / wall s; target >= 20x); the plant driving the reference itself "
+        f"{plant:.1f}x; tracking / plant {rtf / plant:.2f}"
     )
 
 

@@ -24,7 +24,8 @@ from testbed.plants.mujoco import MujocoPlant
 from testbed.studies.common import TRACKED
 from testbed.studies.fidelity.cells import ALL, Cell, matrix_rows
 from testbed.studies.fidelity.closed_loop import QUICK_CLOSED_LOOP_PLANTS, closed_loop_study
-from testbed.studies.fidelity.open_loop import Divergence, divergence, replay
+from testbed.studies.fidelity.open_loop import Divergence, divergence
+from testbed.studies.fidelity.replays import replay
 from testbed.studies.fidelity.report import matrix_markdown
 from testbed.studies.fidelity.summary import findings, summarize
 

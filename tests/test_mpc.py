@@ -338,7 +338,7 @@ def test_phi_jacobians_match_finite_differences() -> None:
 @pytest.mark.parametrize(("kind", "selection"), [("bilinear", True), ("bilinear", False), ("generic", True)])
 def test_bilinear_linearization_is_the_rollouts_derivative(kind: str, selection: bool) -> None:
     """White-box: Gamma of the LTV condensing equals the finite-difference derivative of the model's own
-    (nonlinear) rollout of (x, y, theta, v) with respect to the plan, and Y_bar = y_aff + Gamma U_bar; for
+    (nonlinear) rollout of (x, y, theta, v) with respect to the plan, and Y_bar that rollout; for
     a C that selects the state and for one that mixes the features (x = C z read in full), and for the generic
     bilinear model."""
     model = bilinear_model(14) if kind == "bilinear" else generic_model(14)
@@ -352,10 +352,10 @@ def test_bilinear_linearization_is_the_rollouts_derivative(kind: str, selection:
     def outputs(flat: np.ndarray) -> np.ndarray:
         return rollout(model, z0, flat.reshape(6, 2))[1:].ravel()
 
-    _, gamma, y_aff = controller._linearize(z0, plan)
+    y_bar, gamma = controller._ltv.condense(z0, plan)
     numeric = np.column_stack([(outputs(plan + e) - outputs(plan - e)) / 2e-6 for e in 1e-6 * np.eye(12)])
     np.testing.assert_allclose(gamma, numeric, atol=1e-7)
-    np.testing.assert_allclose(y_aff + gamma @ plan, outputs(plan), atol=1e-12)
+    np.testing.assert_allclose(y_bar, outputs(plan), atol=1e-12)
 
 
 def test_bilinear_ltv_mpc_tracks_a_skidpad_on_the_kinematic_bicycle() -> None:
@@ -403,6 +403,10 @@ def test_bilinear_ltv_mpc_tracks_a_skidpad_on_the_kinematic_bicycle() -> None:
         ({"alpha": 2.0}, "alpha"),
         ({"alpha": True}, "alpha"),
         ({"frame": "body"}, "frame must be one of world, reference, car"),
+        ({"hessian": "fast"}, "hessian must be one of exact, keep"),
+        ({"hessian_tolerance": -0.1}, "hessian_tolerance"),
+        ({"hessian_tolerance": math.inf}, "hessian_tolerance"),
+        ({"warm_start_from": "zero"}, "warm_start_from must be one of plan, unconstrained"),
     ],
 )
 def test_bad_settings_name_the_field(options: dict[str, Any], field: str) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -54,6 +55,27 @@ def steering_rate_command(delta_cmd: float, target: float, period: float) -> flo
         the rate to write to ``ctrl``, rad/s (MuJoCo applies the limits).
     """
     return (delta_cmd - target) / period
+
+
+def _readout(
+    x: float, y: float, qw: float, qx: float, qy: float, qz: float, v: float, v_lat: float, omega: float, delta: float
+) -> CarReadout:
+    """The readout of the rig's sensor values (``CarRig._index`` order)."""
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return CarReadout(x=x, y=y, yaw=yaw, v=v, v_lateral=v_lat, omega=omega, delta=delta)
+
+
+def _servo_limits(model: mujoco.MjModel, actuator: int) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """(rate range, target range) of the steering servo as MuJoCo applies them (infinite where not limited);
+    None unless it is a one-state integrator actuator (what ``CarRig.steering_schedule`` models)."""
+    if model.actuator_dyntype[actuator] != mujoco.mjtDyn.mjDYN_INTEGRATOR or model.actuator_actnum[actuator] != 1:
+        return None
+    unlimited = (-math.inf, math.inf)
+    clamp_off = model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
+    clamped = model.actuator_ctrllimited[actuator] and not clamp_off
+    rate = model.actuator_ctrlrange[actuator] if clamped else unlimited
+    target = model.actuator_actrange[actuator] if model.actuator_actlimited[actuator] else unlimited
+    return (float(rate[0]), float(rate[1])), (float(target[0]), float(target[1]))
 
 
 _JOINTS = (
@@ -103,6 +125,7 @@ class CarRig:
         self.throttle_ctrl = find(mujoco.mjtObj.mjOBJ_ACTUATOR, "drive_motor")
         self.steer_ctrl = find(mujoco.mjtObj.mjOBJ_ACTUATOR, "steering_servo")
         self.steer_act = int(model.actuator_actadr[self.steer_ctrl])
+        self._servo_limits = _servo_limits(model, self.steer_ctrl)
         joints = {n: find(mujoco.mjtObj.mjOBJ_JOINT, n) for n in _JOINTS}
         self._qpos = {n: int(model.jnt_qposadr[j]) for n, j in joints.items()}
         self._dof = {n: int(model.jnt_dofadr[j]) for n, j in joints.items()}
@@ -165,6 +188,47 @@ class CarRig:
         data.ctrl[self.throttle_ctrl] = tau
         data.ctrl[self.steer_ctrl] = steering_rate_command(delta_cmd, data.act[self.steer_act], period)
 
+    def steering_schedule(
+        self, delta_cmds: Sequence[float], target: float, period: float, substeps: int, timestep: float
+    ) -> tuple[list[float], list[float]]:
+        """The steering ``ctrl`` that ``apply`` writes in each of consecutive control periods under the commands
+        ``delta_cmds`` [rad], and the servo target at the start of each, without stepping the physics.
+
+        The servo's target depends on the commands alone: each period ``apply`` writes
+        ``steering_rate_command(delta_cmd, target, period)``, and each of the ``substeps`` physics steps of
+        ``timestep`` s integrates it as MuJoCo integrates an integrator actuator (``mj_nextActivation``: the
+        rate clamped to ``ctrlrange``, ``target + rate * timestep``, clamped to ``actrange``) in the same
+        floating-point operations, which give MuJoCo's values bit for bit (``tests/test_rollout.py`` checks it,
+        and ``testbed.plants.rollout`` checks every batched run against the targets MuJoCo integrated).
+
+        Args:
+            delta_cmds: steering commands, one per period, already clipped to the steering range, rad.
+            target: the servo target (``data.act``) at the start of the first period, rad.
+            period: control period, s.
+            substeps: physics steps per period.
+            timestep: the model's physics timestep (``model.opt.timestep``), s.
+
+        Returns:
+            (rates, targets): the ``ctrl`` of each period, rad/s (before MuJoCo's clamp), and the target at the
+            start of each period and after the last, rad (one more than ``delta_cmds``).
+
+        Raises:
+            ConfigError: the model's servo is not a one-state integrator actuator.
+        """
+        if self._servo_limits is None:
+            raise ConfigError("actuator 'steering_servo' must be an integrator (dyntype='integrator') with one state")
+        (low, high), (act_low, act_high) = self._servo_limits
+        rates, targets = [], [float(target)]
+        a = float(target)
+        for delta_cmd in delta_cmds:
+            rate = steering_rate_command(delta_cmd, a, period)
+            rates.append(rate)
+            clamped = min(max(rate, low), high)
+            for _ in range(substeps):
+                a = min(max(a + clamped * timestep, act_low), act_high)
+            targets.append(a)
+        return rates, targets
+
     @staticmethod
     def refresh(model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Recompute position- and velocity-stage quantities and sensors for the current state.
@@ -179,9 +243,12 @@ class CarRig:
 
     def read(self, data: mujoco.MjData) -> CarReadout:
         """The rear-axle point's pose, velocities and the steering angle, from the sensors of ``data``."""
-        x, y, qw, qx, qy, qz, v, v_lat, omega, delta = data.sensordata[self._index].tolist()
-        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        return CarReadout(x=x, y=y, yaw=yaw, v=v, v_lateral=v_lat, omega=omega, delta=delta)
+        return _readout(*data.sensordata[self._index].tolist())
+
+    def readouts(self, sensordata: np.ndarray) -> list[CarReadout]:
+        """``read`` of each row of ``sensordata``, shape ``(m, nsensordata)`` (e.g. what ``mujoco.rollout``
+        returns), computed as ``read`` computes it, bit for bit."""
+        return [_readout(*row) for row in sensordata[:, self._index].tolist()]
 
     def knuckles(self, data: mujoco.MjData) -> tuple[float, float]:
         """(left, right) knuckle angles, rad."""

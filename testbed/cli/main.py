@@ -366,7 +366,10 @@ def build_parser() -> argparse.ArgumentParser:
         "kinematic-bicycle; --quick: nigel and the two bicycles)",
     )
     fidelity.add_argument(
-        "--workers", type=int, default=2, help="worker processes for campaigns, replays and tracking (default 2)"
+        "--workers",
+        type=int,
+        default=2,
+        help="worker processes for campaigns, replays and tracking; threads of the MuJoCo replays (default 2)",
     )
 
     lifting = command("lifting", commands.lifting, "list the lifting dictionaries, or derive the Lie-bracket one", JSON)

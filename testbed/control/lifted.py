@@ -1,5 +1,5 @@
 """What a Koopman MPC needs of a lifted model: its matrices checked, the outputs it tracks, one model step, the
-linearization along a plan, and the frames it can plan in.
+linearization along a plan and its condensed form over a horizon (``Condensing``), and the frames it can plan in.
 
 The model is z_k+1 = A z_k + B g(z_k, u_k) with g the input lifting of ``testbed.koopman.inputs``: u itself
 (``"linear"``), phi(C z, u) (``"bilinear"``) or (u, u_1 z, u_2 z) (``"generic"``). The tracked outputs are
@@ -15,14 +15,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+import scipy.linalg.blas
 
 from testbed.car.vehicle import WHEELBASE_M
 from testbed.control.plan import is_real
 from testbed.errors import ConfigError
-from testbed.koopman.inputs import INPUT_LIFTINGS, lift_inputs, n_lifted_inputs, phi_jacobians, phi_one
+from testbed.koopman.inputs import (
+    BILINEAR_NAMES,
+    INPUT_LIFTINGS,
+    JACOBIAN_ENTRIES,
+    lift_inputs,
+    n_lifted_inputs,
+    phi_and_jacobians_one,
+    phi_one,
+)
 
 N_INPUTS = 2
 """Inputs (tau, delta_cmd)."""
@@ -76,28 +85,19 @@ class LiftedModel:
             (z_bar ``(H + 1, N)``, A_k = d z_k+1 / d z_k ``(H, N, N)``, B_k = d z_k+1 / d u_k ``(H, N, 2)``).
         """
         h, n = len(u), len(z0)
-        zbar = np.empty((h + 1, n))
-        zbar[0] = z0
         if self.kind == "generic":
+            zbar = np.empty((h + 1, n))
+            zbar[0] = z0
             b_u, n1, n2 = self.b[:, :N_INPUTS], self.b[:, N_INPUTS : N_INPUTS + n], self.b[:, N_INPUTS + n :]
             for k in range(h):
                 zbar[k + 1] = self.step(zbar[k], u[k])
             a_k = self.a + u[:, 0, None, None] * n1 + u[:, 1, None, None] * n2
             b_k = np.stack([b_u[:, 0] + zbar[:-1] @ n1.T, b_u[:, 1] + zbar[:-1] @ n2.T], axis=-1)
             return zbar, a_k, b_k
-        ab = np.hstack([self.a, self.b])
-        rows = np.empty((h, n + self.b.shape[1]))  # row k: (z_bar_k, phi_k)
-        theta_v = np.empty((h, 2))
-        taus, deltas = u[:, 0].tolist(), u[:, 1].tolist()
-        for k in range(h):  # x = C z; phi needs theta and v only
-            row = rows[k]
-            row[:n] = zbar[k]
-            theta, v = (float(row[2]), float(row[3])) if self.selects else (self.theta_v @ row[:n]).tolist()
-            row[n:] = phi_one(taus[k], deltas[k], theta, v, self.wheelbase)
-            np.dot(ab, row, out=zbar[k + 1])
-            theta_v[k] = theta, v
-        jx, ju = phi_jacobians(theta_v[:, 0], theta_v[:, 1], u, self.wheelbase)
-        return zbar, self.a + (self.b @ jx) @ self.theta_v, self.b @ ju
+        rollout = _Rollout.empty(h, n)
+        _roll_out(self, _rollout_matrix(self), z0, u, rollout)
+        ju, jx = rollout.buffer.take(rollout.jacobians).reshape(-1, 2, h, N_INPUTS).transpose(1, 2, 0, 3)
+        return rollout.buffer[:, :n].copy(), self.a + (self.b @ jx) @ self.theta_v, self.b @ ju
 
     def tracked(self, reference: np.ndarray) -> np.ndarray:
         """A reference (x, y, theta, v), shape ``(L, 4)``, as the tracked outputs, ``(L, n_out)``."""
@@ -160,6 +160,146 @@ def check_model(model: Any) -> LiftedModel:
     return LiftedModel(
         a, b, c, float(dt), kind, outputs, sincos, np.ascontiguousarray(c[2:4]), bool(selects), wheelbase
     )
+
+
+class _Rollout(NamedTuple):
+    """A rollout buffer for horizon H, shape ``(H + 1, N + 2 + 7 + 12 + 2)``: row k is (z_k, theta_k, v_k, phi_k, the
+    entries ``JACOBIAN_ENTRIES`` of phi's Jacobians at step k, 0, 1); ``dots`` are its rows' (z, theta, v, phi)
+    parts, ``tails`` their (phi, Jacobians) parts, ``heads`` the (z, theta, v) parts of rows 1 .. H, and
+    ``jacobians`` indexes the buffer (flat) as the Jacobians' columns (J^u | J^x, step j, input), ``(7, 4H)``."""
+
+    buffer: np.ndarray
+    dots: list[np.ndarray]
+    tails: list[np.ndarray]
+    heads: list[np.ndarray]
+    jacobians: np.ndarray
+
+    @classmethod
+    def empty(cls, h: int, n: int) -> _Rollout:
+        m, n_jac = len(BILINEAR_NAMES), len(JACOBIAN_ENTRIES)
+        width = n + 2 + m + n_jac + 2
+        buffer = np.empty((h + 1, width))
+        buffer[:, -2:] = 0.0, 1.0
+        rows = list(buffer)
+        dots, tails = [row[: n + 2 + m] for row in rows[:-1]], [row[n + 2 : n + 2 + m + n_jac] for row in rows[:-1]]
+        slots = {entry: n + 2 + m + i for i, entry in enumerate(JACOBIAN_ENTRIES)}
+        slots[("tau", 0)] = slots[("delta_cmd", 1)] = width - 1
+        variables = (("tau", "delta_cmd"), ("theta", "v"))
+        columns = [(j, variables[p][b]) for p in range(2) for j in range(h) for b in range(N_INPUTS)]
+        jacobians = np.array([[j * width + slots.get((var, r), width - 2) for j, var in columns] for r in range(m)])
+        return cls(buffer, dots, tails, [row[: n + 2] for row in rows[1:]], jacobians)
+
+
+def _rollout_matrix(model: LiftedModel) -> np.ndarray:
+    """G with (z_k+1, theta_k+1, v_k+1) = G (z_k, theta_k, v_k, phi_k): [[A, 0, B], [T A, 0, T B]], T = theta_v."""
+    n, m = model.b.shape
+    g = np.zeros((n + 2, n + 2 + m))
+    g[:n, :n], g[:n, n + 2 :] = model.a, model.b
+    g[n:, :n], g[n:, n + 2 :] = model.theta_v @ model.a, model.theta_v @ model.b
+    return g
+
+
+def _roll_out(model: LiftedModel, g: np.ndarray, z0: np.ndarray, u: np.ndarray, rollout: _Rollout) -> None:
+    """The bilinear model's rollout from ``z0`` under ``u`` (H, 2) into ``rollout``'s buffer, with phi and its
+    Jacobians at every step: the one sequential part of the linearization (phi_k needs theta_k and v_k), one
+    matrix-vector product a step. The last row's phi and Jacobians are left as they were."""
+    n = len(z0)
+    first = rollout.buffer[0]
+    first[:n] = z0
+    first[n : n + 2] = model.theta_v @ z0
+    wheelbase = model.wheelbase
+    for (tau, delta), row, tail, head in zip(u.tolist(), rollout.dots, rollout.tails, rollout.heads, strict=True):
+        tail[:] = phi_and_jacobians_one(tau, delta, row.item(n), row.item(n + 1), wheelbase)
+        np.dot(g, row, out=head)
+
+
+def _toeplitz_index(h: int, n_out: int, zero_row: int) -> np.ndarray:
+    """Flat indices into the products P (``zero_row`` + 1, 4H) of ``Condensing`` (rows: (i, output) of K_i, then
+    (i, e) of M_i; columns: (J^u | J^x, step j, input); row ``zero_row`` zero) that gather, one after the other
+    and each in C order, the blocks Kb Ju, Kb Jx ``(H n_out, 2H)``, Mb Ju, Mb Jx ``(2H, 2H)``: block (k, j) is
+    K_k-j J_j for j <= k, M_k-1-j J_j for j < k, else 0."""
+    cols = np.arange(2 * h)
+    step = cols // 2
+    k, o = np.divmod(np.arange(h * n_out), n_out)
+    lag = k[:, None] - step
+    outputs = np.where(lag >= 0, lag * n_out + o[:, None], zero_row) * (4 * h)
+    k, r = np.divmod(np.arange(2 * h), 2)
+    lag = k[:, None] - 1 - step
+    heading_speed = np.where(lag >= 0, h * n_out + 2 * lag + r[:, None], zero_row) * (4 * h)
+    blocks = (outputs + cols, outputs + 2 * h + cols, heading_speed + cols, heading_speed + 2 * h + cols)
+    return np.concatenate([block.ravel() for block in blocks])
+
+
+def _solve_unit_lower(d: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """D^-1 B for a unit lower-triangular D ``(n, n)`` and B ``(n, m)``, C-ordered: BLAS dtrsm on the transposes
+    (X D' = B', X = (D^-1 B)'), a few columns of B at a time, each solve under 1024 entries (OpenBLAS solves those
+    on one thread: ``docs/notes.md``)."""
+    out = np.empty_like(b)
+    width = max(1, 1023 // len(d))
+    for start in range(0, b.shape[1], width):
+        part = b[:, start : start + width].T
+        out[:, start : start + width] = scipy.linalg.blas.dtrsm(1.0, d.T, part, side=1, lower=0, diag=1).T
+    return out
+
+
+class Condensing:
+    """The LTV-MPC's prediction along a plan, condensed over the horizon: Y_bar, the outputs at steps 1 .. H of
+    the model's rollout from z_0 under the plan U_bar, and Gamma = d Y / d U there (``condensed_gamma``).
+
+    For the physics-informed input map the state enters phi only through e = (theta, v) = T z (T = ``theta_v``),
+    so the linearized model is the LTI system (A, B) driven by w_k = J^x_k de_k + J^u_k du_k (phi's Jacobians).
+    With K_i = C_out A^i B and M_i = T A^i B, fixed for a model and horizon, and W, dE, dU stacked over the
+    horizon:
+
+        dY = Kb W,   dE = Mb W,   W = Jx dE + Ju dU,
+
+    Kb block lower-triangular Toeplitz (block (k, j) = K_k-j for j <= k), Mb strictly lower (M_k-1-j for
+    j < k), Jx, Ju block diagonal. Hence dE = S dU with (I - Mb Jx) S = Mb Ju, a unit lower-triangular
+    system of size 2H, and Gamma = Kb Ju + Kb Jx S. Only the rollout is sequential (``_roll_out``, which
+    evaluates phi's Jacobians on the way); every product K_i J_j and M_i J_j is one matrix product, the
+    blocks one gather. A generic bilinear model (full-rank A_k) takes ``LiftedModel.linearize`` and
+    ``condensed_gamma``.
+
+    Args:
+        model: a lifted model with ``kind`` ``"bilinear"`` or ``"generic"``.
+        horizon: H, steps.
+    """
+
+    def __init__(self, model: LiftedModel, horizon: int) -> None:
+        self.model, self.horizon = model, horizon
+        if model.kind != "bilinear":
+            return
+        h, (n, m), n_out = horizon, model.b.shape, model.n_out
+        self._g = _rollout_matrix(model)
+        self._rollout = _Rollout.empty(h, n)  # reused every call
+        impulse = np.empty((h, n, m))  # A^i B
+        impulse[0] = model.b
+        for i in range(1, h):
+            impulse[i] = model.a @ impulse[i - 1]
+        outputs, heading_speed = model.outputs @ impulse, model.theta_v @ impulse
+        self._km = np.vstack([outputs.reshape(h * n_out, m), heading_speed.reshape(2 * h, m)])
+        self._products = np.zeros((len(self._km) + 1, 4 * h))  # K_i J_j and M_i J_j; the last row stays 0
+        self._gather = _toeplitz_index(h, n_out, len(self._km))
+        self._eye = np.eye(2 * h)
+
+    def condense(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)``) from the lifted state ``z0`` ``(N,)`` about the plan
+        ``plan`` = (u_0, ..., u_H-1), shape ``(2H,)``; neither is modified."""
+        model, h = self.model, self.horizon
+        u = plan.reshape(h, N_INPUTS)
+        if model.kind != "bilinear":
+            zbar, a_k, b_k = model.linearize(z0, u)
+            return (zbar[1:] @ model.outputs.T).ravel(), condensed_gamma(model.outputs, a_k, b_k)
+        rollout, n = self._rollout, len(z0)
+        _roll_out(model, self._g, z0, u, rollout)
+        np.matmul(self._km, rollout.buffer.take(rollout.jacobians), out=self._products[:-1])
+        blocks = self._products.take(self._gather)
+        k_size, m_size = h * model.n_out * 2 * h, 4 * h * h
+        kb_ju, kb_jx = blocks[:k_size].reshape(-1, 2 * h), blocks[k_size : 2 * k_size].reshape(-1, 2 * h)
+        mb_ju = blocks[2 * k_size : 2 * k_size + m_size].reshape(2 * h, 2 * h)
+        mb_jx = blocks[2 * k_size + m_size :].reshape(2 * h, 2 * h)
+        sens = _solve_unit_lower(self._eye - mb_jx, mb_ju)
+        return (rollout.buffer[1:, :n] @ model.outputs.T).ravel(), kb_ju + kb_jx @ sens
 
 
 def condensed_gamma(outputs: np.ndarray, a_k: np.ndarray, b_k: np.ndarray) -> np.ndarray:

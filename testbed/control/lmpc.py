@@ -14,15 +14,17 @@ is the QP  min 1/2 U' H U + g' U,  l <= I U <= u,  with H = Gamma' Qb Gamma + D'
 g = Gamma' Qb (Phi z_0 - R) - [P u_-1 / dt^2, 0, ...] (eq. 19 halved). Its size (2H variables, 2H box rows)
 does not depend on the lifted dimension N. H is constant: it and the constraints are built, and OSQP set
 up, once; each step computes g (and the predicted outputs' free response) with one matrix-vector
-product, updates only g (``update(q=)``) and
-warm-starts from the shifted previous plan.
+product, updates only g and warm-starts from the shifted previous plan (or, ``warm_start_from=
+"unconstrained"``, from the QP's minimizer without its bounds, -H^-1 g, clipped to them).
 
 Bilinear model (``inputs="bilinear"``): z_k+1 = A z_k + B phi(C z_k, u_k) is not linear in u, so each step
 linearizes it (LTV-MPC, one QP per step) about the shifted previous plan U_bar and its rollout z_bar from
 z_0: z_k+1 - z_bar_k+1 ~ A_k (z_k - z_bar_k) + B_k (u_k - u_bar_k) with A_k = A + B d(phi)/dx C and
-B_k = B d(phi)/du, whence Y = Y_bar + Gamma (U - U_bar) with Gamma[k, j] = C_r A_k ... A_j+1 B_j. H changes
-every step but keeps its (dense upper-triangular) sparsity, so OSQP is still set up once and only the
-values of P and the vector g are updated.
+B_k = B d(phi)/du, whence Y = Y_bar + Gamma (U - U_bar) with Gamma[k, j] = C_r A_k ... A_j+1 B_j
+(``testbed.control.lifted.Condensing``). The gradient is exact at U_bar, g = Gamma' Qb (Y_bar - R) - H_t U_bar
+- [P u_-1 / dt^2, 0, ...], with H_t the tracking part of the Hessian OSQP holds: this step's own by default, or
+one kept (``LMPCSettings.hessian``, ``testbed.control.hessian``). H keeps its (dense upper-triangular)
+sparsity, so OSQP is set up once and only the values of P and g are updated.
 
 Heading: the reference theta is unwrapped like the state; it is moved by the multiple of 2 pi that brings
 its first sample within pi of the measured theta, so the errors the cost sees are the wrapped ones.
@@ -46,17 +48,18 @@ import scipy.sparse as sparse
 
 from testbed.angles import turns_between
 from testbed.car.vehicle import STEER_MAX_RAD, THROTTLE_MAX
+from testbed.control.hessian import HESSIANS, HeldHessian
 from testbed.control.lifted import (
     N_INPUTS,
     N_REFERENCE,
+    Condensing,
     anchor,
     check_model,
-    condensed_gamma,
     into_frame,
     out_of_frame,
     toeplitz_gamma,
 )
-from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real, osqp_solve
+from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real, osqp_solve, osqp_update
 from testbed.errors import ConfigError, InputError, SolverError
 from testbed.files import json_ready
 
@@ -67,6 +70,8 @@ _NOMINAL_STATE = (0.0, 0.0, 0.0, 0.15, 0.0)
 _NOMINAL_INPUT = (0.5, 0.0)
 FRAMES = ("world", "reference", "car")
 """The coordinate frames an LMPC can plan in (``LMPCSettings.frame``)."""
+WARM_STARTS = ("plan", "unconstrained")
+"""Where an LMPC's warm start puts the inputs (``LMPCSettings.warm_start_from``)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -92,7 +97,11 @@ class LMPCSettings:
             ``docs/notes.md``).
         polish: OSQP solution polishing.
         verbose: OSQP printing.
-        warm_start: start each solve from the shifted previous plan (else OSQP starts cold).
+        warm_start: warm-start each solve (else OSQP starts cold): the duals from the shifted previous ones, the
+            inputs as ``warm_start_from`` says.
+        warm_start_from: ``"plan"`` (the shifted previous plan) or ``"unconstrained"`` (the QP's minimizer
+            without its bounds, clipped to them, from the held Hessian's inverse: with ``hessian="exact"``, an
+            inversion every step).
         delay_s: the loop's known delay between a measurement and the moment a command computed from it
             reaches the actuators, s (``testbed.realism``: the actuation latency, plus the sensing latency when
             no estimator runs), compensated to the nearest model step.
@@ -103,6 +112,11 @@ class LMPCSettings:
             (so that the measured pose is: the heading re-anchored at 0 every step). The car's motion is the
             same in any frame; a model that is not (a constant input matrix B steers one way at every heading)
             plans as it would at the anchor's heading.
+        hessian: the LTV-MPC's QP Hessian (``testbed.control.hessian``): ``"exact"`` (this step's, refactored
+            every step) or ``"keep"`` (the held one while this step's Gamma differs from its by at most
+            ``hessian_tolerance``); the gradient is exact at the plan in both. A linear model's is constant.
+        hessian_tolerance: with ``hessian="keep"``, the largest change of an entry of Gamma (d outputs / d
+            inputs) that keeps the held Hessian, as a fraction of the largest entry of the Gamma it was made of.
     """
 
     horizon: int = 20
@@ -119,15 +133,20 @@ class LMPCSettings:
     polish: bool = False
     verbose: bool = False
     warm_start: bool = True
+    warm_start_from: str = "plan"
     delay_s: float = 0.0
     compensate_delay: bool = True
     frame: str = "world"
+    hessian: str = "exact"
+    hessian_tolerance: float = 0.005
 
     def __post_init__(self) -> None:
-        if self.frame not in FRAMES:
-            raise ConfigError(f"LMPCSettings: frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
-        if not (is_real(self.delay_s) and self.delay_s >= 0):
-            raise ConfigError(f"LMPCSettings: delay_s must be a finite number >= 0, got {self.delay_s!r}")
+        for name, choices in (("frame", FRAMES), ("warm_start_from", WARM_STARTS), ("hessian", HESSIANS)):
+            if (value := getattr(self, name)) not in choices:
+                raise ConfigError(f"LMPCSettings: {name} must be one of {', '.join(choices)}, got {value!r}")
+        for name in ("delay_s", "hessian_tolerance"):
+            if not (is_real(value := getattr(self, name)) and value >= 0):
+                raise ConfigError(f"LMPCSettings: {name} must be a finite number >= 0, got {value!r}")
         if not isinstance(self.compensate_delay, bool):
             raise ConfigError(f"LMPCSettings: compensate_delay must be a bool, got {self.compensate_delay!r}")
         for name, low in (("horizon", 1), ("max_iter", 1), ("check_termination", 0), ("adaptive_rho_interval", 0)):
@@ -178,6 +197,19 @@ class QP(NamedTuple):
     upper: np.ndarray
 
 
+class _Condensed(NamedTuple):
+    """One step's QP data: ``tracking``, a new tracking part Gamma' Qb Gamma of the Hessian for OSQP to take
+    (None: keep the one it holds), the gradient ``g`` ``(2H,)``; the predicted outputs: ``y0`` ``(n_out,)`` now,
+    ``y_bar`` + ``gamma`` (U - ``u_bar``) at steps 1 .. H (``y_bar`` ``(n_out H,)``, ``gamma`` ``(n_out H, 2H)``)."""
+
+    tracking: np.ndarray | None
+    g: np.ndarray
+    y0: np.ndarray
+    y_bar: np.ndarray
+    gamma: np.ndarray
+    u_bar: np.ndarray
+
+
 class KoopmanLMPC:
     """MPC on a lifted Koopman model, paper eq. 18-19 (module docstring); a ``testbed.control.Controller``.
 
@@ -196,6 +228,7 @@ class KoopmanLMPC:
         horizon: H, steps.
         dt: the model's sample period, s.
         failures: solves that did not return ``"solved"`` since construction (each one fell back).
+        hessian: the Hessian OSQP holds (``hessian.updates``: the times it took one, setup included).
         solver: the OSQP problem, set up once (for inspection; ``step`` owns its data).
 
     Raises:
@@ -219,12 +252,13 @@ class KoopmanLMPC:
         self._weights = np.tile(np.insert(q, 3, q[2]) if lm.sincos else q, h)  # cos and sin share theta's weight
         self._rate = np.asarray(settings.p, dtype=float) / self.dt**2
         diff = sparse.eye(h * m) - sparse.eye(h * m, k=-m)
-        self._rate_hessian = (diff.T @ sparse.diags(np.tile(self._rate, h)) @ diff).toarray()
+        self.hessian = HeldHessian(
+            (diff.T @ sparse.diags(np.tile(self._rate, h)) @ diff).toarray(),
+            rule=settings.hessian,
+            tolerance=settings.hessian_tolerance,
+            inverse=settings.warm_start_from == "unconstrained",
+        )
         self._shift = np.concatenate([np.arange(m, h * m), np.arange((h - 1) * m, h * m)])
-        self._zeros = np.zeros((n_out, h * m))
-        cols = np.repeat(np.arange(h * m), np.arange(1, h * m + 1))  # the full upper triangle, column-major
-        self._triu = (np.concatenate([np.arange(j + 1) for j in range(h * m)]), cols)
-        self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, h * m + 1))])
         # a lateral model lifts (x, y, theta, v, delta, omega, vy): where vy is not measured (NaN) the controller
         # uses the model's own one-step prediction of it from the previous step
         self.state_size = int(getattr(model, "n_state", 5))
@@ -232,9 +266,10 @@ class KoopmanLMPC:
         self._predicted_vy = 0.0
         self.reset(np.zeros(self.state_size), np.zeros(m))
         if self.bilinear:
+            self._ltv = Condensing(lm, h)
             nominal = np.array([(*_NOMINAL_STATE, 0.0, 0.0)[: self.state_size]])
             z0 = np.asarray(model.lift(nominal), dtype=float)[0]
-            px = self._linearize(z0, np.tile(_NOMINAL_INPUT, h))[0]
+            gamma = self._ltv.condense(z0, np.tile(_NOMINAL_INPUT, h))[1]
         else:
             a, b = lm.a, lm.b
             powers = np.empty((h + 1, n_out, a.shape[0]))  # C_out A^k, k = 0..H
@@ -243,18 +278,17 @@ class KoopmanLMPC:
                 powers[k] = powers[k - 1] @ a
             gamma = toeplitz_gamma(powers[:h] @ b)
             wg = self._weights[:, None] * gamma
-            px = self._hessian_values(gamma, wg)
             g_z = wg.T @ powers[1:].reshape(h * n_out, -1)  # g = G_z z0 - G_r r
             s_z = powers.reshape((h + 1) * n_out, -1)  # outputs = S_z z0 + S_u U
             # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
             self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * n_out))]])
-            self._s_u = np.vstack([self._zeros, gamma])
-        self._px = px
+            self._gamma, self._zero_plan, self._y_bar_from = gamma, np.zeros(h * m), h * m + n_out
+        px = self.hessian.hold(gamma.T @ (self._weights[:, None] * gamma), gamma)
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
         self.solver = osqp.OSQP()
         a_box = sparse.eye(h * m, format="csc")
         try:
-            self.solver.setup(self._hessian(px), np.zeros(h * m), a_box, *self._bounds, **settings.osqp_settings())
+            self.solver.setup(self.hessian.csc(px), np.zeros(h * m), a_box, *self._bounds, **settings.osqp_settings())
         except osqp.OSQPException as error:
             raise SolverError(
                 f"KoopmanLMPC: OSQP cannot set up this model's QP (error {error}); the model's A_ or B_ is not "
@@ -313,18 +347,15 @@ class KoopmanLMPC:
             )
         if self._vy_feature is not None and not math.isfinite(x[6]):
             x[6] = self._predicted_vy
-        ref = np.asarray(reference, dtype=float)[self.delay_steps :]
-        pose = anchor(self.settings.frame, x, ref)
-        if pose is not None:
-            x, ref = into_frame(pose, x), into_frame(pose, ref)
-        px, g, s_aff, s_u = self._condense(x, ref, plan)
+        x, ref, pose = self._in_frame(x, reference)
+        qp = self._condense(x, ref, plan)
         solver = self.solver
-        if px is None:
-            solver.update(q=g)
-        else:
-            solver.update(q=g, Px=px)
+        osqp_update(solver, qp.g, None if qp.tracking is None else self.hessian.hold(qp.tracking, qp.gamma))
         if self.settings.warm_start:
-            solver.warm_start(x=plan, y=self._dual.take(self._shift))
+            inputs = plan
+            if self.hessian.inverse is not None:  # the QP's minimizer without its bounds, clipped to them
+                inputs = np.minimum(np.maximum(self.hessian.inverse @ -qp.g, self._bounds[0]), self._bounds[1])
+            solver.warm_start(x=inputs, y=self._dual.take(self._shift))
         try:
             status, iterations, primal, dual = osqp_solve(solver)
         except osqp.OSQPException as error:
@@ -340,21 +371,13 @@ class KoopmanLMPC:
             self._predicted_vy = float(self._m.step(self._z0, plan[:N_INPUTS])[self._vy_feature])
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
-        outputs = (s_aff + s_u @ plan).reshape(self.horizon + 1, self._m.n_out)
-        states = self._m.plan_states(outputs, float(x[2]))
+        outputs = np.concatenate([qp.y0, qp.y_bar + qp.gamma @ (plan - qp.u_bar)])
+        states = self._m.plan_states(outputs.reshape(self.horizon + 1, -1), float(x[2]))
         if pose is not None:
             states = out_of_frame(pose, states)
         inputs = plan.reshape(self.horizon, N_INPUTS).copy()
         elapsed = time.perf_counter() - start
-        return Plan(
-            u=inputs[0].copy(),
-            inputs=inputs,
-            states=states,
-            status=status,
-            iterations=iterations,
-            solve_time_s=elapsed,
-            fallback=fallback,
-        )
+        return Plan(inputs[0].copy(), inputs, states, status, iterations, solve_time_s=elapsed, fallback=fallback)
 
     def qp(self, x: np.ndarray, reference: np.ndarray) -> QP:
         """The QP that ``step(x, reference)`` would solve now (for inspection; changes nothing).
@@ -365,48 +388,52 @@ class KoopmanLMPC:
         Raises:
             InputError: as ``step``.
         """
-        x, ref = np.asarray(x, dtype=float), np.asarray(reference, dtype=float)[self.delay_steps :]
-        pose = anchor(self.settings.frame, x, ref)
-        if pose is not None:
-            x, ref = into_frame(pose, x), into_frame(pose, ref)
-        px, g, _, _ = self._condense(x, ref, self._plan.take(self._shift))
+        x, ref, _ = self._in_frame(np.asarray(x, dtype=float), reference)
+        qp = self._condense(x, ref, self._plan.take(self._shift))
         a = sparse.eye(self.horizon * N_INPUTS, format="csc")
-        return QP(self._hessian(self._px if px is None else px), g, a, *(bound.copy() for bound in self._bounds))
+        hessian = self.hessian.csc(self.hessian.values_with(qp.tracking))
+        return QP(hessian, qp.g, a, *(bound.copy() for bound in self._bounds))
 
-    # ------------------------------------------------------------------------------------------ internals
-    def _condense(
-        self, x: np.ndarray, ref: np.ndarray, plan: np.ndarray
-    ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
-        """(P values or None if constant, g, s_aff, s_u): predicted outputs = s_aff + s_u U, ``(n_out (H + 1),)``;
-        ``x`` and the H reference rows ``ref`` already in the planning frame."""
+    def _in_frame(self, x: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
+        """(x, the H reference rows the plan follows, the frame's anchor pose or None), in the planning frame."""
+        ref = np.asarray(reference, dtype=float)[self.delay_steps :]
+        pose = anchor(self.settings.frame, x, ref)
+        return (x, ref, None) if pose is None else (into_frame(pose, x), into_frame(pose, ref), pose)
+
+    def _condense(self, x: np.ndarray, ref: np.ndarray, plan: np.ndarray) -> _Condensed:
+        """This step's QP data (``_Condensed``) from ``x`` and the H reference rows ``ref``, both already in the
+        planning frame, about the shifted previous plan ``plan``."""
         h, lm = self.horizon, self._m
         if x.shape != (self.state_size,) or ref.shape != (h, N_REFERENCE):
             raise InputError(
                 f"KoopmanLMPC.step: x must have shape ({self.state_size},) and reference rows (H, 4), got {ref.shape}"
             )
         z0 = self._z0 = self._ahead(self._lift(x))  # kept: a lateral model predicts vy from it after the solve
-        turns = turns_between(x[2], ref[0, 2])
+        turns = turns_between(x.item(2), ref.item(0, 2))
         if turns:
             ref = ref.copy()
             ref[:, 2] += turns * math.tau
         tracked = lm.tracked(ref).reshape(-1)
+        tracking = None
         if self.bilinear:
             if not np.isfinite(z0).all():
                 raise InputError(f"KoopmanLMPC.step: the state {x.tolist()} or its lift is not finite")
-            px, gamma, y_aff = self._linearize(z0, plan)
-            g = gamma.T @ (self._weights * (y_aff - tracked))
-            s_aff, s_u = np.concatenate([lm.outputs @ z0, y_aff]), np.vstack([self._zeros, gamma])
+            y_bar, gamma = self._ltv.condense(z0, plan)
+            tracking = self.hessian.replacement(gamma, self._weights)
+            held = self.hessian.tracking if tracking is None else tracking
+            g = gamma.T @ (self._weights * (y_bar - tracked)) - held @ plan  # the exact gradient at the plan
+            y0, u_bar = lm.outputs @ z0, plan
         else:
-            px, s_u = None, self._s_u
+            gamma, u_bar = self._gamma, self._zero_plan
             both = self._affine @ np.concatenate([z0, tracked])
-            g, s_aff = both[: h * N_INPUTS], both[h * N_INPUTS :]
+            g, y0, y_bar = both[: h * N_INPUTS], both[h * N_INPUTS : self._y_bar_from], both[self._y_bar_from :]
         g[:N_INPUTS] -= self._rate * self._u_prev
         if not np.isfinite(g).all():
             raise InputError(
                 f"KoopmanLMPC.step: the state {x.tolist()}, its lift or the reference is not finite "
                 "(a controller cannot plan from it)"
             )
-        return px, g, s_aff, s_u
+        return _Condensed(tracking, g, y0, y_bar, gamma, u_bar)
 
     def _ahead(self, z: np.ndarray) -> np.ndarray:
         """The lifted state ``delay_steps`` ahead under the commands sent but not yet applied (the model's own
@@ -414,20 +441,3 @@ class KoopmanLMPC:
         for u in self._sent if self.delay_steps else ():
             z = self._m.step(z, u)
         return z
-
-    def _linearize(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The model about ``plan`` from ``z0``: (P values, Gamma ``(n_out H, 2H)``, Y_bar - Gamma U_bar)."""
-        zbar, a_k, b_k = self._m.linearize(z0, plan.reshape(self.horizon, N_INPUTS))
-        outputs = self._m.outputs
-        gamma = condensed_gamma(outputs, a_k, b_k)
-        y_aff = (zbar[1:] @ outputs.T).reshape(-1) - gamma @ plan
-        return self._hessian_values(gamma, self._weights[:, None] * gamma), gamma, y_aff
-
-    def _hessian_values(self, gamma: np.ndarray, weighted_gamma: np.ndarray) -> np.ndarray:
-        """The upper triangle (column-major, the CSC data order) of Gamma' Qb Gamma + D' Pb D / dt^2."""
-        hessian = gamma.T @ weighted_gamma + self._rate_hessian
-        return hessian[self._triu]
-
-    def _hessian(self, values: np.ndarray) -> sparse.csc_matrix:
-        size = self.horizon * N_INPUTS
-        return sparse.csc_matrix((values, self._triu[0], self._indptr), shape=(size, size))

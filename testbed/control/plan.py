@@ -112,3 +112,19 @@ def osqp_solve(solver: osqp.OSQP) -> tuple[str, int, np.ndarray, np.ndarray]:
     core.solve()
     info, solution = core.info, core.solution
     return str(info.status), int(info.iter), solution.x, solution.y
+
+
+def osqp_update(solver: osqp.OSQP, q: np.ndarray, px: np.ndarray | None = None) -> None:
+    """Give a set-up OSQP problem a new linear term ``q`` and, if given, new values ``px`` of its Hessian's upper
+    triangle (CSC data order; OSQP refactors its KKT matrix), through the core solver object as ``osqp_solve``
+    reads it, else through ``OSQP.update``. ``tests/test_mpc.py`` checks that both give the same answer."""
+    core = getattr(solver, "_solver", None)
+    if core is None or not callable(getattr(core, "update_data_vec", None)):
+        if px is None:
+            solver.update(q=q)
+        else:
+            solver.update(q=q, Px=px)
+        return
+    core.update_data_vec(q=q, l=None, u=None)
+    if px is not None:
+        core.update_data_mat(P_x=px, P_i=None, A_x=None, A_i=None)

@@ -11,8 +11,8 @@ z+ = A z + B phi(x, u) with
 
 the yaw rate the steering command asks for: the products of state and input through which the car's
 kinematics act, which no linear-in-u model can express. phi is defined once (``_phi``) and evaluated on
-arrays (``lift_inputs``, EDMD's fit) or on floats (``phi_one``, an MPC's rollout); ``phi_jacobians``
-gives its derivatives for the LTV-MPC's linearization.
+arrays (``lift_inputs``, EDMD's fit) or on floats (``phi_one``, an MPC's rollout), with its derivatives
+(``phi_jacobians`` on arrays, ``phi_and_jacobians_one`` on floats) for the LTV-MPC's linearization.
 """
 
 from __future__ import annotations
@@ -54,12 +54,39 @@ def n_lifted_inputs(kind: str, n_features: int) -> int:
     return {"linear": 2, "bilinear": len(BILINEAR_NAMES)}.get(kind, 2 + 2 * n_features)
 
 
-def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType, wheelbase: float) -> tuple[Any, ...]:
+JACOBIAN_ENTRIES = (
+    ("theta", 3),
+    ("theta", 4),
+    ("theta", 5),
+    ("theta", 6),
+    ("v", 2),
+    ("v", 5),
+    ("v", 6),
+    ("tau", 3),
+    ("tau", 4),
+    ("delta_cmd", 2),
+    ("delta_cmd", 5),
+    ("delta_cmd", 6),
+)
+"""(variable, component of phi) of each entry of phi's Jacobians that varies, in the order ``phi_and_jacobians_one``
+gives them; the others are 0 except d tau / d tau = d delta_cmd / d delta_cmd = 1."""
+
+
+def _phi(
+    tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType, wheelbase: float, *, jacobians: bool = False
+) -> tuple[Any, ...]:
     """phi's components from (tau, delta_cmd, theta, v), with ``lib``'s tan, cos and sin (numpy or math), for a
-    car of wheelbase ``wheelbase`` (m)."""
-    w = v * lib.tan(delta_cmd) / wheelbase
+    car of wheelbase ``wheelbase`` (m); with ``jacobians``, then the entries ``JACOBIAN_ENTRIES`` of its
+    derivatives."""
+    kappa = lib.tan(delta_cmd) / wheelbase
+    w = v * kappa
     c, s = lib.cos(theta), lib.sin(theta)
-    return tau, delta_cmd, w, tau * c, tau * s, w * v * c, w * v * s
+    tc, ts, wv = tau * c, tau * s, w * v
+    phi = (tau, delta_cmd, w, tc, ts, wv * c, wv * s)
+    if not jacobians:
+        return phi
+    vd = v / (wheelbase * lib.cos(delta_cmd) ** 2)  # v d(kappa)/d(delta_cmd)
+    return (*phi, -ts, tc, -wv * s, wv * c, kappa, 2 * w * c, 2 * w * s, c, s, vd, vd * v * c, vd * v * s)
 
 
 def lift_inputs(
@@ -91,6 +118,14 @@ def phi_one(tau: float, delta_cmd: float, theta: float, v: float, wheelbase: flo
     return _phi(tau, delta_cmd, theta, v, math, wheelbase)
 
 
+def phi_and_jacobians_one(
+    tau: float, delta_cmd: float, theta: float, v: float, wheelbase: float = WHEELBASE_M
+) -> tuple[float, ...]:
+    """phi(x, u) of one state and input and its Jacobians, on floats: the 7 components of ``BILINEAR_NAMES``, then
+    the 12 entries of ``JACOBIAN_ENTRIES``."""
+    return _phi(tau, delta_cmd, theta, v, math, wheelbase, jacobians=True)
+
+
 def phi_jacobians(
     theta: np.ndarray, v: np.ndarray, u: np.ndarray, wheelbase: float = WHEELBASE_M
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -105,13 +140,11 @@ def phi_jacobians(
         (d phi / d(theta, v), d phi / d(tau, delta_cmd)), each of shape ``(H, 7, 2)`` (phi depends on the
         state through theta and v only).
     """
-    tau, delta = u[:, 0], u[:, 1]
-    cos, sin = np.cos(theta), np.sin(theta)
-    kappa, dkappa = np.tan(delta) / wheelbase, 1.0 / (wheelbase * np.cos(delta) ** 2)
-    w = v * kappa
-    jx, ju = np.zeros((len(tau), 7, 2)), np.zeros((len(tau), 7, 2))
-    jx[:, 3, 0], jx[:, 4, 0], jx[:, 5, 0], jx[:, 6, 0] = -tau * sin, tau * cos, -w * v * sin, w * v * cos
-    jx[:, 2, 1], jx[:, 5, 1], jx[:, 6, 1] = kappa, 2 * w * cos, 2 * w * sin
-    ju[:, 0, 0], ju[:, 3, 0], ju[:, 4, 0] = 1.0, cos, sin
-    ju[:, 1, 1], ju[:, 2, 1], ju[:, 5, 1], ju[:, 6, 1] = 1.0, v * dkappa, v * v * dkappa * cos, v * v * dkappa * sin
+    values = _phi(u[:, 0], u[:, 1], theta, v, np, wheelbase, jacobians=True)[len(BILINEAR_NAMES) :]
+    jx, ju = np.zeros((len(u), 7, 2)), np.zeros((len(u), 7, 2))
+    ju[:, 0, 0] = ju[:, 1, 1] = 1.0
+    columns = {"theta": (jx, 0), "v": (jx, 1), "tau": (ju, 0), "delta_cmd": (ju, 1)}
+    for (variable, component), value in zip(JACOBIAN_ENTRIES, values, strict=True):
+        jacobian, column = columns[variable]
+        jacobian[:, component, column] = value
     return jx, ju

@@ -43,6 +43,18 @@ _SPEED_LIMIT_MPS = 100.0
 """A speed no variant of a 1:14 car reaches: beyond it the simulation has blown up."""
 
 
+def implausible(read: CarReadout) -> bool:
+    """Whether a readout shows a simulation that blew up: a non-finite position, speed or yaw rate, or a speed
+    no variant of the car reaches (100 m/s)."""
+    return not (
+        math.isfinite(read.x)
+        and math.isfinite(read.y)
+        and math.isfinite(read.v)
+        and math.isfinite(read.omega)
+        and abs(read.v) < _SPEED_LIMIT_MPS
+    )
+
+
 class MujocoPlant(Plant):
     """The Nigel car in MuJoCo, stepped at the control rate with the physics substeps inside.
 
@@ -141,13 +153,7 @@ class MujocoPlant(Plant):
         Raises:
             PhysicsDivergenceError: naming the time, the inputs and the variant.
         """
-        if self._divergence_warnings() != self._warning_count or not (
-            math.isfinite(read.x)
-            and math.isfinite(read.y)
-            and math.isfinite(read.v)
-            and math.isfinite(read.omega)
-            and abs(read.v) < _SPEED_LIMIT_MPS
-        ):
+        if self._divergence_warnings() != self._warning_count or implausible(read):
             raise PhysicsDivergenceError(
                 f"plant {self.name} ({self.vehicle.name}) diverged at t={max(self._time(), self._clock):.4f} s "
                 f"(tau={tau}, delta_cmd={delta_cmd}, variant={self.settings.to_dict()}); "

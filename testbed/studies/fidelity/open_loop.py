@@ -1,7 +1,8 @@
 """Plant fidelity, open loop: the same inputs on plants of different fidelity.
 
-Each held-out run's recorded inputs are replayed on every plant from the run's initial pose and speed;
-each plant's path is compared with the reference plant's replay of the same inputs: position error at
+Each held-out run's recorded inputs are replayed on every plant from the run's initial pose and speed
+(``testbed.studies.fidelity.replays``: the MuJoCo plants batched through ``mujoco.rollout``, every replay
+cached); each plant's path is compared with the reference plant's replay of the same inputs: position error at
 1 s, 5 s and at the end, and heading and speed RMSE over the run, averaged over the runs.
 """
 
@@ -11,13 +12,14 @@ import concurrent.futures
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from testbed.angles import wrap_angle
-from testbed.data.trajectory import Trajectory
-from testbed.plants.registry import make_plant
+from testbed.data.dataset import Dataset
+from testbed.studies.fidelity.replays import replay_all
 
 DEFAULT_PLANTS = (
     "nigel",
@@ -33,19 +35,6 @@ DEFAULT_PLANTS = (
     "dynamic-bicycle",
 )
 """The open loop's plants (the reference plant first)."""
-
-
-def replay(plant_name: str, run: Trajectory) -> np.ndarray:
-    """States (x, y, theta, v, omega, delta), shape ``(n, 6)``, of ``plant_name`` under ``run``'s inputs
-    from its initial state (row k: the state at t_k, as in the run file)."""
-    plant = make_plant(plant_name)
-    x, y, theta, v, _, delta = run.true_states[0]
-    state = plant.reset(x=x, y=y, theta=theta, v=v, delta=delta)
-    out = np.empty((len(run.t), 6))
-    for k, (tau, delta_cmd) in enumerate(run.inputs):
-        out[k] = state.as_array()
-        state = plant.step(tau, delta_cmd)
-    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,34 +71,23 @@ def divergence(reference: np.ndarray, other: np.ndarray, dt: float) -> dict[str,
     }
 
 
-def replay_all(plants: Sequence[str], run: Trajectory) -> dict[str, np.ndarray]:
-    """``replay(plant, run)`` for each plant: plant -> states ``(n, 6)`` (a worker's task)."""
-    return {p: replay(p, run) for p in plants}
-
-
 def open_loop_study(
-    runs: Sequence[Trajectory],
+    runs: Dataset,
     *,
     plants: Sequence[str] = DEFAULT_PLANTS,
     reference_plant: str = "nigel",
+    threads: int = 2,
     executor: concurrent.futures.Executor | None = None,
+    cache: Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> tuple[list[Divergence], dict[str, dict[str, np.ndarray]]]:
-    """Replay every run on every plant (on ``executor`` if given, a run per task); returns each plant's
-    averaged divergence from ``reference_plant`` and the paths ``{run_id: {plant: states (n, 6)}}``."""
+    """Replay every run on every plant (``replay_all``: MuJoCo plants on ``threads`` rollout threads, the others
+    on ``executor`` if given; stored in and reused from ``cache`` if given); returns each plant's averaged
+    divergence from ``reference_plant`` and the paths ``{run_id: {plant: states (n, 6)}}``."""
     every = list(dict.fromkeys([reference_plant, *plants]))
-    if executor is None:
-        results: Any = ((run, replay_all(every, run)) for run in runs)
-    else:
-        futures = {executor.submit(replay_all, every, run): run for run in sorted(runs, key=lambda r: -len(r.t))}
-        results = ((futures[f], f.result()) for f in concurrent.futures.as_completed(futures))
-    paths: dict[str, dict[str, np.ndarray]] = {}
-    for i, (run, replayed) in enumerate(results):
-        if progress:
-            progress(f"      {i + 1}/{len(runs)} {run.run_id}")
-        paths[run.run_id] = replayed
+    paths = replay_all(runs, every, threads=threads, executor=executor, cache=cache, progress=progress)
     scores: dict[str, list[dict[str, float]]] = {p: [] for p in plants}
-    for run in runs:  # in the runs' order, whatever order the replays finished in
+    for run in runs:
         for p in plants:
             scores[p].append(divergence(paths[run.run_id][reference_plant], paths[run.run_id][p], run.dt))
     table = []
@@ -119,7 +97,7 @@ def open_loop_study(
             for k in scores[p][0]
         }
         table.append(Divergence(plant=p, runs=len(scores[p]), **mean))
-    return table, {run.run_id: paths[run.run_id] for run in runs}
+    return table, paths
 
 
 def open_loop_markdown(table: Sequence[Divergence], reference_plant: str) -> str:

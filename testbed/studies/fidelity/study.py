@@ -1,6 +1,7 @@
 """Plant fidelity (DESIGN.md §1): the same inputs and the same controllers on plants of different fidelity.
 
-Open loop (``testbed.studies.fidelity.open_loop``): each held-out run's inputs replayed on every plant.
+Open loop (``testbed.studies.fidelity.open_loop``): each held-out run's inputs replayed on every plant (the
+replays stored in ``OUT/open_loop`` and reused while the run file, the plant and the package version match).
 Closed loop (``closed_loop``): Koopman models identified on each plant, and the bicycle NMPC, track the same
 references on every plant. ``run_fidelity`` runs both and writes the report (``report``):
 ``OUT/fidelity.json``, ``OUT/fidelity.md`` (tables and a summary computed from the numbers), the figures and
@@ -45,7 +46,8 @@ class FidelitySettings:
         references_per_maneuver: held-out nigel runs tracked per maneuver (quick: 1).
         seed: seed of the splits and of the ridge cross-validation.
         split: how the held-out runs are chosen, ``"condition"`` (whole throttle levels) or ``"run"``.
-        workers: worker processes for campaign runs, replays and tracking runs.
+        workers: worker processes for campaign runs, tracking runs and the analytic plants' replays; threads for
+            the MuJoCo plants' replays (``mujoco.rollout``).
         controller_set: ``--controller-set`` pairs for the controllers (``koopman`` and ``bicycle``).
         realism: the profile every campaign run and tracking run is driven under.
     """
@@ -113,7 +115,13 @@ def run_fidelity(settings: FidelitySettings, *, progress: Callable[[str], None] 
         _, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed, by=settings.split)
         say(f"[2/4] open loop: {len(test)} held-out runs replayed on {len(plants)} plants")
         table, paths = open_loop_study(
-            list(test), plants=plants, reference_plant=REFERENCE_PLANT, executor=pool, progress=say
+            test,
+            plants=plants,
+            reference_plant=REFERENCE_PLANT,
+            threads=settings.workers,
+            executor=pool,
+            cache=out / "open_loop",
+            progress=say,
         )
         closed_plants = settings.closed_loop_plants()
         say(f"[3/4] closed loop on {', '.join(closed_plants)}")
