@@ -24,9 +24,12 @@ For each MPC it prints, over the steps (median and p99, ms):
 Then the NMPC's step on the same loop (alternated with the others), as a ratio to CVXPY+SCS's median solve of the
 first MPC's QPs and to that MPC's step, and a 30 s tracking run of a MuJoCo eight on the MuJoCo plant, recorded to
 an .rrd, as simulated s per wall s, against the plant driving the reference itself (no controller, no recording).
-Targets (issue 16): the LTV-MPC >= 20x faster than CVXPY+SCS, the linear LMPC >= 40x.
+Every MPC runs once per ``--solver`` (``LMPCSettings.solver``: OSQP, the default, and DAQP) on the same loop.
+Targets (issue 16): the LTV-MPC >= 20x faster than CVXPY+SCS, the linear LMPC >= 40x, the 30 s tracking run >= 60x
+real time.
 
     python benchmarks/mpc_speed.py [--inputs both|linear|bilinear] [--model FILE ...] [--hessian exact,keep]
+        [--solver osqp,daqp]
         [--warm-start-from plan|unconstrained] [--steps 600] [--rounds 5] [--json]
 """
 
@@ -48,7 +51,6 @@ import numpy as np
 import scipy.linalg
 
 from testbed import KinematicBicyclePlant, MujocoPlant, make_maneuver, simulate
-from testbed.control import lmpc as mpc
 from testbed.control.closed_loop import run_closed_loop
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC
@@ -97,7 +99,7 @@ def closed_loop(controller: Any, target: np.ndarray, each: Callable | None = Non
 
 
 def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-step time of the lift, the OSQP update + warm start, the solve and the rest (the QP data)."""
+    """Per-step time of the lift, the solver's update + warm start, the solve and the rest (the QP data)."""
     controller = KoopmanLMPC(copy.deepcopy(model), settings)
     calls: dict[str, list[float]] = defaultdict(list)
 
@@ -114,15 +116,11 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
         return lambda: setattr(obj, method, original)
 
     timed(controller, "_lift")  # the controller's lift of the measured state (the model's lift_one)
-    timed(controller.solver, "warm_start")
-    restore = [timed(mpc, "osqp_update"), timed(mpc, "osqp_solve")]
-    try:
-        total = closed_loop(controller, target)["total"]
-    finally:
-        for undo in restore:
-            undo()
-    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["osqp_update"], calls["warm_start"])}
-    parts["solve"] = np.array(calls["osqp_solve"])
+    for method in ("update", "warm_start", "solve"):
+        timed(controller.backend, method)
+    total = closed_loop(controller, target)["total"]
+    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["update"], calls["warm_start"])}
+    parts["solve"] = np.array(calls["solve"])
     parts["qp data"] = total - parts["lift"] - parts["update"] - parts["solve"]
     return parts
 
@@ -195,8 +193,7 @@ class Case:
 
 
 def cases(args: argparse.Namespace) -> list[Case]:
-    """The MPCs to measure: one per model, an LTV-MPC once per ``--hessian`` rule."""
-    settings = LMPCSettings(horizon=args.horizon, warm_start_from=args.warm_start_from)
+    """The MPCs to measure: one per model and ``--solver``, an LTV-MPC also once per ``--hessian`` rule."""
     if args.model:
         models = [(path, KoopmanEDMDc.load(path)) for path in args.model]
     else:
@@ -204,13 +201,15 @@ def cases(args: argparse.Namespace) -> list[Case]:
         models = [(f"synthetic lie-tower ({kind})", synthetic_model(kind)) for kind in kinds]
     out = []
     for name, model in models:
-        warm = f"warm start from {args.warm_start_from}"
-        if model.inputs == "linear":
-            out.append(Case(f"LMPC, {name}, {warm}", model, settings))
-            continue
-        for rule in args.hessian.split(","):
-            chosen = dataclasses.replace(settings, hessian=rule)
-            out.append(Case(f"LTV-MPC, {name}, hessian={rule}, {warm}", model, chosen))
+        for solver in args.solver.split(","):
+            settings = LMPCSettings(horizon=args.horizon, warm_start_from=args.warm_start_from, solver=solver)
+            warm = f"warm start from {args.warm_start_from}" if solver == "osqp" else "its previous working set"
+            if model.inputs == "linear":
+                out.append(Case(f"LMPC, {name}, {solver}, {warm}", model, settings))
+                continue
+            for rule in args.hessian.split(","):
+                chosen = dataclasses.replace(settings, hessian=rule)
+                out.append(Case(f"LTV-MPC, {name}, {solver}, hessian={rule}, {warm}", model, chosen))
     return out
 
 
@@ -247,7 +246,7 @@ def report_case(case: Case, exact_mse: float | None) -> dict[str, Any]:
         "cvxpy_construction_and_first_solve_ms": case.scs.construction_s * 1e3,
         "speedup_median": float(np.median(solves) / np.median(steps)),
         "speedup_per_round": case.rounds,
-        "osqp_iterations": {"median": float(np.median(iterations)), "max": int(iterations.max())},
+        "solver_iterations": {"median": float(np.median(iterations)), "max": int(iterations.max())},
         "solved": int(last["loop"]["solved"].sum()),
         "steps": len(last["loop"]["total"]),
         "hessian_updates": last["updates"],
@@ -271,11 +270,11 @@ def print_case(r: dict[str, Any]) -> None:
         f"  speed-up over CVXPY+SCS (its median solve / the MPC's median step): {r['speedup_median']:.1f}x "
         f"(target >= {r['target_speedup']:.0f}x); per round {per_round}"
     )
-    iters, gap = r["osqp_iterations"], r["input_gap"]
+    iters, gap = r["solver_iterations"], r["input_gap"]
     print(
-        f"  OSQP iterations median {iters['median']:.0f}, max {iters['max']}; solved {r['solved']}/{r['steps']}; "
+        f"  solver iterations median {iters['median']:.0f}, max {iters['max']}; solved {r['solved']}/{r['steps']}; "
         f"Hessian updates {r['hessian_updates']}; SCS optimal {r['scs_optimal']}/{r['steps']}; "
-        f"|u0_osqp - u0_scs| median {gap['u0_median']:.1e}, max {gap['u0_max']:.1e}"
+        f"|u0_mpc - u0_scs| median {gap['u0_median']:.1e}, max {gap['u0_max']:.1e}"
     )
     relative = r["mse_relative_to_exact"]
     vs = "" if relative is None else f"; MSE {relative:+.2e} relative to hessian=exact's"
@@ -287,6 +286,7 @@ def main() -> None:
     parser.add_argument("--model", action="append", help="a model file (.npz); repeat for more; default: synthetic")
     parser.add_argument("--inputs", choices=("both", "linear", "bilinear"), default="both", help="synthetic models")
     parser.add_argument("--hessian", default="exact,keep", help="the LTV-MPC's Hessian rules, comma list")
+    parser.add_argument("--solver", default="osqp,daqp", help="the QP solvers (LMPCSettings.solver), comma list")
     parser.add_argument("--warm-start-from", choices=("plan", "unconstrained"), default="plan")
     parser.add_argument("--steps", type=int, default=600, help="closed-loop steps")
     parser.add_argument("--horizon", type=int, default=20, help="MPC horizon H")
@@ -318,14 +318,13 @@ def main() -> None:
     reports = [report_case(c, None if c.settings.hessian == "exact" else exact_mse.get(id(c.model))) for c in measured]
     anchor = next((c for c in measured if c.model.inputs != "linear"), measured[0])  # Table 2's LTV-MPC
     nmpc = np.concatenate(nmpc_steps)
-    speeds = tracking(anchor.model, anchor.settings)
+    tracked = [c for c in measured if c.model.inputs != "linear" and c.settings.hessian == "exact"] or [anchor]
     summary = {
         "anchor": anchor.label,
         "nmpc_step": stats(nmpc),
         "nmpc_vs_cvxpy_scs": float(np.median(np.concatenate(anchor.solves)) / np.median(nmpc)),
         "nmpc_vs_mpc": float(np.median(nmpc) / np.median(np.concatenate(anchor.steps))),
-        "tracking_30s_realtime_factor": speeds["tracking"],
-        "plant_30s_realtime_factor": speeds["plant"],
+        "tracking_30s": [{"label": c.label, **tracking(c.model, c.settings)} for c in tracked],
     }
     if args.json:
         print(json.dumps({"horizon": args.horizon, "rounds": args.rounds, "mpcs": reports, **summary}, indent=2))
@@ -339,12 +338,13 @@ def main() -> None:
         f"  CVXPY+SCS's median solve of the QPs of {s['anchor']} / the NMPC's median step: "
         f"{s['nmpc_vs_cvxpy_scs']:.2f}x; the NMPC's / that MPC's median step: {s['nmpc_vs_mpc']:.1f}x"
     )
-    rtf, plant = s["tracking_30s_realtime_factor"], s["plant_30s_realtime_factor"]
-    print(f"30 s tracking on the MuJoCo plant, recorded to .rrd, {s['anchor']}:")
-    print(
-        f"  {rtf:.1f}x real time (simulated s / wall s; target >= 20x); the plant driving the reference itself "
-        f"{plant:.1f}x; tracking / plant {rtf / plant:.2f}"
-    )
+    for run in s["tracking_30s"]:
+        rtf, plant = run["tracking"], run["plant"]
+        print(f"30 s tracking on the MuJoCo plant, recorded to .rrd, {run['label']}:")
+        print(
+            f"  {rtf:.1f}x real time (simulated s / wall s; target >= 60x); the plant driving the reference itself "
+            f"{plant:.1f}x; tracking / plant {rtf / plant:.2f}"
+        )
 
 
 if __name__ == "__main__":

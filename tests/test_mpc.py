@@ -15,7 +15,7 @@ import scipy.linalg
 import scipy.sparse
 
 from testbed import KinematicBicyclePlant, make_maneuver, simulate
-from testbed.control import lmpc as mpc
+from testbed.control import qp_backends
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.plan import osqp_solve
 from testbed.errors import ConfigError, InputError
@@ -116,12 +116,14 @@ def closed_loop(controller: KoopmanLMPC, model: LinearModel, x0: np.ndarray, ref
     return plans
 
 
-def test_unconstrained_plan_equals_finite_horizon_riccati() -> None:
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_unconstrained_plan_equals_finite_horizon_riccati(solver: str) -> None:
     """Exact check of the condensing (Phi, Gamma, Hessian, gradient, rate term with u_-1): with bounds far
     away, the whole LMPC plan (not only its first input) equals the finite-horizon LQR plan of the
-    backward Riccati recursion for the same cost (time-varying reference, rate penalty, H = 12)."""
+    backward Riccati recursion for the same cost (time-varying reference, rate penalty, H = 12), with
+    either QP solver."""
     model = linear_model(1)
-    settings = LMPCSettings(horizon=12, q=(3.0, 2.0, 1.0, 0.5), p=(0.02, 0.05), **FAR, **TIGHT)
+    settings = LMPCSettings(horizon=12, q=(3.0, 2.0, 1.0, 0.5), p=(0.02, 0.05), **FAR, **TIGHT, solver=solver)
     rng = np.random.default_rng(2)
     z0, u_prev, reference = rng.normal(size=5), rng.normal(size=2), rng.normal(size=(12, 4))
     controller = KoopmanLMPC(model, settings)
@@ -156,13 +158,15 @@ def test_long_horizon_first_input_is_the_lqr_law() -> None:
     np.testing.assert_allclose(plan.u, -gain @ np.concatenate([z0, u_prev]), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
 @pytest.mark.parametrize("kind", ["linear", "bilinear"])
-def test_incremental_qp_equals_a_rebuilt_one(kind: str) -> None:
+def test_incremental_qp_equals_a_rebuilt_one(kind: str, solver: str) -> None:
     """Over 40 closed-loop steps with active bounds, the warm-started, vector-updated (linear) or
-    value-updated (bilinear: P changes) OSQP problem gives the solution of the same QP set up from scratch
-    (cold, fresh solver); for the linear MPC also that of a freshly built controller at that state."""
+    value-updated (bilinear: P changes) QP solver (OSQP; DAQP from its previous working set) gives the solution
+    of the same QP set up from scratch in OSQP (cold, fresh solver, tight tolerances); for the linear MPC also
+    that of a freshly built controller at that state."""
     model = linear_model(5) if kind == "linear" else bilinear_model(5)
-    settings = LMPCSettings(horizon=10, q=(10.0, 10.0, 1.0, 1.0), eps_abs=1e-9, eps_rel=1e-9)
+    settings = LMPCSettings(horizon=10, q=(10.0, 10.0, 1.0, 1.0), eps_abs=1e-9, eps_rel=1e-9, solver=solver)
     controller = KoopmanLMPC(model, settings)
     x = np.array([0.0, 0.0, 0.3, 0.1, 0.0])
     reference = np.column_stack([np.linspace(0, 8, 60), np.linspace(0, -3, 60), np.full(60, 0.5), np.ones(60)])
@@ -186,12 +190,13 @@ def test_incremental_qp_equals_a_rebuilt_one(kind: str) -> None:
     assert active >= 5  # the bounds mattered
 
 
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
 @pytest.mark.parametrize("kind", ["linear", "bilinear"])
-def test_input_bounds_hold_on_every_step(kind: str) -> None:
+def test_input_bounds_hold_on_every_step(kind: str, solver: str) -> None:
     """Driving toward a reference 50 m away saturates the inputs; every planned input stays within the
     (asymmetric) bounds, and the bounds are reached."""
     model = linear_model(7) if kind == "linear" else bilinear_model(7)
-    settings = LMPCSettings(horizon=15, u_min=(-0.2, -0.3), u_max=(0.6, 0.1))
+    settings = LMPCSettings(horizon=15, u_min=(-0.2, -0.3), u_max=(0.6, 0.1), solver=solver)
     controller = KoopmanLMPC(model, settings)
     reference = np.tile([50.0, -50.0, 2.0, 5.0], (100, 1))
     controller.reset(np.zeros(5), np.zeros(2))
@@ -250,12 +255,42 @@ def test_an_osqp_exception_falls_back_and_is_counted(monkeypatch: pytest.MonkeyP
     def broken(solver: osqp.OSQP) -> None:
         raise osqp.OSQPException("workspace corrupted")
 
-    monkeypatch.setattr(mpc, "osqp_solve", broken)
+    monkeypatch.setattr(qp_backends, "osqp_solve", broken)
     plan = controller.step(np.zeros(5), reference)
     assert plan.fallback and plan.status.startswith("error") and controller.failures == 1
     np.testing.assert_array_equal(plan.inputs, np.tile([0.3, -0.1], (5, 1)))  # the plan after reset: hold u0
     monkeypatch.undo()
     assert controller.step(np.zeros(5), reference).status == SOLVED
+
+
+def test_a_failed_daqp_solve_falls_back_names_its_exit_flag_and_recovers(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A DAQP solve that ends on an exit flag other than 1 (here its iteration limit, -4) is a fallback named by
+    the flag; the next solve after it is DAQP's own again."""
+    model = linear_model(10)
+    controller = KoopmanLMPC(model, LMPCSettings(horizon=5, solver="daqp"))
+    reference = np.ones((5, 4))
+    controller.reset(np.zeros(5), np.array([0.3, -0.1]))
+    daqp_model = controller.solver
+
+    class AtItsLimit:
+        def update(self, **data: Any) -> None:
+            daqp_model.update(**data)
+
+        def solve(self) -> tuple[None, float, int, dict[str, int]]:
+            return None, 0.0, -4, {"iterations": 9}
+
+    monkeypatch.setattr(controller.backend, "solver", AtItsLimit())
+    plan = controller.step(np.zeros(5), reference)
+    assert plan.fallback and plan.status == "daqp: iteration limit" and plan.iterations == 9
+    assert controller.failures == 1
+    np.testing.assert_array_equal(plan.inputs, np.tile([0.3, -0.1], (5, 1)))
+    monkeypatch.undo()
+    assert controller.backend.solver is daqp_model and controller.step(np.zeros(5), reference).status == SOLVED
+
+
+def test_unknown_solver_is_refused_naming_the_choices() -> None:
+    with pytest.raises(ConfigError, match="solver must be one of osqp, daqp, got 'qpoases'"):
+        LMPCSettings(solver="qpoases")
 
 
 def test_osqp_solve_reads_what_the_public_solve_returns() -> None:

@@ -36,6 +36,7 @@ class HeldHessian:
     Attributes:
         tracking: the tracking part H_t held, dense ``(2H, 2H)`` (set by ``hold``), and ``gamma`` the Gamma it was
             made of.
+        dense: H itself, dense ``(2H, 2H)`` (what DAQP takes).
         values: H's upper triangle, column by column (the CSC data order OSQP takes), ``(H (2H + 1),)``.
         inverse: H^-1, dense ``(2H, 2H)``, or None unless asked for.
         updates: the times ``hold`` took a Hessian.
@@ -47,13 +48,13 @@ class HeldHessian:
         cols = np.repeat(np.arange(size), np.arange(1, size + 1))  # the full upper triangle, column-major
         self._triu = (np.concatenate([np.arange(j + 1) for j in range(size)]), cols)
         self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, size + 1))])
-        self.tracking = self.gamma = self.values = self.inverse = None
+        self.tracking = self.gamma = self.dense = self.values = self.inverse = None
         self.updates, self._scale = 0, 0.0
 
     def hold(self, tracking: np.ndarray, gamma: np.ndarray) -> np.ndarray:
         """Hold H = ``tracking`` + the rate part, ``tracking`` made of ``gamma``; return H's ``values``."""
         hessian = tracking + self.rate
-        self.tracking, self.gamma, self.values = tracking, gamma, hessian[self._triu]
+        self.tracking, self.gamma, self.dense, self.values = tracking, gamma, hessian, hessian[self._triu]
         self._scale = float(np.abs(gamma).max())
         self.inverse = np.linalg.inv(hessian) if self._want_inverse else None
         self.updates += 1

@@ -112,8 +112,10 @@ class LiftedModel:
         unwrapped from the one nearest ``theta_near``."""
         if not self.sincos:
             return outputs
-        theta = np.unwrap(np.arctan2(outputs[:, 3], outputs[:, 2]))
-        theta += math.tau * round((theta_near - theta[0]) / math.tau)
+        theta = np.arctan2(outputs[:, 3], outputs[:, 2])
+        if np.abs(np.diff(theta)).max() > math.pi:  # np.unwrap would change nothing otherwise (and costs ~10 us)
+            theta = np.unwrap(theta)
+        theta += math.tau * round((theta_near - theta.item(0)) / math.tau)
         return np.column_stack([outputs[:, 0], outputs[:, 1], theta, outputs[:, 4]])
 
 

@@ -1,4 +1,5 @@
-"""Koopman MPC (paper eq. 18-19, DESIGN.md §7): a condensed QP in the inputs, solved by OSQP.
+"""Koopman MPC (paper eq. 18-19, DESIGN.md §7): a condensed QP in the inputs, solved by OSQP (or DAQP:
+``LMPCSettings.solver``, ``testbed.control.qp_backends``).
 
 Linear model (``KoopmanEDMDc`` with ``inputs="linear"``, the paper's eq. 18): z_k+1 = A z_k + B u_k. The
 tracked outputs y_k = (x, y, theta, v)_k = C_r z_k (C_r: the first four rows of C) follow from the lifted
@@ -29,7 +30,7 @@ sparsity, so OSQP is set up once and only the values of P and g are updated.
 Heading: the reference theta is unwrapped like the state; it is moved by the multiple of 2 pi that brings
 its first sample within pi of the measured theta, so the errors the cost sees are the wrapped ones.
 
-Failure policy (STYLE.md item 10): a solve whose status is not ``"solved"``, or that OSQP raises on,
+Failure policy (STYLE.md item 10): a solve whose status is not ``"solved"``, or that the solver raises on,
 applies the shifted previous plan (its last input held once it runs out), says so in ``Plan.fallback``,
 counts it in ``failures`` and starts the next solve from that plan rather than from the failed iterate.
 """
@@ -43,7 +44,6 @@ import time
 from typing import Any, NamedTuple
 
 import numpy as np
-import osqp
 import scipy.sparse as sparse
 
 from testbed.angles import turns_between
@@ -59,12 +59,11 @@ from testbed.control.lifted import (
     out_of_frame,
     toeplitz_gamma,
 )
-from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real, osqp_solve, osqp_update
-from testbed.errors import ConfigError, InputError, SolverError
+from testbed.control.plan import TRACKING_WEIGHTS, Plan, check_solver_fields, is_real
+from testbed.control.qp_backends import SOLVED, SOLVERS, make_backend
+from testbed.errors import ConfigError, InputError
 from testbed.files import json_ready
 
-SOLVED = "solved"
-"""OSQP's status text of a successful solve."""
 _NOMINAL_STATE = (0.0, 0.0, 0.0, 0.15, 0.0)
 """Where a bilinear model is linearized for OSQP's setup (its scaling), holding ``_NOMINAL_INPUT``."""
 _NOMINAL_INPUT = (0.5, 0.0)
@@ -117,6 +116,9 @@ class LMPCSettings:
             ``hessian_tolerance``); the gradient is exact at the plan in both. A linear model's is constant.
         hessian_tolerance: with ``hessian="keep"``, the largest change of an entry of Gamma (d outputs / d
             inputs) that keeps the held Hessian, as a fraction of the largest entry of the Gamma it was made of.
+        solver: the QP solver (``testbed.control.qp_backends``): ``"osqp"`` (the OSQP fields above apply) or
+            ``"daqp"`` (a dense active-set solver, to its own tolerances; of the fields above it takes ``max_iter``
+            as its iteration limit).
     """
 
     horizon: int = 20
@@ -139,9 +141,11 @@ class LMPCSettings:
     frame: str = "world"
     hessian: str = "exact"
     hessian_tolerance: float = 0.005
+    solver: str = "osqp"
 
     def __post_init__(self) -> None:
-        for name, choices in (("frame", FRAMES), ("warm_start_from", WARM_STARTS), ("hessian", HESSIANS)):
+        choices_of = (("frame", FRAMES), ("warm_start_from", WARM_STARTS), ("hessian", HESSIANS), ("solver", SOLVERS))
+        for name, choices in choices_of:
             if (value := getattr(self, name)) not in choices:
                 raise ConfigError(f"LMPCSettings: {name} must be one of {', '.join(choices)}, got {value!r}")
         for name in ("delay_s", "hessian_tolerance"):
@@ -229,12 +233,13 @@ class KoopmanLMPC:
         dt: the model's sample period, s.
         failures: solves that did not return ``"solved"`` since construction (each one fell back).
         hessian: the Hessian OSQP holds (``hessian.updates``: the times it took one, setup included).
-        solver: the OSQP problem, set up once (for inspection; ``step`` owns its data).
+        backend: the QP solver's backend (``testbed.control.qp_backends``), set up once; ``solver`` its solver
+            object (the ``osqp.OSQP`` problem or the ``daqp.Model``; for inspection, ``step`` owns its data).
 
     Raises:
         ConfigError: a model that is not fitted, has inconsistent shapes or non-finite entries, or an
             unknown ``inputs``.
-        SolverError: OSQP cannot set up the model's QP (values that overflow it).
+        SolverError: the solver cannot set up the model's QP (values that overflow it).
     """
 
     def __init__(self, model: Any, settings: LMPCSettings | None = None, *, name: str = "koopman") -> None:
@@ -285,15 +290,8 @@ class KoopmanLMPC:
             self._gamma, self._zero_plan, self._y_bar_from = gamma, np.zeros(h * m), h * m + n_out
         px = self.hessian.hold(gamma.T @ (self._weights[:, None] * gamma), gamma)
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
-        self.solver = osqp.OSQP()
-        a_box = sparse.eye(h * m, format="csc")
-        try:
-            self.solver.setup(self.hessian.csc(px), np.zeros(h * m), a_box, *self._bounds, **settings.osqp_settings())
-        except osqp.OSQPException as error:
-            raise SolverError(
-                f"KoopmanLMPC: OSQP cannot set up this model's QP (error {error}); the model's A_ or B_ is not "
-                "fit to plan with (check its spectral radius)"
-            ) from None
+        self.backend = make_backend(settings.solver, self.hessian, px, self._bounds, settings)
+        self.solver = self.backend.solver
 
     def describe(self) -> dict[str, Any]:
         """The settings, JSON-ready (``dataclasses.asdict``, tuples as lists)."""
@@ -349,17 +347,14 @@ class KoopmanLMPC:
             x[6] = self._predicted_vy
         x, ref, pose = self._in_frame(x, reference)
         qp = self._condense(x, ref, plan)
-        solver = self.solver
-        osqp_update(solver, qp.g, None if qp.tracking is None else self.hessian.hold(qp.tracking, qp.gamma))
+        backend = self.backend
+        backend.update(qp.g, None if qp.tracking is None else self.hessian.hold(qp.tracking, qp.gamma))
         if self.settings.warm_start:
             inputs = plan
             if self.hessian.inverse is not None:  # the QP's minimizer without its bounds, clipped to them
                 inputs = np.minimum(np.maximum(self.hessian.inverse @ -qp.g, self._bounds[0]), self._bounds[1])
-            solver.warm_start(x=inputs, y=self._dual.take(self._shift))
-        try:
-            status, iterations, primal, dual = osqp_solve(solver)
-        except osqp.OSQPException as error:
-            status, iterations, primal, dual = f"error: {error}", 0, None, None
+            backend.warm_start(inputs, self._dual.take(self._shift))
+        status, iterations, primal, dual = backend.solve()
         fallback = status != SOLVED
         if fallback:
             self.failures += 1
