@@ -36,8 +36,7 @@ class HeldHessian:
     Attributes:
         tracking: the tracking part H_t held, dense ``(2H, 2H)`` (set by ``hold``), and ``gamma`` the Gamma it was
             made of.
-        dense: H itself, dense ``(2H, 2H)`` (what DAQP takes).
-        values: H's upper triangle, column by column (the CSC data order OSQP takes), ``(H (2H + 1),)``.
+        dense: H itself, dense ``(2H, 2H)`` (what DAQP takes); ``values`` its upper triangle (what OSQP takes).
         inverse: H^-1, dense ``(2H, 2H)``, or None unless asked for.
         updates: the times ``hold`` took a Hessian.
     """
@@ -48,17 +47,25 @@ class HeldHessian:
         cols = np.repeat(np.arange(size), np.arange(1, size + 1))  # the full upper triangle, column-major
         self._triu = (np.concatenate([np.arange(j + 1) for j in range(size)]), cols)
         self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, size + 1))])
-        self.tracking = self.gamma = self.dense = self.values = self.inverse = None
+        self.tracking = self.gamma = self.dense = self.inverse = self._values = None
         self.updates, self._scale = 0, 0.0
 
-    def hold(self, tracking: np.ndarray, gamma: np.ndarray) -> np.ndarray:
-        """Hold H = ``tracking`` + the rate part, ``tracking`` made of ``gamma``; return H's ``values``."""
+    def hold(self, tracking: np.ndarray, gamma: np.ndarray) -> None:
+        """Hold H = ``tracking`` + the rate part, ``tracking`` made of ``gamma``."""
         hessian = tracking + self.rate
-        self.tracking, self.gamma, self.dense, self.values = tracking, gamma, hessian, hessian[self._triu]
-        self._scale = float(np.abs(gamma).max())
+        self.tracking, self.gamma, self.dense, self._values = tracking, gamma, hessian, None
+        if self.rule == "keep":
+            self._scale = float(np.abs(gamma).max())
         self.inverse = np.linalg.inv(hessian) if self._want_inverse else None
         self.updates += 1
-        return self.values
+
+    @property
+    def values(self) -> np.ndarray:
+        """H's upper triangle, column by column (the CSC data order OSQP takes), ``(H (2H + 1),)``; made when
+        first asked for (DAQP takes ``dense`` and never asks)."""
+        if self._values is None:
+            self._values = self.dense[self._triu]
+        return self._values
 
     def replacement(self, gamma: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
         """The tracking part Gamma' Qb Gamma of ``gamma`` ``(n_out H, 2H)`` under the diagonal ``weights``

@@ -288,9 +288,9 @@ class KoopmanLMPC:
             # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
             self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * n_out))]])
             self._gamma, self._zero_plan, self._y_bar_from = gamma, np.zeros(h * m), h * m + n_out
-        px = self.hessian.hold(gamma.T @ (self._weights[:, None] * gamma), gamma)
+        self.hessian.hold(gamma.T @ (self._weights[:, None] * gamma), gamma)
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
-        self.backend = make_backend(settings.solver, self.hessian, px, self._bounds, settings)
+        self.backend = make_backend(settings.solver, self.hessian, self._bounds, settings)
         self.solver = self.backend.solver
 
     def describe(self) -> dict[str, Any]:
@@ -348,7 +348,9 @@ class KoopmanLMPC:
         x, ref, pose = self._in_frame(x, reference)
         qp = self._condense(x, ref, plan)
         backend = self.backend
-        backend.update(qp.g, None if qp.tracking is None else self.hessian.hold(qp.tracking, qp.gamma))
+        if qp.tracking is not None:
+            self.hessian.hold(qp.tracking, qp.gamma)
+        backend.update(qp.g, qp.tracking is not None)
         if self.settings.warm_start:
             inputs = plan
             if self.hessian.inverse is not None:  # the QP's minimizer without its bounds, clipped to them

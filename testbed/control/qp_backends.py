@@ -53,23 +53,22 @@ class OsqpBackend:
 
     name = "osqp"
 
-    def __init__(
-        self, hessian: HeldHessian, values: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]
-    ) -> None:
+    def __init__(self, hessian: HeldHessian, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]) -> None:
         self._hessian = hessian
         self.solver = osqp.OSQP()
         size = len(bounds[0])
         try:
-            self.solver.setup(hessian.csc(values), np.zeros(size), sparse.eye(size, format="csc"), *bounds, **settings)
+            upper = hessian.csc(hessian.values)
+            self.solver.setup(upper, np.zeros(size), sparse.eye(size, format="csc"), *bounds, **settings)
         except osqp.OSQPException as error:
             raise SolverError(
                 f"KoopmanLMPC: OSQP cannot set up this model's QP (error {error}); the model's A_ or B_ is not "
                 "fit to plan with (check its spectral radius)"
             ) from None
 
-    def update(self, g: np.ndarray, values: np.ndarray | None) -> None:
-        """This step's gradient and, if not None, the new Hessian's upper-triangle ``values`` (``HeldHessian``)."""
-        osqp_update(self.solver, g, values)
+    def update(self, g: np.ndarray, new_hessian: bool) -> None:
+        """This step's gradient and, with ``new_hessian``, the Hessian the ``HeldHessian`` now holds."""
+        osqp_update(self.solver, g, self._hessian.values if new_hessian else None)
 
     def warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
         """Start the next solve from the inputs ``x`` and the duals ``y``."""
@@ -92,10 +91,7 @@ class DaqpBackend:
 
     name = "daqp"
 
-    def __init__(
-        self, hessian: HeldHessian, values: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]
-    ) -> None:
-        del values  # DAQP takes the dense H the HeldHessian holds
+    def __init__(self, hessian: HeldHessian, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]) -> None:
         self._hessian = hessian
         self._no_rows = np.zeros((0, len(bounds[0])))
         self.solver = daqp.Model()
@@ -109,9 +105,9 @@ class DaqpBackend:
             )
         self.solver.settings = {**self.solver.settings, **settings}
 
-    def update(self, g: np.ndarray, values: np.ndarray | None) -> None:
-        """This step's gradient and, when the LMPC holds a new Hessian (``values`` not None), that Hessian."""
-        if values is None:
+    def update(self, g: np.ndarray, new_hessian: bool) -> None:
+        """This step's gradient and, with ``new_hessian``, the Hessian the ``HeldHessian`` now holds."""
+        if not new_hessian:
             self._held = (self._held[0], g)
             self.solver.update(f=g)
         else:
@@ -131,10 +127,10 @@ class DaqpBackend:
 
 
 def make_backend(
-    solver: str, hessian: HeldHessian, values: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], settings: Any
+    solver: str, hessian: HeldHessian, bounds: tuple[np.ndarray, np.ndarray], settings: Any
 ) -> OsqpBackend | DaqpBackend:
-    """The backend ``solver`` (``SOLVERS``) set up with the Hessian ``hessian`` holds (its upper-triangle
-    ``values``), the bounds (lower, upper) and the LMPC's ``settings`` (``LMPCSettings``)."""
+    """The backend ``solver`` (``SOLVERS``) set up with the Hessian ``hessian`` holds, the bounds (lower, upper)
+    and the LMPC's ``settings`` (``LMPCSettings``)."""
     if solver == "osqp":
-        return OsqpBackend(hessian, values, bounds, settings.osqp_settings())
-    return DaqpBackend(hessian, values, bounds, {"iter_limit": settings.max_iter})
+        return OsqpBackend(hessian, bounds, settings.osqp_settings())
+    return DaqpBackend(hessian, bounds, {"iter_limit": settings.max_iter})
