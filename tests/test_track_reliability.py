@@ -17,7 +17,7 @@ import pytest
 
 from testbed import KoopmanEDMDc, Trajectory, make_plant
 from testbed.cli.main import main
-from testbed.control import lmpc, plan
+from testbed.control import plan, qp_backends
 from testbed.control.closed_loop import MOSTLY, neutral_input, run_closed_loop
 from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
@@ -144,13 +144,13 @@ def test_a_fallback_holds_the_neutral_input_then_the_previous_plan_never_the_ref
 ) -> None:
     model, reference = KoopmanEDMDc.load(tiny["bilinear"]), Trajectory.from_parquet(tiny["reference"])
     neutral = neutral_input(reference.states[0, 3])
-    monkeypatch.setattr(lmpc, "osqp_solve", _solve_failing(every=1))
+    monkeypatch.setattr(qp_backends, "osqp_solve", _solve_failing(every=1))
     never = run_closed_loop(make_plant("nigel"), KoopmanLMPC(model), reference)
     assert never.fallback.all() and never.failure() is not None
     np.testing.assert_array_equal(never.trajectory.inputs[: len(never.status)], np.tile(neutral, (120, 1)))
     assert not np.isclose(never.trajectory.inputs[:, 1], reference.inputs[0, 1]).any()
 
-    monkeypatch.setattr(lmpc, "osqp_solve", _solve_failing(every=7, start=5))
+    monkeypatch.setattr(qp_backends, "osqp_solve", _solve_failing(every=7, start=5))
     mixed = run_closed_loop(make_plant("nigel"), KoopmanLMPC(model), reference)
     fell = np.flatnonzero(mixed.fallback)
     assert len(fell) > 10 and fell[0] == 7
@@ -171,7 +171,7 @@ def test_the_fallback_share_is_a_setting_of_the_loop_and_of_track(
     """Every third solve fails (a third of the steps fall back, each holding the previous plan): the car is kept,
     the run passes at the default 50 % and fails at 25 %."""
     model, reference = KoopmanEDMDc.load(tiny["bilinear"]), Trajectory.from_parquet(tiny["reference"])
-    monkeypatch.setattr(lmpc, "osqp_solve", _solve_failing(every=3))
+    monkeypatch.setattr(qp_backends, "osqp_solve", _solve_failing(every=3))
     default = run_closed_loop(make_plant("nigel"), KoopmanLMPC(model), reference)
     assert default.fallback.sum() == 40 and default.failure() is None and MOSTLY == 0.5
     strict = run_closed_loop(make_plant("nigel"), KoopmanLMPC(model), reference, max_fallback_share=0.25)
@@ -180,9 +180,9 @@ def test_the_fallback_share_is_a_setting_of_the_loop_and_of_track(
     with pytest.raises(ConfigError, match="max_fallback_share"):
         run_closed_loop(make_plant("nigel"), KoopmanLMPC(model), reference, max_fallback_share=1.5)
 
-    monkeypatch.setattr(lmpc, "osqp_solve", _solve_failing(every=3))
+    monkeypatch.setattr(qp_backends, "osqp_solve", _solve_failing(every=3))
     assert _cli(_track(tiny, tmp_path / "a"))[0] == 0
-    monkeypatch.setattr(lmpc, "osqp_solve", _solve_failing(every=3))
+    monkeypatch.setattr(qp_backends, "osqp_solve", _solve_failing(every=3))
     status, out, err = _cli(_track(tiny, tmp_path / "b", "--max-fallback-share", "0.25", "--json"))
     assert "40 of 120 steps fell back" in _failed_in_one_line(status, err)
     assert json.loads(out)["max_fallback_share"] == 0.25
