@@ -21,11 +21,12 @@ from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.outputs.layout import PATHS, SIGNALS
 from testbed.outputs.recording import RunRecorder, record_trajectory
 from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.views import read_blueprint
 
 STEPS = 300
 FLUSH_EVERY = 30
 REPO = Path(__file__).resolve().parents[1]
-STATIC = {PATHS.map, PATHS.car_body, PATHS.car_heading, PATHS.track}
+STATIC = {PATHS.map, PATHS.car_body, PATHS.car_heading, PATHS.track, PATHS.description}
 TEMPORAL = {PATHS.car, PATHS.trail, *(getattr(PATHS, name) for name in SIGNALS)}
 
 
@@ -119,37 +120,48 @@ def test_trail_is_one_segment_per_step_joining_up_across_flushes(streamed: Path,
 
 
 def test_plans_of_any_length_read_back_at_their_times_across_flushes(tmp_path: Path) -> None:
-    """Buffered plans (paths of varying length, their first points, solve times) come back exactly, one
-    row per plan at its step's time, with their colours logged once as static data."""
+    """Buffered plans (paths and reference windows of varying length, solve times) come back, one row per plan at
+    its step's time, in the body frame of that step's pose, with their colours logged once as static data."""
     rng = np.random.default_rng(5)
-    plans = [(0.1 * k, rng.normal(size=(3 + k % 4, 2)).astype(np.float32), float(k)) for k in range(25)]
+    plans = [(0.1 * k, rng.normal(size=(3 + k % 4, 2)), float(k), rng.normal(size=(1 + k % 3, 2))) for k in range(25)]
+    poses = rng.normal(size=(len(plans), 3))
     path = tmp_path / "plans.rrd"
     with RunRecorder(path, run_id="plans", reference_xy=figure_eight(), flush_every=7, min_flush_interval_s=0) as r:
-        for t, xy, solve_ms in plans:
-            r.log_step(t, *xy[0], 0.0, 0.2, 0.0, 0.0, 0.5, 0.0)
-            r.log_plan(t, xy, solve_ms)
+        for (t, xy, solve_ms, window), (x, y, theta) in zip(plans, poses, strict=True):
+            r.log_step(t, x, y, theta, 0.2, 0.0, 0.0, 0.5, 0.0)
+            r.log_plan(t, xy, solve_ms, window)
     verify_rrd(path)
     data = columns(path)
     expected_ns = np.rint(np.array([p[0] for p in plans]) * 1e9).astype(np.int64)
+
+    def body(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        d = points - pose[:2]
+        return np.column_stack([c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0]])
+
     times, strips = data[(PATHS.plan, "LineStrips2D:strips")]
     np.testing.assert_array_equal(times, expected_ns)
-    for (_, xy, _), strip in zip(plans, strips, strict=True):
-        np.testing.assert_array_equal(np.array(strip[0], dtype=np.float32), xy)
-    _, first = data[(PATHS.plan_car, "Points2D:positions")]
-    np.testing.assert_array_equal(np.array(first)[:, 0], np.array([p[1][0] for p in plans]))
+    windows_times, windows = data[(PATHS.plan_window, "Points2D:positions")]
+    np.testing.assert_array_equal(windows_times, expected_ns)
+    for (_, xy, _, window), pose, strip, seen in zip(plans, poses, strips, windows, strict=True):
+        np.testing.assert_allclose(np.array(strip[0]), body(xy, pose), atol=1e-5)
+        np.testing.assert_allclose(np.array(seen), body(window, pose), atol=1e-5)
     _, solve_ms = data[(PATHS.solve_ms, "Scalars:scalars")]
     np.testing.assert_array_equal(np.array(solve_ms)[:, 0], [p[2] for p in plans])
     static = {c.entity_path.removeprefix("/") for c in read_chunks(path) if c.is_static}
-    assert {PATHS.plan, PATHS.plan_car} <= static
+    assert {PATHS.plan, PATHS.plan_window, PATHS.plan_car, PATHS.plan_trail} <= static
     with RunRecorder(tmp_path / "bad.rrd", run_id="bad") as bad:
         with pytest.raises(ConfigError, match=r"predicted_xy must have shape \(H \+ 1, 2\)"):
             bad.log_plan(0.0, np.zeros((4, 3)), 1.0)
+        with pytest.raises(ConfigError, match=r"reference_xy must have shape \(m, 2\)"):
+            bad.log_plan(0.0, np.zeros((4, 2)), 1.0, np.zeros(3))
 
 
-def test_the_file_carries_the_blueprint(streamed: Path) -> None:
+def test_the_file_carries_the_provisional_and_the_final_blueprint(streamed: Path) -> None:
     reader = RrdReader(streamed)
     assert [entry.recording_id for entry in reader.recordings()] == ["circle"]
-    assert len(reader.blueprints()) == 1
+    assert len(reader.blueprints()) == 2  # sent at the start (a killed run keeps it) and at close (it wins)
+    assert all(view.time_axis is not None for view in read_blueprint(streamed) if view.kind == "TimeSeries")
 
 
 def test_recording_a_finished_trajectory_equals_streaming_it(run: Trajectory, streamed: Path, tmp_path: Path) -> None:

@@ -45,11 +45,11 @@ previous plan failed."""
 
 
 class PlanSink(MeasurementSink, Protocol):
-    """Receives each step's row, the poses measured and estimated, and the controller's plan
-    (``testbed.outputs.recording.RunRecorder`` is one)."""
+    """Receives each step's row, the measured and estimated poses, the plan (``RunRecorder`` is one)."""
 
-    def log_plan(self, t: float, predicted_xy: np.ndarray, solve_ms: float) -> None:
-        """The plan made at ``t``: its predicted path, shape ``(H + 1, 2)``, m, and the controller's time, ms."""
+    def log_plan(self, t: float, predicted_xy: np.ndarray, solve_ms: float, reference_xy: np.ndarray) -> None:
+        """The plan made at ``t``: its predicted path ``(H + 1, 2)``, m, the controller's time, ms, and the reference
+        window it was given ``(lookahead, 2)``, m (a sink with ``note`` also gets the run's metadata and metrics)."""
         ...
 
 
@@ -317,7 +317,7 @@ def run_closed_loop(
     loop = _Drive(plant, followed(reference), realism, seed, start_offset, controller.horizon, controller.lookahead)
     check_period(controller, plant.control_period)
     result = loop.run(controller.name, controller.describe(), start, decide, recorder)
-    return dataclasses.replace(result, max_fallback_share=float(max_fallback_share))
+    return noted(dataclasses.replace(result, max_fallback_share=float(max_fallback_share)), recorder)
 
 
 REPLAY = "replay"
@@ -345,7 +345,14 @@ def replay_reference(
         return Plan(u=u, inputs=u[None], states=window[:1], status=REPLAY, iterations=0, solve_time_s=0.0)
 
     loop = _Drive(plant, followed(reference), realism, seed, start_offset, horizon=0, lookahead=1)
-    return loop.run(REPLAY, {}, lambda observation, v0: None, decide, recorder)
+    return noted(loop.run(REPLAY, {}, lambda observation, v0: None, decide, recorder), recorder)
+
+
+def noted(result: ClosedLoopResult, recorder: PlanSink | None) -> ClosedLoopResult:
+    """``result``, after handing its metadata and ``metrics`` to ``recorder`` if it takes them (``note``)."""
+    if hasattr(recorder, "note"):
+        recorder.note({**result.trajectory.meta, "metrics": result.metrics()})  # type: ignore[union-attr]
+    return result
 
 
 class _Drive:
@@ -415,7 +422,7 @@ class _Drive:
             status[k], iterations[k], times[k] = plan.status, plan.iterations, plan.solve_time_s
             fallback[k] = plan.fallback
             if recorder is not None and self.horizon:
-                recorder.log_plan(t, plan.states[:, :2], plan.solve_time_s * 1e3)
+                recorder.log_plan(t, plan.states[:, :2], plan.solve_time_s * 1e3, window[:, :2])
             observation = following
             k += 1
         meta = {

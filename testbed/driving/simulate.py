@@ -252,4 +252,6 @@ def simulate(
         **extra,
         **(meta or {}),
     }
+    if hasattr(sink, "note"):  # e.g. a recorder's description of the run
+        sink.note(info)  # type: ignore[union-attr]
     return logger.trajectory(info)

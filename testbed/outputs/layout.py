@@ -1,4 +1,4 @@
-"""What a run recording holds and how the viewer lays it out: entity paths, styles and the blueprint.
+"""What a run recording holds and how the viewer lays it out: entity paths, styles, the blueprint, the description.
 
 Every entity path is in ``Paths`` (``PATHS``). Time is the ``sim_time`` timeline: simulated seconds since
 reset, a duration. Row k of an entity is its value at t_k, as in ``Trajectory``: the state at t_k and the
@@ -10,11 +10,22 @@ car's body and heading arrow are static geometry in the car frame, placed by one
 step; the viewer resolves transforms at the cursor, not over the view's time range (rerun issue #723),
 so the car shows only its current pose. Rerun's 2-D views draw y downwards (issue #1387); a static
 y-flip on ``map`` makes the world's y axis point up, so counter-clockwise stays counter-clockwise.
+
+A closed loop's follow view shows ``plan`` at the cursor: the car's neighbourhood in its body frame (rear axle
+at the origin, x forward drawn to the right, y left drawn up), ``follow_half_width`` each way. Each step
+logs, in that frame, the predicted path, the reference window the controller was given, the last
+``TRAIL_STEPS`` steps of the path driven and, under realism, the measured and estimated positions.
+
+The signal plots span the whole run (t = 0 to its last step) with y ranges no narrower than each signal's
+floor (``testbed.outputs.views.series_view``). ``blueprint`` without ``t_end_s`` is the provisional layout
+a recording starts with (what a killed run's partial file keeps); ``RunRecorder.close`` sends the final one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -22,6 +33,7 @@ import rerun.blueprint as rrb
 
 from testbed.car import vehicle
 from testbed.outputs.rrd_files import TIMELINE
+from testbed.outputs.views import DESCRIPTION_PATH, description_view, follow_view, series_view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,10 +50,15 @@ class Paths:
         reference: a closed loop's reference path, a static ``LineStrips2D`` on the map.
         measured: under realism, the pose the sensors delivered at each step (``Points2D``; the car is the truth).
         estimate: under realism with an estimator, its pose at each step (``Points2D``).
-        plan_root: the plan view's frame (the same y-flip as ``map``); it shows the latest step only.
-        plan: the controller's predicted path at each step, a ``LineStrips2D`` per step.
-        plan_reference: the reference path again, static, in the plan view.
-        plan_car: the car's position at each step, in the plan view.
+        plan_root: the follow view's frame: the car's body frame at each step (a static y-flip, as ``map``).
+        plan: the controller's predicted path at each step, a ``LineStrips2D`` per step, body frame.
+        plan_window: the reference points the controller was given at each step (``Points2D``), body frame.
+        plan_trail: the last ``TRAIL_STEPS`` steps of the path driven at each step, a ``LineStrips2D``, body frame.
+        plan_car: the car's footprint, static ``Boxes2D``, body frame.
+        plan_axle: the rear axle (the body frame's origin), a static ``LineStrips2D`` along body y.
+        plan_measured: under realism, the measured position at each step (``Points2D``), body frame.
+        plan_estimate: under realism with an estimator, the estimated position at each step, body frame.
+        description: what the recording shows and how the run was made, a static markdown ``TextDocument``.
         signals: the root of the time series (``Scalars``, one row per step).
         v: forward speed, m/s.
         omega: yaw rate, rad/s.
@@ -62,8 +79,13 @@ class Paths:
     estimate: str = "map/estimate"
     plan_root: str = "plan"
     plan: str = "plan/predicted"
-    plan_reference: str = "plan/reference"
+    plan_window: str = "plan/window"
+    plan_trail: str = "plan/trail"
     plan_car: str = "plan/car"
+    plan_axle: str = "plan/axle"
+    plan_measured: str = "plan/measured"
+    plan_estimate: str = "plan/estimate"
+    description: str = DESCRIPTION_PATH
     signals: str = "signals"
     v: str = "signals/v"
     omega: str = "signals/omega"
@@ -79,6 +101,26 @@ PATHS = Paths()
 SIGNALS = ("v", "omega", "delta", "delta_cmd", "tau")
 """The signals logged per step: ``Paths`` attributes, and columns of ``testbed.data.trajectory.COLUMNS``."""
 
+FLOORS = {"v": 0.05, "omega": 0.05, "delta": 0.05, "delta_cmd": 0.05, "tau": 0.1, "solve_ms": 1.0}
+"""The least y span of each signal's plot, in its unit (m/s, rad/s, rad, rad, -, ms)."""
+
+PLOTS = (  # title, signals; the y range spans all of them
+    ("speed v [m/s]", ("v",)),
+    ("yaw rate omega [rad/s]", ("omega",)),
+    ("steering delta, delta_cmd [rad]", ("delta", "delta_cmd")),
+    ("throttle tau [-]", ("tau",)),
+)
+"""The time-series views of every recording; a closed loop adds ``SOLVE_PLOT``."""
+SOLVE_PLOT = ("controller time [ms]", ("solve_ms",))
+
+FOLLOW_HALF_WIDTH_M = (0.25, 0.6)
+"""The least and the most half width of the follow view, m: 1.5 times the typical reach of the plan and the
+reference window plus 5 cm (``follow_half_width``); the car is 0.22 m long, a plan at 0.2 m/s ~0.13 m."""
+TRAIL_STEPS = 60
+"""How much of the path driven the follow view shows behind the car, in steps (2 s at 30 Hz)."""
+TRAIL_POINTS = 21
+"""Points of the follow view's trail (``TRAIL_STEPS`` back to now, evenly spaced)."""
+
 _SERIES_STYLE = (  # signal, legend, colour
     ("v", "v [m/s]", (31, 119, 180)),
     ("omega", "omega [rad/s]", (44, 160, 44)),
@@ -87,63 +129,180 @@ _SERIES_STYLE = (  # signal, legend, colour
     ("tau", "tau [-]", (148, 103, 189)),
 )
 _CAR_COLOR = (31, 119, 180)
+_FOLLOW_CAR_COLOR = (130, 170, 215)
 _TRAIL_COLOR = (255, 127, 14)
 _TRACK_COLOR = (150, 150, 150)
 _PLAN_COLOR = (214, 39, 40)
-_MEASURED_COLOR = (127, 127, 127)
+_WINDOW_COLOR = (110, 110, 110)
+_MEASURED_COLOR = (190, 40, 160)
 _ESTIMATE_COLOR = (44, 160, 44)
+_SCORES = (  # a closed loop's metrics (ClosedLoopResult.metrics) in its description
+    ("x_mse", "x-MSE {:.2e} m²"),
+    ("y_mse", "y-MSE {:.2e} m²"),
+    ("theta_mse", "theta-MSE {:.2e} rad²"),
+    ("max_pos_error_m", "max position error {:.3f} m"),
+    ("failures", "{} fallbacks"),
+    ("solve_median", "median step time {:.2f} ms"),
+)
 _OVERHANG_M = 0.04
 """Body length beyond each axle, m (drawing only)."""
 
 
-def blueprint(*, closed_loop: bool = False) -> rrb.Blueprint:
-    """The viewer layout: the map (car, trail, track) beside speed, yaw rate, steering and throttle;
-    for a closed loop also the plan view (reference, the latest predicted plan) and the solve time."""
+def follow_half_width(reach_m: np.ndarray) -> float:
+    """The follow view's half width, m, for plans and reference windows that reach ``reach_m`` (m, one per step,
+    the farthest point from the car): 1.5 times their median plus 5 cm, within ``FOLLOW_HALF_WIDTH_M``."""
+    reach = np.asarray(reach_m, dtype=float)
+    reach = reach[np.isfinite(reach)]
+    typical = float(np.median(reach)) if reach.size else 0.0
+    return float(np.clip(1.5 * typical + 0.05, *FOLLOW_HALF_WIDTH_M))
+
+
+def body_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """World points, shape ``(m, 2)``, m, in the body frame of ``poses`` (x, y, theta), shape ``(m, 3)``: x forward,
+    y left, float32."""
+    dx, dy = points[:, 0] - poses[:, 0], points[:, 1] - poses[:, 1]
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return np.column_stack([c * dx + s * dy, c * dy - s * dx]).astype(np.float32)
+
+
+def map_bounds(ranges: Mapping[str, tuple[float, float]]) -> rrb.VisualBounds2D | None:
+    """The map view's bounds: everything drawn ("x" and "y" of ``ranges``: the path, the track, the reference)
+    with a margin of a car length and 5 %, in the view's coordinates (the map's y-flip); None without them."""
+    if "x" not in ranges or "y" not in ranges:
+        return None
+    (x0, x1), (y0, y1) = ranges["x"], ranges["y"]
+    margin = vehicle.WHEELBASE_M + 2.0 * _OVERHANG_M + 0.05 * max(x1 - x0, y1 - y0)
+    return rrb.VisualBounds2D(x_range=(x0 - margin, x1 + margin), y_range=(-y1 - margin, -y0 + margin))
+
+
+def blueprint(
+    *,
+    closed_loop: bool = False,
+    t_end_s: float | None = None,
+    ranges: Mapping[str, tuple[float, float]] | None = None,
+    follow_half_width_m: float = FOLLOW_HALF_WIDTH_M[1],
+) -> rrb.Blueprint:
+    """The viewer layout: the map (car, trail, track) and the description beside speed, yaw rate, steering and
+    throttle; for a closed loop also the follow view (module docstring) and the controller's time.
+
+    Args:
+        closed_loop: add the follow view and the controller-time plot.
+        t_end_s: the run's last time, s: the plots span [0, t_end_s]; None (the provisional layout while the
+            run proceeds) leaves the plots to the viewer's defaults.
+        ranges: each signal's (min, max) over the run (``SIGNALS`` and ``solve_ms``; missing ones use the floor),
+            and the map's extent, "x" and "y" (``map_bounds``).
+        follow_half_width_m: the follow view's half width, m (``follow_half_width``).
+    """
     up_to_cursor = rrb.VisibleTimeRange(
         TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
     )
-    map_view = rrb.Spatial2DView(name="map", origin="/", contents=f"/{PATHS.map}/**", time_ranges=up_to_cursor)
+    ranges = ranges or {}
+    map_view = rrb.Spatial2DView(
+        name="map", origin="/", contents=f"/{PATHS.map}/**", time_ranges=up_to_cursor, visual_bounds=map_bounds(ranges)
+    )
+    plots = [*PLOTS, SOLVE_PLOT] if closed_loop else list(PLOTS)
 
-    def series(name: str, *signals: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=name, origin=f"/{PATHS.signals}", contents=[f"/{s}" for s in signals])
+    def series(title: str, names: tuple[str, ...]) -> rrb.TimeSeriesView:
+        contents = [f"/{getattr(PATHS, name)}" for name in names]
+        if t_end_s is None:
+            return rrb.TimeSeriesView(name=title, origin=f"/{PATHS.signals}", contents=contents)
+        spans = [ranges[name] for name in names if name in ranges]
+        span = (min(s[0] for s in spans), max(s[1] for s in spans)) if spans else None
+        floor = max(FLOORS[name] for name in names)
+        return series_view(title, f"/{PATHS.signals}", contents, t_end_s=t_end_s, data_range=span, floor=floor)
 
-    views = [
-        series("speed v [m/s]", PATHS.v),
-        series("yaw rate omega [rad/s]", PATHS.omega),
-        series("steering delta, delta_cmd [rad]", PATHS.delta, PATHS.delta_cmd),
-        series("throttle tau [-]", PATHS.tau),
-    ]
-    left: rrb.Container | rrb.View = map_view
+    signals = rrb.Vertical(*(series(title, names) for title, names in plots))
     if closed_loop:
-        views.append(series("controller time [ms]", PATHS.solve_ms))
-        plan_view = rrb.Spatial2DView(name="plan (latest step)", origin="/", contents=f"/{PATHS.plan_root}/**")
-        left = rrb.Vertical(map_view, plan_view)
-    plots = rrb.Vertical(*views)
-    return rrb.Blueprint(rrb.Horizontal(left, plots, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE))
+        follow = follow_view(
+            "follow: around the car, body frame",
+            "/",
+            f"/{PATHS.plan_root}/**",
+            half_width_m=follow_half_width_m,
+        )
+        below = rrb.Horizontal(follow, description_view(), column_shares=[3, 2])
+        column = rrb.Vertical(map_view, below, row_shares=[1, 1])
+    else:
+        column = rrb.Vertical(map_view, description_view(), row_shares=[4, 1])
+    return rrb.Blueprint(rrb.Horizontal(column, signals, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE))
 
 
-def log_measurement_style(stream: rr.RecordingStream) -> None:
-    """The colours and radii of the measured and estimated poses (static)."""
-    stream.log(PATHS.measured, rr.Points2D.from_fields(colors=[_MEASURED_COLOR], radii=0.004), static=True)
-    stream.log(PATHS.estimate, rr.Points2D.from_fields(colors=[_ESTIMATE_COLOR], radii=0.004), static=True)
+def describe_run(
+    run_id: str, facts: Mapping[str, Any], *, steps: int, t_end_s: float, closed_loop: bool, stopped: bool
+) -> str:
+    """The recording's description (markdown, one paragraph of panels after one of the run): what each panel
+    shows, and the run's id, maneuver or controller and reference, plant, vehicle, realism profile and scores
+    where ``facts`` (a run's metadata, plus ``metrics`` for a closed loop) has them."""
+    realism = facts.get("realism") if isinstance(facts.get("realism"), Mapping) else None
+    profile = (realism or {}).get("profile", {}).get("name", "?") if realism else "ideal"
+    car = facts.get("vehicle")
+    run = [f"**{run_id}**:"]
+    if "campaign" in facts:
+        run.append(f"campaign `{facts['campaign']}`,")
+    if "controller" in facts:
+        run.append(f"controller `{facts['controller']}` tracking reference `{facts.get('reference', '?')}`")
+        run.append(f"(maneuver {facts.get('maneuver', 'unknown')}),")
+    elif "maneuver" in facts:
+        params = _pairs(facts.get("params"))
+        run.append(f"maneuver `{facts['maneuver']}`" + (f" ({params})," if params else ","))
+    variant = _pairs(facts.get("variant"))
+    run.append(f"plant `{facts.get('plant', 'unknown')}`" + (f" ({variant})," if variant else ","))
+    run.append(f"vehicle {car.get('name', '?') if isinstance(car, Mapping) else vehicle.NIGEL.name},")
+    run.append(f"realism `{profile}`" + (f" (seed {realism.get('seed')})," if realism else ","))
+    run.append(f"{steps} steps over {t_end_s:.2f} s" + (" (stopped early by an error)." if stopped else "."))
+    metrics = facts.get("metrics")
+    if isinstance(metrics, Mapping):
+        numbers = {**metrics, **{f"solve_{k}": v for k, v in (metrics.get("solve_ms") or {}).items()}}
+        scores = [
+            template.format(numbers[key])
+            for key, template in _SCORES
+            if isinstance(numbers.get(key), int | float) and not isinstance(numbers.get(key), bool)
+        ]
+        if scores:
+            run.append("Scores (true state): " + ", ".join(scores) + ".")
+        if metrics.get("failed"):
+            run.append(f"Failed: {metrics.get('failure')}.")
+    panels = [
+        "**map**: the car (blue; arrow: heading) at the time cursor, the path driven up to it (orange)"
+        + (", the reference (grey)" if closed_loop else ", the track (grey) if any")
+        + (", the measured (magenta) and estimated (green) positions" if realism else "")
+    ]
+    if closed_loop:
+        panels.append(
+            "**follow**: around the car in its body frame (forward to the right, left up): the predicted path "
+            f"(red), the reference window the controller saw (grey dots), the last {TRAIL_STEPS} steps driven "
+            "(orange)" + (", measured and estimated positions" if realism else "")
+        )
+    panels.append(
+        "**plots**: speed, yaw rate, steering angle and command, throttle"
+        + (", controller time" if closed_loop else "")
+        + " over the whole run"
+    )
+    return " ".join(run) + "\n\n" + "; ".join(panels) + "."
+
+
+def log_measurement_style(stream: rr.RecordingStream, *, follow: bool = False) -> None:
+    """The colours and radii of the measured and estimated poses (static), on the map and, with ``follow``, in
+    the follow view."""
+    pairs = [(PATHS.measured, PATHS.estimate), (PATHS.plan_measured, PATHS.plan_estimate)]
+    for measured, estimate in pairs[: 2 if follow else 1]:
+        style = {"radii": 0.004, "draw_order": 45.0}
+        stream.log(measured, rr.Points2D.from_fields(colors=[_MEASURED_COLOR], **style), static=True)
+        stream.log(estimate, rr.Points2D.from_fields(colors=[_ESTIMATE_COLOR], **style), static=True)
 
 
 def log_plan_style(stream: rr.RecordingStream) -> None:
-    """The colours and radii of the predicted plans and the car's position in the plan view (static)."""
-    stream.log(PATHS.plan, rr.LineStrips2D.from_fields(colors=[_PLAN_COLOR], radii=0.004), static=True)
-    stream.log(PATHS.plan_car, rr.Points2D.from_fields(colors=[_CAR_COLOR], radii=0.01), static=True)
+    """The colours and radii of the predicted plans and of the reference windows in the follow view (static)."""
+    plan = rr.LineStrips2D.from_fields(colors=[_PLAN_COLOR], radii=0.0025, draw_order=40.0)
+    stream.log(PATHS.plan, plan, static=True)
+    window = rr.Points2D.from_fields(colors=[_WINDOW_COLOR], radii=0.006, draw_order=30.0)
+    stream.log(PATHS.plan_window, window, static=True)
 
 
 def log_static(stream: rr.RecordingStream, track: np.ndarray | None) -> None:
     """The y-flip on the map, the car's geometry, the trail's and the series' styles, and the track."""
     stream.log(PATHS.map, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True, strict=True)
+    stream.log(PATHS.car_body, _footprint(_CAR_COLOR), static=True, strict=True)
     length = vehicle.WHEELBASE_M + 2.0 * _OVERHANG_M
-    body = rr.Boxes2D(
-        centers=[[0.5 * vehicle.WHEELBASE_M, 0.0]],
-        half_sizes=[[0.5 * length, 0.5 * vehicle.TRACK_M + 0.01]],
-        colors=[_CAR_COLOR],
-    )
-    stream.log(PATHS.car_body, body, static=True, strict=True)
     heading = rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[length, 0.0]], colors=[_CAR_COLOR], radii=0.005)
     stream.log(PATHS.car_heading, heading, static=True, strict=True)
     stream.log(PATHS.trail, rr.LineStrips2D.from_fields(colors=[_TRAIL_COLOR], radii=0.004), static=True, strict=True)
@@ -154,9 +313,31 @@ def log_static(stream: rr.RecordingStream, track: np.ndarray | None) -> None:
 
 
 def log_reference(stream: rr.RecordingStream, reference: np.ndarray) -> None:
-    """A closed loop's reference path on the map and in the plan view (with the plan view's y-flip)."""
+    """A closed loop's reference path on the map, the follow view's frame (its y-flip, the car's geometry, the
+    trail's style) and the controller time's style."""
     stream.log(PATHS.plan_root, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True, strict=True)
     line = rr.LineStrips2D([reference], colors=[_TRACK_COLOR], radii=0.003)
     stream.log(PATHS.reference, line, static=True, strict=True)
-    stream.log(PATHS.plan_reference, line, static=True, strict=True)
+    stream.log(PATHS.plan_car, _footprint(_FOLLOW_CAR_COLOR, radii=0.0015, draw_order=10.0), static=True, strict=True)
+    axle = rr.LineStrips2D([[[0.0, -0.5 * vehicle.TRACK_M], [0.0, 0.5 * vehicle.TRACK_M]]], colors=[_FOLLOW_CAR_COLOR])
+    stream.log(PATHS.plan_axle, axle, static=True, strict=True)
+    trail = rr.LineStrips2D.from_fields(colors=[_TRAIL_COLOR], radii=0.003, draw_order=20.0)
+    stream.log(PATHS.plan_trail, trail, static=True, strict=True)
     stream.log(PATHS.solve_ms, rr.SeriesLines(names="controller [ms]", colors=[_PLAN_COLOR]), static=True, strict=True)
+
+
+def _pairs(values: Any) -> str:
+    """``"k1 v1, k2 v2"`` of a mapping ("" for anything else)."""
+    return ", ".join(f"{k} {v}" for k, v in values.items()) if isinstance(values, Mapping) else ""
+
+
+def _footprint(color: tuple[int, ...], *, radii: float | None = None, draw_order: float | None = None) -> rr.Boxes2D:
+    """The car's footprint in its frame (rear axle at the origin, x forward), an outline of ``color``."""
+    length = vehicle.WHEELBASE_M + 2.0 * _OVERHANG_M
+    return rr.Boxes2D(
+        centers=[[0.5 * vehicle.WHEELBASE_M, 0.0]],
+        half_sizes=[[0.5 * length, 0.5 * vehicle.TRACK_M + 0.01]],
+        colors=[color],
+        radii=radii,
+        draw_order=draw_order,
+    )

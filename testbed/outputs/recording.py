@@ -3,41 +3,53 @@
 ``RunRecorder`` owns one Rerun recording stream that saves to an ``.rrd`` file. It buffers control
 steps and writes them out as columns, one chunk per entity, every ``flush_every`` steps but at most
 once per ``min_flush_interval_s`` of wall-clock time; a run killed part-way thus leaves a readable
-file (without footer) holding all but its last unwritten steps. ``close`` writes the rest and the
-footer. ``recording`` writes a run's file under a partial name and renames it into place when the run
-completes; ``record_trajectory`` records a finished ``Trajectory`` with the same entity paths and rows.
-What a recording holds and how it is laid out is in ``testbed.outputs.layout``; reading files back is
-``testbed.outputs.rrd_files``.
+file (without footer) holding all but its last unwritten steps, laid out by the provisional blueprint.
+``close`` writes the rest, the description (``note`` adds the run's facts to it), the final blueprint
+(plots spanning the whole run, y ranges from the data) and the footer. ``recording`` writes a run's
+file under a partial name and renames it into place when the run completes; ``record_trajectory``
+records a finished ``Trajectory`` with the same entity paths and rows. What a recording holds and how
+it is laid out is in ``testbed.outputs.layout``; reading files back is ``testbed.outputs.rrd_files``
+(the data) and ``testbed.outputs.views.read_blueprint`` (the layout).
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import ConfigError
+from testbed.outputs.columns import ComponentColumns, time_column
 from testbed.outputs.layout import (
     PATHS,
     SIGNALS,
+    TRAIL_POINTS,
+    TRAIL_STEPS,
     blueprint,
+    body_frame,
+    describe_run,
+    follow_half_width,
     log_measurement_style,
     log_plan_style,
     log_reference,
     log_static,
 )
-from testbed.outputs.rrd_files import TIMELINE
+from testbed.outputs.views import data_range, log_description
 
 PARTIAL_SUFFIX = ".partial.rrd"
 """A recording is written as ``<stem>.partial.rrd`` until its run completes (``recording``)."""
+
+_UNFINISHED = (
+    "**{run_id}**: a run that has not ended, or was killed: its description, its final layout (the plots over the "
+    "whole run) and its last buffered steps are written when it ends."
+)
 
 
 class RunRecorder:
@@ -60,11 +72,13 @@ class RunRecorder:
         min_flush_interval_s: least wall-clock time between two such writes, s (>= 0); 0 writes every
             ``flush_every`` steps exactly.
         application_id: the Rerun application id (the viewer keeps one layout per application).
+        reference_xy: a closed loop's reference path, shape ``(m, 2)``, ``[m, m]``, world frame; or None. With
+            it the recording has the follow view and the controller-time plot.
 
     Raises:
         ConfigError: a path not ending in ``.rrd`` or not writable, an empty run id, ``flush_every``
-            < 1, a negative ``min_flush_interval_s``, or ``track_xy`` not finite of shape ``(m, 2)``,
-            m >= 2.
+            < 1, a negative ``min_flush_interval_s``, or ``track_xy`` (``reference_xy``) not finite of shape
+            ``(m, 2)``, m >= 2.
     """
 
     def __init__(
@@ -90,25 +104,33 @@ class RunRecorder:
         self.run_id = run_id
         self.flush_every = flush_every
         self.min_flush_interval_s = float(min_flush_interval_s)
+        self._follow = reference is not None
         self._rows: list[tuple[float, ...]] = []
-        self._plans: list[tuple[float, np.ndarray, float]] = []
+        self._last_row: tuple[float, ...] = (0.0,) * len(COLUMNS)
+        self._plans: list[tuple[float, np.ndarray, float, np.ndarray | None, tuple[float, ...]]] = []
         self._plans_styled = False
-        self._measured: list[tuple[float, np.ndarray, np.ndarray | None]] = []
+        self._measured: list[tuple[float, np.ndarray, np.ndarray | None, tuple[float, ...]]] = []
         self._measured_styled = False
         self._last_xy: np.ndarray | None = None
+        self._recent = np.empty((0, 2))  # the last TRAIL_STEPS positions sent (the follow view's trail)
+        self._ranges: dict[str, tuple[float, float]] = {}
+        for drawn in (line for line in (track, reference) if line is not None):  # the map's extent: "x", "y"
+            self._extend_range("x", drawn[:, 0]), self._extend_range("y", drawn[:, 1])
+        self._t_end = 0.0
+        self._facts: dict[str, Any] = {}
+        self._reach: list[np.ndarray] = []  # how far each plan and window reach from the car, m
         self._steps = 0
         self._closed = False
-        self._columns = _ComponentColumns.create()
+        self._columns = ComponentColumns.create()
         self._stream = rr.RecordingStream(application_id, recording_id=run_id)
         try:
             self._stream.save(self.path)
-            self._stream.send_blueprint(
-                blueprint(closed_loop=reference is not None), make_active=True, make_default=True
-            )
+            self._stream.send_blueprint(blueprint(closed_loop=self._follow), make_active=True, make_default=True)
             self._stream.send_recording_name(run_id)
             log_static(self._stream, track)
             if reference is not None:
                 log_reference(self._stream, reference)
+            log_description(self._stream, _UNFINISHED.format(run_id=run_id))  # replaced at close
             self._stream.flush(timeout_sec=0.0)
         except BaseException:
             self._stream.disconnect()
@@ -145,7 +167,8 @@ class RunRecorder:
         """
         if self._closed:
             raise ConfigError(f"RunRecorder {self.run_id}: log_step after close")
-        self._rows.append((t, x, y, theta, v, omega, delta, tau, delta_cmd))
+        self._last_row = row = (t, x, y, theta, v, omega, delta, tau, delta_cmd)
+        self._rows.append(row)
         self._steps += 1
         if len(self._rows) >= self.flush_every:
             now = time.monotonic()
@@ -154,29 +177,45 @@ class RunRecorder:
                 self._send_buffer()
                 self._stream.flush(timeout_sec=0.0)  # start writing; do not wait for the disk
 
-    def log_plan(self, t: float, predicted_xy: np.ndarray, solve_ms: float) -> None:
-        """Buffer a controller step at ``t``: its predicted path (shape ``(H + 1, 2)``, m, world frame) and
-        its time, ms. Sent with the buffered steps, one chunk per entity per write."""
+    def log_plan(
+        self, t: float, predicted_xy: np.ndarray, solve_ms: float, reference_xy: np.ndarray | None = None
+    ) -> None:
+        """Buffer a controller step at ``t`` (after ``log_step`` of that step, whose pose is the follow view's
+        frame): its predicted path, shape ``(H + 1, 2)``, m, world frame, its time, ms, and the reference
+        window it was given, shape ``(m, 2)``, m, world frame (or None). Sent with the buffered steps, one
+        chunk per entity per write, in the car's body frame."""
         if self._closed:
             raise ConfigError(f"RunRecorder {self.run_id}: log_plan after close")
-        xy = np.asarray(predicted_xy, dtype=np.float32)
+        xy = np.asarray(predicted_xy, dtype=float)
         if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 1:
             raise ConfigError(f"RunRecorder.log_plan: predicted_xy must have shape (H + 1, 2), got {xy.shape}")
+        window = None if reference_xy is None else np.asarray(reference_xy, dtype=float)
+        if window is not None and (window.ndim != 2 or window.shape[1] != 2):
+            raise ConfigError(f"RunRecorder.log_plan: reference_xy must have shape (m, 2), got {window.shape}")
         if not self._plans_styled:  # colours and radii once, static; the paths themselves over time
             self._plans_styled = True
             log_plan_style(self._stream)
-        self._plans.append((float(t), xy, float(solve_ms)))
+        self._plans.append((float(t), xy, float(solve_ms), window, self._last_row[1:4]))
 
     def log_measurement(self, t: float, measured: np.ndarray, estimate: np.ndarray | None) -> None:
-        """Buffer, at ``t``, the pose the sensors delivered (x, y, theta), shape ``(3,)``, and the estimator's (or
-        None); sent with the buffered steps (``map/measured``, ``map/estimate``)."""
+        """Buffer, at ``t`` (after ``log_step`` of that step), the pose the sensors delivered (x, y, theta), shape
+        ``(3,)``, and the estimator's (or None); sent with the buffered steps (``map/measured``, ``map/estimate``
+        and, for a closed loop, their positions in the car's body frame)."""
         if self._closed:
             raise ConfigError(f"RunRecorder {self.run_id}: log_measurement after close")
         if not self._measured_styled:
             self._measured_styled = True
-            log_measurement_style(self._stream)
-        pose = np.asarray(measured, dtype=np.float32)[:2]
-        self._measured.append((float(t), pose, None if estimate is None else np.asarray(estimate, np.float32)[:2]))
+            log_measurement_style(self._stream, follow=self._follow)
+        pose = np.asarray(measured, dtype=float)[:2]
+        estimated = None if estimate is None else np.asarray(estimate, dtype=float)[:2]
+        self._measured.append((float(t), pose, estimated, self._last_row[1:4]))
+
+    def note(self, facts: Mapping[str, Any]) -> None:
+        """Add facts of the run to its description (written at ``close``): a run's metadata (``run_id``,
+        ``campaign``, ``maneuver``, ``params``, ``controller``, ``reference``, ``plant``, ``vehicle``,
+        ``realism``) and, for a closed loop, ``metrics`` (``ClosedLoopResult.metrics``); other keys are kept
+        but not shown."""
+        self._facts.update(facts)
 
     def log_rows(self, rows: np.ndarray) -> None:
         """Log many steps at once (after any buffered ones) and flush them.
@@ -195,18 +234,14 @@ class RunRecorder:
         self._send_buffer()
         self._send(rows)
         self._steps += len(rows)
+        if len(rows):
+            self._last_row = tuple(rows[-1])
         self._stream.flush(timeout_sec=0.0)
 
     def close(self) -> None:
-        """Send the buffered steps, write the file's footer and close it. Closing twice does nothing."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._send_buffer()
-            self._stream.flush()
-        finally:
-            self._stream.disconnect()
+        """Send the buffered steps, the description and the final blueprint, write the file's footer and close
+        it. Closing twice does nothing."""
+        self._finish(stopped=False)
 
     def __enter__(self) -> RunRecorder:
         return self
@@ -214,7 +249,35 @@ class RunRecorder:
     def __exit__(
         self, kind: type[BaseException] | None, error: BaseException | None, traceback: TracebackType | None
     ) -> None:
-        self.close()
+        self._finish(stopped=kind is not None)
+
+    def _finish(self, *, stopped: bool) -> None:
+        """``close``; ``stopped``: the run ended by an exception (the description says so)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._send_buffer()
+            text = describe_run(
+                self.run_id,
+                self._facts,
+                steps=self._steps,
+                t_end_s=self._t_end,
+                closed_loop=self._follow,
+                stopped=stopped,
+            )
+            log_description(self._stream, text)
+            reach = np.concatenate(self._reach) if self._reach else np.empty(0)
+            final = blueprint(
+                closed_loop=self._follow,
+                t_end_s=self._t_end,
+                ranges=self._ranges,
+                follow_half_width_m=follow_half_width(reach),
+            )
+            self._stream.send_blueprint(final, make_active=True, make_default=True)
+            self._stream.flush()
+        finally:
+            self._stream.disconnect()
 
     def _send_buffer(self) -> None:
         if self._rows:
@@ -228,38 +291,64 @@ class RunRecorder:
             measured, self._measured = self._measured, []
             self._send_measured(measured)
 
-    def _send_measured(self, measured: list[tuple[float, np.ndarray, np.ndarray | None]]) -> None:
-        """Send buffered measured (and estimated) positions as one chunk per entity."""
-        nanos = np.rint(np.array([m[0] for m in measured]) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-        times = [rr.TimeColumn(TIMELINE, duration=nanos)]
+    def _extend_range(self, name: str, values: np.ndarray) -> None:
+        """Widen signal ``name``'s (min, max) over the run by ``values`` (non-finite ones ignored)."""
+        found = data_range(values)
+        if found is not None:
+            low, high = self._ranges.get(name, found)
+            self._ranges[name] = (min(low, found[0]), max(high, found[1]))
+
+    def _send_measured(self, measured: list[tuple[float, np.ndarray, np.ndarray | None, tuple[float, ...]]]) -> None:
+        """Send buffered measured (and estimated) positions as one chunk per entity, on the map and (for a closed
+        loop) in the car's body frame."""
+        times = time_column(np.array([m[0] for m in measured]))
         offsets = np.arange(len(measured) + 1, dtype=np.int32)
         send, build = self._stream.send_columns, self._columns
-        send(PATHS.measured, times, build.points(np.array([m[1] for m in measured]), offsets), strict=True)
-        if all(m[2] is not None for m in measured):
-            send(PATHS.estimate, times, build.points(np.array([m[2] for m in measured]), offsets), strict=True)
+        poses = np.array([m[3] for m in measured])
+        for column, on_map, in_car in (
+            (1, PATHS.measured, PATHS.plan_measured),
+            (2, PATHS.estimate, PATHS.plan_estimate),
+        ):
+            if not all(m[column] is not None for m in measured):
+                continue
+            points = np.array([m[column] for m in measured])
+            send(on_map, times, build.points(points.astype(np.float32), offsets), strict=True)
+            if self._follow:
+                send(in_car, times, build.points(body_frame(points, poses), offsets), strict=True)
 
-    def _send_plans(self, plans: list[tuple[float, np.ndarray, float]]) -> None:
-        """Send buffered plans as one chunk per entity: the predicted paths, their first points, the times."""
+    def _send_plans(self, plans: list[tuple[float, np.ndarray, float, np.ndarray | None, tuple[float, ...]]]) -> None:
+        """Send buffered plans as one chunk per entity: the predicted paths and the reference windows in the car's
+        body frame, the controller's times."""
         n = len(plans)
-        nanos = np.rint(np.array([p[0] for p in plans]) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-        times = [rr.TimeColumn(TIMELINE, duration=nanos)]
+        times = time_column(np.array([p[0] for p in plans]))
         offsets = np.arange(n + 1, dtype=np.int32)
         build, send = self._columns, self._stream.send_columns
-        paths = [p[1] for p in plans]
-        lengths = np.concatenate([[0], np.cumsum([len(xy) for xy in paths])]).astype(np.int32)
-        send(PATHS.plan, times, build.strips(np.concatenate(paths), lengths, offsets), strict=True)
-        send(PATHS.plan_car, times, build.points(np.array([xy[0] for xy in paths]), offsets), strict=True)
+        poses = np.array([p[4] for p in plans])
+        counts = np.array([len(p[1]) for p in plans])
+        body = body_frame(np.concatenate([p[1] for p in plans]), np.repeat(poses, counts, axis=0))
+        lengths = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        send(PATHS.plan, times, build.strips(body, lengths, offsets), strict=True)
+        reach = np.maximum.reduceat(np.abs(body).max(axis=1), lengths[:-1])  # each plan's farthest point, m
+        windows = [np.empty((0, 2)) if p[3] is None else p[3] for p in plans]
+        counts = np.array([len(w) for w in windows])
+        if counts.any():
+            body = body_frame(np.concatenate(windows), np.repeat(poses, counts, axis=0))
+            starts = np.concatenate([[0], np.cumsum(counts)])
+            send(PATHS.plan_window, times, build.points(body, starts), strict=True)
+            if counts.all():
+                reach = np.maximum(reach, np.maximum.reduceat(np.abs(body).max(axis=1), starts[:-1]))
+        self._reach.append(reach)
         solve_ms = np.array([p[2] for p in plans], dtype=float)
+        self._extend_range("solve_ms", solve_ms)
         send(PATHS.solve_ms, times, build.scalars(solve_ms, offsets), strict=True)
 
     def _send(self, rows: np.ndarray) -> None:
-        """Send rows, shape ``(n, 9)``, as one chunk per entity."""
+        """Send rows, shape ``(n, 9)``, as one chunk per entity (and, for a closed loop, the follow view's trail)."""
         n = len(rows)
         if n == 0:
             return
         build = self._columns
-        nanos = np.rint(rows[:, 0] * 1e9).astype(np.int64).astype("timedelta64[ns]")
-        times = [rr.TimeColumn(TIMELINE, duration=nanos)]
+        times = time_column(rows[:, 0])
         offsets = np.arange(n + 1, dtype=np.int32)  # one component instance per row
         pose = np.zeros((n, 7), dtype=np.float32)  # translation (x, y, 0), quaternion (0, 0, sin, cos)
         pose[:, 0:2] = rows[:, 1:3]
@@ -270,77 +359,28 @@ class RunRecorder:
         segments[0, 0] = pose[0, 0:2] if self._last_xy is None else self._last_xy
         segments[1:, 0] = pose[:-1, 0:2]
         self._last_xy = pose[-1, 0:2].copy()
+        self._t_end = max(self._t_end, float(rows[-1, 0]))
         send = self._stream.send_columns
         send(PATHS.car, times, build.pose(pose, offsets), strict=True)
         send(PATHS.trail, times, build.segments(segments, offsets), strict=True)
+        self._extend_range("x", rows[:, 1]), self._extend_range("y", rows[:, 2])
         for name in SIGNALS:
             values = np.ascontiguousarray(rows[:, COLUMNS.index(name)])
+            self._extend_range(name, values)
             send(getattr(PATHS, name), times, build.scalars(values, offsets), strict=True)
+        if self._follow:
+            send(PATHS.plan_trail, times, build.strips(*self._trail(rows), offsets), strict=True)
 
-
-@dataclasses.dataclass(frozen=True)
-class _ComponentColumns:
-    """Builds component columns straight from NumPy arrays, without Rerun's per-archetype conversion.
-
-    The descriptors and Arrow types are read once from Rerun's own archetypes and component batches,
-    so they follow the installed Rerun version.
-    """
-
-    scalar: rr.ComponentDescriptor
-    translation: rr.ComponentDescriptor
-    quaternion: rr.ComponentDescriptor
-    strip: rr.ComponentDescriptor
-    position: rr.ComponentDescriptor
-    vec3_type: pa.DataType
-    vec4_type: pa.DataType
-    strip_type: pa.DataType
-    position_type: pa.DataType
-
-    @classmethod
-    def create(cls) -> _ComponentColumns:
-        (scalar,) = rr.Scalars.columns(scalars=[0.0])
-        translation, quaternion = rr.Transform3D.columns(translation=[[0.0] * 3], quaternion=[[0.0, 0.0, 0.0, 1.0]])
-        (strip,) = rr.LineStrips2D.columns(strips=[[[0.0, 0.0], [1.0, 0.0]]])
-        (position,) = rr.Points2D.columns(positions=[[0.0, 0.0]])
-        components = rr.components
-        return cls(
-            *(column.component_descriptor() for column in (scalar, translation, quaternion, strip, position)),
-            vec3_type=components.Translation3DBatch([[0.0] * 3]).as_arrow_array().type,
-            vec4_type=components.RotationQuatBatch([[0.0, 0.0, 0.0, 1.0]]).as_arrow_array().type,
-            strip_type=components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 0.0]]]).as_arrow_array().type,
-            position_type=components.Position2DBatch([[0.0, 0.0]]).as_arrow_array().type,
-        )
-
-    def pose(self, pose: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
-        """``Transform3D`` translation and quaternion (x, y, z, w) from float32 ``(n, 7)``."""
-        translation = pa.FixedSizeListArray.from_arrays(pa.array(pose[:, :3].ravel()), type=self.vec3_type)
-        quaternion = pa.FixedSizeListArray.from_arrays(pa.array(pose[:, 3:].ravel()), type=self.vec4_type)
-        return [
-            rr.ComponentColumn(self.translation, rr.components.Translation3DBatch(translation), offsets=offsets),
-            rr.ComponentColumn(self.quaternion, rr.components.RotationQuatBatch(quaternion), offsets=offsets),
-        ]
-
-    def segments(self, segments: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
-        """``LineStrips2D:strips``, one two-point strip per row, from float32 ``(n, 2, 2)``."""
-        return self.strips(segments.reshape(-1, 2), 2 * offsets, offsets)
-
-    def strips(self, points: np.ndarray, lengths: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
-        """``LineStrips2D:strips``, one strip per row: float32 points ``(m, 2)``, strip k spanning
-        ``points[lengths[k]:lengths[k + 1]]``."""
-        flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel())
-        points = pa.FixedSizeListArray.from_arrays(flat, type=self.strip_type.value_type)
-        strips = pa.ListArray.from_arrays(pa.array(lengths), points, type=self.strip_type)
-        return [rr.ComponentColumn(self.strip, rr.components.LineStrip2DBatch(strips), offsets=offsets)]
-
-    def points(self, points: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
-        """``Points2D:positions``, one point per row, from float32 ``(n, 2)``."""
-        flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel())
-        positions = pa.FixedSizeListArray.from_arrays(flat, type=self.position_type)
-        return [rr.ComponentColumn(self.position, rr.components.Position2DBatch(positions), offsets=offsets)]
-
-    def scalars(self, values: np.ndarray, offsets: np.ndarray) -> list[rr.ComponentColumn]:
-        """``Scalars:scalars`` from float64 ``(n,)``."""
-        return [rr.ComponentColumn(self.scalar, rr.components.ScalarBatch(pa.array(values)), offsets=offsets)]
+    def _trail(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each row's last ``TRAIL_STEPS`` positions (``TRAIL_POINTS`` of them, oldest first; from the run's start
+        while it is shorter) in its body frame: points, shape ``(n * TRAIL_POINTS, 2)``, and strip lengths."""
+        n, kept = len(rows), len(self._recent)
+        history = np.vstack([self._recent, rows[:, 1:3]])
+        back = np.rint(np.linspace(TRAIL_STEPS, 0, TRAIL_POINTS)).astype(int)
+        index = np.maximum(kept + np.arange(n)[:, None] - back[None, :], 0)
+        points = body_frame(history[index].reshape(-1, 2), np.repeat(rows[:, 1:4], TRAIL_POINTS, axis=0))
+        self._recent = history[-TRAIL_STEPS:]
+        return points, (TRAIL_POINTS * np.arange(n + 1)).astype(np.int32)
 
 
 @contextlib.contextmanager
@@ -377,6 +417,7 @@ def record_trajectory(trajectory: Trajectory, path: str | Path, *, track_xy: np.
     path = Path(path)
     rows = np.column_stack([trajectory.t, trajectory.states, trajectory.inputs])
     with RunRecorder(path, run_id=trajectory.run_id or path.stem, track_xy=track_xy) as recorder:
+        recorder.note(trajectory.meta)
         recorder.log_rows(rows)
     return path
 
