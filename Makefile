@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench koopman docs regime sim2real clean
+.PHONY: run test lint bench koopman docs regime sim2real screenshots clean
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
 BILINEAR := lie lie-paper lie-tower dubins
@@ -54,8 +54,22 @@ koopman: $(STAMP)
 sim2real: $(STAMP)
 	$(BIN)/python scripts/sim_to_real_demo.py --out runs/sim-to-real --docs docs/sim-to-real.md
 
+## screenshots: a quick campaign with recordings, a tracking run and a quick fidelity study (runs/screens/), a
+## recording of each shot in Rerun's web viewer to docs/recording_*.png (needs chromium; ~3 min + 40 s a shot)
+SCREENS := runs/screens
+SHOT := $(BIN)/python scripts/rrd_screenshot.py
+screenshots: $(STAMP)
+	$(BIN)/testbed campaign quick --rrd --out $(SCREENS)/campaign
+	$(BIN)/testbed track --controller bicycle --reference $(SCREENS)/campaign/data/eight_tau0.8_r0.parquet \
+	  --rrd --name eight --out $(SCREENS)/track
+	$(BIN)/testbed fidelity --quick --out $(SCREENS)/fidelity
+	mkdir -p docs
+	$(SHOT) $(SCREENS)/track/eight.rrd docs/recording_tracking.png
+	$(SHOT) $(SCREENS)/campaign/rrd/eight_tau0.8_r0.rrd docs/recording_campaign.png
+	$(SHOT) $(SCREENS)/fidelity/closed_loop/rrd/eight_tau0.8_r0.rrd docs/recording_fidelity.png
+
 ## docs: regenerate every figure and table the README shows (docs/)
-docs: koopman run
+docs: koopman run screenshots
 	cp runs/reproduce/figure2.png docs/figure2.png
 	cp runs/reproduce/table2.md docs/table2.md
 	$(BIN)/testbed reproduce --out runs/reproduce-ideal

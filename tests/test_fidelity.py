@@ -18,7 +18,8 @@ from testbed.cli import main as cli
 from testbed.control.registry import track
 from testbed.data.dataset import load_dataset
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.rrd_files import read_recording
+from testbed.outputs.overlay import OVERLAY_PATHS, read_distances
+from testbed.outputs.rrd_files import read_recording, verify_rrd
 from testbed.plants.kinematic import identify_bicycle
 from testbed.plants.mujoco import MujocoPlant
 from testbed.studies.common import TRACKED
@@ -63,9 +64,13 @@ def test_fidelity_quick_writes_table_figure_and_recordings(quick: tuple[Path, di
     assert open_section.count("\n| ") == len(rows) + 1
     assert (out / "fidelity.png").stat().st_size > 50_000
     recordings = sorted((out / "rrd").glob("*.rrd"))
-    assert recordings
+    assert [r.stem for r in recordings] == sorted(
+        load_dataset(out / "campaign").split(test_fraction=0.2, seed=0)[1].run_ids
+    )
     paths = set(read_recording(recordings[0]))
-    assert {f"map/plants/{p}" for p in rows} <= paths
+    others = [p for p in rows if p != "nigel"]  # nigel's replay is the reference the others are measured from
+    assert {OVERLAY_PATHS.path("plants", p, "trail") for p in others} | {OVERLAY_PATHS.reference} <= paths
+    assert set(read_distances(recordings[0])) == set(others)
 
 
 def test_closed_loop_matrix_has_every_cell_and_its_diagonal_tracks(quick: tuple[Path, dict]) -> None:
@@ -131,10 +136,19 @@ def test_json_markdown_and_figure_agree(quick: tuple[Path, dict]) -> None:
     for sentence in printed["summary"]:
         assert f"- {sentence}" in text
     assert (out / "fidelity_closed_loop.png").stat().st_size > 50_000
-    recording = read_recording(out / "closed_loop" / "rrd" / f"{printed['closed_loop']['references'][0]['run_id']}.rrd")
-    drawn = {path.replace("\\", "") for path in recording}
-    assert "map/reference" in drawn
-    assert {f"map/closed_loop/{p}/{c}" for p in QUICK_CLOSED_LOOP_PLANTS for c in CONTROLLERS} <= drawn
+    run_id = printed["closed_loop"]["references"][0]["run_id"]
+    recording = out / "closed_loop" / "rrd" / f"{run_id}.rrd"
+    verify_rrd(recording)
+    names = {f"{p}/{c}" for p in QUICK_CLOSED_LOOP_PLANTS for c in CONTROLLERS}
+    assert {OVERLAY_PATHS.path("closed_loop", n, "trail") for n in names} | {OVERLAY_PATHS.reference} <= set(
+        read_recording(recording)
+    )
+    distances = read_distances(recording)
+    assert set(distances) == names
+    for name, (_, mm) in distances.items():  # the plotted distance is the one the matrix scores
+        plant, controller = name.split("/")
+        cell = json.loads((out / "closed_loop" / "cells" / controller / plant / f"{run_id}.json").read_text())
+        assert np.mean((1e-3 * mm[1:]) ** 2) == pytest.approx(cell["x_mse"] + cell["y_mse"], rel=1e-9), name
 
 
 def test_closed_loop_resumes_with_identical_numbers(quick: tuple[Path, dict]) -> None:

@@ -27,7 +27,7 @@ from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, InputError, PhysicsDivergenceError, first_line
 from testbed.files import json_ready, write_text_atomic
 from testbed.outputs.figures import fidelity_figure
-from testbed.outputs.overlay import record_overlay
+from testbed.outputs.overlay import Compared, record_overlay
 from testbed.plants.registry import PRESETS, make_plant
 from testbed.studies.fidelity.open_loop import divergence
 
@@ -184,7 +184,19 @@ def write_log_fidelity(result: LogFidelity, dataset: Dataset, out: Path, *, reco
     if recordings:
         (out / "rrd").mkdir(exist_ok=True)
         for run in dataset:
-            plants = {p: s for p, s in result.paths[run.run_id].items() if p != "log"}
-            record_overlay(out / "rrd" / f"{run.run_id}.rrd", run, plants, reference=True)
+            plants = {p: Compared(run.t, s, run.states) for p, s in result.paths[run.run_id].items() if p != "log"}
+            if not plants:  # every plant failed on this log: nothing to compare
+                continue
+            record_overlay(
+                out / "rrd" / f"{run.run_id}.rrd",
+                run.t,
+                run.states,
+                plants,
+                group="plants",
+                reference_label="log",
+                title=f"Sim-to-real, log {run.run_id}",
+                what=f"The log's commands replayed open loop on each plant of vehicle {result.vehicle.name} from "
+                "the log's first state, at the log's rate; each replay is compared with the logged path.",
+            )
         outputs["recordings"] = str(out / "rrd")
     return outputs

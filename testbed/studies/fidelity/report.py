@@ -17,7 +17,7 @@ from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.files import json_ready, write_text_atomic
 from testbed.outputs.figures import closed_loop_figure, fidelity_figure
-from testbed.outputs.overlay import record_overlay
+from testbed.outputs.overlay import Compared, record_overlay
 from testbed.studies.fidelity.cells import ALL, cell_path, matrix_arrays
 from testbed.studies.fidelity.closed_loop import LIFTING, ClosedLoopStudy
 from testbed.studies.fidelity.open_loop import Divergence, open_loop_markdown
@@ -65,19 +65,7 @@ def write_report(
         title=f"closed loop: each controller (row) tracks the same {len(study.references)} held-out "
         f"{study.reference_plant} runs on each plant (column); boxed: identified on the plant it drives",
     )
-    (out / "rrd").mkdir(parents=True, exist_ok=True)
-    for run in test:
-        record_overlay(out / "rrd" / f"{run.run_id}.rrd", run, paths[run.run_id])
-    folder = out / "closed_loop" / "cells"
-    for run_id, _ in study.references:
-        xy = {
-            f"{cell.plant}/{cell.controller}": pd.read_parquet(cell_path(folder, cell), columns=["x", "y"]).to_numpy()
-            for cell in study.cells
-            if cell.reference == run_id and cell.status == "ok"
-        }
-        overlay = out / "closed_loop" / "rrd" / f"{run_id}.rrd"
-        overlay.parent.mkdir(parents=True, exist_ok=True)
-        record_overlay(overlay, test[run_id], xy, group="closed_loop", reference=True)
+    write_overlays(out, paths, test, study)
     return {
         **strict,
         "outputs": {
@@ -89,6 +77,57 @@ def write_report(
             "closed_loop_recordings": str(out / "closed_loop" / "rrd"),
         },
     }
+
+
+def write_overlays(out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dataset, study: ClosedLoopStudy) -> None:
+    """The overlay recordings: ``out/rrd/<run>.rrd`` (open loop: each plant's replay against the reference plant's)
+    and ``out/closed_loop/rrd/<reference>.rrd`` (each plant x controller tracking run against its reference)."""
+    plant = study.reference_plant
+    (out / "rrd").mkdir(parents=True, exist_ok=True)
+    for run, maneuver in zip(test, test.maneuvers, strict=True):
+        own = paths[run.run_id][plant][:, :2]
+        replays = {p: Compared(run.t, states, own) for p, states in paths[run.run_id].items() if p != plant}
+        record_overlay(
+            out / "rrd" / f"{run.run_id}.rrd",
+            run.t,
+            own,
+            replays,
+            group="plants",
+            reference_label=f"{plant} replay (the reference plant)",
+            title=f"Open loop, run {run.run_id}",
+            what=f"A held-out {maneuver} run's recorded inputs replayed open loop on each plant from the run's "
+            f"first state; each replay is compared with {plant}'s replay of the same inputs.",
+        )
+    folder = out / "closed_loop" / "cells"
+    (out / "closed_loop" / "rrd").mkdir(parents=True, exist_ok=True)
+    for run_id, maneuver in study.references:
+        cells = [c for c in study.cells if c.reference == run_id and c.steps > 0 and cell_path(folder, c).exists()]
+        if not cells:  # every run diverged: nothing to draw
+            continue
+        runs = {f"{cell.plant}/{cell.controller}": _tracked(cell_path(folder, cell)) for cell in cells}
+        failed = [f"{c.controller} on {c.plant}" for c in cells if c.status != "ok"]
+        diverged = [f"{c.controller} on {c.plant}" for c in study.cells if c.reference == run_id and c not in cells]
+        record_overlay(
+            out / "closed_loop" / "rrd" / f"{run_id}.rrd",
+            test[run_id].true_t,
+            test[run_id].true_states,
+            runs,
+            group="closed_loop",
+            reference_label="reference",
+            title=f"Closed loop, reference {run_id}",
+            what=f"Each controller tracks the same held-out {plant} {maneuver} run on each plant (koopman@P: the "
+            "Koopman LTV-MPC identified on plant P; bicycle@P: the kinematic-bicycle NMPC identified on P)."
+            + (f" Failed (lost the car or mostly fell back): {', '.join(failed)}." if failed else "")
+            + (f" Diverged, not drawn: {', '.join(diverged)}." if diverged else ""),
+        )
+
+
+def _tracked(path: Path) -> Compared:
+    """A tracking run's true path and the reference at its true times, from the cell's ``.parquet``."""
+    frame = pd.read_parquet(path)
+    true = "true_" if "true_x" in frame else ""
+    columns = frame[[f"{true}t", f"{true}x", f"{true}y", "ref_x", "ref_y"]].to_numpy()
+    return Compared(columns[:, 0], columns[:, 1:3], columns[:, 3:5])
 
 
 def matrix_markdown(

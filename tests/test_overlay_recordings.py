@@ -1,0 +1,192 @@
+"""Overlay recordings (``testbed.outputs.overlay``), read back from the file: every path under its entity on the map,
+animated on ``sim_time``, its distance from the reference equal to the one it was made from, the map's key naming
+the colours the plots use, the description's scores, and the blueprint's views (the map up to the cursor, the
+description, a distance plot per panel spanning the whole run from 0 mm) as the viewer gets them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from testbed.errors import ConfigError
+from testbed.outputs.overlay import (
+    DISTANCE_FLOOR_MM,
+    OVERLAY_PATHS,
+    Compared,
+    read_distances,
+    record_overlay,
+    rms_after_start,
+)
+from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.views import DESCRIPTION_PATH, Boundary, read_blueprint
+
+DT = 1.0 / 30.0
+N = 91  # 3 s
+PLANTS = ("nigel", "nigel-mu0.2")
+CONTROLLERS = ("koopman@nigel", "bicycle@nigel")
+
+
+def circle(t: np.ndarray, radius: float = 1.0) -> np.ndarray:
+    """A 1 m circle driven at 0.2 m/s, shape ``(n, 2)``."""
+    angle = 0.2 * t / radius
+    return np.column_stack([radius * np.sin(angle), radius * (1.0 - np.cos(angle))])
+
+
+def offset(t: np.ndarray, reference: np.ndarray, metres: np.ndarray) -> np.ndarray:
+    """``reference`` moved outwards from the circle's centre by ``metres`` at each step (its distance from it)."""
+    outward = reference - np.array([0.0, 1.0])
+    return reference + outward / np.linalg.norm(outward, axis=1, keepdims=True) * metres[:, None]
+
+
+def expected_mm(i: int, j: int, t: np.ndarray) -> np.ndarray:
+    """The made-up distance of plant i x controller j from the reference at each step, mm: growing, and larger on
+    the second plant (up to 4.5 mm)."""
+    return (0.2 + 0.3 * j + 1.0 * i) * t
+
+
+@pytest.fixture(scope="module")
+def closed_loop(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, np.ndarray], np.ndarray]:
+    t = DT * np.arange(N)
+    reference = circle(t)
+    distances = {f"{p}/{c}": expected_mm(i, j, t) for i, p in enumerate(PLANTS) for j, c in enumerate(CONTROLLERS)}
+    paths = {name: Compared(t, offset(t, reference, 1e-3 * d), reference) for name, d in distances.items()}
+    path = tmp_path_factory.mktemp("overlay") / "skidpad_r0.rrd"
+    record_overlay(
+        path,
+        t,
+        reference,
+        paths,
+        group="closed_loop",
+        reference_label="reference",
+        title="Closed loop, reference skidpad_r0",
+        what="Made-up tracking runs.",
+    )
+    return path, distances, t
+
+
+def test_every_path_is_animated_and_its_distance_is_the_one_it_was_made_from(closed_loop) -> None:
+    path, distances, t = closed_loop
+    verify_rrd(path)
+    rows = read_recording(path)
+    assert rows[OVERLAY_PATHS.reference] == 0 and rows[OVERLAY_PATHS.key] == 0  # static
+    assert rows[OVERLAY_PATHS.reference_trail] == rows[OVERLAY_PATHS.reference_position] == N
+    assert rows[DESCRIPTION_PATH] == 0
+    for name in distances:
+        assert rows[OVERLAY_PATHS.path("closed_loop", name, "path")] == 0, "the whole path, static"
+        assert rows[OVERLAY_PATHS.path("closed_loop", name, "trail")] == N, "a segment per step: the trail grows"
+        assert rows[OVERLAY_PATHS.path("closed_loop", name, "position")] == N, "a dot placed at each step"
+        assert rows[OVERLAY_PATHS.series(name)] == N
+    logged = read_distances(path)
+    assert set(logged) == set(distances)
+    for name, d in distances.items():
+        times, values = logged[name]
+        np.testing.assert_allclose(times, t, atol=1e-9)
+        np.testing.assert_allclose(values, d, atol=1e-9)  # mm, from positions rounded to float64 metres
+
+
+def test_the_key_and_the_legend_name_the_same_colours(closed_loop) -> None:
+    path, _, _ = closed_loop
+    static = _static(path)
+    key = static[OVERLAY_PATHS.key]
+    assert key["Points2D:labels"] == ["reference", *CONTROLLERS] and key["Points2D:show_labels"] == [True]
+    key_colour = dict(zip(key["Points2D:labels"], key["Points2D:colors"], strict=True))
+    assert len(set(key_colour.values())) == len(key_colour), "a colour per controller, the reference apart"
+    for plant in PLANTS:
+        for controller in CONTROLLERS:
+            name = f"{plant}/{controller}"
+            line = static[OVERLAY_PATHS.series(name)]
+            assert line["SeriesLines:names"] == [controller]
+            assert line["SeriesLines:colors"] == [key_colour[controller]]
+            trail = static[OVERLAY_PATHS.path("closed_loop", name, "trail")]
+            assert trail["LineStrips2D:colors"] == [key_colour[controller]]
+            dot = static[OVERLAY_PATHS.path("closed_loop", name, "position")]
+            assert dot["Points2D:labels"] == [f"{plant} / {controller}"], "named on hover"
+
+
+def test_the_description_says_what_the_panels_show_and_scores_every_path(closed_loop) -> None:
+    path, distances, _ = closed_loop
+    (text,) = _static(path)[DESCRIPTION_PATH]["TextDocument:text"]
+    paragraph, table = text.split("\n\n")
+    assert paragraph.startswith("**Closed loop, reference skidpad_r0** (3.0 s). Made-up tracking runs. **Map**")
+    assert "one plot per driven plant (nigel, nigel-mu0.2)" in paragraph
+    assert "closest: koopman@nigel on nigel" in paragraph.lower() and "furthest: bicycle@nigel on nigel-mu0.2" in text
+    header, _, *lines = table.strip().splitlines()
+    assert header == "| RMS (max) [mm] | nigel | nigel-mu0.2 |"
+    for controller, line in zip(CONTROLLERS, lines, strict=True):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[0] == controller
+        for plant, cell in zip(PLANTS, cells[1:], strict=True):
+            d = distances[f"{plant}/{controller}"]
+            assert cell == f"{rms_after_start(d):.3g} ({d.max():.3g})"
+
+
+def test_the_blueprint_shows_the_map_up_to_the_cursor_and_a_whole_run_plot_per_plant(closed_loop) -> None:
+    path, distances, t = closed_loop
+    views = read_blueprint(path)
+    assert [v.kind for v in views] == ["2D", "TextDocument", "TimeSeries", "TimeSeries"]
+    map_view, text, *plots = views
+    assert map_view.origin == "/" and map_view.contents == (f"/{OVERLAY_PATHS.map}/**",)
+    assert map_view.time_ranges[TIMELINE] == (Boundary("infinite"), Boundary("cursor", 0.0))
+    (x_low, x_high), (y_low, y_high) = map_view.visual_bounds
+    key = np.array(_static(path)[OVERLAY_PATHS.key]["Points2D:positions"])
+    for xy in (circle(t), key):  # the view's y is the world's -y (the map's y-flip)
+        assert x_low < xy[:, 0].min() and xy[:, 0].max() < x_high
+        assert y_low < -xy[:, 1].max() and -xy[:, 1].min() < y_high
+    assert text.origin == f"/{DESCRIPTION_PATH}"
+    for plant, plot in zip(PLANTS, plots, strict=True):
+        assert plot.origin == f"/{OVERLAY_PATHS.distance}/{plant}" and plot.name.endswith(f"driven on {plant}")
+        assert plot.time_axis == (Boundary("absolute", 0.0), Boundary("absolute", pytest.approx(t[-1])))
+        low, high = plot.y_range
+        largest = max(distances[f"{plant}/{c}"].max() for c in CONTROLLERS)
+        assert low <= 0.0 and high >= max(largest, DISTANCE_FLOOR_MM), "from 0 mm to the largest distance"
+        assert high - low < 1.2 * max(largest, DISTANCE_FLOOR_MM), "and not much beyond"
+
+
+def test_plain_names_make_one_plot_and_a_small_distance_keeps_the_floor(tmp_path: Path) -> None:
+    t = DT * np.arange(N)
+    reference = circle(t)
+    paths = {p: Compared(t, offset(t, reference, np.full(N, 1e-5 * (k + 1))), reference) for k, p in enumerate(PLANTS)}
+    path = record_overlay(
+        tmp_path / "open.rrd", t, reference, paths, group="plants", reference_label="log", title="t", what="w."
+    )
+    rows = read_recording(path)
+    assert {OVERLAY_PATHS.path("plants", p, "trail") for p in PLANTS} <= set(rows)
+    (plot,) = [v for v in read_blueprint(path) if v.kind == "TimeSeries"]
+    assert plot.origin == f"/{OVERLAY_PATHS.distance}" and plot.name == "distance from the reference [mm]"
+    low, high = plot.y_range
+    assert high - low == pytest.approx(DISTANCE_FLOOR_MM * 1.1), "0.02 mm drawn on the 1 mm floor, not magnified"
+    (text,) = _static(path)[DESCRIPTION_PATH]["TextDocument:text"]
+    assert "| nigel-mu0.2 | 0.02 | 0.02 | 0.02 |" in text and "the log in black" in text
+
+
+def test_bad_inputs_are_refused(tmp_path: Path) -> None:
+    t = DT * np.arange(5)
+    xy = circle(t)
+    good = Compared(t, xy, xy)
+    options = {"group": "plants", "reference_label": "log", "title": "t", "what": "w."}
+    with pytest.raises(ConfigError, match=r"reference_xy must have shape \(5, >= 2\)"):
+        Compared(t, xy, xy[:4])
+    with pytest.raises(ConfigError, match="increasing"):
+        Compared(t[::-1], xy, xy)
+    with pytest.raises(ConfigError, match="finite"):
+        Compared(t, np.where(t[:, None] > 0.1, np.nan, xy), xy)
+    with pytest.raises(ConfigError, match="no paths"):
+        record_overlay(tmp_path / "a.rrd", t, xy, {}, **options)
+    with pytest.raises(ConfigError, match="must all be 'name' or all 'panel/name'"):
+        record_overlay(tmp_path / "b.rrd", t, xy, {"nigel": good, "nigel/koopman@nigel": good}, **options)
+    with pytest.raises(ConfigError, match=r"t must be finite increasing"):
+        record_overlay(tmp_path / "c.rrd", np.zeros(5), xy, {"nigel": good}, **options)
+    assert not any(tmp_path.iterdir()), "nothing written"
+
+
+def _static(path: Path) -> dict[str, dict[str, list]]:
+    """Entity (no leading ``/``) -> its static components' values."""
+    out: dict[str, dict[str, list]] = {}
+    for chunk in read_chunks(path):
+        if chunk.is_static:
+            batch = chunk.to_record_batch()
+            values = out.setdefault(chunk.entity_path.removeprefix("/"), {})
+            values |= {n: batch.column(n)[0].as_py() for n in batch.schema.names if ":" in n}
+    return out
