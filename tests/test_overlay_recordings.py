@@ -190,3 +190,31 @@ def _static(path: Path) -> dict[str, dict[str, list]]:
             values = out.setdefault(chunk.entity_path.removeprefix("/"), {})
             values |= {n: batch.column(n)[0].as_py() for n in batch.schema.names if ":" in n}
     return out
+
+
+def test_a_recording_made_from_the_same_inputs_is_kept_and_any_change_rewrites_it(tmp_path: Path) -> None:
+    """Written again from the same inputs, the file is left as it is (a study's re-run); another path, a changed
+    label, or a damaged file (its size no longer the one remembered) rewrites it, and the rewrite verifies."""
+    t = DT * np.arange(N)
+    reference = circle(t)
+    paths = {"nigel": Compared(t, offset(t, reference, np.full(N, 1e-3)), reference)}
+    path = tmp_path / "run.rrd"
+
+    def write(**changes) -> None:
+        labels = {"group": "plants", "reference_label": "reference", "title": "Open loop", "what": "Replays."}
+        record_overlay(path, t, reference, changes.pop("paths", paths), **{**labels, **changes})
+
+    write()
+    first = path.stat().st_mtime_ns
+    write()
+    assert path.stat().st_mtime_ns == first  # kept
+    moved = {"nigel": Compared(t, offset(t, reference, np.full(N, 2e-3)), reference)}
+    for change in ({"paths": moved}, {"title": "Open loop, again"}):
+        write(**change)
+        assert path.stat().st_mtime_ns != first
+        first = path.stat().st_mtime_ns
+    with path.open("r+b") as damaged:
+        damaged.truncate(path.stat().st_size // 2)
+    write(title="Open loop, again")
+    verify_rrd(path)
+    assert read_distances(path)["nigel"][1] == pytest.approx(np.full(N, 1.0), abs=1e-9)

@@ -29,15 +29,20 @@ whole run, t = 0 to the last step, with a y range from 0 to the largest distance
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import re
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from testbed._version import __version__
 from testbed.errors import ConfigError
+from testbed.files import write_text_atomic
 from testbed.outputs.columns import time_column
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rrd_files import TIMELINE, read_chunks, verify_rrd
@@ -135,7 +140,8 @@ def record_overlay(
     """Write an overlay recording (module docstring) and check it with ``rerun rrd verify``.
 
     Args:
-        path: the ``.rrd`` file to write (replaced if it exists).
+        path: the ``.rrd`` file to write (replaced if it exists; kept as it is if it was written from the same
+            inputs by this version, which its folder's ``FINGERPRINTS`` file says).
         t: the reference's times, shape ``(n,)``, s, from 0.
         reference_xy: the reference's positions, shape ``(n, >= 2)``, x and y first, m, world frame.
         paths: name (``name`` or ``panel/name``) -> the path and the reference at its times.
@@ -161,7 +167,12 @@ def record_overlay(
     description = describe(distances, t_end_s=t_end, reference_label=reference_label, title=title, what=what)
     keys = [(reference_label, np.array(_REFERENCE_COLOUR, np.uint8)), *zip(last, rgb, strict=True)]
     key_xy, bounds = _key_and_bounds([reference.xy, *(p.xy for p in paths.values())], len(keys))
-    stream = rr.RecordingStream(f"testbed-overlay-{group}", recording_id=f"overlay-{group}-{Path(path).stem}")
+    path = Path(path)
+    fingerprint = _fingerprint(reference, paths, group, reference_label, title, what)
+    if _up_to_date(path, fingerprint):
+        return path
+    _remember(path, None)  # until the new file is written and verified
+    stream = rr.RecordingStream(f"testbed-overlay-{group}", recording_id=f"overlay-{group}-{path.stem}")
     stream.save(path)
     try:
         layout = overlay_blueprint(distances, t_end_s=t_end, map_bounds=bounds)
@@ -183,7 +194,51 @@ def record_overlay(
     finally:
         stream.disconnect()
     verify_rrd(path)
+    _remember(path, fingerprint)
     return path
+
+
+FINGERPRINTS = ".overlays.json"
+"""Beside a folder's overlay recordings: each file's fingerprint (SHA-256 of what it was made of and the package
+version) and size, so that a study run again rewrites only the recordings whose inputs changed."""
+
+
+def _fingerprint(reference: Compared, paths: Mapping[str, Compared], *labels: str) -> str:
+    digest = hashlib.sha256(json.dumps([__version__, *labels, list(paths)]).encode())
+    for compared in (reference, *paths.values()):
+        for array in (compared.t, compared.xy, compared.reference_xy):
+            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def _stored(folder: Path) -> dict[str, Any]:
+    try:
+        stored = json.loads((folder / FINGERPRINTS).read_text())
+    except (OSError, ValueError):
+        return {}
+    return stored if isinstance(stored, dict) else {}
+
+
+def _up_to_date(path: Path, fingerprint: str) -> bool:
+    """``path`` exists, with the size it had when it was written from inputs of this ``fingerprint``."""
+    entry = _stored(path.parent).get(path.name)
+    return (
+        isinstance(entry, dict)
+        and entry.get("fingerprint") == fingerprint
+        and path.is_file()
+        and path.stat().st_size == entry.get("size")
+    )
+
+
+def _remember(path: Path, fingerprint: str | None) -> None:
+    """Record ``path``'s fingerprint and size (None: forget it) in its folder's ``FINGERPRINTS``."""
+    stored = _stored(path.parent)
+    if fingerprint is None:
+        if stored.pop(path.name, None) is None:
+            return
+    else:
+        stored[path.name] = {"fingerprint": fingerprint, "size": path.stat().st_size}
+    write_text_atomic(path.parent / FINGERPRINTS, json.dumps(stored, indent=1, sort_keys=True) + "\n")
 
 
 def read_distances(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
