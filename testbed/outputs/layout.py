@@ -133,7 +133,7 @@ _FOLLOW_CAR_COLOR = (130, 170, 215)
 _TRAIL_COLOR = (255, 127, 14)
 _TRACK_COLOR = (150, 150, 150)
 _PLAN_COLOR = (214, 39, 40)
-_WINDOW_COLOR = (110, 110, 110)
+_WINDOW_COLOR = (150, 150, 150)
 _MEASURED_COLOR = (190, 40, 160)
 _ESTIMATE_COLOR = (44, 160, 44)
 _SCORES = (  # a closed loop's metrics (ClosedLoopResult.metrics) in its description
@@ -292,9 +292,10 @@ def log_measurement_style(stream: rr.RecordingStream, *, follow: bool = False) -
 
 def log_plan_style(stream: rr.RecordingStream) -> None:
     """The colours and radii of the predicted plans and of the reference windows in the follow view (static)."""
-    plan = rr.LineStrips2D.from_fields(colors=[_PLAN_COLOR], radii=0.0025, draw_order=40.0)
+    plan = rr.LineStrips2D.from_fields(colors=[_PLAN_COLOR], radii=0.0015, draw_order=40.0)
     stream.log(PATHS.plan, plan, static=True)
-    window = rr.Points2D.from_fields(colors=[_WINDOW_COLOR], radii=0.006, draw_order=30.0)
+    # beads wider than the plan's line under it: a plan that follows the window exactly still shows both
+    window = rr.Points2D.from_fields(colors=[_WINDOW_COLOR], radii=0.0075, draw_order=30.0)
     stream.log(PATHS.plan_window, window, static=True)
 
 
