@@ -213,18 +213,22 @@ def cases(args: argparse.Namespace) -> list[Case]:
     return out
 
 
-def tracking(model: Any, settings: LMPCSettings) -> dict[str, float]:
+def tracking(model: Any, settings: LMPCSettings, rounds: int = 3) -> dict[str, float]:
     """A 30 s LMPC tracking run of a MuJoCo eight on the MuJoCo plant, recorded to an .rrd, and the plant driving
-    that reference itself, as real-time factors (simulated s per wall s)."""
-    start = time.perf_counter()
-    reference = simulate(MujocoPlant(), make_maneuver("eight", {"tau": 0.8}), duration_s=30.0, seed=1)
-    plant_s = time.perf_counter() - start
+    that reference itself, alternated over ``rounds`` rounds, as the median real-time factors (simulated s per
+    wall s)."""
+    plant_rtf, tracking_rtf = [], []
     with tempfile.TemporaryDirectory() as folder:
-        start = time.perf_counter()
-        with RunRecorder(Path(folder) / "track.rrd", run_id="bench", reference_xy=reference.states[:, :2]) as rec:
-            run_closed_loop(MujocoPlant(), KoopmanLMPC(model, settings), reference, recorder=rec)
-        wall = time.perf_counter() - start
-    return {"tracking": 30.0 / wall, "plant": 30.0 / plant_s}
+        for k in range(rounds):
+            start = time.perf_counter()
+            reference = simulate(MujocoPlant(), make_maneuver("eight", {"tau": 0.8}), duration_s=30.0, seed=1)
+            plant_rtf.append(30.0 / (time.perf_counter() - start))
+            start = time.perf_counter()
+            path = Path(folder) / f"track{k}.rrd"
+            with RunRecorder(path, run_id="bench", reference_xy=reference.states[:, :2]) as recorder:
+                run_closed_loop(MujocoPlant(), KoopmanLMPC(model, settings), reference, recorder=recorder)
+            tracking_rtf.append(30.0 / (time.perf_counter() - start))
+    return {"tracking": float(np.median(tracking_rtf)), "plant": float(np.median(plant_rtf))}
 
 
 def stats(values: np.ndarray) -> dict[str, float]:
