@@ -223,7 +223,12 @@ def blueprint(
         column = rrb.Vertical(map_view, below, row_shares=[1, 1])
     else:
         column = rrb.Vertical(map_view, description_view(), row_shares=[4, 1])
-    return rrb.Blueprint(rrb.Horizontal(column, signals, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE))
+    return rrb.Blueprint(  # the side panels collapsed: the views get the width (the overlays' convention too)
+        rrb.Horizontal(column, signals, column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE),
+    )
 
 
 def describe_run(
