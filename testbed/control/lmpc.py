@@ -204,14 +204,15 @@ class QP(NamedTuple):
 class _Condensed(NamedTuple):
     """One step's QP data: ``tracking``, a new tracking part Gamma' Qb Gamma of the Hessian for OSQP to take
     (None: keep the one it holds), the gradient ``g`` ``(2H,)``; the predicted outputs: ``y0`` ``(n_out,)`` now,
-    ``y_bar`` + ``gamma`` (U - ``u_bar``) at steps 1 .. H (``y_bar`` ``(n_out H,)``, ``gamma`` ``(n_out H, 2H)``)."""
+    ``y_bar`` + ``gamma`` (U - ``u_bar``) at steps 1 .. H (``y_bar`` ``(n_out H,)``, ``gamma`` ``(n_out H, 2H)``;
+    ``u_bar`` None for a linear model: its ``y_bar`` is the free response, about U = 0)."""
 
     tracking: np.ndarray | None
     g: np.ndarray
     y0: np.ndarray
     y_bar: np.ndarray
     gamma: np.ndarray
-    u_bar: np.ndarray
+    u_bar: np.ndarray | None
 
 
 class KoopmanLMPC:
@@ -287,7 +288,7 @@ class KoopmanLMPC:
             s_z = powers.reshape((h + 1) * n_out, -1)  # outputs = S_z z0 + S_u U
             # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
             self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * n_out))]])
-            self._gamma, self._zero_plan, self._y_bar_from = gamma, np.zeros(h * m), h * m + n_out
+            self._gamma, self._y_bar_from = gamma, h * m + n_out
         self.hessian.hold(gamma.T @ (self._weights[:, None] * gamma), gamma)
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
         self.backend = make_backend(settings.solver, self.hessian, self._bounds, settings)
@@ -351,7 +352,7 @@ class KoopmanLMPC:
         if qp.tracking is not None:
             self.hessian.hold(qp.tracking, qp.gamma)
         backend.update(qp.g, qp.tracking is not None)
-        if self.settings.warm_start:
+        if self.settings.warm_start and backend.takes_warm_start:
             inputs = plan
             if self.hessian.inverse is not None:  # the QP's minimizer without its bounds, clipped to them
                 inputs = np.minimum(np.maximum(self.hessian.inverse @ -qp.g, self._bounds[0]), self._bounds[1])
@@ -361,14 +362,19 @@ class KoopmanLMPC:
         if fallback:
             self.failures += 1
             self._dual = np.zeros(self.horizon * N_INPUTS)
-        else:  # OSQP meets the bounds to its tolerance; the plan meets them exactly
-            plan, self._dual = np.minimum(np.maximum(primal, self._bounds[0]), self._bounds[1]), dual
+        else:  # OSQP meets the bounds to its tolerance, the plan exactly (primal: the solver's own new array)
+            low, high = self._bounds
+            plan, self._dual = np.minimum(np.maximum(primal, low, out=primal), high, out=primal), dual
         self._plan, self._u_prev = plan, plan[:N_INPUTS]
         if self._vy_feature is not None:
             self._predicted_vy = float(self._m.step(self._z0, plan[:N_INPUTS])[self._vy_feature])
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
-        outputs = np.concatenate([qp.y0, qp.y_bar + qp.gamma @ (plan - qp.u_bar)])
+        outputs = np.empty(len(qp.y0) + len(qp.y_bar))  # y0, then y_bar + gamma (U - u_bar): one product, no copies
+        outputs[: len(qp.y0)] = qp.y0
+        ahead = outputs[len(qp.y0) :]
+        np.dot(qp.gamma, plan if qp.u_bar is None else plan - qp.u_bar, out=ahead)
+        ahead += qp.y_bar
         states = self._m.plan_states(outputs.reshape(self.horizon + 1, -1), float(x[2]))
         if pose is not None:
             states = out_of_frame(pose, states)
@@ -421,7 +427,7 @@ class KoopmanLMPC:
             g = gamma.T @ (self._weights * (y_bar - tracked)) - held @ plan  # the exact gradient at the plan
             y0, u_bar = lm.outputs @ z0, plan
         else:
-            gamma, u_bar = self._gamma, self._zero_plan
+            gamma, u_bar = self._gamma, None
             both = self._affine @ np.concatenate([z0, tracked])
             g, y0, y_bar = both[: h * N_INPUTS], both[h * N_INPUTS : self._y_bar_from], both[self._y_bar_from :]
         g[:N_INPUTS] -= self._rate * self._u_prev

@@ -52,6 +52,7 @@ class OsqpBackend:
     """
 
     name = "osqp"
+    takes_warm_start = True
 
     def __init__(self, hessian: HeldHessian, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]) -> None:
         self._hessian = hessian
@@ -90,6 +91,7 @@ class DaqpBackend:
     """
 
     name = "daqp"
+    takes_warm_start = False  # it starts from its previous working set
 
     def __init__(self, hessian: HeldHessian, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]) -> None:
         self._hessian = hessian
