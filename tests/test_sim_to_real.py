@@ -56,7 +56,7 @@ def test_nigel_round_trip_has_no_divergence(tmp_path: Path, capsys) -> None:
         assert 1e-5 < summary[plant]["pos_error_end_m"] < 0.1
     assert summary["hold-still"]["pos_error_end_m"] > 10 * summary["kinematic-bicycle"]["pos_error_end_m"]
     assert (out / "sim_to_real.md").read_text().startswith("Sim-to-real, open loop: 3 logs")
-    assert sorted(p.name for p in (out / "rrd").iterdir()) == ["eight_2.rrd", "skidpad_0.rrd", "slalom_1.rrd"]
+    assert sorted(p.name for p in (out / "rrd").glob("*.rrd")) == ["eight_2.rrd", "skidpad_0.rrd", "slalom_1.rrd"]
     assert (out / "sim_to_real.png").stat().st_size > 10_000
 
 
