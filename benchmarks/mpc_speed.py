@@ -119,7 +119,8 @@ def instrumented_parts(model: Any, settings: LMPCSettings, target: np.ndarray) -
     for method in ("update", "warm_start", "solve"):
         timed(controller.backend, method)
     total = closed_loop(controller, target)["total"]
-    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["update"], calls["warm_start"])}
+    warm = calls["warm_start"] or np.zeros(len(calls["update"]))  # a solver that keeps its own working set takes none
+    parts = {"lift": np.array(calls["_lift"]), "update": np.add(calls["update"], warm)}
     parts["solve"] = np.array(calls["solve"])
     parts["qp data"] = total - parts["lift"] - parts["update"] - parts["solve"]
     return parts
