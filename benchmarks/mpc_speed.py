@@ -51,7 +51,7 @@ import numpy as np
 import scipy.linalg
 
 from testbed import KinematicBicyclePlant, MujocoPlant, make_maneuver, simulate
-from testbed.control.closed_loop import run_closed_loop
+from testbed.control.closed_loop import replay_reference, run_closed_loop
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC
 from testbed.koopman.edmd import KoopmanEDMDc
@@ -215,21 +215,26 @@ def cases(args: argparse.Namespace) -> list[Case]:
 
 
 def tracking(model: Any, settings: LMPCSettings, rounds: int = 3) -> dict[str, float]:
-    """A 30 s LMPC tracking run of a MuJoCo eight on the MuJoCo plant, recorded to an .rrd, and the plant driving
-    that reference itself, alternated over ``rounds`` rounds, as the median real-time factors (simulated s per
-    wall s)."""
-    plant_rtf, tracking_rtf = [], []
+    """A 30 s LMPC tracking run of a MuJoCo eight on the MuJoCo plant, recorded to an .rrd; the plant driving that
+    reference itself; and the same closed loop and recorder with no controller (the reference's inputs replayed:
+    what the loop and the recording cost), alternated over ``rounds`` rounds: the median real-time factors
+    (simulated s per wall s)."""
+    rtf: dict[str, list[float]] = {"tracking": [], "plant": [], "loop": []}
     with tempfile.TemporaryDirectory() as folder:
         for k in range(rounds):
             start = time.perf_counter()
             reference = simulate(MujocoPlant(), make_maneuver("eight", {"tau": 0.8}), duration_s=30.0, seed=1)
-            plant_rtf.append(30.0 / (time.perf_counter() - start))
-            start = time.perf_counter()
-            path = Path(folder) / f"track{k}.rrd"
-            with RunRecorder(path, run_id="bench", reference_xy=reference.states[:, :2]) as recorder:
-                run_closed_loop(MujocoPlant(), KoopmanLMPC(model, settings), reference, recorder=recorder)
-            tracking_rtf.append(30.0 / (time.perf_counter() - start))
-    return {"tracking": float(np.median(tracking_rtf)), "plant": float(np.median(plant_rtf))}
+            rtf["plant"].append(30.0 / (time.perf_counter() - start))
+            for name in ("tracking", "loop"):
+                start = time.perf_counter()
+                path = Path(folder) / f"{name}{k}.rrd"
+                with RunRecorder(path, run_id="bench", reference_xy=reference.states[:, :2]) as recorder:
+                    if name == "tracking":
+                        run_closed_loop(MujocoPlant(), KoopmanLMPC(model, settings), reference, recorder=recorder)
+                    else:
+                        replay_reference(MujocoPlant(), reference, recorder=recorder)
+                rtf[name].append(30.0 / (time.perf_counter() - start))
+    return {name: float(np.median(values)) for name, values in rtf.items()}
 
 
 def stats(values: np.ndarray) -> dict[str, float]:
@@ -348,7 +353,8 @@ def main() -> None:
         print(f"30 s tracking on the MuJoCo plant, recorded to .rrd, {run['label']}:")
         print(
             f"  {rtf:.1f}x real time (simulated s / wall s; target >= 60x); the plant driving the reference itself "
-            f"{plant:.1f}x; tracking / plant {rtf / plant:.2f}"
+            f"{plant:.1f}x; tracking / plant {rtf / plant:.2f}; the loop and recorder without a controller "
+            f"{run['loop']:.1f}x"
         )
 
 
