@@ -10,6 +10,7 @@ one that is not a manifest); ``write_manifest`` writes it.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -40,14 +41,7 @@ def read_manifest(path: Path) -> dict[str, Any]:
     def refuse(problem: str) -> DataError:
         return DataError(f"{path}: not a campaign manifest ({problem}); {RECOVER}")
 
-    try:
-        document = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as error:
-        raise refuse(f"cannot read it: {error.strerror or error}") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise refuse(f"not valid JSON: {error}") from None
-    if not isinstance(document, dict):
-        raise refuse(f"expected a JSON object, got {_json_type(document)}")
+    document = _read_object(Path(path), refuse)
     if "format" in document and document["format"] != MANIFEST_FORMAT:
         raise refuse(f"field 'format' is {document['format']!r}, expected {MANIFEST_FORMAT!r}")
     for field, kind in (("spec", dict), ("runs", list)):
@@ -62,6 +56,20 @@ def read_manifest(path: Path) -> dict[str, Any]:
         if not isinstance(entry.get("run_id"), str) or not entry["run_id"]:
             got = repr(entry["run_id"]) if "run_id" in entry else "missing"
             raise refuse(f"field 'runs[{k}].run_id' must be a non-empty string, got {got}")
+    return document
+
+
+def _read_object(path: Path, refuse: Callable[[str], DataError]) -> dict[str, Any]:
+    """The JSON object in ``path``; ``refuse(problem)`` is raised if it cannot be read, is not JSON or not an
+    object."""
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise refuse(f"cannot read it: {error.strerror or error}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise refuse(f"not valid JSON: {error}") from None
+    if not isinstance(document, dict):
+        raise refuse(f"expected a JSON object, got {_json_type(document)}")
     return document
 
 
@@ -84,14 +92,7 @@ def read_manifest_runs(manifest: Path) -> list[dict[str, Any]]:
         DataError: unreadable or not JSON, wrong ``format``, ``runs`` not a list, or an entry's field of the
             wrong type (``"<manifest>: field 'runs[k].<name>': expected ..., got ..."``), duplicate run ids.
     """
-    try:
-        document = json.loads(manifest.read_text(encoding="utf-8"))
-    except OSError as error:
-        raise DataError(f"{manifest}: cannot read the manifest ({error.strerror or error})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise DataError(f"{manifest}: not valid JSON ({error})") from None
-    if not isinstance(document, dict):
-        raise DataError(f"{manifest}: expected a JSON object, got {type(document).__name__}")
+    document = _read_object(Path(manifest), lambda problem: DataError(f"{manifest}: {problem}"))
     if document.get("format") != MANIFEST_FORMAT:
         got = repr(document["format"]) if "format" in document else "missing"
         raise DataError(f"{manifest}: field 'format' is {got}, expected {MANIFEST_FORMAT!r}")
