@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from testbed.locks import LOCK_NAME
+
 SPEC = """name = "race"
 root_seed = 5
 [[maneuvers]]
@@ -45,12 +47,13 @@ def main() -> None:
             subprocess.Popen([*command, str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             for _ in range(2)
         ]
-        results = [(p.wait(), p.communicate()[1]) for p in procs]
+        results = [(p.wait(timeout=120), p.communicate()[1]) for p in procs]
         statuses = [status for status, _ in results]
         ok = sorted(statuses) == [0, 2]
-        if ok:
+        if ok:  # the loser names the winner in one line, the winner's data is an undisturbed run's, no lock left
             winner, refused = procs[statuses.index(0)].pid, results[statuses.index(2)][1].strip()
-            ok = f"PID {winner}" in refused and len(refused.splitlines()) == 1 and hashes(out) == reference
+            ok = f"PID {winner}" in refused and len(refused.splitlines()) == 1 and "Traceback" not in refused
+            ok = ok and hashes(out) == reference and not (out / LOCK_NAME).exists()
         good += ok
         print(f"try {attempt + 1:2d}: exit {statuses}, {'ok' if ok else 'FAILED'}")
     print(f"{good} of {args.tries} tries: one refused naming the other, the other's data equal to an undisturbed run")

@@ -48,24 +48,16 @@ def undisturbed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[st
     return root / "race.toml", _hashes(root / "undisturbed")
 
 
-def test_two_campaigns_on_one_folder_one_refused_naming_the_other(undisturbed, tmp_path: Path) -> None:
-    """Three tries here (each is two interpreters starting MuJoCo); ``scripts/lock_race.py`` runs twenty."""
-    spec, reference = undisturbed
-    for attempt in range(3):
-        out = tmp_path / f"race{attempt}"
-        procs = [
-            subprocess.Popen(
-                _command("campaign", spec, "--out", out, "--workers", "1"), stderr=subprocess.PIPE, text=True
-            )
-            for _ in range(2)
-        ]
-        results = [(p.wait(timeout=120), p.communicate()[1]) for p in procs]
-        statuses = [status for status, _ in results]
-        assert sorted(statuses) == [0, 2], (attempt, results)
-        winner_pid, refused = procs[statuses.index(0)].pid, results[statuses.index(2)][1]
-        assert refused.strip().count("\n") == 0 and f"PID {winner_pid}" in refused and "Traceback" not in refused
-        assert _hashes(out) == reference, attempt
-        assert not (out / LOCK_NAME).exists()
+def test_two_campaigns_on_one_folder_one_refused_naming_the_other(tmp_path: Path) -> None:
+    """``scripts/lock_race.py`` with three tries (each is two interpreters starting MuJoCo; the script's default is
+    twenty): in each, one campaign exits 2 naming the other's PID in one line without a traceback, the other's run
+    files have the SHA-256 of an undisturbed run, and no lock file is left."""
+    script = Path(__file__).parents[1] / "scripts" / "lock_race.py"
+    done = subprocess.run(
+        [sys.executable, str(script), "--tries", "3", "--out", str(tmp_path / "race")], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "3 of 3 tries: one refused naming the other" in done.stdout
 
 
 def test_a_stale_lock_is_taken_over_and_said(undisturbed, tmp_path: Path, capsys) -> None:
