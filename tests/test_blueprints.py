@@ -21,11 +21,11 @@ from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, ver
 from testbed.outputs.views import (
     MARGIN,
     Boundary,
+    data_range,
     read_blueprint,
     read_description,
     whole_run_range,
     widen,
-    y_range,
 )
 from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import load_profile
@@ -230,11 +230,11 @@ def test_every_recording_written_here_verifies(circle: Path, runs: dict[str, Pat
 
 
 def test_y_range_is_the_data_widened_to_the_floor_centred_on_it() -> None:
-    assert y_range([SPEED, SPEED + 3e-8, np.nan], 0.05) == pytest.approx(
+    assert widen(data_range([SPEED, SPEED + 3e-8, np.nan]), 0.05) == pytest.approx(
         (SPEED + 1.5e-8 - 0.025, SPEED + 1.5e-8 + 0.025)
     )
-    assert y_range([-1.0, 3.0], 0.05) == pytest.approx((-1.0 - 4 * MARGIN, 3.0 + 4 * MARGIN))
-    assert y_range([np.nan], 0.1) == (-0.05, 0.05) == widen(None, 0.1)
+    assert widen(data_range([-1.0, 3.0]), 0.05) == pytest.approx((-1.0 - 4 * MARGIN, 3.0 + 4 * MARGIN))
+    assert widen(data_range([np.nan]), 0.1) == (-0.05, 0.05) == widen(None, 0.1)
     for floor in (0.0, -1.0, np.inf, np.nan):
         with pytest.raises(ValueError, match="floor"):
             widen((0.0, 1.0), floor)

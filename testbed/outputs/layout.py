@@ -33,7 +33,7 @@ import rerun.blueprint as rrb
 
 from testbed.car import vehicle
 from testbed.outputs.rrd_files import TIMELINE
-from testbed.outputs.views import DESCRIPTION_PATH, description_view, follow_view, series_view
+from testbed.outputs.views import DESCRIPTION_PATH, description_view, follow_view, series_view, up_to_cursor
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,12 +193,13 @@ def blueprint(
             and the map's extent, "x" and "y" (``map_bounds``).
         follow_half_width_m: the follow view's half width, m (``follow_half_width``).
     """
-    up_to_cursor = rrb.VisibleTimeRange(
-        TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
-    )
     ranges = ranges or {}
     map_view = rrb.Spatial2DView(
-        name="map", origin="/", contents=f"/{PATHS.map}/**", time_ranges=up_to_cursor, visual_bounds=map_bounds(ranges)
+        name="map",
+        origin="/",
+        contents=f"/{PATHS.map}/**",
+        time_ranges=up_to_cursor(),
+        visual_bounds=map_bounds(ranges),
     )
     plots = [*PLOTS, SOLVE_PLOT] if closed_loop else list(PLOTS)
 

@@ -46,7 +46,7 @@ from testbed.files import write_text_atomic
 from testbed.outputs.columns import time_column
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rrd_files import TIMELINE, read_chunks, verify_rrd
-from testbed.outputs.views import description_view, log_description, whole_run_range, widen
+from testbed.outputs.views import description_view, log_description, series_view, up_to_cursor
 
 DISTANCE_FLOOR_MM = 1.0
 """The least y span of a distance plot, mm: smaller distances are drawn on a 1 mm axis, as the near-zero they are
@@ -275,32 +275,25 @@ def overlay_blueprint(
         map_bounds: the map's visual bounds ((x_min, x_max), (y_min, y_max)) in the view's frame (y down), or None
             to let the viewer fit them.
     """
-    up_to_cursor = rrb.VisibleTimeRange(
-        TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
-    )
     bounds = None if map_bounds is None else rrb.VisualBounds2D(x_range=map_bounds[0], y_range=map_bounds[1])
     map_view = rrb.Spatial2DView(
         name="map (up to the time cursor)",
         origin="/",
         contents=f"/{OVERLAY_PATHS.map}/**",
-        time_ranges=up_to_cursor,
+        time_ranges=up_to_cursor(),
         visual_bounds=bounds,
     )
     plots = []
     for i, (panel, names) in enumerate(_panels(distances).items()):
         largest = max((float(np.max(distances[n], initial=0.0)) for n in names), default=0.0)
-        low, high = widen((0.0, max(largest, DISTANCE_FLOOR_MM)), DISTANCE_FLOOR_MM)
-        origin = "/" + (OVERLAY_PATHS.series(panel) if panel else OVERLAY_PATHS.distance)
-        plot = rrb.TimeSeriesView(
-            name="distance from the reference [mm]" + (f", driven on {panel}" if panel else ""),
-            origin=origin,
-            contents=["$origin/**"],
-            axis_x=rrb.TimeAxis(view_range=whole_run_range(t_end_s), link="Independent", zoom_lock=False),
-            axis_y=rrb.ScalarAxis(range=(low, high), zoom_lock=False),
-            plot_legend=rrb.PlotLegend(corner="LeftTop", visible=i == 0),  # one legend: the colours are shared
-            time_ranges=rrb.VisibleTimeRange(
-                TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
-            ),
+        plot = series_view(
+            "distance from the reference [mm]" + (f", driven on {panel}" if panel else ""),
+            "/" + (OVERLAY_PATHS.series(panel) if panel else OVERLAY_PATHS.distance),
+            ["$origin/**"],
+            t_end_s=t_end_s,
+            data_range=(0.0, max(largest, DISTANCE_FLOOR_MM)),
+            floor=DISTANCE_FLOOR_MM,
+            legend=rrb.PlotLegend(corner="LeftTop", visible=i == 0),  # one legend: the colours are shared
         )
         plots.append(plot)
     left = rrb.Vertical(map_view, description_view(), row_shares=[3, 2])

@@ -80,15 +80,6 @@ def widen(span: tuple[float, float] | None, floor: float) -> tuple[float, float]
     return centre - half, centre + half
 
 
-def y_range(values: np.ndarray | Sequence[float], floor: float) -> tuple[float, float]:
-    """The y range for plotting ``values`` (non-finite ones ignored): see ``widen``.
-
-    Raises:
-        ValueError: if ``floor`` is not finite and > 0.
-    """
-    return widen(data_range(values), floor)
-
-
 def series_view(
     name: str,
     origin: str,
@@ -97,6 +88,7 @@ def series_view(
     t_end_s: float,
     data_range: tuple[float, float] | None,
     floor: float,
+    legend: rrb.PlotLegend | None = None,
 ) -> rrb.TimeSeriesView:
     """A time-series view of the whole run with a readable y range.
 
@@ -107,6 +99,7 @@ def series_view(
         t_end_s: the run's last time, s: the time axis spans [0, t_end_s].
         data_range: the plotted values' (min, max) over the run, or None if unknown.
         floor: the least y span, in the signal's unit (e.g. 0.05 m/s for a speed).
+        legend: the plot's legend (corner, visibility); None: the viewer's default.
 
     Raises:
         ValueError: as ``whole_run_range`` and ``widen``.
@@ -118,9 +111,17 @@ def series_view(
         contents=list(contents),
         axis_x=rrb.TimeAxis(view_range=whole_run_range(t_end_s), link="Independent", zoom_lock=False),
         axis_y=rrb.ScalarAxis(range=(low, high), zoom_lock=False),
+        plot_legend=legend,
         time_ranges=rrb.VisibleTimeRange(
             TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
         ),
+    )
+
+
+def up_to_cursor() -> rrb.VisibleTimeRange:
+    """A 2-D view's data range: everything from the run's start up to the time cursor (a trail that grows)."""
+    return rrb.VisibleTimeRange(
+        TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
     )
 
 
