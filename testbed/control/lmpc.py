@@ -100,7 +100,7 @@ class LMPCSettings:
             inputs as ``warm_start_from`` says.
         warm_start_from: ``"plan"`` (the shifted previous plan) or ``"unconstrained"`` (the QP's minimizer
             without its bounds, clipped to them, from the held Hessian's inverse: with ``hessian="exact"``, an
-            inversion every step).
+            inversion every step). OSQP only: DAQP starts from its previous working set.
         delay_s: the loop's known delay between a measurement and the moment a command computed from it
             reaches the actuators, s (``testbed.realism``: the actuation latency, plus the sensing latency when
             no estimator runs), compensated to the nearest model step.
@@ -262,7 +262,7 @@ class KoopmanLMPC:
             (diff.T @ sparse.diags(np.tile(self._rate, h)) @ diff).toarray(),
             rule=settings.hessian,
             tolerance=settings.hessian_tolerance,
-            inverse=settings.warm_start_from == "unconstrained",
+            inverse=settings.warm_start_from == "unconstrained" and settings.solver == "osqp",  # DAQP takes none
         )
         self._shift = np.concatenate([np.arange(m, h * m), np.arange((h - 1) * m, h * m)])
         # a lateral model lifts (x, y, theta, v, delta, omega, vy): where vy is not measured (NaN) the controller
