@@ -13,11 +13,12 @@ import pytest
 import scipy.sparse
 
 from testbed import KinematicBicyclePlant, make_maneuver, simulate
+from testbed.car.vehicle import WHEELBASE_M
 from testbed.control.lifted import Condensing, LiftedModel, check_model, condensed_gamma
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.plan import osqp_solve, osqp_update
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.koopman.inputs import JACOBIAN_ENTRIES, phi_and_jacobians_one, phi_jacobians, phi_one
+from testbed.koopman.inputs import JACOBIAN_ENTRIES, lift_inputs, phi_and_jacobians_one, phi_one
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.snapshots import lift_state
 
@@ -100,28 +101,52 @@ def random_state(lm: LiftedModel, seed: int) -> np.ndarray:
     return 0.5 * np.random.default_rng(seed).normal(size=lm.a.shape[0])
 
 
-def test_phi_and_jacobians_on_floats_are_phi_and_the_arrays_jacobians() -> None:
-    """phi_and_jacobians_one gives phi_one's components exactly, then the entries JACOBIAN_ENTRIES of
-    phi_jacobians (the batched one) and of the Jacobians written out; the other entries are 0 or 1."""
+def full_jacobians(tau: float, delta: float, theta: float, v: float, wheelbase: float) -> tuple[np.ndarray, ...]:
+    """d phi / d(theta, v) and d phi / d(tau, delta_cmd), each (7, 2), from ``phi_and_jacobians_one``: its entries
+    ``JACOBIAN_ENTRIES`` in place, d tau / d tau = d delta_cmd / d delta_cmd = 1, every other entry 0."""
+    jx, ju = np.zeros((7, 2)), np.zeros((7, 2))
+    ju[0, 0] = ju[1, 1] = 1.0
+    columns = {"theta": (jx, 0), "v": (jx, 1), "tau": (ju, 0), "delta_cmd": (ju, 1)}
+    values = phi_and_jacobians_one(tau, delta, theta, v, wheelbase)[7:]
+    for (variable, component), value in zip(JACOBIAN_ENTRIES, values, strict=True):
+        jacobian, column = columns[variable]
+        jacobian[component, column] = value
+    return jx, ju
+
+
+def test_phi_and_jacobians_on_floats_are_phi_and_the_jacobians_written_out() -> None:
+    """phi_and_jacobians_one gives phi_one's components exactly, then the entries JACOBIAN_ENTRIES of the Jacobians
+    written out, whose other entries are the 0s and 1s ``full_jacobians`` puts there."""
     rng = np.random.default_rng(3)
     theta, v, u = rng.uniform(-4, 4, 9), rng.uniform(-0.4, 0.4, 9), rng.uniform([-1, -0.5], [1, 0.5], (9, 2))
-    jx, ju = phi_jacobians(theta, v, u, 0.2)
-    columns = {"theta": (jx, 0), "v": (jx, 1), "tau": (ju, 0), "delta_cmd": (ju, 1)}
     for k in range(9):
         values = phi_and_jacobians_one(u[k, 0], u[k, 1], theta[k], v[k], 0.2)
         assert values[:7] == phi_one(u[k, 0], u[k, 1], theta[k], v[k], 0.2)
+        jx, ju = full_jacobians(u[k, 0], u[k, 1], theta[k], v[k], 0.2)
         ref_x, ref_u = reference_phi_jacobians(theta[k], v[k], u[k, 0], u[k, 1], 0.2)
-        np.testing.assert_allclose(jx[k], ref_x, rtol=1e-14, atol=1e-14)
-        np.testing.assert_allclose(ju[k], ref_u, rtol=1e-14, atol=1e-14)
-        for (variable, component), value in zip(JACOBIAN_ENTRIES, values[7:], strict=True):
-            jacobian, column = columns[variable]
-            assert value == pytest.approx(jacobian[k, component, column], rel=1e-14, abs=1e-14)
-    listed = {(columns[variable][0] is jx, columns[variable][1], component) for variable, component in JACOBIAN_ENTRIES}
-    for jacobian in (jx, ju):
-        for component in range(7):
-            for column in range(2):
-                if (jacobian is jx, column, component) not in listed:
-                    assert set(jacobian[:, component, column]) <= {0.0, 1.0}
+        np.testing.assert_allclose(jx, ref_x, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(ju, ref_u, rtol=1e-14, atol=1e-14)
+
+
+def test_phi_jacobians_match_finite_differences() -> None:
+    """Every Jacobian entry: those ``phi_and_jacobians_one`` gives (``JACOBIAN_ENTRIES``) and the 0s and 1s of the
+    others (``full_jacobians``), against central differences of phi."""
+    rng = np.random.default_rng(13)
+    theta, v, u = rng.uniform(-4, 4, 6), rng.uniform(-0.3, 0.3, 6), rng.uniform([-1, -0.5], [1, 0.5], (6, 2))
+    pairs = [full_jacobians(u[k, 0], u[k, 1], theta[k], v[k], WHEELBASE_M) for k in range(6)]
+    jx, ju = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+    x = np.column_stack([np.zeros((6, 2)), theta, v, np.zeros(6)])
+    eps = 1e-6
+    for column, (state_col, jac) in enumerate(((2, jx), (3, jx))):
+        step = np.zeros(5)
+        step[state_col] = eps
+        numeric = (lift_inputs("bilinear", x + step, u) - lift_inputs("bilinear", x - step, u)) / (2 * eps)
+        np.testing.assert_allclose(jac[:, :, column], numeric, atol=1e-8)
+    for column in range(2):
+        step = np.zeros(2)
+        step[column] = eps
+        numeric = (lift_inputs("bilinear", x, u + step) - lift_inputs("bilinear", x, u - step)) / (2 * eps)
+        np.testing.assert_allclose(ju[:, :, column], numeric, atol=1e-8)
 
 
 @pytest.mark.parametrize("selects", [True, False])

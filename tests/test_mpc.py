@@ -20,7 +20,7 @@ from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.plan import osqp_solve
 from testbed.errors import ConfigError, InputError
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.koopman.inputs import lift_inputs, phi_jacobians
+from testbed.koopman.inputs import lift_inputs
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.snapshots import lift_state
 
@@ -350,24 +350,6 @@ def test_reference_heading_is_compared_wrapped(kind: str, turns: int) -> None:
         plans.append(controller.step(x, ref))
     np.testing.assert_allclose(plans[1].inputs, plans[0].inputs, atol=1e-9)
     np.testing.assert_array_equal(shifted, given)
-
-
-def test_phi_jacobians_match_finite_differences() -> None:
-    rng = np.random.default_rng(13)
-    theta, v, u = rng.uniform(-4, 4, 6), rng.uniform(-0.3, 0.3, 6), rng.uniform([-1, -0.5], [1, 0.5], (6, 2))
-    jx, ju = phi_jacobians(theta, v, u)
-    x = np.column_stack([np.zeros((6, 2)), theta, v, np.zeros(6)])
-    eps = 1e-6
-    for column, (state_col, jac) in enumerate(((2, jx), (3, jx))):
-        step = np.zeros(5)
-        step[state_col] = eps
-        numeric = (lift_inputs("bilinear", x + step, u) - lift_inputs("bilinear", x - step, u)) / (2 * eps)
-        np.testing.assert_allclose(jac[:, :, column], numeric, atol=1e-8)
-    for column in range(2):
-        step = np.zeros(2)
-        step[column] = eps
-        numeric = (lift_inputs("bilinear", x, u + step) - lift_inputs("bilinear", x, u - step)) / (2 * eps)
-        np.testing.assert_allclose(ju[:, :, column], numeric, atol=1e-8)
 
 
 @pytest.mark.parametrize(("kind", "selection"), [("bilinear", True), ("bilinear", False), ("generic", True)])

@@ -12,7 +12,7 @@ z+ = A z + B phi(x, u) with
 the yaw rate the steering command asks for: the products of state and input through which the car's
 kinematics act, which no linear-in-u model can express. phi is defined once (``_phi``) and evaluated on
 arrays (``lift_inputs``, EDMD's fit) or on floats (``phi_one``, an MPC's rollout), with its derivatives
-(``phi_jacobians`` on arrays, ``phi_and_jacobians_one`` on floats) for the LTV-MPC's linearization.
+on floats (``phi_and_jacobians_one``: the entries ``JACOBIAN_ENTRIES``) for the LTV-MPC's linearization.
 """
 
 from __future__ import annotations
@@ -124,27 +124,3 @@ def phi_and_jacobians_one(
     """phi(x, u) of one state and input and its Jacobians, on floats: the 7 components of ``BILINEAR_NAMES``, then
     the 12 entries of ``JACOBIAN_ENTRIES``."""
     return _phi(tau, delta_cmd, theta, v, math, wheelbase, jacobians=True)
-
-
-def phi_jacobians(
-    theta: np.ndarray, v: np.ndarray, u: np.ndarray, wheelbase: float = WHEELBASE_M
-) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians of phi(x, u) along a trajectory.
-
-    Args:
-        theta: headings, shape ``(H,)``, rad. v: speeds, shape ``(H,)``, m/s.
-        u: inputs (tau, delta_cmd), shape ``(H, 2)``, ``[-, rad]``.
-        wheelbase: the car's L, m.
-
-    Returns:
-        (d phi / d(theta, v), d phi / d(tau, delta_cmd)), each of shape ``(H, 7, 2)`` (phi depends on the
-        state through theta and v only).
-    """
-    values = _phi(u[:, 0], u[:, 1], theta, v, np, wheelbase, jacobians=True)[len(BILINEAR_NAMES) :]
-    jx, ju = np.zeros((len(u), 7, 2)), np.zeros((len(u), 7, 2))
-    ju[:, 0, 0] = ju[:, 1, 1] = 1.0
-    columns = {"theta": (jx, 0), "v": (jx, 1), "tau": (ju, 0), "delta_cmd": (ju, 1)}
-    for (variable, component), value in zip(JACOBIAN_ENTRIES, values, strict=True):
-        jacobian, column = columns[variable]
-        jacobian[:, component, column] = value
-    return jx, ju
