@@ -3,10 +3,13 @@
 ``write_atomic`` writes through a temporary file beside the target and renames it into place, so a killed
 writer never leaves a half-written output; ``cleanup_temporaries`` removes what such a writer left.
 ``json_ready`` turns values into strict JSON (RFC 8259 has no NaN or infinity: they become null).
+``digest`` is the SHA-256 that every stored result is keyed by: what made it, as JSON, and its arrays' samples.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import tempfile
@@ -68,3 +71,12 @@ def json_ready(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def digest(how: Any, *arrays: Any) -> str:
+    """SHA-256 (hex) of ``how`` as JSON (keys sorted, anything else by ``str``), then of each array's samples as
+    contiguous float64: the key a stored result is reused by while what made it is unchanged."""
+    hashed = hashlib.sha256(json.dumps(how, sort_keys=True, default=str).encode())
+    for array in arrays:
+        hashed.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return hashed.hexdigest()

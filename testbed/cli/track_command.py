@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -29,7 +28,7 @@ from testbed.data.dataset import load_dataset
 from testbed.data.trajectory import Trajectory, write_parquet
 from testbed.driving.campaign import file_sha256
 from testbed.errors import ConfigError
-from testbed.files import json_ready, write_text_atomic
+from testbed.files import digest, json_ready, write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.recording import recording
 from testbed.plants.dynamic import DynamicBicycleSettings
@@ -92,7 +91,7 @@ def track_run(args: argparse.Namespace) -> int:
         "vehicle": car_spec.to_dict(),
         "max_fallback_share": float(args.max_fallback_share),
     }
-    fingerprint = hashlib.sha256(json.dumps(controller, sort_keys=True, default=str).encode()).hexdigest()
+    fingerprint = digest(controller)
     key = run_key(
         fingerprint,
         reference,

@@ -29,7 +29,6 @@ whole run, t = 0 to the last step, with a y range from 0 to the largest distance
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import re
 from collections.abc import Mapping
@@ -42,7 +41,7 @@ import rerun.blueprint as rrb
 
 from testbed._version import __version__
 from testbed.errors import ConfigError
-from testbed.files import write_text_atomic
+from testbed.files import digest, write_text_atomic
 from testbed.outputs.columns import time_column
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rrd_files import TIMELINE, read_chunks, verify_rrd
@@ -204,11 +203,8 @@ version) and size, so that a study run again rewrites only the recordings whose 
 
 
 def _fingerprint(reference: Compared, paths: Mapping[str, Compared], *labels: str) -> str:
-    digest = hashlib.sha256(json.dumps([__version__, *labels, list(paths)]).encode())
-    for compared in (reference, *paths.values()):
-        for array in (compared.t, compared.xy, compared.reference_xy):
-            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return digest.hexdigest()
+    arrays = [array for c in (reference, *paths.values()) for array in (c.t, c.xy, c.reference_xy)]
+    return digest([__version__, *labels, list(paths)], *arrays)
 
 
 def _stored(folder: Path) -> dict[str, Any]:

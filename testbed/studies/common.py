@@ -7,8 +7,6 @@ full settings and model matrices), the plant (name and settings) and the referen
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +16,7 @@ from testbed.control.plan import Controller
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
+from testbed.files import digest
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.plants.registry import parse_settings
@@ -64,12 +63,8 @@ def held_out_references(test: Dataset, per_maneuver: int) -> list[Trajectory]:
 
 def controller_key(controller: Controller, model: KoopmanEDMDc | None) -> str:
     """SHA-256 of a controller's type and full settings (``describe()``) and its model's matrices (if any)."""
-    digest = hashlib.sha256()
-    digest.update(json.dumps([type(controller).__name__, controller.describe()], sort_keys=True, default=str).encode())
-    if model is not None:
-        for array in (model.A_, model.B_, model.C_):
-            digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return digest.hexdigest()
+    matrices = () if model is None else (model.A_, model.B_, model.C_)
+    return digest([type(controller).__name__, controller.describe()], *matrices)
 
 
 def run_key(
@@ -85,17 +80,13 @@ def run_key(
     """SHA-256 of a ``controller_key``, the plant's name and settings (``plant_settings`` over its preset), the
     reference's samples and, where they differ from the plain loop, the realism profile and seed and the start
     offset."""
-    digest = hashlib.sha256()
     settings = dataclasses.asdict(parse_settings(plant, dict(plant_settings or {})))
     how: list[Any] = [controller, plant, settings]
     if realism is not None and not realism.is_ideal:
         how += [realism.to_dict(), int(seed)]
     if any(start_offset):
         how.append([float(v) for v in start_offset])
-    digest.update(json.dumps(how, sort_keys=True, default=str).encode())
-    for array in (reference.t, reference.states, reference.inputs):
-        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return digest.hexdigest()
+    return digest(how, reference.t, reference.states, reference.inputs)
 
 
 def tracking_key(

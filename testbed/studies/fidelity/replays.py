@@ -15,8 +15,6 @@ replayed; any other is replayed and overwritten.
 from __future__ import annotations
 
 import concurrent.futures
-import hashlib
-import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -27,6 +25,7 @@ from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import file_sha256
 from testbed.errors import DataError
+from testbed.files import digest
 from testbed.plants.base import Plant
 from testbed.plants.mujoco import MujocoPlant
 from testbed.plants.registry import make_plant
@@ -54,16 +53,13 @@ def run_digest(run: Trajectory, source: str) -> str:
     path = Path(source)
     if path.is_file():
         return file_sha256(path)
-    digest = hashlib.sha256(json.dumps(run.meta, sort_keys=True, default=str).encode())
-    for array in (run.t, run.true_states, run.inputs):
-        digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return digest.hexdigest()
+    return digest(run.meta, run.t, run.true_states, run.inputs)
 
 
 def replay_key(source_sha256: str, plant: Plant) -> str:
     """The key of ``plant``'s replay of the run file whose SHA-256 is ``source_sha256`` (see the module docstring)."""
     how = [REPLAY_FORMAT, source_sha256, plant.preset, plant.describe(), __version__]
-    return hashlib.sha256(json.dumps(how, sort_keys=True, default=str).encode()).hexdigest()
+    return digest(how)
 
 
 def replay_trajectory(run: Trajectory, path: OpenLoopPath, plant: Plant, key: str) -> Trajectory:
