@@ -29,7 +29,7 @@ from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
 from testbed.control.plan import Controller, Plan
 from testbed.data.trajectory import Trajectory, write_parquet
-from testbed.driving.simulate import MeasurementSink, RunLogger
+from testbed.driving.simulate import MeasurementSink, RunLogger, note_run
 from testbed.errors import ConfigError, DataError
 from testbed.plants.base import Plant
 from testbed.realism.loop import Observation, RealismLoop
@@ -350,8 +350,8 @@ def replay_reference(
 
 def noted(result: ClosedLoopResult, recorder: PlanSink | None) -> ClosedLoopResult:
     """``result``, after handing its metadata and ``metrics`` to ``recorder`` if it takes them (``note``)."""
-    if hasattr(recorder, "note"):
-        recorder.note({**result.trajectory.meta, "metrics": result.metrics()})  # type: ignore[union-attr]
+    if recorder is not None:
+        note_run(recorder, {**result.trajectory.meta, "metrics": result.metrics()})
     return result
 
 

@@ -252,6 +252,13 @@ def simulate(
         **extra,
         **(meta or {}),
     }
-    if hasattr(sink, "note"):  # e.g. a recorder's description of the run
-        sink.note(info)  # type: ignore[union-attr]
+    note_run(sink, info)
     return logger.trajectory(info)
+
+
+def note_run(sink: StepSink | None, facts: dict[str, Any]) -> None:
+    """Hand a finished run's facts to ``sink`` if it takes them: a sink may have ``note(facts)`` (a recorder
+    writes them into its description), which the sink protocols leave optional."""
+    note = getattr(sink, "note", None)
+    if callable(note):
+        note(facts)
