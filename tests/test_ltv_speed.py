@@ -14,6 +14,7 @@ import scipy.sparse
 
 from testbed import KinematicBicyclePlant, make_maneuver, simulate
 from testbed.car.vehicle import WHEELBASE_M
+from testbed.control import kernels
 from testbed.control.lifted import Condensing, LiftedModel, check_model, condensed_gamma
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.plan import osqp_solve, osqp_update
@@ -128,6 +129,19 @@ def test_phi_and_jacobians_on_floats_are_phi_and_the_jacobians_written_out() -> 
         np.testing.assert_allclose(ju, ref_u, rtol=1e-14, atol=1e-14)
 
 
+def test_the_compiled_phi_is_phi_and_jacobians_one() -> None:
+    """``kernels.phi_and_jacobians`` (written out again for numba, whose cache does not see changes in other
+    files) gives ``phi_and_jacobians_one``'s 19 values bit for bit, over headings, speeds, inputs and
+    wheelbases."""
+    rng = np.random.default_rng(21)
+    out = np.empty(19)
+    for _ in range(500):
+        tau, delta, theta, v = rng.uniform([-1, -0.6, -20, -3], [1, 0.6, 20, 3])
+        wheelbase = float(rng.choice([WHEELBASE_M, 0.33, rng.uniform(0.05, 2)]))
+        kernels.phi_and_jacobians(tau, delta, theta, v, wheelbase, out)
+        assert out.tolist() == list(phi_and_jacobians_one(tau, delta, theta, v, wheelbase))
+
+
 def test_phi_jacobians_match_finite_differences() -> None:
     """Every Jacobian entry: those ``phi_and_jacobians_one`` gives (``JACOBIAN_ENTRIES``) and the 0s and 1s of the
     others (``full_jacobians``), against central differences of phi."""
@@ -180,6 +194,39 @@ def test_condensing_equals_the_product_of_each_block(n: int, h: int, selects: bo
     np.testing.assert_array_equal(z0, given[0])
     np.testing.assert_array_equal(plan, given[1])
     np.testing.assert_allclose(condensed_gamma(lm.outputs, a_k, b_k), reference, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["bilinear", "generic"])
+def test_condensed_qp_is_the_hessian_and_gradient_written_out(kind: str) -> None:
+    """``Condensing.qp`` (compiled for the physics-informed input map, condense + ``kernels.qp_data`` for a
+    generic model): with a Hessian the rule replaces (limit < 0, or Gamma moved past the limit) the new tracking
+    part Gamma' Qb Gamma and the gradient Gamma' Qb (Y_bar - R) - H_t U_bar - (rate term, first two entries);
+    with one it keeps (Gamma within the limit), None and the same gradient with the held H_t."""
+    h, rng = 6, np.random.default_rng(8)
+    if kind == "bilinear":
+        lm = random_model(9, selects=False, seed=5)
+    else:
+        n = 5
+        a = np.eye(n) + 0.05 * rng.normal(size=(n, n))
+        lm = check_model(Model(a, 0.1 * rng.normal(size=(n, 2 + 2 * n)), np.eye(n), inputs="generic"))
+    z0, plan = random_state(lm, 1), random_plan(h, 2).ravel()
+    tracked, weights, rate_term = rng.normal(size=h * 4), rng.uniform(1, 9, h * 4), rng.normal(size=2)
+    condensing = Condensing(lm, h)
+    y_bar, gamma = condensing.condense(z0, plan)
+    tracking = gamma.T @ np.diag(weights) @ gamma
+    held_tracking = tracking + np.eye(2 * h)
+    for held, kept in [((gamma, held_tracking, -1.0), False), ((gamma + 1e-3, held_tracking, 2e-3), True),
+                       ((gamma + 1e-3, held_tracking, 5e-4), False)]:  # fmt: skip
+        y, g_mat, new, gradient = condensing.qp(z0, plan, tracked, weights, held, rate_term)
+        np.testing.assert_allclose(y, y_bar, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(g_mat, gamma, rtol=1e-13, atol=1e-13)
+        used = held_tracking if kept else tracking
+        expected = gamma.T @ (weights * (y_bar - tracked)) - used @ plan
+        expected[:2] -= rate_term
+        assert (new is None) == kept
+        if not kept:
+            np.testing.assert_allclose(new, tracking, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(gradient, expected, rtol=1e-11, atol=1e-11)
 
 
 def small_bilinear(seed: int) -> Model:

@@ -48,14 +48,13 @@ class HeldHessian:
         self._triu = (np.concatenate([np.arange(j + 1) for j in range(size)]), cols)
         self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, size + 1))])
         self.tracking = self.gamma = self.dense = self.inverse = self._values = None
-        self.updates, self._scale = 0, 0.0
+        self.updates, self._limit = 0, -1.0
 
     def hold(self, tracking: np.ndarray, gamma: np.ndarray) -> None:
         """Hold H = ``tracking`` + the rate part, ``tracking`` made of ``gamma``."""
         hessian = tracking + self.rate
         self.tracking, self.gamma, self.dense, self._values = tracking, gamma, hessian, None
-        if self.rule == "keep":
-            self._scale = float(np.abs(gamma).max())
+        self._limit = self.tolerance * float(np.abs(gamma).max()) if self.rule == "keep" else -1.0
         self.inverse = np.linalg.inv(hessian) if self._want_inverse else None
         self.updates += 1
 
@@ -67,12 +66,12 @@ class HeldHessian:
             self._values = self.dense[self._triu]
         return self._values
 
-    def replacement(self, gamma: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
-        """The tracking part Gamma' Qb Gamma of ``gamma`` ``(n_out H, 2H)`` under the diagonal ``weights``
-        ``(n_out H,)`` if the rule takes it in place of the one held, else None."""
-        if self.rule == "keep" and np.abs(gamma - self.gamma).max() <= self.tolerance * self._scale:
-            return None
-        return gamma.T @ (weights[:, None] * gamma)
+    @property
+    def held(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """What the rule compares a step's Gamma with (``testbed.control.kernels.condensed_qp`` applies it): (the
+        Gamma the held H was made of, its tracking part, the largest change of an entry of Gamma that keeps it:
+        ``tolerance`` times that Gamma's largest entry under ``"keep"``, -1 (never) under ``"exact"``)."""
+        return self.gamma, self.tracking, self._limit
 
     def values_with(self, tracking: np.ndarray | None) -> np.ndarray:
         """The ``values`` H would have with ``tracking`` (None: the one held), without holding it."""

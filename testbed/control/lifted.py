@@ -15,21 +15,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
-import scipy.linalg.blas
 
 from testbed.car.vehicle import WHEELBASE_M
+from testbed.control import kernels
 from testbed.control.plan import is_real
 from testbed.errors import ConfigError
 from testbed.koopman.inputs import (
-    BILINEAR_NAMES,
     INPUT_LIFTINGS,
-    JACOBIAN_ENTRIES,
     lift_inputs,
     n_lifted_inputs,
-    phi_and_jacobians_one,
     phi_one,
 )
 
@@ -94,10 +91,8 @@ class LiftedModel:
             a_k = self.a + u[:, 0, None, None] * n1 + u[:, 1, None, None] * n2
             b_k = np.stack([b_u[:, 0] + zbar[:-1] @ n1.T, b_u[:, 1] + zbar[:-1] @ n2.T], axis=-1)
             return zbar, a_k, b_k
-        rollout = _Rollout.empty(h, n)
-        _roll_out(self, _rollout_matrix(self), z0, u, rollout)
-        ju, jx = rollout.buffer.take(rollout.jacobians).reshape(-1, 2, h, N_INPUTS).transpose(1, 2, 0, 3)
-        return rollout.buffer[:, :n].copy(), self.a + (self.b @ jx) @ self.theta_v, self.b @ ju
+        zbar, ju, jx = kernels.roll_out(_rollout_matrix(self), self.theta_v, _floats(z0), _floats(u), self.wheelbase)
+        return zbar, self.a + (self.b @ jx) @ self.theta_v, self.b @ ju
 
     def tracked(self, reference: np.ndarray) -> np.ndarray:
         """A reference (x, y, theta, v), shape ``(L, 4)``, as the tracked outputs, ``(L, n_out)``."""
@@ -164,34 +159,6 @@ def check_model(model: Any) -> LiftedModel:
     )
 
 
-class _Rollout(NamedTuple):
-    """A rollout buffer for horizon H, shape ``(H + 1, N + 2 + 7 + 12 + 2)``: row k is (z_k, theta_k, v_k, phi_k, the
-    entries ``JACOBIAN_ENTRIES`` of phi's Jacobians at step k, 0, 1); ``dots`` are its rows' (z, theta, v, phi)
-    parts, ``tails`` their (phi, Jacobians) parts, ``heads`` the (z, theta, v) parts of rows 1 .. H, and
-    ``jacobians`` indexes the buffer (flat) as the Jacobians' columns (J^u | J^x, step j, input), ``(7, 4H)``."""
-
-    buffer: np.ndarray
-    dots: list[np.ndarray]
-    tails: list[np.ndarray]
-    heads: list[np.ndarray]
-    jacobians: np.ndarray
-
-    @classmethod
-    def empty(cls, h: int, n: int) -> _Rollout:
-        m, n_jac = len(BILINEAR_NAMES), len(JACOBIAN_ENTRIES)
-        width = n + 2 + m + n_jac + 2
-        buffer = np.empty((h + 1, width))
-        buffer[:, -2:] = 0.0, 1.0
-        rows = list(buffer)
-        dots, tails = [row[: n + 2 + m] for row in rows[:-1]], [row[n + 2 : n + 2 + m + n_jac] for row in rows[:-1]]
-        slots = {entry: n + 2 + m + i for i, entry in enumerate(JACOBIAN_ENTRIES)}
-        slots[("tau", 0)] = slots[("delta_cmd", 1)] = width - 1
-        variables = (("tau", "delta_cmd"), ("theta", "v"))
-        columns = [(j, variables[p][b]) for p in range(2) for j in range(h) for b in range(N_INPUTS)]
-        jacobians = np.array([[j * width + slots.get((var, r), width - 2) for j, var in columns] for r in range(m)])
-        return cls(buffer, dots, tails, [row[: n + 2] for row in rows[1:]], jacobians)
-
-
 def _rollout_matrix(model: LiftedModel) -> np.ndarray:
     """G with (z_k+1, theta_k+1, v_k+1) = G (z_k, theta_k, v_k, phi_k): [[A, 0, B], [T A, 0, T B]], T = theta_v."""
     n, m = model.b.shape
@@ -201,47 +168,9 @@ def _rollout_matrix(model: LiftedModel) -> np.ndarray:
     return g
 
 
-def _roll_out(model: LiftedModel, g: np.ndarray, z0: np.ndarray, u: np.ndarray, rollout: _Rollout) -> None:
-    """The bilinear model's rollout from ``z0`` under ``u`` (H, 2) into ``rollout``'s buffer, with phi and its
-    Jacobians at every step: the one sequential part of the linearization (phi_k needs theta_k and v_k), one
-    matrix-vector product a step. The last row's phi and Jacobians are left as they were."""
-    n = len(z0)
-    first = rollout.buffer[0]
-    first[:n] = z0
-    first[n : n + 2] = model.theta_v @ z0
-    wheelbase = model.wheelbase
-    for (tau, delta), row, tail, head in zip(u.tolist(), rollout.dots, rollout.tails, rollout.heads, strict=True):
-        tail[:] = phi_and_jacobians_one(tau, delta, row.item(n), row.item(n + 1), wheelbase)
-        np.dot(g, row, out=head)
-
-
-def _toeplitz_index(h: int, n_out: int, zero_row: int) -> np.ndarray:
-    """Flat indices into the products P (``zero_row`` + 1, 4H) of ``Condensing`` (rows: (i, output) of K_i, then
-    (i, e) of M_i; columns: (J^u | J^x, step j, input); row ``zero_row`` zero) that gather, one after the other
-    and each in C order, the blocks Kb Ju, Kb Jx ``(H n_out, 2H)``, Mb Ju, Mb Jx ``(2H, 2H)``: block (k, j) is
-    K_k-j J_j for j <= k, M_k-1-j J_j for j < k, else 0."""
-    cols = np.arange(2 * h)
-    step = cols // 2
-    k, o = np.divmod(np.arange(h * n_out), n_out)
-    lag = k[:, None] - step
-    outputs = np.where(lag >= 0, lag * n_out + o[:, None], zero_row) * (4 * h)
-    k, r = np.divmod(np.arange(2 * h), 2)
-    lag = k[:, None] - 1 - step
-    heading_speed = np.where(lag >= 0, h * n_out + 2 * lag + r[:, None], zero_row) * (4 * h)
-    blocks = (outputs + cols, outputs + 2 * h + cols, heading_speed + cols, heading_speed + 2 * h + cols)
-    return np.concatenate([block.ravel() for block in blocks])
-
-
-def _solve_unit_lower(d: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """D^-1 B for a unit lower-triangular D ``(n, n)`` and B ``(n, m)``, C-ordered: BLAS dtrsm on the transposes
-    (X D' = B', X = (D^-1 B)'), a few columns of B at a time, each solve under 1024 entries (OpenBLAS solves those
-    on one thread: ``docs/notes.md``)."""
-    out = np.empty_like(b)
-    width = max(1, 1023 // len(d))
-    for start in range(0, b.shape[1], width):
-        part = b[:, start : start + width].T
-        out[:, start : start + width] = scipy.linalg.blas.dtrsm(1.0, d.T, part, side=1, lower=0, diag=1).T
-    return out
+def _floats(array: np.ndarray) -> np.ndarray:
+    """``array`` as a C-contiguous float64 array (what the compiled kernel is compiled for; no copy if it is one)."""
+    return np.ascontiguousarray(array, dtype=np.float64)
 
 
 class Condensing:
@@ -257,10 +186,10 @@ class Condensing:
 
     Kb block lower-triangular Toeplitz (block (k, j) = K_k-j for j <= k), Mb strictly lower (M_k-1-j for
     j < k), Jx, Ju block diagonal. Hence dE = S dU with (I - Mb Jx) S = Mb Ju, a unit lower-triangular
-    system of size 2H, and Gamma = Kb Ju + Kb Jx S. Only the rollout is sequential (``_roll_out``, which
-    evaluates phi's Jacobians on the way); every product K_i J_j and M_i J_j is one matrix product, the
-    blocks one gather. A generic bilinear model (full-rank A_k) takes ``LiftedModel.linearize`` and
-    ``condensed_gamma``.
+    system of size 2H, and Gamma = Kb Ju + Kb Jx S. ``testbed.control.kernels`` computes it compiled: the
+    sequential rollout (which evaluates phi's Jacobians on the way), every K_i J_j and M_i J_j in one matrix
+    product, the blocks, a forward substitution and one product for Gamma. A generic bilinear model (full-rank
+    A_k) takes ``LiftedModel.linearize`` and ``condensed_gamma``.
 
     Args:
         model: a lifted model with ``kind`` ``"bilinear"`` or ``"generic"``.
@@ -273,16 +202,13 @@ class Condensing:
             return
         h, (n, m), n_out = horizon, model.b.shape, model.n_out
         self._g = _rollout_matrix(model)
-        self._rollout = _Rollout.empty(h, n)  # reused every call
         impulse = np.empty((h, n, m))  # A^i B
         impulse[0] = model.b
         for i in range(1, h):
             impulse[i] = model.a @ impulse[i - 1]
         outputs, heading_speed = model.outputs @ impulse, model.theta_v @ impulse
         self._km = np.vstack([outputs.reshape(h * n_out, m), heading_speed.reshape(2 * h, m)])
-        self._products = np.zeros((len(self._km) + 1, 4 * h))  # K_i J_j and M_i J_j; the last row stays 0
-        self._gather = _toeplitz_index(h, n_out, len(self._km))
-        self._eye = np.eye(2 * h)
+        self._outputs_t = np.ascontiguousarray(model.outputs.T)
 
     def condense(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)``) from the lifted state ``z0`` ``(N,)`` about the plan
@@ -292,16 +218,31 @@ class Condensing:
         if model.kind != "bilinear":
             zbar, a_k, b_k = model.linearize(z0, u)
             return (zbar[1:] @ model.outputs.T).ravel(), condensed_gamma(model.outputs, a_k, b_k)
-        rollout, n = self._rollout, len(z0)
-        _roll_out(model, self._g, z0, u, rollout)
-        np.matmul(self._km, rollout.buffer.take(rollout.jacobians), out=self._products[:-1])
-        blocks = self._products.take(self._gather)
-        k_size, m_size = h * model.n_out * 2 * h, 4 * h * h
-        kb_ju, kb_jx = blocks[:k_size].reshape(-1, 2 * h), blocks[k_size : 2 * k_size].reshape(-1, 2 * h)
-        mb_ju = blocks[2 * k_size : 2 * k_size + m_size].reshape(2 * h, 2 * h)
-        mb_jx = blocks[2 * k_size + m_size :].reshape(2 * h, 2 * h)
-        sens = _solve_unit_lower(self._eye - mb_jx, mb_ju)
-        return (rollout.buffer[1:, :n] @ model.outputs.T).ravel(), kb_ju + kb_jx @ sens
+        return kernels.condense(
+            self._g, model.theta_v, self._km, self._outputs_t, _floats(z0), _floats(u), model.wheelbase
+        )
+
+    def qp(
+        self,
+        z0: np.ndarray,
+        plan: np.ndarray,
+        tracked: np.ndarray,
+        weights: np.ndarray,
+        held: tuple[np.ndarray, np.ndarray, float],
+        rate_term: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """(Y_bar, Gamma, the tracking part Gamma' Qb Gamma of the Hessian if the rule takes it, else None, the exact
+        gradient at the plan) from ``z0`` about ``plan`` (as ``condense``), for the reference as tracked outputs
+        ``tracked`` ``(H n_out,)`` under Qb's diagonal ``weights``, the Hessian ``held`` (``HeldHessian.held``)
+        and the input-rate penalty's ``rate_term`` ``(2,)`` (``testbed.control.kernels.condensed_qp``)."""
+        if self.model.kind == "bilinear":
+            u = _floats(plan).reshape(self.horizon, N_INPUTS)
+            args = (self._g, self.model.theta_v, self._km, self._outputs_t, _floats(z0), u, self.model.wheelbase)
+            y_bar, gamma, tracking, g = kernels.condensed_qp(*args, _floats(tracked), weights, held, rate_term)
+        else:
+            y_bar, gamma = self.condense(z0, plan)
+            tracking, g = kernels.qp_data(y_bar, gamma, _floats(plan), _floats(tracked), weights, held, rate_term)
+        return y_bar, gamma, tracking if tracking.size else None, g
 
 
 def condensed_gamma(outputs: np.ndarray, a_k: np.ndarray, b_k: np.ndarray) -> np.ndarray:

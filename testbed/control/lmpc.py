@@ -417,20 +417,15 @@ class KoopmanLMPC:
             ref = ref.copy()
             ref[:, 2] += turns * math.tau
         tracked = lm.tracked(ref).reshape(-1)
-        tracking = None
-        if self.bilinear:
-            if not np.isfinite(z0).all():
-                raise InputError(f"KoopmanLMPC.step: the state {x.tolist()} or its lift is not finite")
-            y_bar, gamma = self._ltv.condense(z0, plan)
-            tracking = self.hessian.replacement(gamma, self._weights)
-            held = self.hessian.tracking if tracking is None else tracking
-            g = gamma.T @ (self._weights * (y_bar - tracked)) - held @ plan  # the exact gradient at the plan
+        if self.bilinear:  # the exact gradient at the plan, and the Hessian the rule takes (or None)
+            rate_term = self._rate * self._u_prev
+            y_bar, gamma, tracking, g = self._ltv.qp(z0, plan, tracked, self._weights, self.hessian.held, rate_term)
             y0, u_bar = lm.outputs @ z0, plan
         else:
-            gamma, u_bar = self._gamma, None
+            gamma, u_bar, tracking = self._gamma, None, None
             both = self._affine @ np.concatenate([z0, tracked])
             g, y0, y_bar = both[: h * N_INPUTS], both[h * N_INPUTS : self._y_bar_from], both[self._y_bar_from :]
-        g[:N_INPUTS] -= self._rate * self._u_prev
+            g[:N_INPUTS] -= self._rate * self._u_prev
         if not np.isfinite(g).all():
             raise InputError(
                 f"KoopmanLMPC.step: the state {x.tolist()}, its lift or the reference is not finite "

@@ -85,7 +85,8 @@ def _phi(
     phi = (tau, delta_cmd, w, tc, ts, wv * c, wv * s)
     if not jacobians:
         return phi
-    vd = v / (wheelbase * lib.cos(delta_cmd) ** 2)  # v d(kappa)/d(delta_cmd)
+    cos_delta = lib.cos(delta_cmd)
+    vd = v / (wheelbase * (cos_delta * cos_delta))  # v d(kappa)/d(delta_cmd): x * x as NumPy and the kernel square
     return (*phi, -ts, tc, -wv * s, wv * c, kappa, 2 * w * c, 2 * w * s, c, s, vd, vd * v * c, vd * v * s)
 
 
