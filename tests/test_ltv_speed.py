@@ -197,11 +197,11 @@ def test_condensing_equals_the_product_of_each_block(n: int, h: int, selects: bo
 
 
 @pytest.mark.parametrize("kind", ["bilinear", "generic"])
-def test_condensed_qp_is_the_hessian_and_gradient_written_out(kind: str) -> None:
-    """``Condensing.qp`` (compiled for the physics-informed input map, condense + ``kernels.qp_data`` for a
-    generic model): with a Hessian the rule replaces (limit < 0, or Gamma moved past the limit) the new tracking
-    part Gamma' Qb Gamma and the gradient Gamma' Qb (Y_bar - R) - H_t U_bar - (rate term, first two entries);
-    with one it keeps (Gamma within the limit), None and the same gradient with the held H_t."""
+def test_condensing_qp_is_the_hessian_and_gradient_written_out(kind: str) -> None:
+    """``Condensing.qp`` (``condense``, compiled for the physics-informed input map, then ``kernels.qp_data``):
+    with a Hessian the rule replaces (limit < 0, or Gamma moved past the limit) the new tracking part Gamma' Qb
+    Gamma and the gradient Gamma' Qb (Y_bar - R) - H_t U_bar - (rate term, first two entries); with one it keeps
+    (Gamma within the limit), None and the same gradient with the held H_t."""
     h, rng = 6, np.random.default_rng(8)
     if kind == "bilinear":
         lm = random_model(9, selects=False, seed=5)

@@ -68,7 +68,7 @@ class HeldHessian:
 
     @property
     def held(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """What the rule compares a step's Gamma with (``testbed.control.kernels.condensed_qp`` applies it): (the
+        """What the rule compares a step's Gamma with (``testbed.control.kernels.qp_data`` applies it): (the
         Gamma the held H was made of, its tracking part, the largest change of an entry of Gamma that keeps it:
         ``tolerance`` times that Gamma's largest entry under ``"keep"``, -1 (never) under ``"exact"``)."""
         return self.gamma, self.tracking, self._limit

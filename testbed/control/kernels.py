@@ -1,7 +1,6 @@
 """The LTV-MPC's QP data, compiled with numba: the bilinear model's rollout with phi's Jacobians (``roll_out``),
-the condensed prediction Y_bar, Gamma = d Y / d U (``condense``), and with them the Hessian's tracking part and the
-exact gradient under the held-Hessian rule (``qp_data``, ``condensed_qp``): one call a step, no Python between the
-horizon's steps.
+the condensed prediction Y_bar, Gamma = d Y / d U (``condense``), and from them the Hessian's tracking part and the
+exact gradient under the held-Hessian rule (``qp_data``): two calls a step, no Python between the horizon's steps.
 
 The algebra is ``testbed.control.lifted.Condensing``'s: the state enters phi only through e = (theta, v) = T z,
 so with K_i = C_out A^i B and M_i = T A^i B (fixed for a model and horizon, the rows of ``km``) the outputs'
@@ -146,38 +145,6 @@ def condense(
 
 
 @numba.njit(cache=True)
-def condensed_qp(
-    g: np.ndarray,
-    theta_v: np.ndarray,
-    km: np.ndarray,
-    outputs_t: np.ndarray,
-    z0: np.ndarray,
-    u: np.ndarray,
-    wheelbase: float,
-    tracked: np.ndarray,
-    weights: np.ndarray,
-    held: tuple[np.ndarray, np.ndarray, float],
-    rate_term: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The LTV-MPC's QP data about the inputs ``u`` (H, 2) from ``z0``: (Y_bar, Gamma, the new tracking part of
-    the Hessian or a (0, 0) array to keep the held one, the exact gradient at the plan).
-
-    Args:
-        g, theta_v, km, outputs_t, wheelbase: as ``condense``. tracked: the reference as tracked outputs,
-            ``(H n_out,)``. weights: Qb's diagonal, ``(H n_out,)``. held: (the Gamma the held Hessian was made of,
-            its tracking part, the largest change of an entry of Gamma that keeps it; < 0: never keep, the
-            ``testbed.control.hessian`` rule). rate_term: what the input-rate penalty adds to the gradient's
-            first two entries, ``(2,)``.
-
-    The gradient is Gamma' Qb (Y_bar - R) - H_t U_bar with H_t the tracking part used: with this step's own,
-    Gamma' Qb (Y_bar - R - Gamma U_bar).
-    """
-    y_bar, gamma = condense(g, theta_v, km, outputs_t, z0, u, wheelbase)
-    tracking, gradient = qp_data(y_bar, gamma, u.copy().reshape(-1), tracked, weights, held, rate_term)
-    return y_bar, gamma, tracking, gradient
-
-
-@numba.njit(cache=True)
 def qp_data(
     y_bar: np.ndarray,
     gamma: np.ndarray,
@@ -187,9 +154,18 @@ def qp_data(
     held: tuple[np.ndarray, np.ndarray, float],
     rate_term: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(the new tracking part of the Hessian or a (0, 0) array to keep the held one, the exact gradient) of the
-    prediction Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)`` about ``plan`` ``(2H,)``; the other arguments as
-    ``condensed_qp``."""
+    """(the new tracking part of the Hessian or a (0, 0) array to keep the held one, the exact gradient at the plan)
+    of the prediction Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)`` about ``plan`` ``(2H,)``.
+
+    Args:
+        tracked: the reference as tracked outputs, ``(H n_out,)``. weights: Qb's diagonal, ``(H n_out,)``. held:
+            (the Gamma the held Hessian was made of, its tracking part, the largest change of an entry of Gamma
+            that keeps it; < 0: never keep, the ``testbed.control.hessian`` rule). rate_term: what the input-rate
+            penalty adds to the gradient's first two entries, ``(2,)``.
+
+    The gradient is Gamma' Qb (Y_bar - R) - H_t U_bar with H_t the tracking part used: with this step's own,
+    Gamma' Qb (Y_bar - R - Gamma U_bar).
+    """
     held_gamma, held_tracking, limit = held
     keep = limit >= 0.0 and np.abs(gamma - held_gamma).max() <= limit
     weighted = np.empty_like(gamma)

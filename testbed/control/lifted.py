@@ -234,14 +234,9 @@ class Condensing:
         """(Y_bar, Gamma, the tracking part Gamma' Qb Gamma of the Hessian if the rule takes it, else None, the exact
         gradient at the plan) from ``z0`` about ``plan`` (as ``condense``), for the reference as tracked outputs
         ``tracked`` ``(H n_out,)`` under Qb's diagonal ``weights``, the Hessian ``held`` (``HeldHessian.held``)
-        and the input-rate penalty's ``rate_term`` ``(2,)`` (``testbed.control.kernels.condensed_qp``)."""
-        if self.model.kind == "bilinear":
-            u = _floats(plan).reshape(self.horizon, N_INPUTS)
-            args = (self._g, self.model.theta_v, self._km, self._outputs_t, _floats(z0), u, self.model.wheelbase)
-            y_bar, gamma, tracking, g = kernels.condensed_qp(*args, _floats(tracked), weights, held, rate_term)
-        else:
-            y_bar, gamma = self.condense(z0, plan)
-            tracking, g = kernels.qp_data(y_bar, gamma, _floats(plan), _floats(tracked), weights, held, rate_term)
+        and the input-rate penalty's ``rate_term`` ``(2,)`` (``testbed.control.kernels.qp_data``)."""
+        y_bar, gamma = self.condense(z0, plan)
+        tracking, g = kernels.qp_data(y_bar, gamma, _floats(plan), _floats(tracked), weights, held, rate_term)
         return y_bar, gamma, tracking if tracking.size else None, g
 
 
