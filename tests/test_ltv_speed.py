@@ -19,7 +19,7 @@ from testbed.control.lifted import Condensing, LiftedModel, check_model, condens
 from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.plan import osqp_solve, osqp_update
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.koopman.inputs import JACOBIAN_ENTRIES, lift_inputs, phi_and_jacobians_one, phi_one
+from testbed.koopman.inputs import lift_inputs, phi_one
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.snapshots import lift_state
 
@@ -103,48 +103,41 @@ def random_state(lm: LiftedModel, seed: int) -> np.ndarray:
 
 
 def full_jacobians(tau: float, delta: float, theta: float, v: float, wheelbase: float) -> tuple[np.ndarray, ...]:
-    """d phi / d(theta, v) and d phi / d(tau, delta_cmd), each (7, 2), from ``phi_and_jacobians_one``: its entries
-    ``JACOBIAN_ENTRIES`` in place, d tau / d tau = d delta_cmd / d delta_cmd = 1, every other entry 0."""
+    """d phi / d(theta, v) and d phi / d(tau, delta_cmd), each (7, 2), from ``kernels.phi_and_jacobians``: its
+    entries ``JACOBIAN_ENTRIES`` in place, d tau / d tau = d delta_cmd / d delta_cmd = 1, every other entry 0."""
     jx, ju = np.zeros((7, 2)), np.zeros((7, 2))
     ju[0, 0] = ju[1, 1] = 1.0
     columns = {"theta": (jx, 0), "v": (jx, 1), "tau": (ju, 0), "delta_cmd": (ju, 1)}
-    values = phi_and_jacobians_one(tau, delta, theta, v, wheelbase)[7:]
-    for (variable, component), value in zip(JACOBIAN_ENTRIES, values, strict=True):
+    values = np.empty(19)
+    kernels.phi_and_jacobians(tau, delta, theta, v, wheelbase, values)
+    for (variable, component), value in zip(kernels.JACOBIAN_ENTRIES, values[7:].tolist(), strict=True):
         jacobian, column = columns[variable]
         jacobian[component, column] = value
     return jx, ju
 
 
-def test_phi_and_jacobians_on_floats_are_phi_and_the_jacobians_written_out() -> None:
-    """phi_and_jacobians_one gives phi_one's components exactly, then the entries JACOBIAN_ENTRIES of the Jacobians
-    written out, whose other entries are the 0s and 1s ``full_jacobians`` puts there."""
-    rng = np.random.default_rng(3)
-    theta, v, u = rng.uniform(-4, 4, 9), rng.uniform(-0.4, 0.4, 9), rng.uniform([-1, -0.5], [1, 0.5], (9, 2))
-    for k in range(9):
-        values = phi_and_jacobians_one(u[k, 0], u[k, 1], theta[k], v[k], 0.2)
-        assert values[:7] == phi_one(u[k, 0], u[k, 1], theta[k], v[k], 0.2)
-        jx, ju = full_jacobians(u[k, 0], u[k, 1], theta[k], v[k], 0.2)
-        ref_x, ref_u = reference_phi_jacobians(theta[k], v[k], u[k, 0], u[k, 1], 0.2)
-        np.testing.assert_allclose(jx, ref_x, rtol=1e-14, atol=1e-14)
-        np.testing.assert_allclose(ju, ref_u, rtol=1e-14, atol=1e-14)
-
-
-def test_the_compiled_phi_is_phi_and_jacobians_one() -> None:
-    """``kernels.phi_and_jacobians`` (written out again for numba, whose cache does not see changes in other
-    files) gives ``phi_and_jacobians_one``'s 19 values bit for bit, over headings, speeds, inputs and
-    wheelbases."""
+def test_the_compiled_phi_is_phi_one_and_its_jacobians_are_written_out() -> None:
+    """``kernels.phi_and_jacobians`` (written out for numba, whose cache does not see changes in other files) gives
+    ``phi_one``'s 7 components bit for bit over headings, speeds, inputs and wheelbases, then the entries
+    ``JACOBIAN_ENTRIES`` of the Jacobians written out, whose other entries are the 0s and 1s ``full_jacobians``
+    puts there."""
     rng = np.random.default_rng(21)
     out = np.empty(19)
-    for _ in range(500):
+    for k in range(500):
         tau, delta, theta, v = rng.uniform([-1, -0.6, -20, -3], [1, 0.6, 20, 3])
         wheelbase = float(rng.choice([WHEELBASE_M, 0.33, rng.uniform(0.05, 2)]))
         kernels.phi_and_jacobians(tau, delta, theta, v, wheelbase, out)
-        assert out.tolist() == list(phi_and_jacobians_one(tau, delta, theta, v, wheelbase))
+        assert out[:7].tolist() == list(phi_one(tau, delta, theta, v, wheelbase))
+        if k < 20:
+            jx, ju = full_jacobians(tau, delta, theta, v, wheelbase)
+            ref_x, ref_u = reference_phi_jacobians(theta, v, tau, delta, wheelbase)
+            np.testing.assert_allclose(jx, ref_x, rtol=1e-14, atol=1e-14)
+            np.testing.assert_allclose(ju, ref_u, rtol=1e-14, atol=1e-14)
 
 
 def test_phi_jacobians_match_finite_differences() -> None:
-    """Every Jacobian entry: those ``phi_and_jacobians_one`` gives (``JACOBIAN_ENTRIES``) and the 0s and 1s of the
-    others (``full_jacobians``), against central differences of phi."""
+    """Every Jacobian entry: those ``kernels.phi_and_jacobians`` gives (``JACOBIAN_ENTRIES``) and the 0s and 1s of
+    the others (``full_jacobians``), against central differences of phi."""
     rng = np.random.default_rng(13)
     theta, v, u = rng.uniform(-4, 4, 6), rng.uniform(-0.3, 0.3, 6), rng.uniform([-1, -0.5], [1, 0.5], (6, 2))
     pairs = [full_jacobians(u[k, 0], u[k, 1], theta[k], v[k], WHEELBASE_M) for k in range(6)]

@@ -9,11 +9,11 @@ gives dE = S dU with (I - Mb Jx) S = Mb Ju (unit lower triangular: a forward sub
 zero blocks) and Gamma = Kb Ju + Kb Jx S (one BLAS product). In NumPy the rollout alone was 20 Python-level
 steps of about 3 us each, and the rest about 40 small NumPy calls (``docs/notes.md``).
 
-phi and its Jacobian entries (``_phi_and_jacobians``) are ``testbed.koopman.inputs.phi_and_jacobians_one``'s
-formulas written out again here, not compiled from there: numba's cache (``cache=True``, machine code in
-``__pycache__`` next to this file, so that only the first process after a change compiles it) is invalidated by
-changes to this file only, and would keep running a changed phi's old code. ``tests/test_ltv_speed.py`` checks
-the two equal bit for bit.
+phi and its Jacobian entries (``phi_and_jacobians``) are written out here, not compiled from
+``testbed.koopman.inputs``, where phi is defined: numba's cache (``cache=True``, machine code in ``__pycache__``
+next to this file, so that only the first process after a change compiles it) is invalidated by changes to this
+file only, and would keep running a changed phi's old code. ``tests/test_ltv_speed.py`` checks phi equal to
+``inputs.phi_one`` bit for bit and the Jacobians against them written out and against finite differences.
 """
 
 from __future__ import annotations
@@ -23,9 +23,25 @@ import math
 import numba
 import numpy as np
 
-from testbed.koopman.inputs import BILINEAR_NAMES, JACOBIAN_ENTRIES
+from testbed.koopman.inputs import BILINEAR_NAMES
 
 _M = len(BILINEAR_NAMES)
+JACOBIAN_ENTRIES = (
+    ("theta", 3),
+    ("theta", 4),
+    ("theta", 5),
+    ("theta", 6),
+    ("v", 2),
+    ("v", 5),
+    ("v", 6),
+    ("tau", 3),
+    ("tau", 4),
+    ("delta_cmd", 2),
+    ("delta_cmd", 5),
+    ("delta_cmd", 6),
+)
+"""(variable, component of phi) of each entry of phi's Jacobians that varies, in the order ``phi_and_jacobians``
+gives them; the others are 0 except d tau / d tau = d delta_cmd / d delta_cmd = 1."""
 _VARIABLES = ("tau", "delta_cmd", "theta", "v")
 _PLACES = np.array(
     [
@@ -38,8 +54,8 @@ _PLACES = np.array(
 
 @numba.njit(cache=True)
 def phi_and_jacobians(tau: float, delta_cmd: float, theta: float, v: float, wheelbase: float, out: np.ndarray) -> None:
-    """phi's 7 components, then the 12 entries ``JACOBIAN_ENTRIES`` of its Jacobians, into ``out`` ``(19,)``: the
-    formulas of ``testbed.koopman.inputs.phi_and_jacobians_one``, in the same order of operations."""
+    """phi's 7 components (``testbed.koopman.inputs.phi_one``'s, in its order of operations), then the 12 entries
+    ``JACOBIAN_ENTRIES`` of its Jacobians, into ``out`` ``(19,)``."""
     kappa = math.tan(delta_cmd) / wheelbase
     w = v * kappa
     c, s = math.cos(theta), math.sin(theta)

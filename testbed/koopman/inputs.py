@@ -11,8 +11,8 @@ z+ = A z + B phi(x, u) with
 
 the yaw rate the steering command asks for: the products of state and input through which the car's
 kinematics act, which no linear-in-u model can express. phi is defined once (``_phi``) and evaluated on
-arrays (``lift_inputs``, EDMD's fit) or on floats (``phi_one``, an MPC's rollout), with its derivatives
-on floats (``phi_and_jacobians_one``: the entries ``JACOBIAN_ENTRIES``) for the LTV-MPC's linearization.
+arrays (``lift_inputs``, EDMD's fit) or on floats (``phi_one``); the LTV-MPC's compiled linearization
+(``testbed.control.kernels.phi_and_jacobians``) evaluates it with its derivatives, tested equal to it.
 """
 
 from __future__ import annotations
@@ -54,40 +54,14 @@ def n_lifted_inputs(kind: str, n_features: int) -> int:
     return {"linear": 2, "bilinear": len(BILINEAR_NAMES)}.get(kind, 2 + 2 * n_features)
 
 
-JACOBIAN_ENTRIES = (
-    ("theta", 3),
-    ("theta", 4),
-    ("theta", 5),
-    ("theta", 6),
-    ("v", 2),
-    ("v", 5),
-    ("v", 6),
-    ("tau", 3),
-    ("tau", 4),
-    ("delta_cmd", 2),
-    ("delta_cmd", 5),
-    ("delta_cmd", 6),
-)
-"""(variable, component of phi) of each entry of phi's Jacobians that varies, in the order ``phi_and_jacobians_one``
-gives them; the others are 0 except d tau / d tau = d delta_cmd / d delta_cmd = 1."""
-
-
-def _phi(
-    tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType, wheelbase: float, *, jacobians: bool = False
-) -> tuple[Any, ...]:
+def _phi(tau: Any, delta_cmd: Any, theta: Any, v: Any, lib: ModuleType, wheelbase: float) -> tuple[Any, ...]:
     """phi's components from (tau, delta_cmd, theta, v), with ``lib``'s tan, cos and sin (numpy or math), for a
-    car of wheelbase ``wheelbase`` (m); with ``jacobians``, then the entries ``JACOBIAN_ENTRIES`` of its
-    derivatives."""
+    car of wheelbase ``wheelbase`` (m)."""
     kappa = lib.tan(delta_cmd) / wheelbase
     w = v * kappa
     c, s = lib.cos(theta), lib.sin(theta)
-    tc, ts, wv = tau * c, tau * s, w * v
-    phi = (tau, delta_cmd, w, tc, ts, wv * c, wv * s)
-    if not jacobians:
-        return phi
-    cos_delta = lib.cos(delta_cmd)
-    vd = v / (wheelbase * (cos_delta * cos_delta))  # v d(kappa)/d(delta_cmd): x * x as NumPy and the kernel square
-    return (*phi, -ts, tc, -wv * s, wv * c, kappa, 2 * w * c, 2 * w * s, c, s, vd, vd * v * c, vd * v * s)
+    wv = w * v
+    return (tau, delta_cmd, w, tau * c, tau * s, wv * c, wv * s)
 
 
 def lift_inputs(
@@ -117,11 +91,3 @@ def lift_inputs(
 def phi_one(tau: float, delta_cmd: float, theta: float, v: float, wheelbase: float = WHEELBASE_M) -> tuple[float, ...]:
     """phi(x, u) of one state and input, on floats: the 7 components of ``BILINEAR_NAMES``."""
     return _phi(tau, delta_cmd, theta, v, math, wheelbase)
-
-
-def phi_and_jacobians_one(
-    tau: float, delta_cmd: float, theta: float, v: float, wheelbase: float = WHEELBASE_M
-) -> tuple[float, ...]:
-    """phi(x, u) of one state and input and its Jacobians, on floats: the 7 components of ``BILINEAR_NAMES``, then
-    the 12 entries of ``JACOBIAN_ENTRIES``."""
-    return _phi(tau, delta_cmd, theta, v, math, wheelbase, jacobians=True)
