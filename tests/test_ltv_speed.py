@@ -102,46 +102,37 @@ def random_state(lm: LiftedModel, seed: int) -> np.ndarray:
     return 0.5 * np.random.default_rng(seed).normal(size=lm.a.shape[0])
 
 
-def full_jacobians(tau: float, delta: float, theta: float, v: float, wheelbase: float) -> tuple[np.ndarray, ...]:
-    """d phi / d(theta, v) and d phi / d(tau, delta_cmd), each (7, 2), from ``kernels.phi_and_jacobians``: its
-    entries ``JACOBIAN_ENTRIES`` in place, d tau / d tau = d delta_cmd / d delta_cmd = 1, every other entry 0."""
-    jx, ju = np.zeros((7, 2)), np.zeros((7, 2))
-    ju[0, 0] = ju[1, 1] = 1.0
-    columns = {"theta": (jx, 0), "v": (jx, 1), "tau": (ju, 0), "delta_cmd": (ju, 1)}
-    values = np.empty(19)
-    kernels.phi_and_jacobians(tau, delta, theta, v, wheelbase, values)
-    for (variable, component), value in zip(kernels.JACOBIAN_ENTRIES, values[7:].tolist(), strict=True):
-        jacobian, column = columns[variable]
-        jacobian[component, column] = value
-    return jx, ju
+def compiled(tau: float, delta: float, theta: float, v: float, wheelbase: float) -> tuple[np.ndarray, ...]:
+    """(phi ``(7,)``, d phi / d(theta, v), d phi / d(tau, delta_cmd), each ``(7, 2)``) from
+    ``kernels.phi_and_jacobians``, into zeros."""
+    phi, jx, ju = np.zeros(7), np.zeros((7, 2)), np.zeros((7, 2))
+    kernels.phi_and_jacobians(tau, delta, theta, v, wheelbase, phi, ju, jx)
+    return phi, jx, ju
 
 
 def test_the_compiled_phi_is_phi_one_and_its_jacobians_are_written_out() -> None:
     """``kernels.phi_and_jacobians`` (written out for numba, whose cache does not see changes in other files) gives
-    ``phi_one``'s 7 components bit for bit over headings, speeds, inputs and wheelbases, then the entries
-    ``JACOBIAN_ENTRIES`` of the Jacobians written out, whose other entries are the 0s and 1s ``full_jacobians``
-    puts there."""
+    ``phi_one``'s 7 components bit for bit over headings, speeds, inputs and wheelbases, and the Jacobians written
+    out (every entry, the 0s and 1s too)."""
     rng = np.random.default_rng(21)
-    out = np.empty(19)
     for k in range(500):
         tau, delta, theta, v = rng.uniform([-1, -0.6, -20, -3], [1, 0.6, 20, 3])
         wheelbase = float(rng.choice([WHEELBASE_M, 0.33, rng.uniform(0.05, 2)]))
-        kernels.phi_and_jacobians(tau, delta, theta, v, wheelbase, out)
-        assert out[:7].tolist() == list(phi_one(tau, delta, theta, v, wheelbase))
+        phi, jx, ju = compiled(tau, delta, theta, v, wheelbase)
+        assert phi.tolist() == list(phi_one(tau, delta, theta, v, wheelbase))
         if k < 20:
-            jx, ju = full_jacobians(tau, delta, theta, v, wheelbase)
             ref_x, ref_u = reference_phi_jacobians(theta, v, tau, delta, wheelbase)
             np.testing.assert_allclose(jx, ref_x, rtol=1e-14, atol=1e-14)
             np.testing.assert_allclose(ju, ref_u, rtol=1e-14, atol=1e-14)
 
 
 def test_phi_jacobians_match_finite_differences() -> None:
-    """Every Jacobian entry: those ``kernels.phi_and_jacobians`` gives (``JACOBIAN_ENTRIES``) and the 0s and 1s of
-    the others (``full_jacobians``), against central differences of phi."""
+    """Every Jacobian entry ``kernels.phi_and_jacobians`` gives (the 0s and 1s too), against central differences of
+    phi."""
     rng = np.random.default_rng(13)
     theta, v, u = rng.uniform(-4, 4, 6), rng.uniform(-0.3, 0.3, 6), rng.uniform([-1, -0.5], [1, 0.5], (6, 2))
-    pairs = [full_jacobians(u[k, 0], u[k, 1], theta[k], v[k], WHEELBASE_M) for k in range(6)]
-    jx, ju = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+    triples = [compiled(u[k, 0], u[k, 1], theta[k], v[k], WHEELBASE_M) for k in range(6)]
+    jx, ju = np.array([t[1] for t in triples]), np.array([t[2] for t in triples])
     x = np.column_stack([np.zeros((6, 2)), theta, v, np.zeros(6)])
     eps = 1e-6
     for column, (state_col, jac) in enumerate(((2, jx), (3, jx))):

@@ -26,45 +26,33 @@ import numpy as np
 from testbed.koopman.inputs import BILINEAR_NAMES
 
 _M = len(BILINEAR_NAMES)
-JACOBIAN_ENTRIES = (
-    ("theta", 3),
-    ("theta", 4),
-    ("theta", 5),
-    ("theta", 6),
-    ("v", 2),
-    ("v", 5),
-    ("v", 6),
-    ("tau", 3),
-    ("tau", 4),
-    ("delta_cmd", 2),
-    ("delta_cmd", 5),
-    ("delta_cmd", 6),
-)
-"""(variable, component of phi) of each entry of phi's Jacobians that varies, in the order ``phi_and_jacobians``
-gives them; the others are 0 except d tau / d tau = d delta_cmd / d delta_cmd = 1."""
-_VARIABLES = ("tau", "delta_cmd", "theta", "v")
-_PLACES = np.array(
-    [
-        [_VARIABLES.index(variable) // 2, component, _VARIABLES.index(variable) % 2]
-        for variable, component in JACOBIAN_ENTRIES
-    ]
-)
-"""Where each of the 12 Jacobian entries goes: (0 for J^u / 1 for J^x, component of phi, column)."""
 
 
 @numba.njit(cache=True)
-def phi_and_jacobians(tau: float, delta_cmd: float, theta: float, v: float, wheelbase: float, out: np.ndarray) -> None:
-    """phi's 7 components (``testbed.koopman.inputs.phi_one``'s, in its order of operations), then the 12 entries
-    ``JACOBIAN_ENTRIES`` of its Jacobians, into ``out`` ``(19,)``."""
+def phi_and_jacobians(
+    tau: float,
+    delta_cmd: float,
+    theta: float,
+    v: float,
+    wheelbase: float,
+    phi: np.ndarray,
+    ju: np.ndarray,
+    jx: np.ndarray,
+) -> None:
+    """phi's 7 components (``testbed.koopman.inputs.phi_one``'s, in its order of operations) into ``phi`` ``(7,)``,
+    and the entries of its Jacobians d phi / d(tau, delta_cmd) and d phi / d(theta, v) that are not 0 into ``ju``
+    and ``jx`` ``(7, 2)`` (give them zeros: the others are not written)."""
     kappa = math.tan(delta_cmd) / wheelbase
     w = v * kappa
     c, s = math.cos(theta), math.sin(theta)
     tc, ts, wv = tau * c, tau * s, w * v
     cos_delta = math.cos(delta_cmd)
-    vd = v / (wheelbase * (cos_delta * cos_delta))
-    out[0], out[1], out[2], out[3], out[4], out[5], out[6] = tau, delta_cmd, w, tc, ts, wv * c, wv * s
-    out[7], out[8], out[9], out[10], out[11], out[12] = -ts, tc, -wv * s, wv * c, kappa, 2 * w * c
-    out[13], out[14], out[15], out[16], out[17], out[18] = 2 * w * s, c, s, vd, vd * v * c, vd * v * s
+    vd = v / (wheelbase * (cos_delta * cos_delta))  # v d(kappa) / d(delta_cmd)
+    phi[0], phi[1], phi[2], phi[3], phi[4], phi[5], phi[6] = tau, delta_cmd, w, tc, ts, wv * c, wv * s
+    jx[3, 0], jx[4, 0], jx[5, 0], jx[6, 0] = -ts, tc, -wv * s, wv * c
+    jx[2, 1], jx[5, 1], jx[6, 1] = kappa, 2 * w * c, 2 * w * s
+    ju[0, 0], ju[3, 0], ju[4, 0] = 1.0, c, s
+    ju[1, 1], ju[2, 1], ju[5, 1], ju[6, 1] = 1.0, vd, vd * v * c, vd * v * s
 
 
 @numba.njit(cache=True)
@@ -85,19 +73,14 @@ def roll_out(
     width = n + 2 + _M
     row = np.empty(width)
     zbar = np.empty((h + 1, n))
-    jacobians = np.zeros((2, h, _M, 2))
-    values = np.empty(_M + len(_PLACES))
+    ju, jx = np.zeros((h, _M, 2)), np.zeros((h, _M, 2))
     row[:n] = z0
     zbar[0] = z0
     for i in range(2):
         row[n + i] = np.dot(theta_v[i], z0)
     for k in range(h):
-        phi_and_jacobians(u[k, 0], u[k, 1], row[n], row[n + 1], wheelbase, values)
-        row[n + 2 :] = values[:_M]
-        for e in range(len(_PLACES)):
-            jacobians[_PLACES[e, 0], k, _PLACES[e, 1], _PLACES[e, 2]] = values[_M + e]
-        jacobians[0, k, 0, 0] = jacobians[0, k, 1, 1] = 1.0  # d tau / d tau, d delta_cmd / d delta_cmd
-        for i in range(n + 2):
+        phi_and_jacobians(u[k, 0], u[k, 1], row[n], row[n + 1], wheelbase, row[n + 2 :], ju[k], jx[k])
+        for i in range(n + 2):  # G's columns of (theta, v) are 0: writing row[n:n+2] midway changes no total
             total = 0.0
             for j in range(width):
                 total += g[i, j] * row[j]
@@ -106,7 +89,7 @@ def roll_out(
             else:
                 row[i] = total
         row[:n] = zbar[k + 1]
-    return zbar, jacobians[0], jacobians[1]
+    return zbar, ju, jx
 
 
 @numba.njit(cache=True)
