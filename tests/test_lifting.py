@@ -329,3 +329,16 @@ def test_saved_dictionaries_that_do_not_fit_are_refused() -> None:
         dictionary_from_dict({"name": "lie", "params": {}, "learned": {"mean_": [0.0]}})
     unfitted = dictionary_from_dict(make_dictionary("rbf").to_dict())
     assert not unfitted.is_fitted()
+
+
+def test_equal_expression_dictionaries_share_one_compilation() -> None:
+    """Two instances with equal settings (a study loading each of its models' ``lie`` dictionary) reuse one
+    derivation and compilation; another dictionary or another wheelbase gets its own, with its own features."""
+    first, again = make_dictionary("lie"), dictionary_from_dict(make_dictionary("lie").to_dict())
+    assert first is not again and first._compiled[1] is again._compiled[1]
+    other_car = make_dictionary("lie", wheelbase=0.33)
+    tower = make_dictionary("lie-tower")
+    assert other_car._compiled[1] is not first._compiled[1] and tower._compiled[1] is not first._compiled[1]
+    assert tower.feature_names != first.feature_names
+    x = np.array([[0.1, -0.2, 0.3, 0.4, 0.05]])
+    assert not np.allclose(other_car.transform(x), first.transform(x))

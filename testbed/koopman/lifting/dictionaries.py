@@ -55,8 +55,7 @@ class _Expressions(Dictionary):
 
     @functools.cached_property
     def _compiled(self) -> tuple[list[str], Callable[[np.ndarray], np.ndarray]]:
-        exprs = self._expressions()
-        return [str(e) for e in exprs], compile_functions(exprs, _STATE_SYMBOLS, self._parameters())
+        return _compile(self)
 
     def _extra_names(self) -> list[str]:
         return list(self._compiled[0])
@@ -73,6 +72,15 @@ class _Expressions(Dictionary):
             except (ArithmeticError, ValueError):
                 pass
         return super().transform_one(x)  # the array path: its checks, its inf and nan
+
+
+@functools.lru_cache(maxsize=32)
+def _compile(dictionary: _Expressions) -> tuple[list[str], Callable[[np.ndarray], np.ndarray]]:
+    """The names and compiled functions of an expressions dictionary's features, once per process for equal
+    settings (the derivation and compilation take about 0.7 s; a study loads the same dictionary with each of its
+    models)."""
+    exprs = dictionary._expressions()
+    return [str(e) for e in exprs], compile_functions(exprs, _STATE_SYMBOLS, dictionary._parameters())
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
