@@ -177,6 +177,18 @@ def test_closed_loop_resumes_with_identical_numbers(quick: tuple[Path, dict]) ->
     assert all(p.exists() and json.loads(p.read_text())["fingerprint"] != "0" * 64 for p in redone)
 
 
+def test_a_rerun_with_everything_in_place_redraws_nothing(quick: tuple[Path, dict]) -> None:
+    """``fidelity --quick`` again on its own folder: the same numbers, and its figures and overlay recordings are
+    the files of the first run (written only when what they show changed)."""
+    out, printed = quick
+    drawn = [out / "fidelity.png", out / "fidelity_closed_loop.png", *sorted(out.rglob("*.rrd"))]
+    before = {p: p.stat().st_mtime_ns for p in drawn}
+    again = _run_cli(["fidelity", "--quick", "--out", str(out), "--json"])
+    assert again["closed_loop"]["rows"] == printed["closed_loop"]["rows"]
+    assert again["open_loop"] == printed["open_loop"]
+    assert {p: p.stat().st_mtime_ns for p in drawn} == before
+
+
 def _cell(controller: str, plant: str, maneuver: str, pos: float, theta: float = 1e-6, **changes) -> Cell:
     values = {
         "controller": controller,

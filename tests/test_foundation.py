@@ -20,7 +20,7 @@ from testbed.control.lmpc import LMPCSettings
 from testbed.control.nmpc import NMPCSettings
 from testbed.control.registry import controller_settings
 from testbed.errors import ConfigError, first_line
-from testbed.files import cleanup_temporaries, json_ready, write_atomic
+from testbed.files import FINGERPRINTS, cleanup_temporaries, json_ready, write_atomic, write_unless_current
 from testbed.plants.base import rk4_step
 
 
@@ -73,6 +73,33 @@ def test_a_failed_atomic_write_leaves_the_old_file_and_no_temporary(tmp_path: Pa
     (tmp_path / ".tmp-out.txt.abc").write_text("left by a killed writer")
     assert [p.name for p in cleanup_temporaries(tmp_path)] == [".tmp-out.txt.abc"]
     assert first_line(ValueError("first\nsecond")) == "first" and first_line(ValueError()) == "ValueError"
+
+
+def test_an_output_is_rewritten_only_when_its_fingerprint_or_its_size_changed(tmp_path: Path) -> None:
+    """``write_unless_current``: the first call writes; the same fingerprint keeps the file; another fingerprint,
+    or a file whose size is not the one remembered, or a missing one, writes again; a writer that fails leaves no
+    fingerprint, so the next call writes."""
+    target, calls = tmp_path / "figure.png", []
+
+    def write(text: str = "drawn") -> None:
+        calls.append(text)
+        target.write_text(text)
+
+    assert write_unless_current(target, "a", write) and calls == ["drawn"]
+    assert not write_unless_current(target, "a", write) and calls == ["drawn"]
+    assert write_unless_current(target, "b", write) and len(calls) == 2
+    target.write_text("damaged, longer")
+    assert write_unless_current(target, "b", write) and len(calls) == 3
+    target.unlink()
+    assert write_unless_current(target, "b", write) and len(calls) == 4
+
+    def fail() -> None:
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        write_unless_current(target, "c", fail)
+    assert target.name not in json.loads((tmp_path / FINGERPRINTS).read_text())
+    assert write_unless_current(target, "b", write) and len(calls) == 5
 
 
 def test_tuple_fields_take_comma_lists_and_sequences() -> None:

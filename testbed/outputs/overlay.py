@@ -29,11 +29,9 @@ whole run, t = 0 to the last step, with a y range from 0 to the largest distance
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -41,7 +39,7 @@ import rerun.blueprint as rrb
 
 from testbed._version import __version__
 from testbed.errors import ConfigError
-from testbed.files import digest, write_text_atomic
+from testbed.files import digest, write_unless_current
 from testbed.outputs.columns import time_column
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rrd_files import TIMELINE, read_chunks, verify_rrd
@@ -140,7 +138,7 @@ def record_overlay(
 
     Args:
         path: the ``.rrd`` file to write (replaced if it exists; kept as it is if it was written from the same
-            inputs by this version, which its folder's ``FINGERPRINTS`` file says).
+            inputs by this version, which its folder's ``testbed.files.FINGERPRINTS`` file says).
         t: the reference's times, shape ``(n,)``, s, from 0.
         reference_xy: the reference's positions, shape ``(n, >= 2)``, x and y first, m, world frame.
         paths: name (``name`` or ``panel/name``) -> the path and the reference at its times.
@@ -168,73 +166,38 @@ def record_overlay(
     key_xy, bounds = _key_and_bounds([reference.xy, *(p.xy for p in paths.values())], len(keys))
     path = Path(path)
     fingerprint = _fingerprint(reference, paths, group, reference_label, title, what)
-    if _up_to_date(path, fingerprint):
-        return path
-    _remember(path, None)  # until the new file is written and verified
-    stream = rr.RecordingStream(f"testbed-overlay-{group}", recording_id=f"overlay-{group}-{path.stem}")
-    stream.save(path)
-    try:
-        layout = overlay_blueprint(distances, t_end_s=t_end, map_bounds=bounds)
-        stream.send_blueprint(layout, make_active=True, make_default=True)
-        stream.send_recording_name(title)
-        log_description(stream, description)
-        _log_reference(stream, reference.t, reference.xy, reference_label)
-        key = rr.Points2D(
-            key_xy, colors=[c for _, c in keys], radii=-6.0, labels=[k for k, _ in keys], show_labels=True
-        )
-        stream.log(OVERLAY_PATHS.key, key, static=True)
-        for name, compared in paths.items():
-            _log_path(stream, group, name, compared, colours[name])
-            series = OVERLAY_PATHS.series(name)
-            line = rr.SeriesLines(names=name.split("/")[-1], colors=[colours[name]], widths=2.0)
-            stream.log(series, line, static=True)
-            stream.send_columns(series, time_column(compared.t), rr.Scalars.columns(scalars=distances[name]))
-        stream.flush()
-    finally:
-        stream.disconnect()
-    verify_rrd(path)
-    _remember(path, fingerprint)
+
+    def write() -> None:
+        stream = rr.RecordingStream(f"testbed-overlay-{group}", recording_id=f"overlay-{group}-{path.stem}")
+        stream.save(path)
+        try:
+            layout = overlay_blueprint(distances, t_end_s=t_end, map_bounds=bounds)
+            stream.send_blueprint(layout, make_active=True, make_default=True)
+            stream.send_recording_name(title)
+            log_description(stream, description)
+            _log_reference(stream, reference.t, reference.xy, reference_label)
+            key = rr.Points2D(
+                key_xy, colors=[c for _, c in keys], radii=-6.0, labels=[k for k, _ in keys], show_labels=True
+            )
+            stream.log(OVERLAY_PATHS.key, key, static=True)
+            for name, compared in paths.items():
+                _log_path(stream, group, name, compared, colours[name])
+                series = OVERLAY_PATHS.series(name)
+                line = rr.SeriesLines(names=name.split("/")[-1], colors=[colours[name]], widths=2.0)
+                stream.log(series, line, static=True)
+                stream.send_columns(series, time_column(compared.t), rr.Scalars.columns(scalars=distances[name]))
+            stream.flush()
+        finally:
+            stream.disconnect()
+        verify_rrd(path)
+
+    write_unless_current(path, fingerprint, write)
     return path
-
-
-FINGERPRINTS = ".overlays.json"
-"""Beside a folder's overlay recordings: each file's fingerprint (SHA-256 of what it was made of and the package
-version) and size, so that a study run again rewrites only the recordings whose inputs changed."""
 
 
 def _fingerprint(reference: Compared, paths: Mapping[str, Compared], *labels: str) -> str:
     arrays = [array for c in (reference, *paths.values()) for array in (c.t, c.xy, c.reference_xy)]
     return digest([__version__, *labels, list(paths)], *arrays)
-
-
-def _stored(folder: Path) -> dict[str, Any]:
-    try:
-        stored = json.loads((folder / FINGERPRINTS).read_text())
-    except (OSError, ValueError):
-        return {}
-    return stored if isinstance(stored, dict) else {}
-
-
-def _up_to_date(path: Path, fingerprint: str) -> bool:
-    """``path`` exists, with the size it had when it was written from inputs of this ``fingerprint``."""
-    entry = _stored(path.parent).get(path.name)
-    return (
-        isinstance(entry, dict)
-        and entry.get("fingerprint") == fingerprint
-        and path.is_file()
-        and path.stat().st_size == entry.get("size")
-    )
-
-
-def _remember(path: Path, fingerprint: str | None) -> None:
-    """Record ``path``'s fingerprint and size (None: forget it) in its folder's ``FINGERPRINTS``."""
-    stored = _stored(path.parent)
-    if fingerprint is None:
-        if stored.pop(path.name, None) is None:
-            return
-    else:
-        stored[path.name] = {"fingerprint": fingerprint, "size": path.stat().st_size}
-    write_text_atomic(path.parent / FINGERPRINTS, json.dumps(stored, indent=1, sort_keys=True) + "\n")
 
 
 def read_distances(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:

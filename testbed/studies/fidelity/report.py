@@ -12,10 +12,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed._version import __version__
 from testbed.control.closed_loop import LOST_M
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
-from testbed.files import json_ready, write_text_atomic
+from testbed.files import digest, json_ready, write_text_atomic, write_unless_current
 from testbed.outputs.figures import closed_loop_figure, fidelity_figure
 from testbed.outputs.overlay import Compared, record_overlay
 from testbed.studies.fidelity.cells import ALL, cell_path, matrix_arrays
@@ -27,7 +28,8 @@ from testbed.studies.fidelity.summary import summarize
 def write_report(
     out: Path, table: list[Divergence], paths: dict[str, dict[str, np.ndarray]], test: Dataset, study: ClosedLoopStudy
 ) -> dict[str, Any]:
-    """``fidelity.json``, ``fidelity.md``, both figures, and the open- and closed-loop overlay recordings."""
+    """``fidelity.json``, ``fidelity.md``, both figures, and the open- and closed-loop overlay recordings (the
+    figures and recordings redrawn only when what they show changed: ``testbed.files.write_unless_current``)."""
     names, plants = [c.name for c in study.controllers], list(study.plants)
     sentences = summarize(table, study.rows, reference_plant=study.reference_plant, spread=study.speed_map_spread)
     document = {"open_loop": [d.to_dict() for d in table], "closed_loop": study.to_dict(), "summary": sentences}
@@ -52,18 +54,31 @@ def write_report(
     shown: dict[str, Trajectory] = {}
     for run, maneuver in zip(test, test.maneuvers, strict=True):
         shown.setdefault(maneuver, run)
-    figure = fidelity_figure(shown, paths, out / "fidelity.png")
-    heatmap = closed_loop_figure(
-        {
-            "position MSE (x + y) [m²]": matrix_arrays(study.rows, "pos_mse", names, plants),
-            "heading MSE [rad²]": matrix_arrays(study.rows, "theta_mse", names, plants),
-        },
-        names,
-        plants,
-        out / "fidelity_closed_loop.png",
-        outlined=[(i, plants.index(c.fit_plant)) for i, c in enumerate(study.controllers) if c.fit_plant in plants],
-        title=f"closed loop: each controller (row) tracks the same {len(study.references)} held-out "
-        f"{study.reference_plant} runs on each plant (column); boxed: identified on the plant it drives",
+    figure, heatmap = out / "fidelity.png", out / "fidelity_closed_loop.png"
+    drawn = {maneuver: paths[run.run_id] for maneuver, run in shown.items()}
+    how = [[m, run.run_id, list(drawn[m])] for m, run in shown.items()]
+    write_unless_current(
+        figure,
+        digest([__version__, figure.name, how], *(states for d in drawn.values() for states in d.values())),
+        lambda: fidelity_figure(shown, paths, figure),
+    )
+    metrics = {
+        "position MSE (x + y) [m²]": matrix_arrays(study.rows, "pos_mse", names, plants),
+        "heading MSE [rad²]": matrix_arrays(study.rows, "theta_mse", names, plants),
+    }
+    outlined = [(i, plants.index(c.fit_plant)) for i, c in enumerate(study.controllers) if c.fit_plant in plants]
+    title = (
+        f"closed loop: each controller (row) tracks the same {len(study.references)} held-out "
+        f"{study.reference_plant} runs on each plant (column); boxed: identified on the plant it drives"
+    )
+    panels = [(label, maneuver) for label, by_maneuver in metrics.items() for maneuver in by_maneuver]
+    write_unless_current(
+        heatmap,
+        digest(
+            [__version__, heatmap.name, names, plants, outlined, title, panels],
+            *(values for by_maneuver in metrics.values() for values in by_maneuver.values()),
+        ),
+        lambda: closed_loop_figure(metrics, names, plants, heatmap, outlined=outlined, title=title),
     )
     write_overlays(out, paths, test, study)
     return {
