@@ -160,9 +160,9 @@ def test_linearize_equals_the_step_by_step_rollout_and_jacobians(n: int, h: int,
 @pytest.mark.parametrize("selects", [True, False])
 @pytest.mark.parametrize(("n", "h"), [(5, 1), (5, 2), (9, 7), (14, 20), (17, 26)])
 def test_condensing_equals_the_product_of_each_block(n: int, h: int, selects: bool, n_out: int) -> None:
-    """Y_bar and Gamma of ``Condensing`` (the e-sensitivity route, its triangular solve in pieces for 2H > 25)
-    equal the rollout's outputs and the products C A_k ... A_j+1 B_j one block at a time, and so does
-    ``condensed_gamma`` (the generic model's route); the plan and z0 are not modified."""
+    """The outputs (y_0, Y_bar) and Gamma of ``Condensing`` (the e-sensitivity route, compiled) equal the rollout's
+    outputs and the products C A_k ... A_j+1 B_j one block at a time, and so does ``condensed_gamma`` (the generic
+    model's route); the plan and z0 are not modified."""
     lm = random_model(n, selects=selects, seed=3 * n + h)
     if n_out == 5:  # a lift tracked through cos and sin: five output rows of its own
         lm = dataclasses.replace(lm, outputs=np.random.default_rng(n).normal(size=(5, n)), sincos=True)
@@ -171,9 +171,9 @@ def test_condensing_equals_the_product_of_each_block(n: int, h: int, selects: bo
     reference = reference_gamma(lm.outputs, a_k, b_k)
     plan, given = u.ravel(), (z0.copy(), u.ravel().copy())
     condensing = Condensing(lm, h)
-    for _ in range(2):  # the buffers are reused
-        y_bar, gamma = condensing.condense(z0, plan)
-        np.testing.assert_allclose(y_bar, (zbar[1:] @ lm.outputs.T).ravel(), rtol=1e-12, atol=1e-12)
+    for _ in range(2):
+        y, gamma = condensing.condense(z0, plan)
+        np.testing.assert_allclose(y, (zbar @ lm.outputs.T).ravel(), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(gamma, reference, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(z0, given[0])
     np.testing.assert_array_equal(plan, given[1])
@@ -196,13 +196,14 @@ def test_condensing_qp_is_the_hessian_and_gradient_written_out(kind: str) -> Non
     z0, plan = random_state(lm, 1), random_plan(h, 2).ravel()
     tracked, weights, rate_term = rng.normal(size=h * 4), rng.uniform(1, 9, h * 4), rng.normal(size=2)
     condensing = Condensing(lm, h)
-    y_bar, gamma = condensing.condense(z0, plan)
+    y, gamma = condensing.condense(z0, plan)
+    y_bar = y[len(lm.outputs) :]
     tracking = gamma.T @ np.diag(weights) @ gamma
     held_tracking = tracking + np.eye(2 * h)
     for held, kept in [((gamma, held_tracking, -1.0), False), ((gamma + 1e-3, held_tracking, 2e-3), True),
                        ((gamma + 1e-3, held_tracking, 5e-4), False)]:  # fmt: skip
-        y, g_mat, new, gradient = condensing.qp(z0, plan, tracked, weights, held, rate_term)
-        np.testing.assert_allclose(y, y_bar, rtol=1e-13, atol=1e-13)
+        y_qp, g_mat, new, gradient = condensing.qp(z0, plan, tracked, weights, held, rate_term)
+        np.testing.assert_allclose(y_qp, y, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(g_mat, gamma, rtol=1e-13, atol=1e-13)
         used = held_tracking if kept else tracking
         expected = gamma.T @ (weights * (y_bar - tracked)) - used @ plan

@@ -16,7 +16,7 @@ import scipy.sparse
 
 from testbed import KinematicBicyclePlant, make_maneuver, simulate
 from testbed.control import qp_backends
-from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
+from testbed.control.lmpc import NON_FINITE_QP, SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.plan import osqp_solve
 from testbed.errors import ConfigError, InputError
 from testbed.koopman.edmd import KoopmanEDMDc
@@ -288,6 +288,46 @@ def test_a_failed_daqp_solve_falls_back_names_its_exit_flag_and_recovers(monkeyp
     assert controller.backend.solver is daqp_model and controller.step(np.zeros(5), reference).status == SOLVED
 
 
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_a_solve_called_solved_with_a_non_finite_solution_falls_back(
+    monkeypatch: pytest.MonkeyPatch, solver: str
+) -> None:
+    """A solution with a NaN that the solver calls solved (DAQP did so on an LTV-MPC's QP whose gradient had grown
+    to 1e80) is a fallback, never an input: the shifted previous plan is applied and the failure counted."""
+    model = linear_model(10)
+    controller = KoopmanLMPC(model, LMPCSettings(horizon=5, solver=solver))
+    reference = np.ones((5, 4))
+    controller.reset(np.zeros(5), np.array([0.3, -0.1]))
+    size = 10
+
+    def overflowed() -> tuple[str, int, np.ndarray, np.ndarray]:
+        return SOLVED, 1, np.full(size, np.nan), np.zeros(size)
+
+    monkeypatch.setattr(controller.backend, "solve", overflowed)
+    plan = controller.step(np.zeros(5), reference)
+    assert plan.fallback and plan.status == f"{solver}: non-finite solution" and controller.failures == 1
+    np.testing.assert_array_equal(plan.inputs, np.tile([0.3, -0.1], (5, 1)))
+    monkeypatch.undo()
+    plan = controller.step(np.zeros(5), reference)
+    assert plan.status == SOLVED and np.isfinite(plan.inputs).all()
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # NumPy's overflow in the linear model's product
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_a_step_whose_qp_data_overflow_falls_back_without_a_solve(solver: str) -> None:
+    """A finite state and reference whose gradient overflows (a reference 1e306 m away, weighted by 1e4) is not the
+    input's fault: the step falls back with ``NON_FINITE_QP`` and the solver is not called; a non-finite reference
+    is refused."""
+    controller = KoopmanLMPC(linear_model(10), LMPCSettings(horizon=5, solver=solver))
+    controller.reset(np.zeros(5), np.array([0.3, -0.1]))
+    plan = controller.step(np.zeros(5), np.full((5, 4), 1e306))
+    assert plan.fallback and plan.status == NON_FINITE_QP and plan.iterations == 0 and controller.failures == 1
+    np.testing.assert_array_equal(plan.inputs, np.tile([0.3, -0.1], (5, 1)))
+    assert controller.step(np.zeros(5), np.ones((5, 4))).status == SOLVED
+    with pytest.raises(InputError, match="not finite"):
+        controller.step(np.zeros(5), np.full((5, 4), np.inf))
+
+
 def test_unknown_solver_is_refused_naming_the_choices() -> None:
     with pytest.raises(ConfigError, match="solver must be one of osqp, daqp, got 'qpoases'"):
         LMPCSettings(solver="qpoases")
@@ -369,7 +409,8 @@ def test_bilinear_linearization_is_the_rollouts_derivative(kind: str, selection:
     def outputs(flat: np.ndarray) -> np.ndarray:
         return rollout(model, z0, flat.reshape(6, 2))[1:].ravel()
 
-    y_bar, gamma = controller._ltv.condense(z0, plan)
+    y, gamma = controller._ltv.condense(z0, plan)
+    y_bar = y[len(controller._m.outputs) :]
     numeric = np.column_stack([(outputs(plan + e) - outputs(plan - e)) / 2e-6 for e in 1e-6 * np.eye(12)])
     np.testing.assert_allclose(gamma, numeric, atol=1e-7)
     np.testing.assert_allclose(y_bar, outputs(plan), atol=1e-12)

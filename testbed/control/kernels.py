@@ -1,6 +1,7 @@
 """The LTV-MPC's QP data, compiled with numba: the bilinear model's rollout with phi's Jacobians (``roll_out``),
-the condensed prediction Y_bar, Gamma = d Y / d U (``condense``), and from them the Hessian's tracking part and the
-exact gradient under the held-Hessian rule (``qp_data``): two calls a step, no Python between the horizon's steps.
+the outputs along it (y_0, then the condensed prediction Y_bar) and Gamma = d Y / d U (``condense``), and from them
+the Hessian's tracking part and the exact gradient under the held-Hessian rule (``qp_data``): two calls a step, no
+Python between the horizon's steps.
 
 The algebra is ``testbed.control.lifted.Condensing``'s: the state enters phi only through e = (theta, v) = T z,
 so with K_i = C_out A^i B and M_i = T A^i B (fixed for a model and horizon, the rows of ``km``) the outputs'
@@ -57,21 +58,25 @@ def phi_and_jacobians(
 
 @numba.njit(cache=True)
 def roll_out(
-    g: np.ndarray, theta_v: np.ndarray, z0: np.ndarray, u: np.ndarray, wheelbase: float
+    g_t: np.ndarray, theta_v: np.ndarray, z0: np.ndarray, u: np.ndarray, wheelbase: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The bilinear model's rollout from ``z0`` (N,) under the inputs ``u`` (H, 2) and phi's Jacobians along it.
 
     Args:
-        g: G with (z_k+1, theta_k+1, v_k+1) = G (z_k, theta_k, v_k, phi_k), ``(N + 2, N + 2 + 7)``
+        g_t: G transposed, with (z_k+1, theta_k+1, v_k+1) = G (z_k, theta_k, v_k, phi_k), ``(N + 2 + 7, N + 2)``
             (``testbed.control.lifted``'s rollout matrix). theta_v: T, ``(2, N)``. wheelbase: L, m.
 
     Returns:
         (z_bar ``(H + 1, N)``, J^u_k = d phi_k / d u_k ``(H, 7, 2)``, J^x_k = d phi_k / d (theta_k, v_k)
         ``(H, 7, 2)``).
+
+    Each step adds G's columns times the entries of (z_k, theta_k, v_k, phi_k) in order, each into every row at
+    once (a loop the compiler vectorizes; the sums are those of the row-by-row dot products, term by term).
     """
     h, n = u.shape[0], z0.shape[0]
-    width = n + 2 + _M
+    width, rows = g_t.shape
     row = np.empty(width)
+    total = np.empty(rows)
     zbar = np.empty((h + 1, n))
     ju, jx = np.zeros((h, _M, 2)), np.zeros((h, _M, 2))
     row[:n] = z0
@@ -80,36 +85,35 @@ def roll_out(
         row[n + i] = np.dot(theta_v[i], z0)
     for k in range(h):
         phi_and_jacobians(u[k, 0], u[k, 1], row[n], row[n + 1], wheelbase, row[n + 2 :], ju[k], jx[k])
-        for i in range(n + 2):  # G's columns of (theta, v) are 0: writing row[n:n+2] midway changes no total
-            total = 0.0
-            for j in range(width):
-                total += g[i, j] * row[j]
-            if i < n:
-                zbar[k + 1, i] = total
-            else:
-                row[i] = total
-        row[:n] = zbar[k + 1]
+        total[:] = 0.0
+        for j in range(width):
+            entry = row[j]
+            for i in range(rows):
+                total[i] += g_t[j, i] * entry
+        zbar[k + 1] = total[:n]
+        row[:rows] = total
     return zbar, ju, jx
 
 
 @numba.njit(cache=True)
 def condense(
-    g: np.ndarray,
+    g_t: np.ndarray,
     theta_v: np.ndarray,
     km: np.ndarray,
-    outputs_t: np.ndarray,
+    outputs: np.ndarray,
     z0: np.ndarray,
     u: np.ndarray,
     wheelbase: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)``) about the inputs ``u`` (H, 2) from ``z0`` (N,).
+    """(the outputs at steps 0 .. H ``((H + 1) n_out,)``: y_0 = C_out z_0, then Y_bar; Gamma ``(H n_out, 2H)``)
+    about the inputs ``u`` (H, 2) from ``z0`` (N,).
 
     Args:
-        g, theta_v, wheelbase: as ``roll_out``. km: the rows K_0 .. K_H-1 (each ``(n_out, 7)``) then M_0 ..
-            M_H-1 (each ``(2, 7)``), ``(H n_out + 2H, 7)``. outputs_t: C_out transposed, ``(N, n_out)``.
+        g_t, theta_v, wheelbase: as ``roll_out``. km: the rows K_0 .. K_H-1 (each ``(n_out, 7)``) then M_0 ..
+            M_H-1 (each ``(2, 7)``), ``(H n_out + 2H, 7)``. outputs: C_out, ``(n_out, N)``.
     """
-    h, n_out = u.shape[0], outputs_t.shape[1]
-    zbar, ju, jx = roll_out(g, theta_v, z0, u, wheelbase)
+    h, n_out, n = u.shape[0], outputs.shape[0], z0.shape[0]
+    zbar, ju, jx = roll_out(g_t, theta_v, z0, u, wheelbase)
     jac = np.empty((_M, 4 * h))  # columns (J^u | J^x, step j, input)
     for j in range(h):
         for b in range(2):
@@ -139,8 +143,14 @@ def condense(
                     for col in range(2 * j):  # row (j, b) of S is zero from column 2j on
                         sens[row, col] += coef * sens[2 * j + b, col]
     gamma = kb_ju + np.dot(kb_jx, sens)
-    y_bar = np.dot(zbar[1:], outputs_t)
-    return y_bar.reshape(-1), gamma
+    y = np.empty((h + 1) * n_out)
+    for k in range(h + 1):
+        for o in range(n_out):
+            total = 0.0
+            for i in range(n):
+                total += outputs[o, i] * zbar[k, i]
+            y[k * n_out + o] = total
+    return y, gamma
 
 
 @numba.njit(cache=True)
@@ -154,7 +164,8 @@ def qp_data(
     rate_term: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(the new tracking part of the Hessian or a (0, 0) array to keep the held one, the exact gradient at the plan)
-    of the prediction Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)`` about ``plan`` ``(2H,)``.
+    of the prediction Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)`` about
+    ``plan`` ``(2H,)``.
 
     Args:
         tracked: the reference as tracked outputs, ``(H n_out,)``. weights: Qb's diagonal, ``(H n_out,)``. held:
@@ -163,18 +174,29 @@ def qp_data(
             penalty adds to the gradient's first two entries, ``(2,)``.
 
     The gradient is Gamma' Qb (Y_bar - R) - H_t U_bar with H_t the tracking part used: with this step's own,
-    Gamma' Qb (Y_bar - R - Gamma U_bar).
+    Gamma' Qb (Y_bar - R - Gamma U_bar). The rule's check stops at the first entry of Gamma that moved too far.
     """
     held_gamma, held_tracking, limit = held
-    keep = limit >= 0.0 and np.abs(gamma - held_gamma).max() <= limit
-    weighted = np.empty_like(gamma)
-    for i in range(gamma.shape[0]):
-        weighted[i] = weights[i] * gamma[i]
+    rows, size = gamma.shape
+    keep = limit >= 0.0
+    if keep:
+        for i in range(rows):
+            for c in range(size):
+                if not abs(gamma[i, c] - held_gamma[i, c]) <= limit:  # a NaN does not keep it either
+                    keep = False
+                    break
+            if not keep:
+                break
+    error = y_bar - tracked
     if keep:
         tracking = np.zeros((0, 0))
-        gradient = np.dot(weighted.T, y_bar - tracked) - np.dot(held_tracking, plan)
+        scaled = weights * error
+        gradient = np.dot(scaled, gamma) - np.dot(held_tracking, plan)
     else:
+        weighted = np.empty_like(gamma)
+        for i in range(rows):
+            weighted[i] = weights[i] * gamma[i]
         tracking = np.dot(gamma.T, weighted)
-        gradient = np.dot(weighted.T, y_bar - tracked - np.dot(gamma, plan))
+        gradient = np.dot(weighted.T, error - np.dot(gamma, plan))
     gradient[:2] -= rate_term
     return tracking, gradient

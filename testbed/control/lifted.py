@@ -91,7 +91,8 @@ class LiftedModel:
             a_k = self.a + u[:, 0, None, None] * n1 + u[:, 1, None, None] * n2
             b_k = np.stack([b_u[:, 0] + zbar[:-1] @ n1.T, b_u[:, 1] + zbar[:-1] @ n2.T], axis=-1)
             return zbar, a_k, b_k
-        zbar, ju, jx = kernels.roll_out(_rollout_matrix(self), self.theta_v, _floats(z0), _floats(u), self.wheelbase)
+        g_t = _rollout_matrix_t(self)
+        zbar, ju, jx = kernels.roll_out(g_t, self.theta_v, _floats(z0), _floats(u), self.wheelbase)
         return zbar, self.a + (self.b @ jx) @ self.theta_v, self.b @ ju
 
     def tracked(self, reference: np.ndarray) -> np.ndarray:
@@ -159,13 +160,14 @@ def check_model(model: Any) -> LiftedModel:
     )
 
 
-def _rollout_matrix(model: LiftedModel) -> np.ndarray:
-    """G with (z_k+1, theta_k+1, v_k+1) = G (z_k, theta_k, v_k, phi_k): [[A, 0, B], [T A, 0, T B]], T = theta_v."""
+def _rollout_matrix_t(model: LiftedModel) -> np.ndarray:
+    """G transposed, C-contiguous ``(N + 2 + 7, N + 2)`` (the rollout kernel's layout), with (z_k+1, theta_k+1,
+    v_k+1) = G (z_k, theta_k, v_k, phi_k): G = [[A, 0, B], [T A, 0, T B]], T = theta_v."""
     n, m = model.b.shape
     g = np.zeros((n + 2, n + 2 + m))
     g[:n, :n], g[:n, n + 2 :] = model.a, model.b
     g[n:, :n], g[n:, n + 2 :] = model.theta_v @ model.a, model.theta_v @ model.b
-    return g
+    return np.ascontiguousarray(g.T)
 
 
 def _floats(array: np.ndarray) -> np.ndarray:
@@ -201,25 +203,26 @@ class Condensing:
         if model.kind != "bilinear":
             return
         h, (n, m), n_out = horizon, model.b.shape, model.n_out
-        self._g = _rollout_matrix(model)
+        self._g_t = _rollout_matrix_t(model)
         impulse = np.empty((h, n, m))  # A^i B
         impulse[0] = model.b
         for i in range(1, h):
             impulse[i] = model.a @ impulse[i - 1]
         outputs, heading_speed = model.outputs @ impulse, model.theta_v @ impulse
         self._km = np.vstack([outputs.reshape(h * n_out, m), heading_speed.reshape(2 * h, m)])
-        self._outputs_t = np.ascontiguousarray(model.outputs.T)
+        self._outputs = _floats(model.outputs)
 
     def condense(self, z0: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)``) from the lifted state ``z0`` ``(N,)`` about the plan
-        ``plan`` = (u_0, ..., u_H-1), shape ``(2H,)``; neither is modified."""
+        """(the outputs of the rollout at steps 0 .. H, ``((H + 1) n_out,)``: y_0 = C_out z_0, then Y_bar; Gamma
+        ``(H n_out, 2H)``) from the lifted state ``z0`` ``(N,)`` about the plan ``plan`` = (u_0, ..., u_H-1), shape
+        ``(2H,)``; neither is modified."""
         model, h = self.model, self.horizon
         u = plan.reshape(h, N_INPUTS)
         if model.kind != "bilinear":
             zbar, a_k, b_k = model.linearize(z0, u)
-            return (zbar[1:] @ model.outputs.T).ravel(), condensed_gamma(model.outputs, a_k, b_k)
+            return (zbar @ model.outputs.T).ravel(), condensed_gamma(model.outputs, a_k, b_k)
         return kernels.condense(
-            self._g, model.theta_v, self._km, self._outputs_t, _floats(z0), _floats(u), model.wheelbase
+            self._g_t, model.theta_v, self._km, self._outputs, _floats(z0), _floats(u), model.wheelbase
         )
 
     def qp(
@@ -231,13 +234,15 @@ class Condensing:
         held: tuple[np.ndarray, np.ndarray, float],
         rate_term: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-        """(Y_bar, Gamma, the tracking part Gamma' Qb Gamma of the Hessian if the rule takes it, else None, the exact
-        gradient at the plan) from ``z0`` about ``plan`` (as ``condense``), for the reference as tracked outputs
-        ``tracked`` ``(H n_out,)`` under Qb's diagonal ``weights``, the Hessian ``held`` (``HeldHessian.held``)
-        and the input-rate penalty's ``rate_term`` ``(2,)`` (``testbed.control.kernels.qp_data``)."""
-        y_bar, gamma = self.condense(z0, plan)
+        """(the outputs at steps 0 .. H and Gamma, as ``condense``; the tracking part Gamma' Qb Gamma of the Hessian
+        if the rule takes it, else None; the exact gradient at the plan) from ``z0`` about ``plan``, for the
+        reference as tracked outputs ``tracked`` ``(H n_out,)`` under Qb's diagonal ``weights``, the Hessian
+        ``held`` (``HeldHessian.held``) and the input-rate penalty's ``rate_term`` ``(2,)``
+        (``testbed.control.kernels.qp_data``)."""
+        y, gamma = self.condense(z0, plan)
+        y_bar = y[self.model.n_out :]
         tracking, g = kernels.qp_data(y_bar, gamma, _floats(plan), _floats(tracked), weights, held, rate_term)
-        return y_bar, gamma, tracking if tracking.size else None, g
+        return y, gamma, tracking if tracking.size else None, g
 
 
 def condensed_gamma(outputs: np.ndarray, a_k: np.ndarray, b_k: np.ndarray) -> np.ndarray:

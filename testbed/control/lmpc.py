@@ -30,9 +30,10 @@ sparsity, so OSQP is set up once and only the values of P and g are updated.
 Heading: the reference theta is unwrapped like the state; it is moved by the multiple of 2 pi that brings
 its first sample within pi of the measured theta, so the errors the cost sees are the wrapped ones.
 
-Failure policy (STYLE.md item 10): a solve whose status is not ``"solved"``, or that the solver raises on,
-applies the shifted previous plan (its last input held once it runs out), says so in ``Plan.fallback``,
-counts it in ``failures`` and starts the next solve from that plan rather than from the failed iterate.
+Failure policy (STYLE.md item 10): a solve whose status is not ``"solved"``, that the solver raises on or whose
+solution is not finite (DAQP called NaN solved at gradients near 1e80), and a step whose QP data overflowed
+(``NON_FINITE_QP``: nothing is solved) apply the shifted previous plan (its last input held once it runs out), say
+so in ``Plan.fallback``, count it in ``failures`` and start the next solve from that plan, not the failed iterate.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ _NOMINAL_STATE = (0.0, 0.0, 0.0, 0.15, 0.0)
 _NOMINAL_INPUT = (0.5, 0.0)
 FRAMES = ("world", "reference", "car")
 """The coordinate frames an LMPC can plan in (``LMPCSettings.frame``)."""
+NON_FINITE_QP = "QP data not finite"
+"""A step's status when its QP data overflowed (the rollout along the plan or the gradient): it falls back."""
 WARM_STARTS = ("plan", "unconstrained")
 """Where an LMPC's warm start puts the inputs (``LMPCSettings.warm_start_from``)."""
 
@@ -203,14 +206,13 @@ class QP(NamedTuple):
 
 class _Condensed(NamedTuple):
     """One step's QP data: ``tracking``, a new tracking part Gamma' Qb Gamma of the Hessian for OSQP to take
-    (None: keep the one it holds), the gradient ``g`` ``(2H,)``; the predicted outputs: ``y0`` ``(n_out,)`` now,
-    ``y_bar`` + ``gamma`` (U - ``u_bar``) at steps 1 .. H (``y_bar`` ``(n_out H,)``, ``gamma`` ``(n_out H, 2H)``;
-    ``u_bar`` None for a linear model: its ``y_bar`` is the free response, about U = 0)."""
+    (None: keep the one it holds), the gradient ``g`` ``(2H,)``; the predicted outputs: ``y`` ``((H + 1) n_out,)``,
+    y_0 now, then Y_bar, to which ``gamma`` (U - ``u_bar``) adds at steps 1 .. H (``gamma`` ``(n_out H, 2H)``;
+    ``u_bar`` None for a linear model: its Y_bar is the free response, about U = 0)."""
 
     tracking: np.ndarray | None
     g: np.ndarray
-    y0: np.ndarray
-    y_bar: np.ndarray
+    y: np.ndarray
     gamma: np.ndarray
     u_bar: np.ndarray | None
 
@@ -288,7 +290,7 @@ class KoopmanLMPC:
             s_z = powers.reshape((h + 1) * n_out, -1)  # outputs = S_z z0 + S_u U
             # (g, S_z z0) = [[G_z, -G_r], [S_z, 0]] (z0, r): one product per step
             self._affine = np.block([[g_z, -wg.T], [s_z, np.zeros((len(s_z), h * n_out))]])
-            self._gamma, self._y_bar_from = gamma, h * m + n_out
+            self._gamma = gamma
         self.hessian.hold(gamma.T @ (self._weights[:, None] * gamma), gamma)
         self._bounds = (np.tile(np.asarray(settings.u_min, float), h), np.tile(np.asarray(settings.u_max, float), h))
         self.backend = make_backend(settings.solver, self.hessian, self._bounds, settings)
@@ -348,16 +350,10 @@ class KoopmanLMPC:
             x[6] = self._predicted_vy
         x, ref, pose = self._in_frame(x, reference)
         qp = self._condense(x, ref, plan)
-        backend = self.backend
-        if qp.tracking is not None:
-            self.hessian.hold(qp.tracking, qp.gamma)
-        backend.update(qp.g, qp.tracking is not None)
-        if self.settings.warm_start and backend.takes_warm_start:
-            inputs = plan
-            if self.hessian.inverse is not None:  # the QP's minimizer without its bounds, clipped to them
-                inputs = np.minimum(np.maximum(self.hessian.inverse @ -qp.g, self._bounds[0]), self._bounds[1])
-            backend.warm_start(inputs, self._dual.take(self._shift))
-        status, iterations, primal, dual = backend.solve()
+        if math.isfinite(qp.g.sum()):
+            status, iterations, primal, dual = self._solve(qp, plan)
+        else:  # the model's rollout along the plan, or the gradient, overflowed: no QP to solve
+            status, iterations, primal, dual = NON_FINITE_QP, 0, None, None
         fallback = status != SOLVED
         if fallback:
             self.failures += 1
@@ -370,17 +366,30 @@ class KoopmanLMPC:
             self._predicted_vy = float(self._m.step(self._z0, plan[:N_INPUTS])[self._vy_feature])
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
-        outputs = np.empty(len(qp.y0) + len(qp.y_bar))  # y0, then y_bar + gamma (U - u_bar): one product, no copies
-        outputs[: len(qp.y0)] = qp.y0
-        ahead = outputs[len(qp.y0) :]
-        np.dot(qp.gamma, plan if qp.u_bar is None else plan - qp.u_bar, out=ahead)
-        ahead += qp.y_bar
+        outputs = qp.y  # y_0, then Y_bar + Gamma (U - U_bar), in place (this step's own array)
+        outputs[self._m.n_out :] += qp.gamma @ (plan if qp.u_bar is None else plan - qp.u_bar)
         states = self._m.plan_states(outputs.reshape(self.horizon + 1, -1), float(x[2]))
         if pose is not None:
             states = out_of_frame(pose, states)
         inputs = plan.reshape(self.horizon, N_INPUTS).copy()
         elapsed = time.perf_counter() - start
         return Plan(inputs[0].copy(), inputs, states, status, iterations, solve_time_s=elapsed, fallback=fallback)
+
+    def _solve(self, qp: _Condensed, plan: np.ndarray) -> tuple[str, int, np.ndarray | None, np.ndarray | None]:
+        """The solver's (status, iterations, primal, dual) on this step's QP, warm-started from ``plan`` (shifted)."""
+        backend = self.backend
+        if qp.tracking is not None:
+            self.hessian.hold(qp.tracking, qp.gamma)
+        backend.update(qp.g, qp.tracking is not None)
+        if self.settings.warm_start and backend.takes_warm_start:
+            inputs = plan
+            if self.hessian.inverse is not None:  # the QP's minimizer without its bounds, clipped to them
+                inputs = np.minimum(np.maximum(self.hessian.inverse @ -qp.g, self._bounds[0]), self._bounds[1])
+            backend.warm_start(inputs, self._dual.take(self._shift))
+        status, iterations, primal, dual = backend.solve()
+        if status == SOLVED and not math.isfinite(primal.sum()):  # DAQP calls a QP it overflowed on solved
+            status = f"{backend.name}: non-finite solution"
+        return status, iterations, primal, dual
 
     def qp(self, x: np.ndarray, reference: np.ndarray) -> QP:
         """The QP that ``step(x, reference)`` would solve now (for inspection; changes nothing).
@@ -412,6 +421,11 @@ class KoopmanLMPC:
                 f"KoopmanLMPC.step: x must have shape ({self.state_size},) and reference rows (H, 4), got {ref.shape}"
             )
         z0 = self._z0 = self._ahead(self._lift(x))  # kept: a lateral model predicts vy from it after the solve
+        if not math.isfinite(z0.sum() + ref.sum()):
+            raise InputError(
+                f"KoopmanLMPC.step: the state {x.tolist()}, its lift or the reference is not finite "
+                "(a controller cannot plan from it)"
+            )
         turns = turns_between(x.item(2), ref.item(0, 2))
         if turns:
             ref = ref.copy()
@@ -419,19 +433,14 @@ class KoopmanLMPC:
         tracked = lm.tracked(ref).reshape(-1)
         if self.bilinear:  # the exact gradient at the plan, and the Hessian the rule takes (or None)
             rate_term = self._rate * self._u_prev
-            y_bar, gamma, tracking, g = self._ltv.qp(z0, plan, tracked, self._weights, self.hessian.held, rate_term)
-            y0, u_bar = lm.outputs @ z0, plan
+            y, gamma, tracking, g = self._ltv.qp(z0, plan, tracked, self._weights, self.hessian.held, rate_term)
+            u_bar = plan
         else:
             gamma, u_bar, tracking = self._gamma, None, None
             both = self._affine @ np.concatenate([z0, tracked])
-            g, y0, y_bar = both[: h * N_INPUTS], both[h * N_INPUTS : self._y_bar_from], both[self._y_bar_from :]
+            g, y = both[: h * N_INPUTS], both[h * N_INPUTS :]
             g[:N_INPUTS] -= self._rate * self._u_prev
-        if not np.isfinite(g).all():
-            raise InputError(
-                f"KoopmanLMPC.step: the state {x.tolist()}, its lift or the reference is not finite "
-                "(a controller cannot plan from it)"
-            )
-        return _Condensed(tracking, g, y0, y_bar, gamma, u_bar)
+        return _Condensed(tracking, g, y, gamma, u_bar)
 
     def _ahead(self, z: np.ndarray) -> np.ndarray:
         """The lifted state ``delay_steps`` ahead under the commands sent but not yet applied (the model's own
