@@ -33,7 +33,7 @@ _HOMES = {
     "KinematicBicyclePlant": "testbed.plants.kinematic",
     "KoopmanEDMDc": "testbed.koopman.edmd",
     "KoopmanLMPC": "testbed.control.lmpc",
-    "LMPCSettings": "testbed.control.lmpc",
+    "LMPCSettings": "testbed.control.lmpc_settings",
     "MANEUVERS": "testbed.driving.maneuvers",
     "Maneuver": "testbed.driving.maneuvers",
     "MujocoPlant": "testbed.plants.mujoco",
