@@ -165,7 +165,8 @@ class Trajectory:
         """
         path = Path(path)
         try:
-            table = pq.read_table(path)
+            with pq.ParquetFile(path) as file:  # half of read_table's time on a run file (no dataset layer)
+                table = file.read(use_threads=False)
         except FileNotFoundError:
             raise DataError(f"{path}: no such file") from None
         except (OSError, pa.ArrowException) as error:
@@ -175,23 +176,27 @@ class Trajectory:
             meta = json.loads(raw) if raw else {}
         except json.JSONDecodeError:
             raise DataError(f"{path}: metadata key 'testbed' is not valid JSON") from None
-        frame = table.to_pandas()
-        jitter = _period_range(meta)
-        columns = columns_for(meta)
-        validate_frame(frame, str(path), columns=columns, period_range=jitter)
-        truth = estimates = None
-        if TRUE_COLUMNS[0] in frame.columns:
-            validate_frame(frame, str(path), columns=TRUE_COLUMNS, period_range=jitter)
-            truth = frame[list(TRUE_COLUMNS)].to_numpy(dtype=float)
-        if ESTIMATE_COLUMNS[0] in frame.columns:
-            validate_frame(frame, str(path), columns=ESTIMATE_COLUMNS, period_range=jitter)
-            estimates = frame[list(ESTIMATE_COLUMNS)].to_numpy(dtype=float)
-        vy = None
-        for column in (VY_COLUMN, TRUE_VY_COLUMN):
-            if column in frame.columns:
-                validate_frame(frame, str(path), columns=(column,))
-                vy = frame[column].to_numpy(dtype=float)
-        run = cls.from_rows(frame[list(columns)].to_numpy(dtype=float), meta)
+        jitter, columns, names = _period_range(meta), columns_for(meta), set(table.column_names)
+        groups = [(columns, jitter)]  # the column groups a run file has, and the sample periods each allows
+        groups += [(group, jitter) for group in (TRUE_COLUMNS, ESTIMATE_COLUMNS) if group[0] in names]
+        vy_columns = [column for column in (VY_COLUMN, TRUE_VY_COLUMN) if column in names]
+        groups += [((column,), None) for column in vy_columns]
+        wanted = [name for group, _ in groups for name in group]
+        if all(name in names and table.schema.field(name).type == pa.float64() for name in wanted):
+            arrays = {name: table.column(name).to_numpy() for name in wanted}  # read-only views: copied below
+            for group, period in groups:
+                _check_values(arrays, str(path), group, period)
+        else:  # a column missing or not float64: validate_frame names it
+            frame = table.to_pandas()
+            for group, period in groups:
+                validate_frame(frame, str(path), columns=group, period_range=period)
+            arrays = {name: frame[name].to_numpy(dtype=float) for name in wanted}
+        truth, estimates = (
+            np.column_stack([arrays[name] for name in group]) if group[0] in names else None
+            for group in (TRUE_COLUMNS, ESTIMATE_COLUMNS)
+        )
+        vy = arrays[vy_columns[-1]].copy() if vy_columns else None  # the true vy where the file has both
+        run = cls.from_rows(np.column_stack([arrays[name] for name in columns]), meta)
         return dataclasses.replace(run, truth=truth, estimates=estimates, vy=vy)
 
 
@@ -261,7 +266,15 @@ def validate_frame(
             raise DataError(f"{source}: column {column!r}: missing (expected columns {', '.join(columns)})")
         if frame[column].dtype != np.float64:
             raise DataError(f"{source}: column {column!r}: dtype {frame[column].dtype}, expected float64")
-        values = frame[column].to_numpy()
+    _check_values({column: frame[column].to_numpy() for column in columns}, source, columns, period_range)
+
+
+def _check_values(
+    arrays: dict[str, np.ndarray], source: str, columns: tuple[str, ...], period_range: tuple[float, float] | None
+) -> None:
+    """``validate_frame``'s checks of the values of ``columns`` (float64 arrays in ``arrays``, each there)."""
+    for column in columns:
+        values = arrays[column]
         bad = ~np.isfinite(values)
         if bad.any():
             row = int(np.argmax(bad))
@@ -269,9 +282,9 @@ def validate_frame(
     time = columns[0]
     if time not in ("t", "true_t"):
         return
-    if len(frame) < 2:
-        raise DataError(f"{source}: column {time!r}: {len(frame)} rows, expected at least 2")
-    steps = np.diff(frame[time].to_numpy())
+    if len(arrays[time]) < 2:
+        raise DataError(f"{source}: column {time!r}: {len(arrays[time])} rows, expected at least 2")
+    steps = np.diff(arrays[time])
     if not np.all(steps > 0):
         row = int(np.argmax(steps <= 0)) + 1
         raise DataError(f"{source}: column {time!r}: not strictly increasing at row {row}")
