@@ -28,7 +28,9 @@ grid = { tau = [0.4, 0.8], delta = [0.2, 0.4] }
 duration_s = 3
 """
 """Four short runs: a campaign that takes a second or two after start-up."""
-LONG = SPEC.replace("duration_s = 3", "duration_s = 20").replace('name = "race"', 'name = "long"')
+LONG = SPEC.replace("duration_s = 3", "duration_s = 120").replace('name = "race"', 'name = "long"')
+"""Four 120 s runs (several seconds of physics on two workers): a signal sent a second after the workers start
+lands while they run (with 20 s runs a fast start-up let the campaign finish first)."""
 
 
 def _command(*args: str | Path) -> list[str]:
