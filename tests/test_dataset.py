@@ -521,3 +521,35 @@ def test_run_files_carry_vy_and_files_without_it_still_load(tmp_path: Path) -> N
     assert "true_vy" in frame.columns and "vy" not in frame.columns  # the truth: the loop has no vy sensor
     with pytest.raises(DataError, match="vy must have shape"):
         dataclasses.replace(run, vy=np.zeros(3))
+
+
+@pytest.mark.parametrize("extras", ["none", "vy", "truth", "truth+estimates"])
+def test_run_files_load_as_pandas_reads_them(tmp_path: Path, extras: str) -> None:
+    """``from_parquet`` takes the columns from Arrow to NumPy without pandas: every array (states, inputs, truth,
+    estimates, vy) equals what pandas reads from the file, is writeable and is the run's own; a column of another
+    dtype still gets ``validate_frame``'s message through pandas."""
+    run = synthetic("load", "skidpad", radius=1.0)
+    rng = np.random.default_rng(4)
+    if extras != "none":
+        run = dataclasses.replace(run, vy=rng.normal(size=len(run.t)))
+    if extras.startswith("truth"):
+        run = dataclasses.replace(run, truth=np.column_stack([run.t + 1e-3, run.states + 1e-4]))
+    if extras.endswith("estimates"):
+        run = dataclasses.replace(run, estimates=run.states + rng.normal(scale=1e-3, size=run.states.shape))
+    path = run.to_parquet(tmp_path / "run.parquet")
+    loaded, frame = Trajectory.from_parquet(path), pd.read_parquet(path)
+    np.testing.assert_array_equal(loaded.rows(), frame[list(COLUMNS)].to_numpy())
+    for name, columns in (("truth", [c for c in frame.columns if c.startswith("true_") and c != "true_vy"]),
+                          ("estimates", [c for c in frame.columns if c.startswith("est_")]),
+                          ("vy", [c for c in ("vy", "true_vy") if c in frame.columns])):  # fmt: skip
+        array = getattr(loaded, name)
+        assert (array is None) == (not columns), name
+        if columns:
+            np.testing.assert_array_equal(array, frame[columns].to_numpy().squeeze(), err_msg=name)
+            assert array.flags.writeable, name
+    assert loaded.states.flags.writeable and loaded.inputs.flags.writeable
+    table = pq.read_table(path)
+    table = table.set_column(table.column_names.index("x"), "x", table.column("x").cast(pa.float32()))
+    pq.write_table(table, tmp_path / "float32.parquet")
+    with pytest.raises(DataError, match="column 'x': dtype float32, expected float64"):
+        Trajectory.from_parquet(tmp_path / "float32.parquet")
