@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench koopman docs regime sim2real screenshots clean
+.PHONY: run test lint bench bench-studies koopman docs regime sim2real screenshots clean
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
 BILINEAR := lie lie-paper lie-tower dubins
@@ -36,6 +36,10 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/rollout_speed.py
 	$(BIN)/python benchmarks/edmd_fit.py --max-samples 1e6
 	$(BIN)/python benchmarks/mpc_speed.py
+
+## bench-studies: `fidelity` and `reproduce` from scratch and re-run, against their campaigns' physics (~25 min)
+bench-studies: $(STAMP)
+	$(BIN)/python benchmarks/study_time.py
 
 ## koopman: table1 campaign, a model per dictionary, the prediction table and figure (docs/)
 koopman: $(STAMP)
