@@ -1,7 +1,7 @@
 """The LTV-MPC's QP data, compiled with numba: the bilinear model's rollout with phi's Jacobians (``roll_out``),
 the outputs along it (y_0, then the condensed prediction Y_bar) and Gamma = d Y / d U (``condense``), and from them
-the Hessian's tracking part and the exact gradient under the held-Hessian rule (``qp_data``); a step calls both at
-once (``condensed_qp``): no Python between the horizon's steps.
+the Hessian's tracking part and the exact gradient under the held-Hessian rule (``qp_data``): two calls a step, no
+Python between the horizon's steps.
 
 The algebra is ``testbed.control.lifted.Condensing``'s: the state enters phi only through e = (theta, v) = T z,
 so with K_i = C_out A^i B and M_i = T A^i B (fixed for a model and horizon, the rows of ``km``) the outputs'
@@ -164,8 +164,7 @@ def qp_data(
     rate_term: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(the new tracking part of the Hessian or a (0, 0) array to keep the held one, the exact gradient at the plan)
-    of the prediction Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)`` about
-    ``plan`` ``(2H,)``.
+    of the prediction Y_bar ``(H n_out,)``, Gamma ``(H n_out, 2H)`` about ``plan`` ``(2H,)``.
 
     Args:
         tracked: the reference as tracked outputs, ``(H n_out,)``. weights: Qb's diagonal, ``(H n_out,)``. held:
@@ -200,25 +199,3 @@ def qp_data(
         gradient = np.dot(weighted.T, error - np.dot(gamma, plan))
     gradient[:2] -= rate_term
     return tracking, gradient
-
-
-@numba.njit(cache=True)
-def condensed_qp(
-    g_t: np.ndarray,
-    theta_v: np.ndarray,
-    km: np.ndarray,
-    outputs: np.ndarray,
-    z0: np.ndarray,
-    u: np.ndarray,
-    wheelbase: float,
-    tracked: np.ndarray,
-    weights: np.ndarray,
-    held: tuple[np.ndarray, np.ndarray, float],
-    rate_term: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``condense`` and then ``qp_data`` at the plan ``u`` (H, 2) in one call, the LTV-MPC's step (one dispatch and
-    no Python between them): (the outputs at steps 0 .. H, Gamma, the new tracking part or a (0, 0) array, the
-    gradient)."""
-    y, gamma = condense(g_t, theta_v, km, outputs, z0, u, wheelbase)
-    tracking, gradient = qp_data(y[outputs.shape[0] :], gamma, u.ravel(), tracked, weights, held, rate_term)
-    return y, gamma, tracking, gradient

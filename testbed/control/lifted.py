@@ -239,18 +239,9 @@ class Condensing:
         reference as tracked outputs ``tracked`` ``(H n_out,)`` under Qb's diagonal ``weights``, the Hessian
         ``held`` (``HeldHessian.held``) and the input-rate penalty's ``rate_term`` ``(2,)``
         (``testbed.control.kernels.qp_data``)."""
-        model = self.model
-        if model.kind == "bilinear":
-            u = _floats(plan).reshape(self.horizon, N_INPUTS)
-            y, gamma, tracking, g = kernels.condensed_qp(
-                self._g_t, model.theta_v, self._km, self._outputs, _floats(z0), u, model.wheelbase,
-                _floats(tracked), weights, held, rate_term,
-            )  # fmt: skip
-        else:
-            y, gamma = self.condense(z0, plan)
-            tracking, g = kernels.qp_data(
-                y[model.n_out :], gamma, _floats(plan), _floats(tracked), weights, held, rate_term
-            )
+        y, gamma = self.condense(z0, plan)
+        y_bar = y[self.model.n_out :]
+        tracking, g = kernels.qp_data(y_bar, gamma, _floats(plan), _floats(tracked), weights, held, rate_term)
         return y, gamma, tracking if tracking.size else None, g
 
 
