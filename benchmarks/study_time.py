@@ -28,6 +28,7 @@ from pathlib import Path
 import mujoco
 
 from testbed import MujocoPlant
+from testbed.plants.registry import PRESETS
 
 COMMANDS = {
     "fidelity": ["fidelity"],
@@ -90,6 +91,11 @@ def campaigns(out: Path) -> list[dict[str, object]]:
     return found
 
 
+def _is_mujoco(plant: object) -> bool:
+    """Whether the registered plant ``plant`` is a MuJoCo variant (``PRESETS``' type)."""
+    return plant in PRESETS and PRESETS[str(plant)][0] == MujocoPlant.name
+
+
 def report(study: str, out: Path, workers: int, reruns: int, rate: float) -> None:
     scratch, stages = run_study(study, out, workers)
     print(f"testbed {' '.join(COMMANDS[study])}, {workers} workers")
@@ -103,11 +109,11 @@ def report(study: str, out: Path, workers: int, reruns: int, rate: float) -> Non
             f"  re-run {k + 1}, all in place   {again:7.1f} s" + (f"   (target <= {target[1]:.0f} s)" if target else "")
         )
     found = campaigns(out)
-    mujoco_s = sum(c["simulated_s"] for c in found if str(c["plant"]).startswith("nigel"))
+    mujoco_s = sum(c["simulated_s"] for c in found if _is_mujoco(c["plant"]))
     compute = sum(c["compute_s"] for c in found)
     print(f"  its campaigns (anchor: bare mj_step {rate:.1f} simulated s / wall s, measured in this run)")
     for c in found:
-        bare = f"{c['simulated_s'] / rate:7.1f} s bare mj_step" if str(c["plant"]).startswith("nigel") else ""
+        bare = f"{c['simulated_s'] / rate:7.1f} s bare mj_step" if _is_mujoco(c["plant"]) else ""
         print(
             f"    {c['folder'][:44]:44s} {c['plant']:18s} {c['runs']:4d} runs {c['simulated_s']:8.0f} sim s "
             f"{c['compute_s']:7.1f} s compute {bare}"
