@@ -14,8 +14,8 @@
 <mujoco model="nigel">
   <compiler angle="radian" autolimits="true"/>
 
-  <!-- 30 Hz control, 20 physics substeps: timestep = (1/30)/20 s. -->
-  <option timestep="0.0016666666666666668" integrator="implicitfast" cone="elliptic" impratio="10"
+  <!-- 30 Hz control, 10 physics substeps: timestep = (1/30)/10 s (docs/physics-cost.md chose it). -->
+  <option timestep="0.0033333333333333335" integrator="implicitfast" cone="elliptic" impratio="10"
           solver="Newton" iterations="50" tolerance="1e-10"/>
 
   <default>

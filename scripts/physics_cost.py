@@ -3,7 +3,9 @@
     python scripts/physics_cost.py [--seconds 30] [--out docs/physics-cost.md]
 
 For each setting (timestep 1/1200 ... 1/150 s, solver tolerance, wheel geom) it runs four open-loop maneuvers
-on ``nigel-slip-fast`` (the 11x motor, so that the sweep reaches 2 m/s) at 0.3 and 2 m/s (throttle 0.1 and 0.67):
+on ``nigel-slip-fast`` (the 11x motor, so that the sweep reaches 2 m/s) in two speed bands: 0.3 m/s (throttle
+0.1: Nigel's own range, its top speed is 0.27 m/s) and 2 m/s (throttle 0.67: the fast variants and the F1TENTH
+car's low end):
 
 - skidpad: delta = a held;
 - slalom: delta = a sin(t) (the paper's profile shape);
@@ -12,11 +14,11 @@ on ``nigel-slip-fast`` (the 11x motor, so that the sweep reaches 2 m/s) at 0.3 a
 
 with a = 0.2 rad, or less at 2 m/s so that the kinematic lateral acceleration stays at half of mu g (``amplitude``);
 
-and reports, per setting, the largest position and heading drift over the runs against the same setting at a
-timestep 4x finer, the plant's real-time factor (simulated seconds per wall second, ``MujocoPlant.step``) and
-its cost against bare ``mj_step`` of the same compiled model over the same number of steps (one C call). The
-chosen setting is the cheapest whose drift stays within the budget (module constant ``BUDGET``, justified in
-the report).
+and reports, per setting and speed band, the largest position and heading drift over the runs against the same
+setting at a timestep 4x finer, the plant's real-time factor (simulated seconds per wall second,
+``MujocoPlant.step``) and its cost against bare ``mj_step`` of the same compiled model over the same number of
+steps (one C call). Per band, the chosen setting is the cheapest whose drift stays within the budget (module
+constant ``BUDGET``, justified in the report), or none.
 """
 
 from __future__ import annotations
@@ -96,44 +98,54 @@ def main() -> None:
     for geom in GEOMS:
         for tolerance in TOLERANCES:
             for dt in TIMESTEPS:
-                position = heading = 0.0
-                wall = bare = 0.0
-                for maneuver in maneuvers:
-                    for speed in SPEEDS:
+                for speed in SPEEDS:
+                    position = heading = 0.0
+                    wall = bare = 0.0
+                    for maneuver in maneuvers:
                         fine, *_ = run(dt / 4, tolerance, geom, maneuver, speed, args.seconds)
                         coarse, seconds, plant = run(dt, tolerance, geom, maneuver, speed, args.seconds)
                         position = max(position, float(np.hypot(*(fine[:, :2] - coarse[:, :2]).T).max()))
                         heading = max(heading, float(np.abs(fine[:, 2] - coarse[:, 2]).max()))
                         wall += seconds
                         bare += bare_cost(plant, round(args.seconds / plant.timestep))
-                simulated = args.seconds * len(maneuvers) * len(SPEEDS)
-                ok = position <= BUDGET["position_m"] and heading <= BUDGET["heading_rad"]
-                rows.append((geom, tolerance, dt, position, heading, simulated / wall, wall / bare, ok))
-                print(
-                    f"{geom:9s} tol {tolerance:.0e} dt 1/{1 / dt:.0f} s: drift {position * 1e3:7.3f} mm "
-                    f"{heading * 1e3:7.3f} mrad, {simulated / wall:6.1f}x real time, {wall / bare:.2f}x bare "
-                    f"{'within budget' if ok else 'OVER'}",
-                    flush=True,
-                )
-    within = [r for r in rows if r[7]]
-    chosen = max(within, key=lambda r: r[5]) if within else None
+                    simulated = args.seconds * len(maneuvers)
+                    ok = position <= BUDGET["position_m"] and heading <= BUDGET["heading_rad"]
+                    rows.append((speed[0], geom, tolerance, dt, position, heading, simulated / wall, wall / bare, ok))
+                    print(
+                        f"{speed[0]:.1f} m/s {geom:9s} tol {tolerance:.0e} dt 1/{1 / dt:.0f} s: drift "
+                        f"{position * 1e3:7.3f} mm {heading * 1e3:7.3f} mrad, {simulated / wall:6.1f}x real time, "
+                        f"{wall / bare:.2f}x bare {'within budget' if ok else 'OVER'}",
+                        flush=True,
+                    )
     report = [
-        "| wheel geom | solver tolerance | timestep [s] | position drift [mm] | heading drift [mrad] | "
+        "| speed [m/s] | wheel geom | solver tolerance | timestep [s] | position drift [mm] | heading drift [mrad] | "
         "real-time factor | plant / bare mj_step | within budget |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for geom, tolerance, dt, position, heading, rtf, ratio, ok in rows:
+    for speed, geom, tolerance, dt, position, heading, rtf, ratio, ok in sorted(rows, key=lambda r: r[0]):
         report.append(
-            f"| {geom} | {tolerance:.0e} | 1/{1 / dt:.0f} | {position * 1e3:.3f} | {heading * 1e3:.3f} | "
-            f"{rtf:.1f} | {ratio:.2f} | {'yes' if ok else 'no'} |"
+            f"| {speed:.1f} | {geom} | {tolerance:.0e} | 1/{1 / dt:.0f} | {position * 1e3:.3f} | "
+            f"{heading * 1e3:.3f} | {rtf:.1f} | {ratio:.2f} | {'yes' if ok else 'no'} |"
         )
-    if chosen:
-        report += [
-            "",
-            f"Cheapest within the budget ({BUDGET['position_m'] * 1e3:g} mm, {BUDGET['heading_rad'] * 1e3:g} mrad): "
-            f"{chosen[0]}, tolerance {chosen[1]:.0e}, timestep 1/{1 / chosen[2]:.0f} s "
-            f"({chosen[5]:.1f}x real time on this machine, this run).",
-        ]
+    report.append("")
+    for speed, _ in SPEEDS:
+        # cheapest: the largest timestep within the budget (the cost is the number of steps; the geoms and
+        # tolerances at one timestep cost the same within a loaded machine's noise, so all are named)
+        within = [r for r in rows if r[0] == speed and r[8]]
+        budget = f"{BUDGET['position_m'] * 1e3:g} mm, {BUDGET['heading_rad'] * 1e3:g} mrad"
+        if within:
+            dt = max(r[3] for r in within)
+            settings = ", ".join(f"{r[1]} {r[2]:.0e} ({r[6]:.0f}x)" for r in within if r[3] == dt)
+            report.append(
+                f"At {speed:.1f} m/s the cheapest timestep within the budget ({budget}) is 1/{1 / dt:.0f} s, "
+                f"for {settings} (wheel geom, solver tolerance, real-time factor in this run)."
+            )
+        else:
+            best = min((r for r in rows if r[0] == speed), key=lambda r: r[4])
+            report.append(
+                f"At {speed:.1f} m/s no setting is within the budget ({budget}); the smallest drift is "
+                f"{best[4] * 1e3:.1f} mm ({best[1]}, timestep 1/{1 / best[3]:.0f} s)."
+            )
     text = "\n".join(report)
     print(text)
     if args.out:

@@ -48,14 +48,26 @@ def _handle(number: int, frame: FrameType | None) -> None:
     raise Interrupted(signal.Signals(number).name, _STATUS[signal.Signals(number)])
 
 
-def stop_on_signals() -> None:
-    """Install the SIGINT and SIGTERM handlers (module docstring) in the main process; a signal the process was
-    started ignoring (SIGINT in a shell's background job) stays ignored."""
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Within the block, the SIGINT and SIGTERM handlers (module docstring) in the main process; a signal the
+    process was started ignoring (SIGINT in a shell's background job) stays ignored. The handlers that were there
+    before are back on exit, so that a command run in-process (a test, a notebook) leaves its host's as they
+    were. Elsewhere than the main thread (which alone handles signals) it does nothing."""
     global _stopping
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
     _stopping = False
-    for number in _STATUS:
-        if signal.getsignal(number) is not signal.SIG_IGN:
+    previous = {number: signal.getsignal(number) for number in _STATUS}
+    for number, handler in previous.items():
+        if handler is not signal.SIG_IGN:
             signal.signal(number, _handle)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 @contextlib.contextmanager

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import signal
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,6 +14,12 @@ import pytest
 
 from testbed import MujocoPlant, Plant
 from testbed.cli.main import main
+
+# A shell starts a background job (``make test &``, ``nohup``) with SIGINT ignored, and every child inherits
+# that; the tests that stop a subprocess with SIGINT need it to arrive, so this process takes it back (a
+# signal handler, unlike an ignored signal, is reset to the default in a child).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def drive(plant: Plant, inputs: np.ndarray) -> np.ndarray:

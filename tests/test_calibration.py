@@ -18,8 +18,8 @@ def report() -> dict:
     """`testbed calibrate --json` on the default MuJoCo plant, parsed."""
     out = subprocess.run([sys.executable, "-m", "testbed.cli", "calibrate", "--json"], capture_output=True, text=True)
     parsed = json.loads(out.stdout)
-    # the contact car misses the cornering-stiffness targets, and calibrate says so with exit 1
-    assert out.returncode == (0 if all(parsed["checks"].values()) else 1) == 1, out.stderr
+    # the slip-tire car meets every target, the cornering stiffness at every speed included
+    assert out.returncode == (0 if all(parsed["checks"].values()) else 1) == 0, out.stderr
     return parsed
 
 
@@ -54,11 +54,12 @@ def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixtu
     assert status == (0 if all(bicycle["checks"].values()) else 1)
     assert bicycle["ackermann_max_error_rad"] is None
     assert bicycle["plant"]["plant"] == "kinematic-bicycle"
-    assert cli.main(["calibrate", "--set", "tire=sphere", "--set", "mu=1.0", "--json"]) == 1  # cornering OUT
+    contact = ["calibrate", "--plant", "nigel-contact", "--set", "tire=sphere", "--set", "mu=1.0"]
+    assert cli.main([*contact, "--json"]) == 1  # the contact car's cornering: OUT
     sphere = json.loads(capsys.readouterr().out)
     assert sphere["checks"]["cornering_speeds"] is False
     assert sphere["plant"]["settings"]["tire"] == "sphere" and sphere["plant"]["settings"]["mu"] == 1.0
-    assert cli.main(["calibrate", "--set", "tire=sphere", "--set", "mu=1.0"]) == 1
+    assert cli.main(contact) == 1
     text = capsys.readouterr().out  # the table prints every measured speed the JSON holds
     assert all(f"{row['measured_mps']:.5f}" in text for row in sphere["v_ss"])
 
@@ -81,12 +82,18 @@ def test_bad_input_exits_2_with_one_line(argv: list[str], needle: str, exits_2) 
 
 
 def test_cornering_stiffness_is_identified_and_checked_against_autodrives(report: dict, capsys) -> None:
-    """The ramp-steer recovers the dynamic bicycle's 22.48 N/rad on both axles (within 10 %: the check passes);
-    the MuJoCo car's contact gives about twice that at its top speed, and the check says so."""
+    """The ramp-steer recovers the dynamic bicycle's 22.48 N/rad on both axles (within 10 %: the check passes),
+    and the slip-tire car's at 0.3, 1 and 2 m/s; the contact car's friction gives over one and a half times that
+    at Nigel's top speed, and the check says so."""
     assert report["cornering_target_npr"] == vehicle.CORNERING_STIFFNESS_NPRAD == 22.48
     mujoco_c = report["cornering_stiffness_npr"]
-    assert set(mujoco_c) == {"front", "rear"} and report["checks"]["cornering"] is False
-    assert all(c > 1.5 * 22.48 for c in mujoco_c.values())
+    assert set(mujoco_c) == {"front", "rear"} and report["checks"]["cornering"] is True
+    assert mujoco_c == pytest.approx({"front": 22.48, "rear": 22.48}, rel=0.1)
+    assert report["checks"]["cornering_speeds"] is True and report["checks"]["cornering_speed_ratio"] is True
+    assert cli.main(["calibrate", "--plant", "nigel-contact", "--json"]) == 1
+    contact = json.loads(capsys.readouterr().out)
+    assert contact["checks"]["cornering"] is False
+    assert all(c > 1.5 * 22.48 for c in contact["cornering_stiffness_npr"].values())
     status = cli.main(["calibrate", "--plant", "dynamic-bicycle", "--json"])
     bicycle = json.loads(capsys.readouterr().out)
     assert status == (0 if all(bicycle["checks"].values()) else 1)

@@ -23,7 +23,8 @@ VARIANTS = [
     NigelVariant(tire="cylinder"),
     NigelVariant(motor_gain=0.5, motor_emf_damping=0.0, motor_drag=0.01),
     NigelVariant(scrub_m=0.0),
-    NigelVariant(control_rate_hz=600.0),
+    NigelVariant(control_rate_hz=600.0, timestep=1.0 / 600.0),
+    NigelVariant(tire_model="contact"),
 ]
 
 _NAMED = {

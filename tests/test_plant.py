@@ -130,20 +130,26 @@ def test_low_speed_skidpad_keeps_the_kinematic_radius_both_ways(nigel: MujocoPla
 
 
 def test_slows_down_in_tight_turns(nigel: MujocoPlant) -> None:
-    """Tire scrub: at full lock the car is slower than straight, the more so the tighter the turn."""
+    """The front tires' lateral force leans back with the steering: at full lock the car is slower than straight,
+    the more so the tighter the turn (0.02 % at 0.25 rad, 0.12 % at full lock at tau 0.5; the contact car's
+    torsional scrub friction took 3 %, a slip tire has no spin moment)."""
     speeds = []
     for delta in (0.0, 0.25, vehicle.STEER_MAX_RAD):
         nigel.reset()
         speeds.append(drive(nigel, constant(0.5, delta, 8.0))[-30:, 3].mean())
     assert speeds[0] > speeds[1] > speeds[2]
-    assert speeds[2] < 0.97 * speeds[0]
+    assert speeds[2] < 0.9995 * speeds[0]
 
 
 def test_coasts_down_and_brakes(nigel: MujocoPlant) -> None:
     v0 = vehicle.SPEED_TABLE_MPS[-1]
     nigel.reset(v=v0)
     coast = drive(nigel, constant(0.0, 0.0, 2.0))
-    assert np.all(np.diff(coast[:, 3]) <= 1e-9), "coasting never speeds up"
+    stopped = int(np.argmax(coast[:, 3] <= 0.0))
+    assert stopped > 0 and np.all(np.diff(coast[: stopped + 1, 3]) <= 1e-9), "coasting never speeds up"
+    # once stopped, the tread deflection the drivetrain drag left in the rear tires unwinds: the car settles
+    # back by that deflection (1.7 mm) and rests
+    assert 0.0 < coast[stopped, 0] - coast[stopped:, 0].min() < 3e-3
     assert coast[0, 3] > 0.5 * v0, "released throttle coasts, it does not stop dead"
     assert abs(coast[-1, 3]) < 0.01 * v0
     nigel.reset(v=v0)

@@ -28,8 +28,8 @@ grid = { tau = [0.4, 0.8], delta = [0.2, 0.4] }
 duration_s = 3
 """
 """Four short runs: a campaign that takes a second or two after start-up."""
-LONG = SPEC.replace("duration_s = 3", "duration_s = 120").replace('name = "race"', 'name = "long"')
-"""Four 120 s runs (several seconds of physics on two workers): a signal sent a second after the workers start
+LONG = SPEC.replace("duration_s = 3", "duration_s = 600").replace('name = "race"', 'name = "long"')
+"""Four 600 s runs (several seconds of physics on two workers): a signal sent a second after the workers start
 lands while they run (with 20 s runs a fast start-up let the campaign finish first)."""
 
 
@@ -158,6 +158,15 @@ def test_a_signal_stops_the_workers_and_says_in_one_line_what_was_done(how: str,
     time.sleep(0.5)
     assert not [w for w in workers if _alive(w)], "the workers stopped with the command"
     assert not (out / LOCK_NAME).exists(), "the lock is released"
+
+
+def test_a_command_run_in_process_leaves_the_signal_handlers_as_they_were(tmp_path: Path, capsys) -> None:
+    before = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
+    spec = tmp_path / "race.toml"
+    spec.write_text(SPEC)
+    assert cli.main(["campaign", str(spec), "--out", str(tmp_path / "out")]) == 0
+    assert cli.main(["campaign", str(tmp_path / "missing.toml")]) == 2
+    assert {number: signal.getsignal(number) for number in before} == before
 
 
 def test_a_failed_import_leaves_no_folder_behind(tmp_path: Path) -> None:

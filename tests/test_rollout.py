@@ -59,6 +59,8 @@ VARIANTS = {
     "mu0.2": {"mu": 0.2},
     "mu0.6-dt1.25ms": {"mu": 0.6, "timestep": 0.00125},
     "dt5ms": {"timestep": 0.005},
+    "contact": {"tire_model": "contact"},  # mujoco.rollout itself (the slip tires run the plant's calls)
+    "contact-mu0.2": {"tire_model": "contact", "mu": 0.2},
 }
 
 
@@ -70,7 +72,14 @@ def _sha_of(tmp_path: Path, name: str, run: Trajectory, path: OpenLoopPath, plan
 
 @pytest.mark.parametrize(
     ("case", "variant"),
-    [*((c, "nigel") for c in CASES), ("bang-bang", "mu0.2"), ("bang-bang", "mu0.6-dt1.25ms"), ("slalom", "dt5ms")],
+    [
+        *((c, "nigel") for c in CASES),
+        *((c, "contact") for c in CASES),
+        ("bang-bang", "mu0.2"),
+        ("bang-bang", "contact-mu0.2"),
+        ("bang-bang", "mu0.6-dt1.25ms"),
+        ("slalom", "dt5ms"),
+    ],
 )
 def test_batched_replay_writes_the_plant_loops_parquet_byte_for_byte(tmp_path: Path, case: str, variant: str) -> None:
     run = CASES[case]()
@@ -101,7 +110,7 @@ def test_steering_schedule_is_the_servo_target_mujoco_integrates() -> None:
 
 
 def test_many_runs_on_many_plants_in_threads_equal_the_plant_loop() -> None:
-    plants = [make_plant(name) for name in ("nigel", "nigel-suspended", "kinematic-bicycle")]
+    plants = [make_plant(name) for name in ("nigel", "nigel-contact", "nigel-suspended", "kinematic-bicycle")]
     runs = [OpenLoopRun(inputs=_bang_bang(s), theta=s, v=0.05 * s) for s in (1.0, 2.0, 0.5)]
     jobs = [(p, r) for p in plants for r in runs]
     expected = [step_open_loop(p, r) for p, r in jobs]

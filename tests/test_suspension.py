@@ -225,11 +225,16 @@ def test_straight_line_speed_stays_within_3_percent_of_the_rigid_car(tau: float)
 
 
 def test_rigid_default_is_the_model_file_exactly() -> None:
-    """With suspension_hz 0 the other suspension fields are ignored: the car steps bit for bit like the
-    model compiled straight from models/scene.xml (at the variant's exact divisor of the control period,
-    which the file rounds to 17 digits), and its model hash is the default car's."""
-    rigid = NigelVariant(suspension_hz=0.0, suspension_damping_ratio=0.9, suspension_travel_m=0.02)
-    assert model_hash(load_model(rigid)) == model_hash(load_model(NigelVariant()))
+    """With suspension_hz 0 the other suspension fields are ignored: the car (on MuJoCo's contact friction,
+    the file's own tires; the slip tires are an edit of it) steps bit for bit like the model compiled straight
+    from models/scene.xml (at the variant's exact divisor of the control period, which the file rounds to 17
+    digits), and its model hash is the contact car's."""
+    fields = {"suspension_damping_ratio": 0.9, "suspension_travel_m": 0.02, "tire_model": "contact"}
+    rigid = NigelVariant(suspension_hz=0.0, **fields)
+    assert model_hash(load_model(rigid)) == model_hash(load_model(NigelVariant(tire_model="contact")))
+    assert model_hash(load_model(NigelVariant(suspension_hz=0.0, suspension_damping_ratio=0.9))) == model_hash(
+        load_model(NigelVariant())
+    )
     from_file = mujoco.MjModel.from_xml_path(str(SCENE_XML))
     from_file.opt.timestep = rigid.physics_timestep
     inputs = np.vstack([constant(0.8, 0.25, 1.0), constant(0.3, -0.4, 1.0)])

@@ -34,6 +34,7 @@ addresses on views of MjData taken once, so its cost is the tire arithmetic, not
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import math
 from pathlib import Path
@@ -168,7 +169,7 @@ def _wheel_forces(dt, bodies, roots, load_adr, params, xpos, xmat, xipos, cvel, 
     state[_PRIMED] = 1.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _substeps(
     step1, step2, model, data, n, dt, bodies, roots, load_adr, params,
     xpos, xmat, xipos, cvel, subtree_com, sensordata, state, xfrc,
@@ -200,6 +201,12 @@ def _patch_mobility(model: mujoco.MjModel, data: mujoco.MjData, body: int, radiu
     return mobility[0], mobility[1]
 
 
+def _views(data: mujoco.MjData) -> tuple[np.ndarray, ...]:
+    """The arrays of ``data`` the substep loop reads and writes, in ``_substeps``' order."""
+    d = data
+    return d.xpos, d.xmat, d.xipos, d.cvel, d.subtree_com, d.sensordata, d.userdata, d.xfrc_applied
+
+
 class SlipTires:
     """The slip tires of a compiled slip-tire car model, bound to one ``MjData``.
 
@@ -221,18 +228,16 @@ class SlipTires:
         self._params = self._parameters(model, tires, wheel_radius)
         self._model_address = model._address
         self._data_address = data._address
-        self._views = (
-            data.xpos,
-            data.xmat,
-            data.xipos,
-            data.cvel,
-            data.subtree_com,
-            data.sensordata,
-            data.userdata,
-            data.xfrc_applied,
-        )
+        self._views = _views(data)
         self._step1 = _mujoco_function("mj_step1")
         self._step2 = _mujoco_function("mj_step2")
+
+    def bind(self, data: mujoco.MjData) -> SlipTires:
+        """These tires bound to ``data``, another MjData of the same model (the parameters are shared)."""
+        bound = copy.copy(self)
+        bound._data_address = data._address
+        bound._views = _views(data)
+        return bound
 
     def _parameters(self, model: mujoco.MjModel, tires: TireParameters, radius: float) -> np.ndarray:
         scratch = mujoco.MjData(model)
@@ -255,7 +260,8 @@ class SlipTires:
         return params
 
     def step(self, model: mujoco.MjModel, nstep: int = 1) -> None:
-        """``nstep`` physics substeps of the bound data at ``model.opt.timestep`` (read now), tire forces each."""
+        """``nstep`` physics substeps of the bound data at ``model.opt.timestep`` (read now), tire forces each; the
+        compiled loop releases the GIL, so that threads step their own MjData at once."""
         _substeps(
             self._step1,
             self._step2,

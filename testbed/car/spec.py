@@ -18,11 +18,10 @@ the same sections::
                  an isotropic tread), relaxation_length_m (default: the wheel radius),
                  slide_ratio (default 1: the sliding friction as a share of mu))
 
-The tires: ``model = "slip"`` gives the MuJoCo car a slip tire (``testbed.car.tire``): stiffness per
-axle at the static load, a relaxation length, a peak (``mu``) and a sliding (``slide_ratio * mu``) friction;
-``"contact"`` (the default, until the studies move to the slip tire) leaves the tangential forces to MuJoCo's
-                 soft contact friction, which acts as a damper on slip
-velocity (``models/README.md``, "Tires").
+The tires: ``model = "slip"`` (the default) gives the MuJoCo car a slip tire (``testbed.car.tire``):
+stiffness per axle at the static load, a relaxation length, a peak (``mu``) and a sliding (``slide_ratio * mu``)
+friction; ``"contact"`` leaves the tangential forces to MuJoCo's soft contact friction, which acts as a damper
+on slip velocity, so that its cornering stiffness grows with speed (``models/README.md``, "Tires").
 
 The actuation names the drive input: ``tau`` (normalized throttle in [-1, 1], mapped to a steady speed by the
 table) or ``speed_cmd`` (a desired speed in m/s, held by a motor controller: v' = clip((speed_cmd - v) / lag,
@@ -84,7 +83,7 @@ _SECTIONS: dict[str, dict[str, Any]] = {
     "tires": {
         "mu": None,
         "cornering_stiffness_nprad": None,
-        "model": "contact",
+        "model": "slip",
         "longitudinal_stiffness_n": (),
         "relaxation_length_m": 0.0,
         "slide_ratio": 1.0,
@@ -143,7 +142,7 @@ class VehicleSpec:
     mu: float
     cornering_stiffness_nprad: tuple[float, float]
     differential: str = "open"
-    tire_model: str = "contact"
+    tire_model: str = "slip"
     longitudinal_stiffness_n: tuple[float, ...] = ()
     relaxation_length_m: float = 0.0
     slide_ratio: float = 1.0

@@ -73,7 +73,7 @@ class NigelVariant:
     mu: float = vehicle.FRICTION_MU
     scrub_m: float = 0.002
     mass_kg: float = vehicle.MASS_KG
-    timestep: float = 1.0 / 600.0
+    timestep: float = 1.0 / 300.0
     control_rate_hz: float = 30.0
     tire: str = "ellipsoid"
     tire_width_m: float = 0.025
@@ -83,7 +83,7 @@ class NigelVariant:
     suspension_hz: float = 0.0
     suspension_damping_ratio: float = 0.5
     suspension_travel_m: float = 0.01
-    tire_model: str = "contact"
+    tire_model: str = "slip"
 
     def __post_init__(self) -> None:
         positive = (

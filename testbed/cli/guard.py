@@ -46,13 +46,12 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 def run_guarded(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     """Run ``args.handler(args)`` holding its output folder, stopping cleanly on SIGINT/SIGTERM (module
     docstring); returns the exit status."""
-    stop_on_signals()
     handler: Any = args.handler
     folder = output_folder(args)
     words = " ".join(sys.argv[1:] if argv is None else argv)
     lock = FolderLock(folder, f"testbed {words}", wait=args.wait) if folder else contextlib.nullcontext()
     try:
-        with lock:
+        with stop_on_signals(), lock:
             return handler(args)
     except Interrupted as stop:
         kept = stop.progress or (f"what was finished is kept in {folder}" if folder else "")

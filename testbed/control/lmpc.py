@@ -233,7 +233,9 @@ class KoopmanLMPC:
             x[6] = self._predicted_vy
         x, ref, pose = self._in_frame(x, reference)
         qp = self._condense(x, ref, plan)
-        if math.isfinite(qp.g.sum()):
+        with np.errstate(invalid="ignore", over="ignore"):  # the sum of an overflowed gradient: inf - inf
+            finite = math.isfinite(qp.g.sum())
+        if finite:
             status, iterations, primal, dual = self._solve(qp, plan)
         else:  # a state, lift or reference that is not finite is refused; else the rollout or gradient overflowed
             self._refuse_non_finite(x, ref)

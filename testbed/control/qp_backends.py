@@ -56,6 +56,7 @@ class OsqpBackend:
 
     def __init__(self, hessian: HeldHessian, bounds: tuple[np.ndarray, np.ndarray], settings: dict[str, Any]) -> None:
         self._hessian = hessian
+        self._ill = False
         self.solver = osqp.OSQP()
         size = len(bounds[0])
         try:
@@ -68,8 +69,15 @@ class OsqpBackend:
             ) from None
 
     def update(self, g: np.ndarray, new_hessian: bool) -> None:
-        """This step's gradient and, with ``new_hessian``, the Hessian the ``HeldHessian`` now holds."""
-        osqp_update(self.solver, g, self._hessian.values if new_hessian else None)
+        """This step's gradient and, with ``new_hessian``, the Hessian the ``HeldHessian`` now holds; a Hessian
+        beyond ``HESSIAN_LIMIT`` (a model whose predictions blow up over the horizon) is not handed to OSQP,
+        and the step's solve fails (OSQP would refactor it into a KKT matrix that is not quasidefinite and
+        print that to stdout, into a ``--json`` report)."""
+        values = self._hessian.values if new_hessian else None
+        if values is not None:
+            self._ill = not bool(np.all(np.abs(values) <= HESSIAN_LIMIT))
+        if not self._ill:
+            osqp_update(self.solver, g, values)
 
     def warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
         """Start the next solve from the inputs ``x`` and the duals ``y``."""
@@ -77,10 +85,16 @@ class OsqpBackend:
 
     def solve(self) -> tuple[str, int, np.ndarray | None, np.ndarray | None]:
         """(status, iterations, primal, dual); an OSQP error is a status, not an exception."""
+        if self._ill:
+            return "qp: Hessian beyond the limit (the model's predictions blow up)", 0, None, None
         try:
             return osqp_solve(self.solver)
         except osqp.OSQPException as error:
             return f"error: {error}", 0, None, None
+
+
+HESSIAN_LIMIT = 1e12
+"""Largest Hessian entry the OSQP backend hands to OSQP (its KKT regularization, sigma = 1e-6, is lost beyond)."""
 
 
 class DaqpBackend:

@@ -12,9 +12,14 @@ angles alpha_r = atan2(v_y, v_x), alpha_f = atan2(v_y + L omega, v_x) - delta wh
 least-squares fit (``scipy.optimize.least_squares``, soft-L1 loss) of the Fiala curve to these (alpha, v_x, F)
 samples, residuals scaled by the axle's load, gives the tire: first the front axle's (C_0, C_1, mu), since the
 undriven axle's force plateau is the road's friction, then the rear's (C_0, C_1) at that mu (a driven rear
-axle spends some grip on traction and saturates a few per cent lower: on MuJoCo's nigel-fast at mu = 0.4 its
-plateau is 0.365 against the front's 0.39; a friction circle would model it, the single-track model here does
-not). Mass, yaw inertia and CG position are the car's
+axle spends some grip on traction and saturates a few per cent lower; a friction circle would model it, the
+single-track model here does not).
+
+The speed term C_1 (stiffness growing with speed, C = C_0 + C_1 |v_x|) is kept only where the data ask for it:
+each axle is fitted with C_1 = 0 and with C_1 free, and C_1 stays only if it lowers that axle's residual RMS by
+more than ``SPEED_TERM_GAIN``. A tire's stiffness does not grow with speed (the slip-tire car's does not); MuJoCo's
+contact friction, a damper on slip velocity, gives one that does (``nigel-contact``), and so may a real car's
+logs if something else in them scales with speed. Mass, yaw inertia and CG position are the car's
 published figures (``testbed.car.vehicle``; they are weighed and measured, not fitted). Samples below
 ``MIN_SPEED_MPS`` or with a sideslip beyond ``MAX_SIDESLIP_RAD`` (a spinning car) are left out.
 """
@@ -41,16 +46,21 @@ STEADY_YAW_ACC = 1.0
 """Samples whose yaw acceleration exceeds this, rad/s^2, are transients (their forces rest on noisy derivatives)."""
 MAX_SAMPLES = 30000
 """At most this many samples (evenly thinned) enter the fit."""
+SPEED_TERM_GAIN = 0.10
+"""The speed term C_1 is kept when it lowers an axle's residual RMS by more than this share (module docstring)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class TireFit:
-    """What the tire fit used and how well it fits: samples, residual RMS per axle (N), the largest slip angle."""
+    """What the tire fit used and how well it fits: samples, residual RMS per axle (N), the largest slip angle,
+    and per axle whether the speed term C_1 was kept (``SPEED_TERM_GAIN``)."""
 
     samples: int
     rms_front_n: float
     rms_rear_n: float
     max_slip_rad: float
+    speed_term_front: bool = False
+    speed_term_rear: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -118,22 +128,33 @@ def identify_dynamic_bicycle(
     )
     data = axle_samples(runs, base)
     fz_f, fz_r = base.loads()
+    robust = {"loss": "soft_l1", "f_scale": 0.05}
+
+    def rms(residuals: np.ndarray, load: float) -> float:
+        return float(np.sqrt(np.mean(residuals**2))) * load
 
     def front_residuals(p: np.ndarray) -> np.ndarray:
         c0, c1, mu = p
         return (fiala_force(data["alpha_f"], c0 + c1 * data["speed"], mu * fz_f) - data["front"]) / fz_f
 
-    robust = {"loss": "soft_l1", "f_scale": 0.05}
-    front_fit = least_squares(front_residuals, x0=[20.0, 50.0, 0.5], bounds=([0, 0, 0.02], [1e4, 1e4, 3.0]), **robust)
-    c0f, c1f, mu = (float(v) for v in front_fit.x)
+    speed_free = least_squares(front_residuals, x0=[20.0, 50.0, 0.5], bounds=([0, 0, 0.02], [1e4, 1e4, 3.0]), **robust)
+    constant = least_squares(
+        lambda p: front_residuals(np.array([p[0], 0.0, p[1]])),
+        x0=[50.0, 0.5],
+        bounds=([0, 0.02], [1e4, 3.0]),
+        **robust,
+    )
+    keep_front = rms(speed_free.fun, fz_f) < (1 - SPEED_TERM_GAIN) * rms(constant.fun, fz_f)
+    c0f, c1f, mu = (float(v) for v in (speed_free.x if keep_front else (constant.x[0], 0.0, constant.x[1])))
 
     def rear_residuals(p: np.ndarray) -> np.ndarray:
         c0, c1 = p
         return (fiala_force(data["alpha_r"], c0 + c1 * data["speed"], mu * fz_r) - data["rear"]) / fz_r
 
-    c0r, c1r = (
-        float(v) for v in least_squares(rear_residuals, x0=[20.0, 50.0], bounds=([0, 0], [1e4, 1e4]), **robust).x
-    )
+    speed_free = least_squares(rear_residuals, x0=[20.0, 50.0], bounds=([0, 0], [1e4, 1e4]), **robust)
+    constant = least_squares(lambda p: rear_residuals(np.array([p[0], 0.0])), x0=[50.0], bounds=([0], [1e4]), **robust)
+    keep_rear = rms(speed_free.fun, fz_r) < (1 - SPEED_TERM_GAIN) * rms(constant.fun, fz_r)
+    c0r, c1r = (float(v) for v in speed_free.x) if keep_rear else (float(constant.x[0]), 0.0)
     settings = dataclasses.replace(
         base,
         front_stiffness_nprad=max(c0f, 1e-3),
@@ -149,5 +170,7 @@ def identify_dynamic_bicycle(
         rms_front_n=float(np.sqrt(np.mean((front - data["front"]) ** 2))),
         rms_rear_n=float(np.sqrt(np.mean((rear - data["rear"]) ** 2))),
         max_slip_rad=float(np.abs(data["alpha_r"]).max()),
+        speed_term_front=bool(keep_front),
+        speed_term_rear=bool(keep_rear),
     )
     return settings, quality

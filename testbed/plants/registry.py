@@ -39,7 +39,7 @@ PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
     "nigel-contact": (
         "nigel",
         {"tire_model": "contact"},
-        "MuJoCo's soft contact friction as the tire (a damper on slip velocity): today's default nigel, named",
+        "MuJoCo's soft contact friction as the tire (a damper on slip velocity): the default car before the slip tire",
     ),
     "mujoco": ("nigel", {}, "the vehicle's car in MuJoCo (the same plant as nigel; reads better with --vehicle)"),
     "nigel-mu0.2": ("nigel", {"mu": 0.2}, "tire and floor friction 0.2"),

@@ -18,6 +18,11 @@ model (not a ``MujocoPlant``, or a vehicle whose servo has a gain or an offset o
 ``VehicleSpec.ideal_actuators``), is stepped through its plant instead (``step_open_loop``), which gives its
 states or raises what the plant raises.
 
+A slip-tire plant's substeps need the tire forces between ``mj_step1`` and ``mj_step2``, which ``mujoco.rollout``
+cannot call, so its runs go through the plant's own per-period calls on a copy of its MjData (one per run, taken
+at the start), in the same threads: the tires' compiled substep loop releases the GIL, so the threads' physics
+runs at once, and the states are the plant loop's bit for bit.
+
 Runs differ in length, and one ``mujoco.rollout`` call needs one length, so each run is one call (which releases
 the GIL) on a pool of threads, each with its own ``MjData``, the longest runs first.
 """
@@ -25,6 +30,7 @@ the GIL) on a pool of threads, each with its own ``MjData``, the longest runs fi
 from __future__ import annotations
 
 import concurrent.futures
+import copy
 import dataclasses
 import threading
 from collections.abc import Callable, Sequence
@@ -109,7 +115,7 @@ def step_open_loop(plant: Plant, run: OpenLoopRun) -> OpenLoopPath:
 @dataclasses.dataclass(frozen=True)
 class _Start:
     """A run made ready for a rollout: the plant, its reset state, its full-physics state vector and warm start, the
-    servo target, and the saturated inputs."""
+    servo target, and the saturated inputs; for a slip-tire plant, a copy of its whole MjData at the start."""
 
     plant: MujocoPlant
     state: State
@@ -117,12 +123,13 @@ class _Start:
     warmstart: np.ndarray
     target: float
     applied: list[tuple[float, float]]
+    snapshot: mujoco.MjData | None = None
 
 
 def _prepare(plant: Plant, run: OpenLoopRun) -> _Start | None:
     """Reset ``plant`` to the run's start and read what its rollout starts from; None if the batch does not model
     this plant or the inputs (a non-finite input: the plant loop raises at its step)."""
-    if not isinstance(plant, MujocoPlant) or not plant.vehicle.ideal_actuators or plant.tires is not None:
+    if not isinstance(plant, MujocoPlant) or not plant.vehicle.ideal_actuators:
         return None
     try:
         applied = [plant.saturate(tau, delta_cmd) for tau, delta_cmd in run.inputs.tolist()]
@@ -132,7 +139,38 @@ def _prepare(plant: Plant, run: OpenLoopRun) -> _Start | None:
     physics = np.empty(mujoco.mj_stateSize(plant.model, _FULL))
     mujoco.mj_getState(plant.model, plant.data, physics, _FULL)
     target = float(plant.data.act[plant.rig.steer_act])
-    return _Start(plant, state, physics, plant.data.qacc_warmstart.copy(), target, applied)
+    snapshot = copy.copy(plant.data) if plant.tires is not None else None
+    return _Start(plant, state, physics, plant.data.qacc_warmstart.copy(), target, applied, snapshot)
+
+
+def _roll_slip(start: _Start) -> OpenLoopPath | None:
+    """One run of a slip-tire plant: its own loop (``MujocoPlant._advance``'s calls, on a copy of the plant's
+    MjData taken at the start) in this thread, the physics in the tires' compiled loop, which releases the GIL;
+    None if a check fails (see the module docstring)."""
+    plant, data = start.plant, start.snapshot
+    assert data is not None
+    model, rig, period, n = plant.model, plant.rig, plant.control_period, len(start.applied)
+    tires = plant.tires.bind(data)
+    warnings = data.warning.number.copy()
+    t, states, vy = np.empty(n), np.empty((n, 6)), np.empty(n)
+    t[0], states[0], vy[0] = start.state.t, start.state.as_array(), start.state.vy
+    theta = start.state.theta
+    for k, (tau, delta_cmd) in enumerate(start.applied, 1):
+        rig.apply(data, tau, delta_cmd, period)
+        tires.step(model, plant.substeps)
+        rig.refresh(model, data)
+        read = rig.read(data)
+        if implausible(read):
+            return None
+        if k == n:  # the last period's state is not part of the path, only checked
+            break
+        theta = unwrap_next(theta, read.yaw)
+        t[k] = 0.0 + k * period  # Plant._time's sum
+        states[k] = (read.x, read.y, theta, read.v, read.omega, read.delta)
+        vy[k] = read.v_lateral
+    if not np.array_equal(data.warning.number, warnings):
+        return None
+    return OpenLoopPath(t=t, states=states, vy=vy, applied=np.array(start.applied), batched=True)
 
 
 def _roll(start: _Start, data: mujoco.MjData) -> OpenLoopPath | None:
@@ -209,6 +247,8 @@ def rollout_open_loop(
     local = threading.local()
 
     def roll(start: _Start) -> OpenLoopPath | None:
+        if start.snapshot is not None:
+            return _roll_slip(start)
         model = start.plant.model
         datas = local.__dict__.setdefault("datas", {})  # this thread's MjData of each model
         if id(model) not in datas:

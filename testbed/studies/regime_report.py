@@ -87,17 +87,19 @@ def summarize(report: dict[str, Any]) -> str:
     lines += ["", "## The dynamic bicycle identified on each floor", ""]
     lines += [
         "Fitted to that floor's training runs (`identify_dynamic_bicycle`): the Fiala tire's cornering stiffness "
-        "C = C_0 + C_1 |v_x| per axle, mu from the undriven front axle's force plateau, the fit's residual RMS.",
+        "C = C_0 + C_1 |v_x| per axle (the speed term C_1 only where it lowers the axle's residual by more than "
+        "10 %; a tire's stiffness does not grow with speed), mu from the undriven front axle's force plateau, the "
+        "fit's residual RMS.",
         "",
-        "| mu (floor) | C_1 front N/rad per m/s | C_1 rear | C_0 front N/rad | C_0 rear | mu fitted | RMS front N | "
+        "| mu (floor) | C_0 front N/rad | C_0 rear | C_1 front N/rad per m/s | C_1 rear | mu fitted | RMS front N | "
         "RMS rear N | samples |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for mu, model in report.get("models", {}).items():
         car, fit = model["dynamic_bicycle"], model["tire_fit"]
         lines.append(
-            f"| {mu} | {car['front_stiffness_per_mps']:.0f} | {car['rear_stiffness_per_mps']:.0f} | "
-            f"{car['front_stiffness_nprad']:.1f} | {car['rear_stiffness_nprad']:.1f} | {car['tire_mu']:.3f} | "
+            f"| {mu} | {car['front_stiffness_nprad']:.1f} | {car['rear_stiffness_nprad']:.1f} | "
+            f"{car['front_stiffness_per_mps']:.0f} | {car['rear_stiffness_per_mps']:.0f} | {car['tire_mu']:.3f} | "
             f"{fit['rms_front_n']:.2f} | {fit['rms_rear_n']:.2f} | {fit['samples']} |"
         )
     return "\n".join(lines) + "\n"
