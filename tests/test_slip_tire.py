@@ -96,20 +96,66 @@ def bicycle_circle(v: float, delta: float, mu: float) -> tuple[float, float]:
     return math.hypot(v, vy_rear) / omega, vy_rear / v
 
 
+def double_track_circle(u: float, knuckles: tuple[float, float], front_share: float, mu: float) -> float:
+    """Steady circle of the four-wheel (double-track) model at forward speed ``u`` with the front wheels at
+    ``knuckles`` (left, right), rad: Nigel's mass, CG and track; per wheel the combined-slip Fiala tire with
+    stiffness proportional to load; lateral load transfer m a_y h / t split between the axles as
+    ``front_share``, and the longitudinal one m a_x h / L; the rear wheels driven by an open differential
+    (equal drive force), the front ones rolling freely. Returns the rear axle's radius."""
+    car = vehicle.NIGEL
+    m, lf, length, track, h = car.mass_kg, car.cg_to_front_axle_m, car.wheelbase_m, car.track_m, car.cg_height_m
+    lr = length - lf
+    static = (m * G * lr / length, m * G * lf / length)
+    wheels = ((lf, track / 2, knuckles[0], 0), (lf, -track / 2, knuckles[1], 0), (-lr, track / 2, 0.0, 1))
+    wheels += ((-lr, -track / 2, 0.0, 1),)
+
+    def residual(x):
+        vy, omega, drive, *rear_slip = x
+        lateral, longitudinal = m * u * omega * h / track, -m * omega * vy * h / length
+        fx_body = fy_body = moment = 0.0
+        rear = []
+        for (xi, yi, steer, axle), sx in zip(wheels, (0.0, 0.0, *rear_slip), strict=True):
+            share = front_share if axle == 0 else 1 - front_share
+            fz = static[axle] / 2 - math.copysign(share * lateral, yi) + (0.5 if axle else -0.5) * longitudinal
+            vx_w, vy_w = u - omega * yi, vy + omega * xi
+            v_long = math.cos(steer) * vx_w + math.sin(steer) * vy_w
+            v_lat = -math.sin(steer) * vx_w + math.cos(steer) * vy_w
+            c = car.cornering_stiffness_nprad[axle] * fz / static[axle]
+            fx, fy, _ = fiala_force(sx, v_lat / abs(v_long), fz, c, c, mu, mu)
+            bx, by = fx * math.cos(steer) - fy * math.sin(steer), fx * math.sin(steer) + fy * math.cos(steer)
+            fx_body, fy_body, moment = fx_body + bx, fy_body + by, moment + xi * by - yi * bx
+            if axle:
+                rear.append(fx)
+        return [fx_body + m * omega * vy, fy_body - m * omega * u, moment, rear[0] - drive / 2, rear[1] - drive / 2]
+
+    vy, omega, *_ = fsolve(residual, [-0.2, u * math.tan(knuckles[0]) / lr, 1.0, -0.05, -0.05], xtol=1e-12)
+    return math.hypot(u, vy - lr * omega) / omega
+
+
 @pytest.mark.slow
-def test_steady_circle_matches_the_single_track_model():
+def test_steady_circle_against_the_single_and_the_double_track_model():
+    """At mu = 1, 2 m/s, delta 0.15 the car runs 58 % wider than L / tan(delta) and 6.8 % wider than the
+    single-track model with the same tires (the target was 5 %). The four-wheel model with the same tires, the
+    car's Ackermann knuckle angles and its lateral load transfer holds the car's radius to 0.01 % (transfer split
+    as the static loads) and 0.8 % (split equally): the single-track model's gap is the four wheels' physics (the
+    inner wheels' larger slip on a concave tire curve under load transfer), not the tire. Lowering the CG from
+    55 to 36 mm, less load transfer, brings the single-track gap to 3.1 %."""
     plant = make_plant("nigel-slip-fast", {"mu": 1.0})
     run = hold(plant, 2.0, 0.15, 20.0)
     steady = run[run[:, 0] > 10.0]
     radius = fit_circle(steady[:, 1:3])
-    expected, _ = bicycle_circle(float(steady[:, 3].mean()), 0.15, 1.0)
+    speed = float(steady[:, 3].mean())
+    single, _ = bicycle_circle(speed, 0.15, 1.0)
     kinematic = vehicle.WHEELBASE_M / math.tan(0.15)
-    # measured 6.9 % wider than the single-track model (the target is 5 %): the four-wheel car's Ackermann
-    # steering, designed for the kinematic radius, gives its inner front wheel more slip than the outer on this
-    # wider circle, and two unequal slips on a concave tire curve give less force than their mean
-    assert radius == pytest.approx(expected, rel=0.08)
-    assert radius > expected
+    assert radius == pytest.approx(single, rel=0.08)
+    assert radius > single
     assert radius >= 1.2 * kinematic
+    sensors = {plant.model.sensor(i).name: plant.model.sensor_adr[i] for i in range(plant.model.nsensor)}
+    knuckles = tuple(float(plant.data.sensordata[sensors[f"knuckle_{side}_angle"]]) for side in ("left", "right"))
+    car = vehicle.NIGEL
+    static_share = 1 - car.cg_to_front_axle_m / car.wheelbase_m
+    assert radius == pytest.approx(double_track_circle(speed, knuckles, static_share, 1.0), rel=0.005)
+    assert radius == pytest.approx(double_track_circle(speed, knuckles, 0.5, 1.0), rel=0.015)
 
 
 @pytest.mark.slow

@@ -362,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--plants",
         default=None,
         metavar="A,B,...",
-        help="plants of the closed-loop matrix, comma-separated (default: nigel, nigel-mu0.2, nigel-cylinder, "
+        help="plants of the closed-loop matrix, comma-separated (default: nigel, nigel-contact, nigel-mu0.2, "
         "kinematic-bicycle; --quick: nigel and the two bicycles)",
     )
     fidelity.add_argument(

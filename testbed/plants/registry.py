@@ -25,17 +25,13 @@ FAST_MOTOR = 11.0
 _FAST_GAIN = FAST_MOTOR * NigelVariant().motor_gain
 
 PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
-    "nigel": ("nigel", {}, "the calibrated Nigel car in MuJoCo (with --vehicle: that vehicle's car)"),
-    "nigel-slip": (
+    "nigel": (
         "nigel",
-        {"tire_model": "slip"},
-        "the car on slip tires (testbed.car.tire: 22.48 N/rad at every speed, relaxation, Fiala with friction circle)",
+        {},
+        "the calibrated Nigel car in MuJoCo on slip tires (22.48 N/rad at every speed; with --vehicle: that car)",
     ),
-    "nigel-slip-fast": (
-        "nigel",
-        {"tire_model": "slip", "motor_gain": _FAST_GAIN},
-        "slip tires and the 11x motor of nigel-fast (about 2.9 m/s at full throttle)",
-    ),
+    "nigel-slip": ("nigel", {"tire_model": "slip"}, "the same car as nigel, named for its slip tires"),
+    "nigel-slip-fast": ("nigel", {"tire_model": "slip", "motor_gain": _FAST_GAIN}, "the same car as nigel-fast"),
     "nigel-contact": (
         "nigel",
         {"tire_model": "contact"},

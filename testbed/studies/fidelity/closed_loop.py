@@ -45,10 +45,10 @@ from testbed.realism.profile import RealismProfile
 from testbed.studies.common import controller_key, fit_or_reuse, held_out_references, run_key
 from testbed.studies.fidelity.cells import Cell, matrix_rows
 
-CLOSED_LOOP_PLANTS = ("nigel", "nigel-mu0.2", "nigel-cylinder", "kinematic-bicycle")
-"""The full study's plants: the car, low friction, the cylinder tires (the largest open-loop divergence) and
-the kinematic bicycle (the NMPC's own model); the dynamic bicycle, which drifts from nigel much as the
-kinematic one does open loop, is left to ``--plants``."""
+CLOSED_LOOP_PLANTS = ("nigel", "nigel-contact", "nigel-mu0.2", "kinematic-bicycle")
+"""The full study's plants: the car (slip tires), the same car on MuJoCo's contact friction (the default before
+the slip tire), low friction, and the kinematic bicycle (the NMPC's own model); the dynamic bicycle, which
+drifts from nigel much as the kinematic one does open loop, is left to ``--plants``."""
 QUICK_CLOSED_LOOP_PLANTS = ("nigel", "kinematic-bicycle", "dynamic-bicycle")
 LIFTING = "lie"
 STUDY_SEED = 0

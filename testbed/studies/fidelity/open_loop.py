@@ -23,6 +23,7 @@ from testbed.studies.fidelity.replays import replay_all
 
 DEFAULT_PLANTS = (
     "nigel",
+    "nigel-contact",
     "nigel-mu0.2",
     "nigel-mu1.0",
     "nigel-dt1ms",

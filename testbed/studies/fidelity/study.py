@@ -79,7 +79,8 @@ class FidelitySettings:
 
     def open_loop_plants(self) -> tuple[str, ...]:
         """The plants of the open-loop comparison (the reference plant first)."""
-        return (*DEFAULT_PLANTS[:4], "kinematic-bicycle", "dynamic-bicycle") if self.quick else DEFAULT_PLANTS
+        quick = (*DEFAULT_PLANTS[:5], "kinematic-bicycle", "dynamic-bicycle")  # nigel, nigel-contact, mu, dt1ms
+        return quick if self.quick else DEFAULT_PLANTS
 
     def closed_loop_plants(self) -> tuple[str, ...]:
         """The plants of the closed-loop matrix."""
