@@ -14,6 +14,7 @@ import json
 import math
 import os
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -116,8 +117,17 @@ def _stored(folder: Path) -> dict[str, Any]:
     return stored if isinstance(stored, dict) else {}
 
 
+_REMEMBERING = threading.Lock()
+
+
 def _remember(path: Path, fingerprint: str | None) -> None:
-    """Record ``path``'s fingerprint and size (None: forget it) in its folder's ``FINGERPRINTS``."""
+    """Record ``path``'s fingerprint and size (None: forget it) in its folder's ``FINGERPRINTS`` (one thread at a
+    time: the file is read, changed and written whole)."""
+    with _REMEMBERING:
+        _remember_now(path, fingerprint)
+
+
+def _remember_now(path: Path, fingerprint: str | None) -> None:
     stored = _stored(path.parent)
     if fingerprint is None:
         if stored.pop(path.name, None) is None:

@@ -182,6 +182,26 @@ def _substeps(
         _call(step2, model, data)
 
 
+@numba.njit(cache=True, nogil=True)
+def _replay(
+    functions, model, data, substeps, dt, ctrl, controls, bodies, roots, load_adr, params,
+    xpos, xmat, xipos, cvel, subtree_com, sensordata, state, xfrc, reads,
+):  # fmt: skip
+    """Row k of ``controls`` (one value per ``ctrl`` entry) held over ``substeps`` physics steps, then the
+    position- and velocity-stage functions and sensors of the new state (``CarRig.refresh``) copied to
+    ``reads[k]``; ``functions``: the addresses of mj_step1, mj_step2, mj_fwdPosition, mj_sensorPos,
+    mj_fwdVelocity, mj_sensorVel."""
+    for k in range(controls.shape[0]):
+        ctrl[:] = controls[k]
+        _substeps(
+            functions[0], functions[1], model, data, substeps, dt, bodies, roots, load_adr, params,
+            xpos, xmat, xipos, cvel, subtree_com, sensordata, state, xfrc,
+        )  # fmt: skip
+        for f in range(2, 6):
+            _call(functions[f], model, data)
+        reads[k, :] = sensordata
+
+
 def _patch_mobility(model: mujoco.MjModel, data: mujoco.MjData, body: int, radius: float) -> tuple[float, float]:
     """The inverse effective mass at wheel ``body``'s contact point along its tire frame's e_x and e_y, 1/kg:
     e' J M^-1 J' e with J the point's translational Jacobian, at the state of ``data`` (forward-computed)."""
@@ -231,6 +251,8 @@ class SlipTires:
         self._views = _views(data)
         self._step1 = _mujoco_function("mj_step1")
         self._step2 = _mujoco_function("mj_step2")
+        names = ("mj_step1", "mj_step2", "mj_fwdPosition", "mj_sensorPos", "mj_fwdVelocity", "mj_sensorVel")
+        self._replay_functions = np.array([_mujoco_function(name) for name in names], dtype=np.intp)
 
     def bind(self, data: mujoco.MjData) -> SlipTires:
         """These tires bound to ``data``, another MjData of the same model (the parameters are shared)."""
@@ -238,6 +260,30 @@ class SlipTires:
         bound._data_address = data._address
         bound._views = _views(data)
         return bound
+
+    def replay(self, model: mujoco.MjModel, data: mujoco.MjData, controls: np.ndarray, substeps: int) -> np.ndarray:
+        """Each row of ``controls`` (shape ``(n, nu)``) as ``data.ctrl`` over ``substeps`` physics steps of the bound
+        data (which must be ``data``), with the sensors brought up to date after each (``CarRig.refresh``), all in
+        the compiled loop (the GIL released); returns the sensordata after each row, shape ``(n, nsensordata)``."""
+        if data._address != self._data_address:
+            raise ValueError("SlipTires.replay: data is not the MjData these tires are bound to")
+        reads = np.empty((len(controls), model.nsensordata))
+        _replay(
+            self._replay_functions,
+            self._model_address,
+            self._data_address,
+            substeps,
+            float(model.opt.timestep),
+            data.ctrl,
+            np.ascontiguousarray(controls, dtype=np.float64),
+            self._bodies,
+            self._roots,
+            self._load_adr,
+            self._params,
+            *self._views,
+            reads,
+        )
+        return reads
 
     def _parameters(self, model: mujoco.MjModel, tires: TireParameters, radius: float) -> np.ndarray:
         scratch = mujoco.MjData(model)

@@ -19,9 +19,10 @@ model (not a ``MujocoPlant``, or a vehicle whose servo has a gain or an offset o
 states or raises what the plant raises.
 
 A slip-tire plant's substeps need the tire forces between ``mj_step1`` and ``mj_step2``, which ``mujoco.rollout``
-cannot call, so its runs go through the plant's own per-period calls on a copy of its MjData (one per run, taken
-at the start), in the same threads: the tires' compiled substep loop releases the GIL, so the threads' physics
-runs at once, and the states are the plant loop's bit for bit.
+cannot call, so its runs go through the tires' own compiled loop (``SlipTires.replay``: the same controls, the
+substeps, and the sensor refresh the plant does after each period) on a copy of its MjData (one per run, taken
+at the start), in the same threads: the loop releases the GIL, so the threads run at once, and the states are
+the plant loop's bit for bit.
 
 Runs differ in length, and one ``mujoco.rollout`` call needs one length, so each run is one call (which releases
 the GIL) on a pool of threads, each with its own ``MjData``, the longest runs first.
@@ -144,32 +145,31 @@ def _prepare(plant: Plant, run: OpenLoopRun) -> _Start | None:
 
 
 def _roll_slip(start: _Start) -> OpenLoopPath | None:
-    """One run of a slip-tire plant: its own loop (``MujocoPlant._advance``'s calls, on a copy of the plant's
-    MjData taken at the start) in this thread, the physics in the tires' compiled loop, which releases the GIL;
-    None if a check fails (see the module docstring)."""
+    """One run of a slip-tire plant: its controls computed up front as ``_roll`` computes them, then every period
+    in the tires' compiled loop (``SlipTires.replay``: the substeps and ``CarRig.refresh``, the GIL released) on a
+    copy of the plant's MjData taken at the start; None if a check fails (see the module docstring)."""
     plant, data = start.plant, start.snapshot
-    assert data is not None
+    assert data is not None and plant.tires is not None
     model, rig, period, n = plant.model, plant.rig, plant.control_period, len(start.applied)
-    tires = plant.tires.bind(data)
+    taus, commands = zip(*start.applied, strict=True)
+    rates, targets = rig.steering_schedule(commands, start.target, period, plant.substeps, plant.timestep)
+    controls = np.tile(data.ctrl, (n, 1))
+    controls[:, rig.throttle_ctrl] = taus
+    controls[:, rig.steer_ctrl] = rates
     warnings = data.warning.number.copy()
+    reads = rig.readouts(plant.tires.bind(data).replay(model, data, controls, plant.substeps))
+    if any(implausible(read) for read in reads) or not np.array_equal(data.warning.number, warnings):
+        return None
+    if float(data.act[rig.steer_act]) != targets[-1]:
+        return None
     t, states, vy = np.empty(n), np.empty((n, 6)), np.empty(n)
     t[0], states[0], vy[0] = start.state.t, start.state.as_array(), start.state.vy
     theta = start.state.theta
-    for k, (tau, delta_cmd) in enumerate(start.applied, 1):
-        rig.apply(data, tau, delta_cmd, period)
-        tires.step(model, plant.substeps)
-        rig.refresh(model, data)
-        read = rig.read(data)
-        if implausible(read):
-            return None
-        if k == n:  # the last period's state is not part of the path, only checked
-            break
+    for k, read in enumerate(reads[:-1], 1):
         theta = unwrap_next(theta, read.yaw)
         t[k] = 0.0 + k * period  # Plant._time's sum
         states[k] = (read.x, read.y, theta, read.v, read.omega, read.delta)
         vy[k] = read.v_lateral
-    if not np.array_equal(data.warning.number, warnings):
-        return None
     return OpenLoopPath(t=t, states=states, vy=vy, applied=np.array(start.applied), batched=True)
 
 

@@ -4,8 +4,9 @@ the findings of ``testbed.studies.fidelity.summary``), the figures and the overl
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -94,15 +95,30 @@ def write_report(
     }
 
 
+OVERLAY_THREADS = 2
+"""Overlay recordings written at once: each one's check (``rerun rrd verify``, a subprocess) waits outside the GIL."""
+
+
 def write_overlays(out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dataset, study: ClosedLoopStudy) -> None:
     """The overlay recordings: ``out/rrd/<run>.rrd`` (open loop: each plant's replay against the reference plant's)
-    and ``out/closed_loop/rrd/<reference>.rrd`` (each plant x controller tracking run against its reference)."""
+    and ``out/closed_loop/rrd/<reference>.rrd`` (each plant x controller tracking run against its reference),
+    ``OVERLAY_THREADS`` at a time; the first error is raised once the others have finished."""
+    with concurrent.futures.ThreadPoolExecutor(OVERLAY_THREADS, thread_name_prefix="overlay") as pool:
+        futures = [pool.submit(write, *args, **kwargs) for write, args, kwargs in _overlays(out, paths, test, study)]
+    for future in futures:
+        future.result()
+
+
+def _overlays(
+    out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dataset, study: ClosedLoopStudy
+) -> Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]]:
+    """Each overlay recording as (``record_overlay``, args, kwargs)."""
     plant = study.reference_plant
     (out / "rrd").mkdir(parents=True, exist_ok=True)
     for run, maneuver in zip(test, test.maneuvers, strict=True):
         own = paths[run.run_id][plant][:, :2]
         replays = {p: Compared(run.t, states, own) for p, states in paths[run.run_id].items() if p != plant}
-        record_overlay(
+        yield _overlay(
             out / "rrd" / f"{run.run_id}.rrd",
             run.t,
             own,
@@ -122,7 +138,7 @@ def write_overlays(out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dat
         runs = {f"{cell.plant}/{cell.controller}": _tracked(cell_path(folder, cell)) for cell in cells}
         failed = [f"{c.controller} on {c.plant}" for c in cells if c.status != "ok"]
         diverged = [f"{c.controller} on {c.plant}" for c in study.cells if c.reference == run_id and c not in cells]
-        record_overlay(
+        yield _overlay(
             out / "closed_loop" / "rrd" / f"{run_id}.rrd",
             test[run_id].true_t,
             test[run_id].true_states,
@@ -135,6 +151,10 @@ def write_overlays(out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dat
             + (f" Failed (lost the car or mostly fell back): {', '.join(failed)}." if failed else "")
             + (f" Diverged, not drawn: {', '.join(diverged)}." if diverged else ""),
         )
+
+
+def _overlay(*args: Any, **kwargs: Any) -> tuple[Any, tuple[Any, ...], dict[str, Any]]:
+    return record_overlay, args, kwargs
 
 
 def _tracked(path: Path) -> Compared:
