@@ -19,6 +19,7 @@ from testbed.errors import ConfigError
 from testbed.plants.calibration import cornering_at_speeds, fit_circle
 from testbed.plants.registry import make_plant
 from testbed.plants.tires import SpeedHold
+from testbed.plants.tires import fiala_force as bicycle_fiala
 
 G = 9.81
 
@@ -36,6 +37,15 @@ def test_pure_cornering_is_fiala(alpha):
     fx, fy, _ = fiala_force(0.0, math.tan(alpha), 12.0, 30.0, 22.48, 0.4, 0.4)
     assert fx == 0.0
     assert fy == pytest.approx(textbook_fiala(alpha, 22.48, 0.4, 12.0), abs=1e-12)
+
+
+def test_the_dynamic_bicycles_fiala_is_the_slip_tires_in_pure_cornering():
+    """The MuJoCo car's tire law (``testbed.car.tire``) and the dynamic bicycle's (``testbed.plants.tires``) are two
+    implementations of one curve: in pure cornering, at one friction, they give the same force."""
+    alphas = np.linspace(-0.8, 0.8, 161)
+    bicycle = bicycle_fiala(alphas, np.full_like(alphas, 22.48), 0.4 * 12.0)
+    tire = [fiala_force(0.0, math.tan(a), 12.0, 30.0, 22.48, 0.4, 0.4)[1] for a in alphas]
+    np.testing.assert_allclose(tire, bicycle, rtol=1e-12, atol=1e-12)
 
 
 def test_force_law_slope_limits_and_ellipse():
