@@ -2,10 +2,11 @@
 
     python scripts/cornering_sweep.py
 
-Prints, for the MuJoCo car (`nigel`, and `nigel-fast` for higher speeds) and the dynamic bicycle, each axle's
+Prints, for the MuJoCo car on its contact friction (`nigel-contact`, and the 11x motor of `nigel-fast` on the
+same contact for higher speeds), the slip-tire car (`nigel`) and the dynamic bicycle, each axle's
 cornering stiffness C (N/rad) from `testbed.plants.tires.cornering_stiffness` at several throttles, with C / v
 (N s/m: the lateral damping a force proportional to slip velocity would have); then C at full throttle on
-`nigel` with the tire geoms' contact time constant (`solref[0]`) changed on the compiled model, and the
+`nigel-contact` with the tire geoms' contact time constant (`solref[0]`) changed on the compiled model, and the
 static tire deflection it gives (the time constant sets the normal contact's stiffness too).
 """
 
@@ -20,13 +21,15 @@ from testbed.plants.tires import cornering_stiffness
 def main() -> None:
     print("| plant | tau | v [m/s] | C front [N/rad] | C rear [N/rad] | C rear / v [N s/m] | max slip [rad] |")
     print("|---|---|---|---|---|---|---|")
-    for name, taus in (
-        ("nigel", (0.3, 0.6, 1.0)),
-        ("nigel-fast", (0.1, 0.2, 0.4, 0.6)),
-        ("dynamic-bicycle", (0.3, 1.0)),
+    contact = {"tire_model": "contact"}
+    for name, preset, settings, taus in (
+        ("nigel-contact", "nigel-contact", {}, (0.3, 0.6, 1.0)),
+        ("nigel-fast, contact", "nigel-fast", contact, (0.1, 0.2, 0.4, 0.6)),
+        ("nigel", "nigel", {}, (0.3, 1.0)),
+        ("dynamic-bicycle", "dynamic-bicycle", {}, (0.3, 1.0)),
     ):
         for tau in taus:
-            c = cornering_stiffness(make_plant(name), tau=tau, steer_to_rad=0.3)
+            c = cornering_stiffness(make_plant(preset, settings), tau=tau, steer_to_rad=0.3)
             print(
                 f"| {name} | {tau} | {c.speed_mps:.3f} | {c.front_npr:.1f} | {c.rear_npr:.1f} | "
                 f"{c.rear_npr / c.speed_mps:.0f} | {c.max_slip_rad:.4f} |"
@@ -35,7 +38,7 @@ def main() -> None:
     print("| tire solref[0] [s] | v [m/s] | C front [N/rad] | C rear [N/rad] | static deflection [mm] |")
     print("|---|---|---|---|---|")
     for timeconst in (0.01, 0.02, 0.04, 0.08):
-        plant = make_plant("nigel")
+        plant = make_plant("nigel-contact")
         tires = [i for i in range(plant.model.ngeom) if "tire" in (plant.model.geom(i).name or "")]
         plant.model.geom_solref[tires, 0] = timeconst
         c = cornering_stiffness(plant, tau=1.0, steer_to_rad=0.3)
