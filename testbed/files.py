@@ -124,14 +124,10 @@ def _remember(path: Path, fingerprint: str | None) -> None:
     """Record ``path``'s fingerprint and size (None: forget it) in its folder's ``FINGERPRINTS`` (one thread at a
     time: the file is read, changed and written whole)."""
     with _REMEMBERING:
-        _remember_now(path, fingerprint)
-
-
-def _remember_now(path: Path, fingerprint: str | None) -> None:
-    stored = _stored(path.parent)
-    if fingerprint is None:
-        if stored.pop(path.name, None) is None:
-            return
-    else:
-        stored[path.name] = {"fingerprint": fingerprint, "size": path.stat().st_size}
-    write_text_atomic(path.parent / FINGERPRINTS, json.dumps(stored, indent=1, sort_keys=True) + "\n")
+        stored = _stored(path.parent)
+        if fingerprint is None:
+            if stored.pop(path.name, None) is None:
+                return
+        else:
+            stored[path.name] = {"fingerprint": fingerprint, "size": path.stat().st_size}
+        write_text_atomic(path.parent / FINGERPRINTS, json.dumps(stored, indent=1, sort_keys=True) + "\n")

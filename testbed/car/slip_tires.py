@@ -249,8 +249,6 @@ class SlipTires:
         self._model_address = model._address
         self._data_address = data._address
         self._views = _views(data)
-        self._step1 = _mujoco_function("mj_step1")
-        self._step2 = _mujoco_function("mj_step2")
         names = ("mj_step1", "mj_step2", "mj_fwdPosition", "mj_sensorPos", "mj_fwdVelocity", "mj_sensorVel")
         self._replay_functions = np.array([_mujoco_function(name) for name in names], dtype=np.intp)
 
@@ -309,8 +307,8 @@ class SlipTires:
         """``nstep`` physics substeps of the bound data at ``model.opt.timestep`` (read now), tire forces each; the
         compiled loop releases the GIL, so that threads step their own MjData at once."""
         _substeps(
-            self._step1,
-            self._step2,
+            self._replay_functions[0],
+            self._replay_functions[1],
             self._model_address,
             self._data_address,
             nstep,

@@ -31,22 +31,23 @@ class SpeedMap:
 
     def speed(self, tau: np.ndarray | float) -> np.ndarray:
         """Steady-state speed for throttle ``tau`` (any shape), m/s."""
-        tau = np.asarray(tau, dtype=float)
-        a = np.abs(tau)
-        v = np.interp(a, self.tau, self.v_mps)
-        slope = (self.v_mps[-1] - self.v_mps[-2]) / (self.tau[-1] - self.tau[-2])
-        v = np.where(a > self.tau[-1], self.v_mps[-1] + slope * (a - self.tau[-1]), v)
-        return np.sign(tau) * v
+        return _odd_linear(tau, self.tau, self.v_mps)
 
     def throttle(self, v_mps: np.ndarray | float) -> np.ndarray:
         """Throttle whose steady-state speed is ``v_mps`` (any shape), the inverse of ``speed``."""
-        v_mps = np.asarray(v_mps, dtype=float)
-        a = np.abs(v_mps)
-        tau = np.interp(a, self.v_mps, self.tau)
-        slope = (self.tau[-1] - self.tau[-2]) / (self.v_mps[-1] - self.v_mps[-2])
-        tau = np.where(a > self.v_mps[-1], self.tau[-1] + slope * (a - self.v_mps[-1]), tau)
-        return np.sign(v_mps) * tau
+        return _odd_linear(v_mps, self.v_mps, self.tau)
 
     def to_dict(self) -> dict[str, list[float]]:
         """The map's points (without the origin), JSON-ready."""
         return {"tau": self.tau[1:].tolist(), "v_mps": self.v_mps[1:].tolist()}
+
+
+def _odd_linear(x: np.ndarray | float, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """The piecewise-linear map through (``xs``, ``ys``) (from the origin, increasing) at |x|, extrapolated along
+    its last segment past ``xs[-1]``, with the sign of x."""
+    x = np.asarray(x, dtype=float)
+    a = np.abs(x)
+    y = np.interp(a, xs, ys)
+    slope = (ys[-1] - ys[-2]) / (xs[-1] - xs[-2])
+    y = np.where(a > xs[-1], ys[-1] + slope * (a - xs[-1]), y)
+    return np.sign(x) * y

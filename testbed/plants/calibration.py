@@ -31,11 +31,10 @@ from typing import Any
 import numpy as np
 
 from testbed.car import vehicle
-from testbed.car.variant import NigelVariant
 from testbed.plants.base import GRAVITY_MPS2, Plant
 from testbed.plants.kinematic import RISE_FRACTION, crossing_time
 from testbed.plants.mujoco import MujocoPlant
-from testbed.plants.registry import FAST_MOTOR, make_plant
+from testbed.plants.registry import FAST_MOTOR, FAST_MOTOR_GAIN, make_plant
 from testbed.plants.tires import CorneringStiffness, cornering_stiffness
 
 SPEED_TOLERANCE = 0.03
@@ -338,6 +337,5 @@ def calibrate_plant(name: str = "nigel", settings: dict[str, Any] | None = None)
     plant = make_plant(name, settings)
     fast = None
     if isinstance(plant, MujocoPlant) and plant.vehicle.actuation == "throttle":
-        gain = FAST_MOTOR * NigelVariant().motor_gain
-        fast = make_plant(name, {**(settings or {}), "motor_gain": gain})
+        fast = make_plant(name, {**(settings or {}), "motor_gain": FAST_MOTOR_GAIN})
     return calibrate(plant, fast)

@@ -22,7 +22,8 @@ from testbed.plants.mujoco import MujocoPlant
 
 FAST_MOTOR = 11.0
 """The ``-fast`` presets' motor: this many times Nigel's stall torque (about 2.9 m/s at full throttle)."""
-_FAST_GAIN = FAST_MOTOR * NigelVariant().motor_gain
+FAST_MOTOR_GAIN = FAST_MOTOR * NigelVariant().motor_gain
+"""That motor's stall torque, N m."""
 
 PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
     "nigel": (
@@ -31,7 +32,7 @@ PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
         "the calibrated Nigel car in MuJoCo on slip tires (22.48 N/rad at every speed; with --vehicle: that car)",
     ),
     "nigel-slip": ("nigel", {"tire_model": "slip"}, "the same car as nigel, named for its slip tires"),
-    "nigel-slip-fast": ("nigel", {"tire_model": "slip", "motor_gain": _FAST_GAIN}, "the same car as nigel-fast"),
+    "nigel-slip-fast": ("nigel", {"tire_model": "slip", "motor_gain": FAST_MOTOR_GAIN}, "the same car as nigel-fast"),
     "nigel-contact": (
         "nigel",
         {"tire_model": "contact"},
@@ -53,7 +54,7 @@ PRESETS: dict[str, tuple[str, dict[str, Any], str]] = {
     ),
     "nigel-fast": (
         "nigel",
-        {"motor_gain": _FAST_GAIN},
+        {"motor_gain": FAST_MOTOR_GAIN},
         "a motor 11x stronger: about 2.9 m/s at full throttle, where the tires saturate in turns",
     ),
     "kinematic-bicycle": ("kinematic-bicycle", {}, "kinematic bicycle, tau -> v map, first-order speed lag"),

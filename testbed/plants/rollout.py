@@ -41,6 +41,7 @@ import mujoco.rollout
 import numpy as np
 
 from testbed.angles import unwrap_next
+from testbed.car.rig import CarReadout
 from testbed.errors import ConfigError, InputError
 from testbed.plants.base import Plant, State
 from testbed.plants.mujoco import MujocoPlant, implausible
@@ -162,15 +163,7 @@ def _roll_slip(start: _Start) -> OpenLoopPath | None:
         return None
     if float(data.act[rig.steer_act]) != targets[-1]:
         return None
-    t, states, vy = np.empty(n), np.empty((n, 6)), np.empty(n)
-    t[0], states[0], vy[0] = start.state.t, start.state.as_array(), start.state.vy
-    theta = start.state.theta
-    for k, read in enumerate(reads[:-1], 1):
-        theta = unwrap_next(theta, read.yaw)
-        t[k] = 0.0 + k * period  # Plant._time's sum
-        states[k] = (read.x, read.y, theta, read.v, read.omega, read.delta)
-        vy[k] = read.v_lateral
-    return OpenLoopPath(t=t, states=states, vy=vy, applied=np.array(start.applied), batched=True)
+    return _path(start, reads, period)
 
 
 def _roll(start: _Start, data: mujoco.MjData) -> OpenLoopPath | None:
@@ -205,6 +198,13 @@ def _roll(start: _Start, data: mujoco.MjData) -> OpenLoopPath | None:
     reads = rig.readouts(sensordata[0, substeps::substeps])
     if any(implausible(read) for read in reads):
         return None
+    return _path(start, reads, period)
+
+
+def _path(start: _Start, reads: list[CarReadout], period: float) -> OpenLoopPath:
+    """The batched path of ``start``'s run from the readouts at the end of each of its periods (the last one is
+    only checked, not part of the path), with the states the plant loop would give."""
+    n = len(start.applied)
     t, states, vy = np.empty(n), np.empty((n, 6)), np.empty(n)
     t[0], states[0], vy[0] = start.state.t, start.state.as_array(), start.state.vy
     theta = start.state.theta

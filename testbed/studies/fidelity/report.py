@@ -5,8 +5,9 @@ the findings of ``testbed.studies.fidelity.summary``), the figures and the overl
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import json
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -104,21 +105,22 @@ def write_overlays(out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dat
     and ``out/closed_loop/rrd/<reference>.rrd`` (each plant x controller tracking run against its reference),
     ``OVERLAY_THREADS`` at a time; the first error is raised once the others have finished."""
     with concurrent.futures.ThreadPoolExecutor(OVERLAY_THREADS, thread_name_prefix="overlay") as pool:
-        futures = [pool.submit(write, *args, **kwargs) for write, args, kwargs in _overlays(out, paths, test, study)]
+        futures = [pool.submit(write) for write in _overlays(out, paths, test, study)]
     for future in futures:
         future.result()
 
 
 def _overlays(
     out: Path, paths: dict[str, dict[str, np.ndarray]], test: Dataset, study: ClosedLoopStudy
-) -> Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]]:
-    """Each overlay recording as (``record_overlay``, args, kwargs)."""
+) -> Iterator[Callable[[], Path]]:
+    """Each overlay recording, as a call of ``record_overlay`` to make."""
     plant = study.reference_plant
     (out / "rrd").mkdir(parents=True, exist_ok=True)
     for run, maneuver in zip(test, test.maneuvers, strict=True):
         own = paths[run.run_id][plant][:, :2]
         replays = {p: Compared(run.t, states, own) for p, states in paths[run.run_id].items() if p != plant}
-        yield _overlay(
+        yield functools.partial(
+            record_overlay,
             out / "rrd" / f"{run.run_id}.rrd",
             run.t,
             own,
@@ -138,7 +140,8 @@ def _overlays(
         runs = {f"{cell.plant}/{cell.controller}": _tracked(cell_path(folder, cell)) for cell in cells}
         failed = [f"{c.controller} on {c.plant}" for c in cells if c.status != "ok"]
         diverged = [f"{c.controller} on {c.plant}" for c in study.cells if c.reference == run_id and c not in cells]
-        yield _overlay(
+        yield functools.partial(
+            record_overlay,
             out / "closed_loop" / "rrd" / f"{run_id}.rrd",
             test[run_id].true_t,
             test[run_id].true_states,
@@ -151,10 +154,6 @@ def _overlays(
             + (f" Failed (lost the car or mostly fell back): {', '.join(failed)}." if failed else "")
             + (f" Diverged, not drawn: {', '.join(diverged)}." if diverged else ""),
         )
-
-
-def _overlay(*args: Any, **kwargs: Any) -> tuple[Any, tuple[Any, ...], dict[str, Any]]:
-    return record_overlay, args, kwargs
 
 
 def _tracked(path: Path) -> Compared:
