@@ -32,7 +32,7 @@ from testbed.driving.campaign import run_campaign
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
 from testbed.driving.spec import CampaignSpec, load_spec
-from testbed.outputs.recording import recording
+from testbed.outputs.rerun.recording import recording
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile
 

@@ -57,7 +57,7 @@ from testbed.control.nmpc import BicycleNMPC
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.snapshots import lift_state
-from testbed.outputs.recording import RunRecorder
+from testbed.outputs.rerun.recording import RunRecorder
 
 TRAINING = (
     ("skidpad", {"delta": 0.2, "tau": 0.4}),

@@ -44,7 +44,7 @@ _HOMES = {
     "Plant": "testbed.plants.base",
     "State": "testbed.plants.base",
     "Trajectory": "testbed.data.trajectory",
-    "identify_bicycle": "testbed.plants.kinematic",
+    "identify_bicycle": "testbed.identify.kinematic",
     "load_dataset": "testbed.data.dataset",
     "load_model": "testbed.car.variant",
     "load_spec": "testbed.driving.spec",
@@ -61,7 +61,7 @@ _HOMES = {
     "load_vehicle": "testbed.car.spec",
     "import_logs": "testbed.data.importer",
     "log_fidelity": "testbed.studies.sim_to_real",
-    "calibrate_to_logs": "testbed.studies.calibrate_logs",
+    "calibrate_to_logs": "testbed.identify.calibrate_logs",
 }
 """Where each name of the whole-flow API lives; it is imported from there on first use."""
 

@@ -15,20 +15,21 @@ import pytest
 from testbed import make_maneuver, make_plant, simulate
 from testbed.control.registry import track
 from testbed.errors import DataError
-from testbed.outputs.layout import FLOORS, FOLLOW_HALF_WIDTH_M, PATHS, PLOTS, SOLVE_PLOT, TRAIL_POINTS, TRAIL_STEPS
-from testbed.outputs.recording import RunRecorder, recording
-from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
-from testbed.outputs.views import (
-    MARGIN,
-    Boundary,
-    data_range,
-    read_blueprint,
-    read_description,
-    whole_run_range,
-    widen,
+from testbed.outputs.rerun.layout import (
+    FLOORS,
+    FOLLOW_HALF_WIDTH_M,
+    PATHS,
+    PLOTS,
+    SOLVE_PLOT,
+    TRAIL_POINTS,
+    TRAIL_STEPS,
 )
+from testbed.outputs.rerun.recording import RunRecorder, recording
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.rerun.views import MARGIN, data_range, whole_run_range, widen
 from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import load_profile
+from tests.support.blueprints import Boundary, read_blueprint, read_description
 
 SPEED = 0.05536995
 """A constant speed, m/s (the issue's: plotted from 0.05536995 to 0.05536998 it looked like a cliff)."""

@@ -20,9 +20,9 @@ from testbed.data.dataset import Dataset
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
 from testbed.errors import DataError
+from testbed.identify.actuator_fit import knot_weights
+from testbed.identify.calibrate_logs import calibrate_to_logs, split_runs
 from testbed.plants.registry import make_plant
-from testbed.studies.actuator_fit import knot_weights
-from testbed.studies.calibrate_logs import calibrate_to_logs, split_runs
 
 PLANTED = {"steer_gain": 0.8, "steer_offset_rad": 0.02, "latency_s": 0.085}
 """The servo and latency planted in every synthetic car (0.085 s: not a multiple of the 1/30 s period)."""

@@ -18,8 +18,8 @@ from testbed.cli import main as cli
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import derive_seed, load_spec
-from testbed.outputs.recording import recording
-from testbed.outputs.rrd_files import read_recording, verify_rrd
+from testbed.outputs.rerun.recording import recording
+from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 
 SMALL = """
 name = "small"

@@ -19,7 +19,7 @@ from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import NMPCSettings
 from testbed.data.trajectory import read_metadata
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.rrd_files import verify_rrd
+from testbed.outputs.rerun.rrd_files import verify_rrd
 from testbed.realism.profile import load_profile
 from testbed.studies.common import tracking_key
 

@@ -13,8 +13,8 @@ from testbed.data.trajectory import Trajectory
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
 from testbed.errors import DataError
+from testbed.identify.dynamic import identify_dynamic_bicycle
 from testbed.plants.dynamic import DynamicBicyclePlant, DynamicBicycleSettings
-from testbed.plants.identify import identify_dynamic_bicycle
 from testbed.plants.registry import make_plant
 from testbed.plants.tires import fiala_force
 

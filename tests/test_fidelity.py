@@ -17,10 +17,10 @@ from testbed import make_maneuver, simulate
 from testbed.cli import main as cli
 from testbed.control.registry import track
 from testbed.data.dataset import load_dataset
+from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.overlay import OVERLAY_PATHS, read_distances
-from testbed.outputs.rrd_files import read_recording, verify_rrd
-from testbed.plants.kinematic import identify_bicycle
+from testbed.outputs.rerun.overlay import OVERLAY_PATHS, read_distances
+from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.plants.mujoco import MujocoPlant
 from testbed.studies.common import TRACKED
 from testbed.studies.fidelity.cells import ALL, Cell, matrix_rows

@@ -1,5 +1,5 @@
-"""Overlay recordings (``testbed.outputs.overlay``), read back from the file: every path under its entity on the map,
-animated on ``sim_time``, its distance from the reference equal to the one it was made from, the map's key naming
+"""Overlay recordings (``testbed.outputs.rerun.overlay``), read back from the file: every path under its entity on the
+map, animated on ``sim_time``, its distance from the reference equal to the one it was made from, the map's key naming
 the colours the plots use, the description's scores, and the blueprint's views (the map up to the cursor, the
 description, a distance plot per panel spanning the whole run from 0 mm) as the viewer gets them."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from testbed.errors import ConfigError
-from testbed.outputs.overlay import (
+from testbed.outputs.rerun.overlay import (
     DISTANCE_FLOOR_MM,
     OVERLAY_PATHS,
     Compared,
@@ -19,8 +19,9 @@ from testbed.outputs.overlay import (
     record_overlay,
     rms_after_start,
 )
-from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
-from testbed.outputs.views import DESCRIPTION_PATH, Boundary, read_blueprint
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.rerun.views import DESCRIPTION_PATH
+from tests.support.blueprints import Boundary, read_blueprint
 
 DT = 1.0 / 30.0
 N = 91  # 3 s

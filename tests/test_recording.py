@@ -18,10 +18,10 @@ from rerun.chunk import RrdReader
 
 from testbed import ConfigError, DataError, MujocoPlant
 from testbed.data.trajectory import COLUMNS, Trajectory
-from testbed.outputs.layout import PATHS, SIGNALS
-from testbed.outputs.recording import RunRecorder, record_trajectory
-from testbed.outputs.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
-from testbed.outputs.views import read_blueprint
+from testbed.outputs.rerun.layout import PATHS, SIGNALS
+from testbed.outputs.rerun.recording import RunRecorder, record_trajectory
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.rerun.views import read_blueprint
 
 STEPS = 300
 FLUSH_EVERY = 30
@@ -212,7 +212,7 @@ def test_closing_after_an_exception_keeps_the_steps(tmp_path: Path) -> None:
 _KILLED_CHILD = """
 import sys
 from testbed import MujocoPlant
-from testbed.outputs.recording import RunRecorder
+from testbed.outputs.rerun.recording import RunRecorder
 
 plant = MujocoPlant()
 state = plant.reset()

@@ -177,7 +177,7 @@ def test_a_failed_import_leaves_no_folder_behind(tmp_path: Path) -> None:
 
 
 def test_a_damaged_recording_fails_verification_whatever_the_verifiers_exit_status(tmp_path: Path, monkeypatch) -> None:
-    from testbed.outputs import rrd_files
+    from testbed.outputs.rerun import rrd_files
 
     class Verifier:  # what `rerun rrd verify` printed on a damaged file while exiting 0
         returncode = 0

@@ -19,7 +19,7 @@ from testbed.data.dataset import load_dataset
 from testbed.data.splits import condition
 from testbed.data.trajectory import Trajectory, read_metadata
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.rrd_files import read_recording, verify_rrd
+from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.studies.common import TRACKED
 from testbed.studies.table2 import METHODS, bootstrap_ci
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed.outputs.overlay import Compared, record_overlay
+from testbed.outputs.rerun.overlay import Compared, record_overlay
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "rrd_screenshot.py"
 

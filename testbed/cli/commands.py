@@ -35,7 +35,7 @@ from testbed.koopman.lie.derive import derivation_report, derive
 from testbed.koopman.lie.systems import SYSTEMS
 from testbed.koopman.lifting.registry import describe_dictionaries, make_dictionary
 from testbed.outputs.figures import campaign_overview, prediction_figure
-from testbed.outputs.recording import recording
+from testbed.outputs.rerun.recording import recording
 from testbed.plants.calibration import calibrate_plant
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile

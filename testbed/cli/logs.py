@@ -1,5 +1,5 @@
 """``testbed calibrate --to-logs DIR --out V-fit.toml``: a vehicle spec fitted to logged runs
-(``testbed.studies.calibrate_logs``; docs/calibrate-to-logs.md)."""
+(``testbed.identify.calibrate_logs``; docs/calibrate-to-logs.md)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from testbed.car.spec import load_vehicle
 from testbed.data.dataset import load_dataset
 from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
-from testbed.studies.calibrate_logs import calibrate_to_logs
+from testbed.identify.calibrate_logs import calibrate_to_logs
 
 LOG_OPTIONS = ("to_logs", "out", "seed", "validation_fraction")
 """The ``calibrate`` options that belong to ``--to-logs`` (None when not given)."""

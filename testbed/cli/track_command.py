@@ -29,11 +29,12 @@ from testbed.data.trajectory import Trajectory, write_parquet
 from testbed.driving.campaign import file_sha256
 from testbed.errors import ConfigError
 from testbed.files import digest, json_ready, write_text_atomic
+from testbed.identify.dynamic import identify_dynamic_bicycle
+from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.recording import recording
+from testbed.outputs.rerun.recording import recording
 from testbed.plants.dynamic import DynamicBicycleSettings
-from testbed.plants.identify import identify_dynamic_bicycle
-from testbed.plants.kinematic import BicycleSettings, KinematicBicyclePlant, identify_bicycle
+from testbed.plants.kinematic import BicycleSettings, KinematicBicyclePlant
 from testbed.plants.registry import parse_settings
 from testbed.realism.profile import load_profile
 from testbed.studies.common import run_key

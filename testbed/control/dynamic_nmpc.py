@@ -2,7 +2,7 @@
 with saturating tires.
 
 Model: ``testbed.plants.dynamic.dynamic_rates`` (Fiala tires, C(v) = C_0 + C_1 |v_x|, mu) with the parameters of
-an identified ``DynamicBicycleSettings`` (``testbed.plants.identify.identify_dynamic_bicycle``), state
+an identified ``DynamicBicycleSettings`` (``testbed.identify.dynamic.identify_dynamic_bicycle``), state
 s = (x, y, theta, v_x, v_y, omega) at the rear axle (the car's reference point; the ODE runs at the CG),
 input u = (v_cmd, delta) held over a control period, integrated by ``model_substeps`` RK4 steps. The Jacobians
 A = df/ds, B = df/du are forward differences, evaluated for the whole horizon in one batched call. The cost,

@@ -2,7 +2,7 @@
 
 Model: the exact discrete kinematic bicycle f of ``testbed.control.bicycle``, state s = (x, y, theta, v),
 input u = (v_cmd, delta), with the wheelbase, speed lag and tau -> v map of an identified
-``BicycleSettings`` (``testbed.plants.kinematic.identify_bicycle``), taken as they are.
+``BicycleSettings`` (``testbed.identify.kinematic.identify_bicycle``), taken as they are.
 
 Nonlinear program over the states s_1..H and inputs u_0..H-1, with s_0 the measured state and u_-1 the
 input applied at the previous step:

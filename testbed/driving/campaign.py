@@ -37,7 +37,7 @@ from testbed.signals import ignore_interrupts, spawning
 
 
 class Recorder(Protocol):
-    """Opens a recording of one run (``testbed.outputs.recording.RunRecorder`` is one): called with the file
+    """Opens a recording of one run (``testbed.outputs.rerun.recording.RunRecorder`` is one): called with the file
     to write, the run's id and the track its maneuver follows (shape ``(m, 2)``, m; or None), it returns a
     context manager whose value receives the run's rows."""
 
@@ -205,7 +205,7 @@ def run_campaign(
         executor: where runs execute; a process pool of ``workers`` if None.
         workers: size of the default process pool.
         recorder: also record each run to ``rrd/<run_id>.rrd`` with it (picklable, e.g. the class
-            ``testbed.outputs.recording.RunRecorder``); None records nothing.
+            ``testbed.outputs.rerun.recording.RunRecorder``); None records nothing.
         progress: called after each finished run.
 
     Raises:

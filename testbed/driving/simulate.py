@@ -56,7 +56,7 @@ def _size(n_bytes: float) -> str:
 
 
 class StepSink(Protocol):
-    """Receives each logged row as the run proceeds (``testbed.outputs.recording.RunRecorder`` is one)."""
+    """Receives each logged row as the run proceeds (``testbed.outputs.rerun.recording.RunRecorder`` is one)."""
 
     def log_step(
         self,

@@ -23,8 +23,9 @@ from testbed.car.vehicle import NIGEL
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
+from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.snapshots import prediction_windows
-from testbed.plants.kinematic import BicycleSettings, bicycle_rollout, identify_bicycle
+from testbed.plants.kinematic import BicycleSettings, bicycle_rollout
 
 DEFAULT_HORIZONS_S = (0.5, 1.0, 3.0)
 

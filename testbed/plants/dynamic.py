@@ -17,7 +17,7 @@ Below ``blend_speed`` the tire model is stiff and ill-posed (the slip angles are
 v_y and omega are blended into their kinematic values (v_y = l_r omega, omega = v_x tan(delta) / L), as
 is usual for such models. The reported state is the rear-axle point's, like every plant's. ``dynamic_rates``
 is the same ODE vectorized over leading axes (the dynamic NMPC's model); ``identify_dynamic_bicycle``
-(``testbed.plants.identify``) fits the tires and the speed map to a campaign's runs.
+(``testbed.identify.dynamic``) fits the tires and the speed map to a campaign's runs.
 """
 
 from __future__ import annotations

@@ -50,9 +50,9 @@ from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import CampaignSpec, load_spec, parse_spec
 from testbed.files import json_ready, write_text_atomic
+from testbed.identify.dynamic import identify_dynamic_bicycle
+from testbed.identify.kinematic import identify_bicycle
 from testbed.outputs.regime_map import regime_heatmap
-from testbed.plants.identify import identify_dynamic_bicycle
-from testbed.plants.kinematic import identify_bicycle
 from testbed.realism.profile import RealismProfile, load_profile
 from testbed.studies.common import fit_or_reuse
 from testbed.studies.regime_report import CONTROLLERS, summarize

@@ -36,9 +36,9 @@ from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
+from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.figures import tracking_figure
-from testbed.plants.kinematic import identify_bicycle
 from testbed.realism.profile import RealismProfile
 from testbed.studies.common import fit_or_reuse, held_out_references
 from testbed.studies.table2 import GROUPS, METHOD, METHODS, Method, table2_csv, table2_markdown, table_rows

@@ -27,7 +27,7 @@ from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, InputError, PhysicsDivergenceError, first_line
 from testbed.files import json_ready, write_text_atomic
 from testbed.outputs.figures import fidelity_figure
-from testbed.outputs.overlay import Compared, record_overlay
+from testbed.outputs.rerun.overlay import Compared, record_overlay
 from testbed.plants.registry import PRESETS, make_plant
 from testbed.studies.fidelity.open_loop import divergence
 

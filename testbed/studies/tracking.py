@@ -26,7 +26,7 @@ from testbed.driving.campaign import process_pool
 from testbed.errors import InputError, PhysicsDivergenceError, SolverError, first_line
 from testbed.files import write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.recording import recording
+from testbed.outputs.rerun.recording import recording
 from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import make_plant

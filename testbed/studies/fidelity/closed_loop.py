@@ -38,8 +38,9 @@ from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import load_spec
 from testbed.errors import InputError, PhysicsDivergenceError, SolverError, first_line
 from testbed.files import write_text_atomic
+from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.plants.kinematic import BicycleSettings, identify_bicycle
+from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import parse_settings
 from testbed.realism.profile import RealismProfile
 from testbed.studies.common import controller_key, fit_or_reuse, held_out_references, run_key

@@ -20,7 +20,7 @@ from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.files import digest, json_ready, write_text_atomic, write_unless_current
 from testbed.outputs.figures import closed_loop_figure, fidelity_figure
-from testbed.outputs.overlay import Compared, record_overlay
+from testbed.outputs.rerun.overlay import Compared, record_overlay
 from testbed.studies.fidelity.cells import ALL, cell_path, matrix_arrays
 from testbed.studies.fidelity.closed_loop import LIFTING, ClosedLoopStudy
 from testbed.studies.fidelity.open_loop import Divergence, open_loop_markdown

@@ -17,7 +17,7 @@ logs, in that frame, the predicted path, the reference window the controller was
 ``TRAIL_STEPS`` steps of the path driven and, under realism, the measured and estimated positions.
 
 The signal plots span the whole run (t = 0 to its last step) with y ranges no narrower than each signal's
-floor (``testbed.outputs.views.series_view``). ``blueprint`` without ``t_end_s`` is the provisional layout
+floor (``testbed.outputs.rerun.views.series_view``). ``blueprint`` without ``t_end_s`` is the provisional layout
 a recording starts with (what a killed run's partial file keeps); ``RunRecorder.close`` sends the final one.
 """
 
@@ -32,8 +32,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from testbed.car import vehicle
-from testbed.outputs.rrd_files import TIMELINE
-from testbed.outputs.views import DESCRIPTION_PATH, description_view, follow_view, series_view, up_to_cursor
+from testbed.outputs.rerun.rrd_files import TIMELINE
+from testbed.outputs.rerun.views import DESCRIPTION_PATH, description_view, follow_view, series_view, up_to_cursor
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,8 +34,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from testbed.errors import DataError
+from testbed.identify.kinematic import identify_bicycle
 from testbed.plants.dynamic import DynamicBicycleSettings
-from testbed.plants.kinematic import identify_bicycle
 from testbed.plants.tires import fiala_force
 
 MIN_SPEED_MPS = 0.2

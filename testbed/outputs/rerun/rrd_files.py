@@ -2,7 +2,7 @@
 
 ``read_chunks`` returns a file's chunks (salvaging the part of a killed run's file that was written),
 ``read_recording`` counts the rows logged per entity, ``verify_rrd`` runs ``rerun rrd verify``. The
-entity paths are those of ``testbed.outputs.layout``; ``TIMELINE`` is every recording's timeline.
+entity paths are those of ``testbed.outputs.rerun.layout``; ``TIMELINE`` is every recording's timeline.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from testbed.outputs.rrd_files import TIMELINE
+from testbed.outputs.rerun.rrd_files import TIMELINE
 
 
 def time_column(t: np.ndarray) -> list[rr.TimeColumn]:

@@ -8,8 +8,8 @@ file (without footer) holding all but its last unwritten steps, laid out by the 
 (plots spanning the whole run, y ranges from the data) and the footer. ``recording`` writes a run's
 file under a partial name and renames it into place when the run completes; ``record_trajectory``
 records a finished ``Trajectory`` with the same entity paths and rows. What a recording holds and how
-it is laid out is in ``testbed.outputs.layout``; reading files back is ``testbed.outputs.rrd_files``
-(the data) and ``testbed.outputs.views.read_blueprint`` (the layout).
+it is laid out is in ``testbed.outputs.rerun.layout``; reading files back is ``testbed.outputs.rerun.rrd_files``
+(the data) and ``testbed.outputs.rerun.views.read_blueprint`` (the layout).
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import rerun as rr
 
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import ConfigError
-from testbed.outputs.columns import ComponentColumns, time_column
-from testbed.outputs.layout import (
+from testbed.outputs.rerun.columns import ComponentColumns, time_column
+from testbed.outputs.rerun.layout import (
     PATHS,
     SIGNALS,
     TRAIL_POINTS,
@@ -41,7 +41,7 @@ from testbed.outputs.layout import (
     log_reference,
     log_static,
 )
-from testbed.outputs.views import data_range, log_description
+from testbed.outputs.rerun.views import data_range, log_description
 
 PARTIAL_SUFFIX = ".partial.rrd"
 """A recording is written as ``<stem>.partial.rrd`` until its run completes (``recording``)."""

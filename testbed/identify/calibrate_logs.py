@@ -1,7 +1,7 @@
 """Vehicle parameters fitted to logged runs: ``testbed calibrate --to-logs DIR`` (docs/calibrate-to-logs.md).
 
 ``calibrate_to_logs`` splits the runs by run into fit and validation runs (seeded), fits on the fit runs what
-the logged signals identify (``testbed.studies.actuator_fit``):
+the logged signals identify (``testbed.identify.actuator_fit``):
 
 - the steering servo's gain, offset and the actuation latency, from the heading (x, y are not used);
 - the drive, from the speed: a speed car's lag; a throttle car's lag and speed table (at the vehicle's knots;
@@ -27,8 +27,7 @@ from testbed.car.spec import VehicleSpec, load_vehicle
 from testbed.data.dataset import Dataset
 from testbed.errors import ConfigError, DataError
 from testbed.files import json_ready
-from testbed.plants.base import GRAVITY_MPS2
-from testbed.studies.actuator_fit import (
+from testbed.identify.actuator_fit import (
     MIN_KNOT_SUPPORT,
     MIN_SPEED_MPS,
     SKIP_S,
@@ -39,6 +38,7 @@ from testbed.studies.actuator_fit import (
     heading_increments,
     predicted_speed,
 )
+from testbed.plants.base import GRAVITY_MPS2
 
 MIN_SAMPLES = 10
 """A run takes part when it has at least this many heading samples (moving, after ``SKIP_S``)."""

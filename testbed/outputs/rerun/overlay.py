@@ -19,7 +19,7 @@ follows the name's last part. Entity paths (``OVERLAY_PATHS``; the parts of a pa
   ``Transform3D`` (the viewer resolves transforms at the cursor, so the dot is where the path is now), its
   label shown on hover only (paths millimetres apart would stack their labels);
 - ``distance/<name>``: the distance from the reference at each step, mm (``Scalars``; a ``SeriesLines`` name);
-- ``description`` (``testbed.outputs.views``): what the panels show, the paths and their scores, markdown.
+- ``description`` (``testbed.outputs.rerun.views``): what the panels show, the paths and their scores, markdown.
 
 The map view spans the whole run up to the cursor, its bounds fitted to the paths and the key; each plot the
 whole run, t = 0 to the last step, with a y range from 0 to the largest distance in it, at least
@@ -40,10 +40,10 @@ import rerun.blueprint as rrb
 from testbed._version import __version__
 from testbed.errors import ConfigError
 from testbed.files import digest, write_unless_current
-from testbed.outputs.columns import time_column
 from testbed.outputs.figures import plant_colours
-from testbed.outputs.rrd_files import TIMELINE, read_chunks, verify_rrd
-from testbed.outputs.views import description_view, log_description, series_view, up_to_cursor
+from testbed.outputs.rerun.columns import time_column
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, verify_rrd
+from testbed.outputs.rerun.views import description_view, log_description, series_view, up_to_cursor
 
 DISTANCE_FLOOR_MM = 1.0
 """The least y span of a distance plot, mm: smaller distances are drawn on a 1 mm axis, as the near-zero they are
