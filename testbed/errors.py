@@ -43,6 +43,11 @@ class Interrupted(BaseException):
         self.signal_name, self.status, self.progress = signal_name, status, progress
 
 
+SIMULATION_FAILURES = (PhysicsDivergenceError, InputError)
+"""What ends one simulated run (a campaign's, an open-loop replay's) as failed rather than the command: the plant
+diverged or refused an input. (A tracking run also fails on its solver: ``testbed.tracking.run``.)"""
+
+
 def first_line(error: BaseException) -> str:
     """The first line of an exception's message (its type's name if it has none), for one-line reports."""
     text = str(error).strip()

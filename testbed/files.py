@@ -3,18 +3,14 @@
 ``write_atomic`` writes through a temporary file beside the target and renames it into place, so a killed
 writer never leaves a half-written output; ``cleanup_temporaries`` removes what such a writer left.
 ``json_ready`` turns values into strict JSON (RFC 8259 has no NaN or infinity: they become null).
-``digest`` is the SHA-256 that every stored result is keyed by: what made it, as JSON, and its arrays' samples;
-``write_unless_current`` rewrites a derived output (a recording, a figure) only when that key changed.
+(Keys of stored results, and reuse: ``testbed.store``.)
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
 import tempfile
-import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -73,61 +69,3 @@ def json_ready(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
-
-
-def digest(how: Any, *arrays: Any) -> str:
-    """SHA-256 (hex) of ``how`` as JSON (keys sorted, anything else by ``str``), then of each array's samples as
-    contiguous float64: the key a stored result is reused by while what made it is unchanged."""
-    hashed = hashlib.sha256(json.dumps(how, sort_keys=True, default=str).encode())
-    for array in arrays:
-        hashed.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
-    return hashed.hexdigest()
-
-
-FINGERPRINTS = ".fingerprints.json"
-"""Beside a folder's derived outputs (recordings, figures): each file's fingerprint (a ``digest`` of what it was made
-of, the package version included) and size, so that a study run again rewrites only the outputs whose inputs
-changed."""
-
-
-def write_unless_current(path: Path, fingerprint: str, write: Callable[[], Any]) -> bool:
-    """Call ``write()``, which writes ``path``, unless ``path`` exists with the size it had when it was written from
-    inputs of this ``fingerprint`` (its folder's ``FINGERPRINTS``); returns whether it wrote. The fingerprint is
-    recorded only once ``write`` returned: a writer that failed leaves none."""
-    path = Path(path)
-    entry = _stored(path.parent).get(path.name)
-    if (
-        isinstance(entry, dict)
-        and entry.get("fingerprint") == fingerprint
-        and path.is_file()
-        and path.stat().st_size == entry.get("size")
-    ):
-        return False
-    _remember(path, None)
-    write()
-    _remember(path, fingerprint)
-    return True
-
-
-def _stored(folder: Path) -> dict[str, Any]:
-    try:
-        stored = json.loads((folder / FINGERPRINTS).read_text())
-    except (OSError, ValueError):
-        return {}
-    return stored if isinstance(stored, dict) else {}
-
-
-_REMEMBERING = threading.Lock()
-
-
-def _remember(path: Path, fingerprint: str | None) -> None:
-    """Record ``path``'s fingerprint and size (None: forget it) in its folder's ``FINGERPRINTS`` (one thread at a
-    time: the file is read, changed and written whole)."""
-    with _REMEMBERING:
-        stored = _stored(path.parent)
-        if fingerprint is None:
-            if stored.pop(path.name, None) is None:
-                return
-        else:
-            stored[path.name] = {"fingerprint": fingerprint, "size": path.stat().st_size}
-        write_text_atomic(path.parent / FINGERPRINTS, json.dumps(stored, indent=1, sort_keys=True) + "\n")

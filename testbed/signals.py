@@ -22,7 +22,6 @@ from types import FrameType
 from testbed.errors import Interrupted
 
 _STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
-_stopping = False
 
 
 def stop_workers() -> None:
@@ -39,13 +38,19 @@ def stop_workers() -> None:
             child.kill()
 
 
-def _handle(number: int, frame: FrameType | None) -> None:
-    global _stopping
-    if _stopping:  # a second signal while stopping: the first one's cleanup goes on
-        return
-    _stopping = True
-    stop_workers()
-    raise Interrupted(signal.Signals(number).name, _STATUS[signal.Signals(number)])
+class _Handler:
+    """The handler one ``stop_on_signals`` block installs: it stops the workers and raises ``Interrupted`` once; a
+    second signal while stopping lets the first one's cleanup go on."""
+
+    def __init__(self) -> None:
+        self.stopping = False
+
+    def __call__(self, number: int, frame: FrameType | None) -> None:
+        if self.stopping:
+            return
+        self.stopping = True
+        stop_workers()
+        raise Interrupted(signal.Signals(number).name, _STATUS[signal.Signals(number)])
 
 
 @contextlib.contextmanager
@@ -54,15 +59,14 @@ def stop_on_signals() -> Iterator[None]:
     process was started ignoring (SIGINT in a shell's background job) stays ignored. The handlers that were there
     before are back on exit, so that a command run in-process (a test, a notebook) leaves its host's as they
     were. Elsewhere than the main thread (which alone handles signals) it does nothing."""
-    global _stopping
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    _stopping = False
+    handle = _Handler()
     previous = {number: signal.getsignal(number) for number in _STATUS}
     for number, handler in previous.items():
         if handler is not signal.SIG_IGN:
-            signal.signal(number, _handle)
+            signal.signal(number, handle)
     try:
         yield
     finally:

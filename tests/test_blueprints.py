@@ -13,7 +13,6 @@ import pyarrow as pa
 import pytest
 
 from testbed import make_maneuver, make_plant, simulate
-from testbed.control.registry import track
 from testbed.errors import DataError
 from testbed.outputs.rerun.layout import (
     FLOORS,
@@ -29,6 +28,8 @@ from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recordin
 from testbed.outputs.rerun.views import MARGIN, data_range, whole_run_range, widen
 from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import load_profile
+from testbed.tracking.job import TrackingJob
+from testbed.tracking.run import track
 from tests.support.blueprints import Boundary, read_blueprint, read_description
 
 SPEED = 0.05536995
@@ -72,8 +73,9 @@ def runs(folder: Path) -> dict[str, Path]:
     with RunRecorder(folder / "skidpad.rrd", run_id="skidpad") as sink:
         reference = simulate(plant, maneuver, duration_s=3.0, run_id="skidpad", sink=sink, realism=paper, seed=2)
     with recording(folder / "tracked.rrd", run_id="tracked", reference_xy=reference.states[:, :2]) as recorder:
-        track("bicycle", None, BicycleSettings(), reference, plant_name="kinematic-bicycle", realism=paper, seed=3,
-              recorder=recorder)  # fmt: skip
+        job = TrackingJob(controller="bicycle", reference=reference, bicycle=BicycleSettings(),
+                          plant="kinematic-bicycle", realism=paper, seed=3)  # fmt: skip
+        track(job, recorder=recorder)
     return {"campaign": folder / "skidpad.rrd", "tracking": folder / "tracked.rrd"}
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -15,13 +16,14 @@ from conftest import run_json
 
 from testbed import KinematicBicyclePlant, Trajectory, make_maneuver, make_plant, simulate
 from testbed.control.closed_loop import extrapolate, replay_reference
-from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
+from testbed.control.lmpc import LMPCSettings
 from testbed.control.nmpc import NMPCSettings
 from testbed.data.trajectory import read_metadata
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.rrd_files import verify_rrd
+from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import load_profile
-from testbed.studies.common import tracking_key
+from testbed.tracking.job import TrackingJob
 
 _run = run_json
 
@@ -38,18 +40,31 @@ def _errors(frame: pd.DataFrame) -> np.ndarray:
     return e
 
 
-def test_tracking_key_follows_settings_model_reference_and_plant(quick: Path) -> None:
-    model = KoopmanEDMDc.load(quick / "models" / "koopman.npz")
+def test_tracking_key_follows_settings_model_reference_and_plant(quick: Path, tmp_path: Path) -> None:
+    path = quick / "models" / "koopman.npz"
     reference = Trajectory.from_parquet(_reference(quick, "slalom"))
-    base = tracking_key(KoopmanLMPC(model), model, reference, "nigel")
-    assert tracking_key(KoopmanLMPC(model), model, reference, "nigel") == base
-    assert tracking_key(KoopmanLMPC(model, LMPCSettings(horizon=19)), model, reference, "nigel") != base
-    assert tracking_key(KoopmanLMPC(model), model, reference, "nigel-mu0.2") != base
-    other = KoopmanEDMDc.load(quick / "models" / "koopman.npz")
+
+    def key(**changes: Any) -> str:
+        return TrackingJob(
+            **{"controller": "koopman", "reference": reference, "model_path": str(path), **changes}
+        ).key()
+
+    base = key()
+    assert key() == base, "the key is the job's data: the same job, the same key"
+    assert key(settings=LMPCSettings()) != base, "explicit default settings are data the default None is not"
+    assert key(settings=LMPCSettings(horizon=19)) != key(settings=LMPCSettings())
+    assert key(plant="nigel-mu0.2") != base
+    assert key(plant_settings={"mu": 0.5}) != base
+    assert key(bicycle=BicycleSettings(speed_lag_s=0.3)) == base, "the LMPC reads no bicycle"
+    other = KoopmanEDMDc.load(path)
     other.A_[0, 0] += 1e-12
-    assert tracking_key(KoopmanLMPC(other), other, reference, "nigel") != base
+    other.save(tmp_path / "other.npz")
+    assert key(model_path=str(tmp_path / "other.npz")) != base
     shorter = Trajectory(reference.t[:30], reference.states[:30], reference.inputs[:30], reference.meta)
-    assert tracking_key(KoopmanLMPC(model), model, shorter, "nigel") != base
+    assert key(reference=shorter) != base
+    assert key(label={"method": "x"}, path=str(tmp_path / "a.parquet")) == base, "where and how it is filed: not"
+    nmpc = TrackingJob(controller="bicycle", reference=reference, bicycle=BicycleSettings())
+    assert dataclasses.replace(nmpc, bicycle=BicycleSettings(speed_lag_s=0.3)).key() != nmpc.key()
 
 
 def _reference(quick: Path, maneuver: str) -> Path:

@@ -15,9 +15,7 @@ import pytest
 
 from testbed import make_maneuver, simulate
 from testbed.cli import main as cli
-from testbed.control.registry import track
 from testbed.data.dataset import load_dataset
-from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.overlay import OVERLAY_PATHS, read_distances
 from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
@@ -29,6 +27,8 @@ from testbed.studies.fidelity.open_loop import Divergence, divergence
 from testbed.studies.fidelity.replays import replay
 from testbed.studies.fidelity.report import matrix_markdown
 from testbed.studies.fidelity.summary import findings, summarize
+from testbed.tracking.job import TrackingJob
+from testbed.tracking.run import track
 
 CONTROLLERS = [*(f"koopman@{p}" for p in QUICK_CLOSED_LOOP_PLANTS), "bicycle@nigel"]
 
@@ -100,9 +100,12 @@ def test_a_cell_is_the_tracking_run_it_names(quick: tuple[Path, dict]) -> None:
     cell = json.loads(
         (out / "closed_loop" / "cells" / "koopman@nigel" / "dynamic-bicycle" / f"{run_id}.json").read_text()
     )
-    model = KoopmanEDMDc.load(out / "closed_loop" / "nigel" / "koopman.npz")
+    path = out / "closed_loop" / "nigel" / "koopman.npz"
+    model = KoopmanEDMDc.load(path)
     assert sorted(model.train_runs_) == sorted(train.run_ids)
-    metrics = track("koopman", model, identify_bicycle(train), test[run_id], plant_name="dynamic-bicycle").metrics()
+    assert cell["model_path"] == str(path) and cell["method"] == "koopman@nigel" and cell["plant"] == "dynamic-bicycle"
+    job = TrackingJob(controller="koopman", reference=test[run_id], model_path=str(path), plant="dynamic-bicycle")
+    metrics = track(job, model=model).metrics()
     assert (cell["x_mse"], cell["y_mse"], cell["theta_mse"]) == (
         metrics["x_mse"],
         metrics["y_mse"],
@@ -161,7 +164,7 @@ def test_closed_loop_resumes_with_identical_numbers(quick: tuple[Path, dict]) ->
     no_parquet.with_suffix(".parquet").unlink()
     stale = folder / "koopman@nigel" / "nigel" / f"{run_id}.json"
     values = json.loads(stale.read_text())
-    stale.write_text(json.dumps({**values, "fingerprint": "0" * 64, "x_mse": 1.0}))
+    stale.write_text(json.dumps({**values, "key": "0" * 64, "x_mse": 1.0}))
     redone = {deleted, no_parquet, stale}
     before = {p: p.stat().st_mtime_ns for p in folder.rglob("*.json") if p not in redone}
     study = closed_loop_study(
@@ -174,7 +177,7 @@ def test_closed_loop_resumes_with_identical_numbers(quick: tuple[Path, dict]) ->
     assert study.rows == printed["closed_loop"]["rows"], "reused and recomputed cells give the same numbers"
     assert study.to_pandas().shape[0] == len(study.rows)
     assert {p: p.stat().st_mtime_ns for p in before} == before, "finished cells are reused, not rerun"
-    assert all(p.exists() and json.loads(p.read_text())["fingerprint"] != "0" * 64 for p in redone)
+    assert all(p.exists() and json.loads(p.read_text())["key"] != "0" * 64 for p in redone)
 
 
 def test_a_rerun_with_everything_in_place_redraws_nothing(quick: tuple[Path, dict]) -> None:

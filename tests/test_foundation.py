@@ -20,8 +20,9 @@ from testbed.control.lmpc import LMPCSettings
 from testbed.control.nmpc import NMPCSettings
 from testbed.control.registry import controller_settings
 from testbed.errors import ConfigError, first_line
-from testbed.files import FINGERPRINTS, cleanup_temporaries, json_ready, write_atomic, write_unless_current
+from testbed.files import cleanup_temporaries, json_ready, write_atomic
 from testbed.plants.base import rk4_step
+from testbed.store import FINGERPRINTS, write_unless_current
 
 
 def test_rk4_step_is_the_fourth_order_taylor_polynomial_on_a_linear_system() -> None:

@@ -9,6 +9,7 @@ import hashlib
 import io
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -21,7 +22,7 @@ from testbed.control.lmpc import KoopmanLMPC
 from testbed.driving.spec import load_spec
 from testbed.realism.loop import RealismLoop
 from testbed.realism.profile import RealismProfile, load_profile
-from testbed.studies.common import run_key
+from testbed.tracking.job import TrackingJob
 
 GOLDEN = Path(__file__).parent / "data" / "quick_sha256.json"
 GOLDEN_DATA = Path(__file__).parent / "data" / "quick_data_sha256.json"
@@ -224,19 +225,21 @@ def test_track_starts_off_the_reference_and_comes_back(quick: Path, model: Path,
     )
     error = np.hypot(*(run.states[:, :2] - reference.states[: len(run.t), :2]).T)
     assert error[0] == pytest.approx(0.1) and error[-30:].max() < 0.02
+
+    def key(**how: Any) -> str:
+        return TrackingJob(controller="bicycle", reference=reference, **how).key()
+
     keys = {
-        run_key("koopman", reference, "nigel", start_offset=offset, realism=profile, seed=seed)
+        key(start_offset=offset, realism=profile, seed=seed)
         for offset, profile, seed in [
-            ((0.0, 0.0, 0.0), None, 0),
-            ((0.0, 0.1, 0.1), None, 0),
+            ((0.0, 0.0, 0.0), load_profile("ideal"), 0),
+            ((0.0, 0.1, 0.1), load_profile("ideal"), 0),
             ((0.0, 0.0, 0.0), load_profile("paper"), 0),
             ((0.0, 0.0, 0.0), load_profile("paper"), 1),
         ]
     }
     assert len(keys) == 4
-    assert run_key("koopman", reference, "nigel", realism=load_profile("ideal"), seed=5) == run_key(
-        "koopman", reference, "nigel"
-    )
+    assert key(realism=load_profile("ideal"), seed=5) == key(), "the seed draws nothing under ideal"
     exits_2([*argv, "--start-offset", "0.1,0"], "--start-offset expects DX,DY,DTHETA", "'0.1,0'")
 
 

@@ -54,7 +54,7 @@ def test_quick_regime_resumes_without_tracking_again(quick: Path, capsys) -> Non
     before = (quick / "regime.json").read_text()
     assert cli.main(["regime", "--quick", "--no-rrd", "--out", str(quick)]) == 0
     err = capsys.readouterr().err
-    assert "16 tracking runs: 16 reused, 0 to run" in err and "8 tracking runs: 8 reused, 0 to run" in err
+    assert "16 tracking runs: 16 reused, 0 to compute" in err and "8 tracking runs: 8 reused, 0 to compute" in err
     assert json.loads(before)["cells"] == json.loads((quick / "regime.json").read_text())["cells"]
 
 

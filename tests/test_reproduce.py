@@ -15,12 +15,14 @@ import pytest
 from conftest import run_json
 from PIL import Image
 
+from testbed import store
 from testbed.data.dataset import load_dataset
 from testbed.data.splits import condition
 from testbed.data.trajectory import Trajectory, read_metadata
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.studies.common import TRACKED
+from testbed.studies.reproduce import ReproduceSettings, reproduce
 from testbed.studies.table2 import METHODS, bootstrap_ci
 
 CI_KEYS = ("x_mse_ci95", "y_mse_ci95", "theta_mse_ci95")
@@ -133,6 +135,33 @@ def test_reproduce_reuses_what_is_done_and_redoes_what_is_stale(quick_reproducti
     assert [p for p in before if after[p] != before[p]] == [stale]
     again = json.loads(stale.read_text())
     assert again == metrics | {k: again[k] for k in ("solve_ms", "wall_s")}
+
+
+def test_a_numerics_change_recomputes_that_stage_and_says_what_it_reused(
+    quick_reproduction: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After the tracking stage's numerics version is bumped, a re-run into the old folder keeps the campaign and the
+    fits, tracks every run again (their keys changed), and says so."""
+    out = tmp_path / "old"
+    shutil.copytree(quick_reproduction, out)
+    settings = ReproduceSettings(out=out, quick=True, methods=("koopman-linear", "replay"), rrd=False, workers=1)
+    said: list[str] = []
+    reproduce(settings, progress=said.append)
+    assert any("6 tracking runs: 6 reused, 0 to compute" in line for line in said), said
+    data = {p: p.stat().st_mtime_ns for p in (out / "campaign").rglob("*.parquet")}
+    models = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*.npz")}
+    runs = {p: p.stat().st_mtime_ns for p in (out / "tracking").rglob("*.json")}
+    monkeypatch.setattr(store, "NUMERICS_VERSION", {**store.NUMERICS_VERSION, "tracking": 2})
+    said.clear()
+    reproduce(settings, progress=said.append)
+    assert any("6 tracking runs: 0 reused, 6 to compute (6 stale)" in line for line in said), said
+    assert any(f"{len(data)} runs: {len(data)} reused, 0 run" in line for line in said), said
+    assert {p: p.stat().st_mtime_ns for p in data} == data and {p: p.stat().st_mtime_ns for p in models} == models
+    redone = [p for p in runs if p.stat().st_mtime_ns != runs[p]]
+    assert len(redone) == 6 and all(p.parent.name in ("koopman-linear", "replay") for p in redone)
+    said.clear()
+    reproduce(settings, progress=said.append)
+    assert any("6 tracking runs: 6 reused, 0 to compute" in line for line in said), "stored under the new version"
 
 
 def test_reproduce_applies_and_records_controller_settings(quick_reproduction: Path, tmp_path: Path) -> None:

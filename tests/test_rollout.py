@@ -15,10 +15,10 @@ from testbed import InputError, MujocoPlant, NigelVariant, PhysicsDivergenceErro
 from testbed.car import vehicle
 from testbed.data.dataset import load_dataset
 from testbed.data.trajectory import Trajectory
-from testbed.driving.campaign import file_sha256
 from testbed.plants.base import Plant
 from testbed.plants.registry import make_plant
 from testbed.plants.rollout import OpenLoopPath, OpenLoopRun, rollout_open_loop, step_open_loop
+from testbed.store import file_sha256
 from testbed.studies.fidelity import replays
 from testbed.studies.fidelity.open_loop import open_loop_study
 from testbed.studies.fidelity.replays import open_loop_run, replay_key, replay_trajectory, run_digest

@@ -17,7 +17,7 @@ from testbed.cli import commands
 from testbed.cli.checks import check_arguments, describe_os_error
 from testbed.cli.guard import add_wait_options, run_guarded
 from testbed.control.closed_loop import MOSTLY
-from testbed.control.registry import CONTROLLERS
+from testbed.control.registry import REGISTRY
 from testbed.driving.maneuvers import MANEUVERS
 from testbed.errors import ConfigError, DataError, InputError
 from testbed.studies.table2 import METHOD
@@ -257,8 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument(
         "--controller",
         required=True,
-        help=f"{', '.join(CONTROLLERS)}: an LMPC on --model's Koopman model (bilinear or linear inputs), the "
-        "kinematic-bicycle NMPC or the dynamic-bicycle NMPC",
+        help="; ".join(f"{name}: {entry.summary}" for name, entry in REGISTRY.items()),
     )
     track.add_argument("--model", default=None, metavar="MODEL.npz", help="Koopman model (for the Koopman LMPCs)")
     track.add_argument("--reference", required=True, metavar="RUN.parquet", help="the run to follow")

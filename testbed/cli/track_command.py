@@ -3,18 +3,18 @@
 The run's files in ``--out`` are ``NAME.parquet`` (``ClosedLoopResult.to_pandas()``), ``NAME.json`` (the metrics
 and what made them) and, with ``--rrd``, ``NAME.rrd``. ``NAME`` is ``--name``, else
 ``<controller>-<reference run id>-<key>``: ``key`` is the first ``KEY_CHARS`` hex digits of the SHA-256 of the
-controller (its name, full settings, the SHA-256 of its model file, the bicycle it was given), the vehicle, the
-plant (name and full settings), the reference's samples, the realism profile and seed, the start offset and the
-fallback threshold, so that runs that differ in any of them never overwrite each other, and the same run
-repeated writes the same files. A model or reference at another period than the plant's is refused (exit 2)
-before anything is written. A run whose fallback share exceeds ``--max-fallback-share`` or that lost the car
-failed (``ClosedLoopResult.failure``): the files are written, the reason goes to stderr, and the exit status is 1.
+run (``testbed.tracking.job.TrackingJob.key``: the controller, its full settings, the SHA-256 of its model file,
+the identified bicycle it reads, the vehicle, the plant and its full settings, the reference's samples, the
+realism profile and seed, the start offset and the fallback threshold), so that runs that differ in any of them
+never overwrite each other, and the same run repeated writes the same files. A model or reference at another
+period than the plant's is refused (exit 2) before anything is written. A run whose fallback share exceeds
+``--max-fallback-share``, that lost the car, or whose plant diverged failed (``testbed.tracking.run``): the
+files are written, the reason goes to stderr, and the exit status is 1.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import sys
@@ -23,21 +23,18 @@ from pathlib import Path
 from testbed.car.spec import load_vehicle
 from testbed.cli.arguments import parse_assignments, parse_offset
 from testbed.control.closed_loop import check_reference, check_share
-from testbed.control.registry import MODEL_INPUTS, check_controller, controller_settings, track
+from testbed.control.registry import controller_settings, entry_of
 from testbed.data.dataset import load_dataset
-from testbed.data.trajectory import Trajectory, write_parquet
-from testbed.driving.campaign import file_sha256
+from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
-from testbed.files import digest, json_ready, write_text_atomic
 from testbed.identify.dynamic import identify_dynamic_bicycle
 from testbed.identify.kinematic import identify_bicycle
-from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.outputs.rerun.recording import recording
 from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings, KinematicBicyclePlant
 from testbed.plants.registry import parse_settings
 from testbed.realism.profile import load_profile
-from testbed.studies.common import run_key
+from testbed.tracking.job import TrackingJob
+from testbed.tracking.run import ModelCache, run_job
 
 KEY_CHARS = 10
 """Hex digits of the run's key in its default name."""
@@ -51,7 +48,7 @@ def check_name(name: str) -> None:
 
 def track_run(args: argparse.Namespace) -> int:
     """``testbed track`` (module docstring): exit 0, or 1 for a failed run."""
-    check_controller(args.controller)
+    entry = entry_of(args.controller)
     check_share(args.max_fallback_share, "--max-fallback-share")
     if args.name is not None:
         check_name(args.name)
@@ -62,16 +59,17 @@ def track_run(args: argparse.Namespace) -> int:
     offset = parse_offset(args.start_offset)
     plant_pairs = parse_assignments(args.set)
     parsed = parse_settings(args.plant, plant_pairs, car_spec)
-    plant_settings, period = json_ready(dataclasses.asdict(parsed)), 1.0 / parsed.control_rate_hz
-    if args.controller in MODEL_INPUTS and args.model is None:
+    period = 1.0 / parsed.control_rate_hz
+    if entry.model_inputs is not None and args.model is None:
         raise ConfigError(f"--controller {args.controller} needs --model MODEL.npz")
-    model = KoopmanEDMDc.load(args.model) if args.model else None
-    model_sha256 = file_sha256(Path(args.model)) if args.model else None
-    if model is not None and abs(model.dt_ - period) > 1e-6 * period:
-        raise ConfigError(
-            f"{args.model}: the model's sample period is {model.dt_:.6g} s ({1 / model.dt_:.4g} Hz), the plant "
-            f"{args.plant} runs at {period:.6g} s ({1 / period:.4g} Hz): fit the model on runs at the plant's rate"
-        )
+    models = ModelCache()
+    if args.model is not None and entry.model_inputs is not None:
+        model = models.load(args.model)
+        if abs(model.dt_ - period) > 1e-6 * period:
+            raise ConfigError(
+                f"{args.model}: the model's sample period is {model.dt_:.6g} s ({1 / model.dt_:.4g} Hz), the plant "
+                f"{args.plant} runs at {period:.6g} s ({1 / period:.4g} Hz): fit the model on runs at the plant's rate"
+            )
     reference = Trajectory.from_parquet(args.reference)
     check_reference(reference, period, f"reference {args.reference}")
     data = load_dataset(*args.bicycle_data) if args.bicycle_data else None
@@ -81,71 +79,33 @@ def track_run(args: argparse.Namespace) -> int:
         else BicycleSettings(**KinematicBicyclePlant.vehicle_settings(car_spec))
     )
     car = None
-    if args.controller == "dynamic-bicycle":
+    if "car" in entry.uses:
         car = identify_dynamic_bicycle(data)[0] if data is not None else DynamicBicycleSettings()
-    controller = {
-        "controller": args.controller,
-        "controller_settings": json_ready(dataclasses.asdict(settings)),
-        "model_sha256": model_sha256,
-        "bicycle": json_ready(dataclasses.asdict(bicycle)) if model is None else None,
-        "car": json_ready(dataclasses.asdict(car)) if car is not None else None,
-        "vehicle": car_spec.to_dict(),
-        "max_fallback_share": float(args.max_fallback_share),
-    }
-    fingerprint = digest(controller)
-    key = run_key(
-        fingerprint,
-        reference,
-        args.plant,
+    job = TrackingJob(
+        controller=args.controller,
+        reference=reference,
+        settings=settings,
+        model_path=str(args.model) if entry.model_inputs is not None else None,
+        bicycle=bicycle,
+        car=car,
+        plant=args.plant,
+        plant_settings=plant_pairs,
+        vehicle=car_spec,
         realism=realism,
         seed=args.seed,
         start_offset=offset,
-        plant_settings=plant_settings,
+        max_fallback_share=args.max_fallback_share,
+        label={"reference_path": str(args.reference)},
     )
     run_id = reference.run_id or Path(args.reference).stem
+    key = job.key()
     name = args.name if args.name is not None else f"{args.controller}-{run_id}-{key[:KEY_CHARS]}"
+    job = dataclasses.replace(job, path=str(Path(args.out) / f"{name}.parquet"), record=args.rrd)
+    metrics = run_job(job, key=key, models=models).metrics
     out = Path(args.out)
-    with (
-        recording(out / f"{name}.rrd", run_id=name, reference_xy=reference.states[:, :2])
-        if args.rrd
-        else contextlib.nullcontext()
-    ) as recorder:
-        closed = track(
-            args.controller,
-            model,
-            bicycle,
-            reference,
-            settings=settings,
-            plant_name=args.plant,
-            plant_settings=plant_pairs,
-            vehicle=car_spec,
-            realism=realism,
-            seed=args.seed,
-            start_offset=offset,
-            recorder=recorder,
-            car=car,
-            max_fallback_share=args.max_fallback_share,
-        )
-    identity = {
-        "name": name,
-        "key": key,
-        "controller": args.controller,
-        "reference": run_id,
-        "reference_path": str(args.reference),
-        "plant": args.plant,
-        "plant_set": plant_pairs,
-        "plant_settings": plant_settings,
-        "vehicle": car_spec.name,
-        "model_path": str(args.model) if args.model else None,
-        "model_sha256": model_sha256,
-    }
-    meta = {**closed.trajectory.meta, "run_id": name, "track": identity}
-    write_parquet(out / f"{name}.parquet", closed.to_pandas(), meta)
-    metrics = {**closed.metrics(), **identity}
-    write_text_atomic(out / f"{name}.json", json.dumps(json_ready(metrics)))
     if args.json:
-        print(json.dumps(json_ready(metrics)))
-    else:
+        print(json.dumps(metrics))
+    elif metrics["steps"]:
         ms = metrics["solve_ms"]
         print(
             f"{args.controller} tracking {run_id}: x-MSE {metrics['x_mse']:.3e} m^2, y-MSE {metrics['y_mse']:.3e} "
@@ -153,6 +113,8 @@ def track_run(args: argparse.Namespace) -> int:
             f"{metrics['steps']} steps; step time median {ms['median']:.2f} ms, p99 {ms['p99']:.2f} ms; wrote "
             f"{out / name}.parquet, .json" + (", .rrd" if args.rrd else "")
         )
+    else:
+        print(f"{args.controller} tracking {run_id}: no step was scored; wrote {out / name}.json")
     if metrics["failed"]:
         print(f"testbed track: failed: {metrics['failure']}", file=sys.stderr)
         return 1

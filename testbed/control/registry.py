@@ -1,53 +1,132 @@
-"""The tracking controllers by name, their settings from ``KEY=VALUE`` pairs, and one tracking run (``track``).
+"""The tracking controllers, one table: ``REGISTRY`` holds one ``ControllerEntry`` per controller (its name, settings
+type, factory and the model inputs it needs), the replay baseline included; a new controller is one entry.
 
 Controllers: ``koopman`` (the LMPC on a Koopman model with bilinear inputs: an LTV-MPC), ``koopman-linear``
-(the LMPC on the paper's linear-input model, eq. 18-19) and ``bicycle`` (the kinematic-bicycle NMPC on an
-identified ``BicycleSettings``) and ``dynamic-bicycle`` (the NMPC on an identified dynamic bicycle,
-``testbed.control.dynamic_nmpc``). ``--controller-set`` pairs reach their settings dataclasses
-(``LMPCSettings``, ``NMPCSettings``): a plain ``KEY=VALUE`` sets the field on every controller of the run
+(the LMPC on the paper's linear-input model, eq. 18-19), ``bicycle`` (the kinematic-bicycle NMPC on an
+identified ``BicycleSettings``), ``dynamic-bicycle`` (the NMPC on an identified dynamic bicycle,
+``testbed.control.dynamic_nmpc``) and ``replay`` (no controller: the reference's recorded inputs played open
+loop, the trivial baseline). ``--controller-set`` pairs reach their settings dataclasses (``LMPCSettings``,
+``NMPCSettings``, ``DynamicNMPCSettings``): a plain ``KEY=VALUE`` sets the field on every controller of the run
 that has it, ``NAME.KEY=VALUE`` on controller ``NAME`` only; tuple fields take comma lists
-(``q=1e4,1e4,100,10``).
+(``q=1e4,1e4,100,10``). A tracking run is built and run by ``testbed.tracking``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping, settable_fields
-from testbed.control.closed_loop import MOSTLY, ClosedLoopResult, PlanSink, run_closed_loop
 from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
 from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
 from testbed.control.plan import Controller
-from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
-from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
-from testbed.plants.registry import make_plant
 from testbed.realism.profile import RealismProfile
 
-CONTROLLERS = ("koopman", "koopman-linear", "bicycle", "dynamic-bicycle")
-"""The controllers: LMPC on the bilinear-input Koopman model, LMPC on the paper's linear-input one (Table 2's),
-the kinematic-bicycle NMPC (the paper's baseline) and the dynamic-bicycle NMPC."""
-SETTINGS_TYPES: Mapping[str, type] = {
-    "koopman": LMPCSettings,
-    "koopman-linear": LMPCSettings,
-    "bicycle": NMPCSettings,
-    "dynamic-bicycle": DynamicNMPCSettings,
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Given:
+    """What a controller is built from: the Koopman model, the identified kinematic bicycle, the identified
+    dynamic bicycle, its settings and the car it drives (each factory reads what it needs)."""
+
+    model: Any = None
+    bicycle: BicycleSettings | None = None
+    car: DynamicBicycleSettings | None = None
+    settings: Any = None
+    vehicle: VehicleSpec = NIGEL
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ControllerEntry:
+    """One controller of the registry.
+
+    Attributes:
+        name: its name (``--controller``). summary: one line for the help text.
+        settings_type: its settings dataclass (None: it takes none, the replay).
+        build: ``Given`` -> the controller (None: the replay, which plays the reference's inputs).
+        model_inputs: the input lifting of the Koopman model it needs (None: it needs no model).
+        uses: which of ``Given``'s identified models (``"bicycle"``, ``"car"``) it reads, so that a run's key
+            holds those and only those.
+    """
+
+    name: str
+    summary: str
+    settings_type: type | None
+    build: Callable[[Given], Controller] | None
+    model_inputs: str | None = None
+    uses: tuple[str, ...] = ()
+
+
+def _lmpc(name: str) -> Callable[[Given], Controller]:
+    def build(given: Given) -> Controller:
+        if given.model is None:
+            raise ConfigError(f"--controller {name} needs --model MODEL.npz")
+        return KoopmanLMPC(given.model, given.settings, name=name)
+
+    return build
+
+
+REGISTRY: Mapping[str, ControllerEntry] = {
+    entry.name: entry
+    for entry in (
+        ControllerEntry(
+            name="koopman",
+            summary="the LTV-MPC on a Koopman model with bilinear inputs",
+            settings_type=LMPCSettings,
+            build=_lmpc("koopman"),
+            model_inputs="bilinear",
+        ),
+        ControllerEntry(
+            name="koopman-linear",
+            summary="the LMPC on the paper's linear-input Koopman model (Table 2's)",
+            settings_type=LMPCSettings,
+            build=_lmpc("koopman-linear"),
+            model_inputs="linear",
+        ),
+        ControllerEntry(
+            name="bicycle",
+            summary="the kinematic-bicycle NMPC (the paper's baseline)",
+            settings_type=NMPCSettings,
+            build=lambda given: BicycleNMPC(given.bicycle, given.settings, given.vehicle.drive_range[1]),
+            uses=("bicycle",),
+        ),
+        ControllerEntry(
+            name="dynamic-bicycle",
+            summary="the NMPC on an identified dynamic bicycle",
+            settings_type=DynamicNMPCSettings,
+            build=lambda given: DynamicBicycleNMPC(given.car, given.settings, given.vehicle.drive_range[1]),
+            uses=("car",),
+        ),
+        ControllerEntry(
+            name="replay",
+            summary="no controller: the reference's recorded inputs played open loop (the trivial baseline)",
+            settings_type=None,
+            build=None,
+        ),
+    )
 }
-"""The settings dataclass of each controller."""
-MODEL_INPUTS = {"koopman": "bilinear", "koopman-linear": "linear"}
-"""The input lifting of the Koopman model each Koopman controller is meant for."""
+"""Every controller by name, in the order help texts list them."""
+
+CONTROLLERS = tuple(name for name, entry in REGISTRY.items() if entry.build is not None)
+"""The controllers that plan (every entry but the replay)."""
 
 
-def check_controller(name: str) -> None:
-    """Raise ``ConfigError`` naming the valid controllers unless ``name`` is one."""
-    if name not in CONTROLLERS:
-        raise ConfigError(f"unknown controller {name!r}; valid controllers: {', '.join(CONTROLLERS)}")
+def entry_of(name: str) -> ControllerEntry:
+    """The registry entry of ``name``.
+
+    Raises:
+        ConfigError: naming the valid controllers, unless ``name`` is one.
+    """
+    entry = REGISTRY.get(name)
+    if entry is None:
+        raise ConfigError(f"unknown controller {name!r}; valid controllers: {', '.join(REGISTRY)}")
+    return entry
 
 
 def controller_settings(
@@ -67,14 +146,13 @@ def controller_settings(
         vehicle: the car they drive: the input bounds default to its ranges (Nigel's are the settings' own).
 
     Returns:
-        controller name -> its settings (``LMPCSettings`` or ``NMPCSettings``).
+        controller name -> its settings (its entry's ``settings_type``; None for the replay, which takes none).
 
     Raises:
         ConfigError: ``"--controller-set: unknown key 'K'; valid keys: ..."`` for a key no controller of the
             run has, an unknown ``NAME.``, or a value of the wrong type or range (naming the key).
     """
-    for name in controllers:
-        check_controller(name)
+    types = {name: entry_of(name).settings_type for name in controllers}
     chosen: dict[str, dict[str, Any]] = {name: {} for name in controllers}
     for key, value in pairs.items():
         target, dot, field = key.rpartition(".")
@@ -82,98 +160,52 @@ def controller_settings(
             raise ConfigError(
                 f"--controller-set: {key!r}: {target!r} is not a controller of this run ({', '.join(controllers)})"
             )
-        takers = [target] if dot else [name for name in controllers if field in settable_fields(SETTINGS_TYPES[name])]
-        valid = sorted({f for name in (takers if dot else controllers) for f in settable_fields(SETTINGS_TYPES[name])})
+        takers = [target] if dot else [name for name in controllers if field in _fields(types[name])]
+        valid = sorted({f for name in (takers if dot else controllers) for f in _fields(types[name])})
         if not takers or field not in valid:
             raise ConfigError(f"--controller-set: unknown key {key!r}; valid keys: {', '.join(valid)}")
         for name in takers:
             chosen[name][field] = value
     delay = realism.controller_delay_s() if realism is not None else 0.0
     return {
-        name: from_mapping(
-            SETTINGS_TYPES[name], {"delay_s": delay, **_bounds(name, vehicle), **values}, f"--controller-set ({name})"
+        name: None
+        if types[name] is None
+        else from_mapping(
+            types[name], {"delay_s": delay, **_bounds(types[name], vehicle), **values}, f"--controller-set ({name})"
         )
         for name, values in chosen.items()
     }
 
 
-def _bounds(name: str, vehicle: VehicleSpec) -> dict[str, Any]:
-    """Controller ``name``'s input bounds for ``vehicle`` (none for Nigel: the settings' defaults are its own)."""
+def _fields(settings_type: type | None) -> tuple[str, ...]:
+    return () if settings_type is None else tuple(settable_fields(settings_type))
+
+
+def _bounds(settings_type: type, vehicle: VehicleSpec) -> dict[str, Any]:
+    """The input bounds of a controller with settings ``settings_type`` for ``vehicle`` (none for Nigel: the
+    settings' defaults are its own)."""
     if vehicle == NIGEL:
         return {}
-    if SETTINGS_TYPES[name] is LMPCSettings:
+    if settings_type is LMPCSettings:
         low, high = vehicle.drive_range
         return {"u_min": (low, -vehicle.steer_max_rad), "u_max": (high, vehicle.steer_max_rad)}
     return {"steer_max": vehicle.steer_max_rad}
 
 
-def make_controller(
-    name: str,
-    model: KoopmanEDMDc | None,
-    bicycle: BicycleSettings | None,
-    settings: Any = None,
-    car: DynamicBicycleSettings | None = None,
-    vehicle: VehicleSpec = NIGEL,
-) -> Controller:
-    """The tracking controller ``name``: an LMPC on ``model`` (``koopman``, ``koopman-linear``), the NMPC on
-    the identified ``bicycle`` (``bicycle``; the published table if None) or on the identified dynamic bicycle
-    ``car`` (``dynamic-bicycle``; Nigel's figures with linear tires if None), with ``settings`` (defaults if None).
+def make_controller(name: str, given: Given) -> Controller:
+    """The controller ``name`` of ``REGISTRY``, built from ``given`` (its settings default if None; the NMPCs
+    fall back to the published bicycle and to Nigel's dynamic figures with linear tires).
 
     Raises:
-        ConfigError: unknown controller, a Koopman controller without a model, or settings of the wrong type.
+        ConfigError: unknown controller, the replay (it plays the reference's inputs and has no controller), a
+            Koopman controller without a model, or settings of the wrong type.
     """
-    check_controller(name)
-    expected = SETTINGS_TYPES[name]
-    if settings is not None and not isinstance(settings, expected):
-        raise ConfigError(f"controller {name}: settings must be {expected.__name__}, got {type(settings).__name__}")
-    drive_max = vehicle.drive_range[1]
-    if name == "bicycle":
-        return BicycleNMPC(bicycle, settings, drive_max)
-    if name == "dynamic-bicycle":
-        return DynamicBicycleNMPC(car, settings, drive_max)
-    if model is None:
-        raise ConfigError(f"--controller {name} needs --model MODEL.npz")
-    return KoopmanLMPC(model, settings, name=name)
-
-
-def track(
-    controller_name: str,
-    model: KoopmanEDMDc | None,
-    bicycle: BicycleSettings | None,
-    reference: Trajectory,
-    *,
-    settings: Any = None,
-    plant_name: str = "nigel",
-    plant_settings: Mapping[str, Any] | None = None,
-    realism: RealismProfile | None = None,
-    seed: int = 0,
-    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-    recorder: PlanSink | None = None,
-    car: DynamicBicycleSettings | None = None,
-    vehicle: VehicleSpec | None = None,
-    max_fallback_share: float = MOSTLY,
-) -> ClosedLoopResult:
-    """Track ``reference`` with controller ``controller_name`` (``make_controller``) on the registered plant
-    ``plant_name`` of ``vehicle`` (Nigel if None) with ``plant_settings``, under ``realism`` seeded by ``seed``,
-    starting ``start_offset`` off the reference's first pose (``run_closed_loop``); ``recorder`` receives every
-    step and plan; the run failed if more than ``max_fallback_share`` of its steps fell back.
-
-    Raises:
-        ConfigError: as ``make_controller`` and ``make_plant``; a controller planning at another period than
-            the plant's; ``max_fallback_share`` not in [0, 1].
-        DataError: a reference at another sample period than the plant's.
-        PhysicsDivergenceError: the plant diverged.
-    """
-    car_spec = load_vehicle(vehicle)
-    controller = make_controller(controller_name, model, bicycle, settings, car, car_spec)
-    plant = make_plant(plant_name, plant_settings, car_spec)
-    return run_closed_loop(
-        plant,
-        controller,
-        reference,
-        realism=realism,
-        seed=seed,
-        start_offset=start_offset,
-        recorder=recorder,
-        max_fallback_share=max_fallback_share,
-    )
+    entry = entry_of(name)
+    if entry.build is None:
+        raise ConfigError(f"{name} is not a controller: it plays the reference's recorded inputs (testbed.tracking)")
+    expected = entry.settings_type
+    if given.settings is not None and expected is not None and not isinstance(given.settings, expected):
+        raise ConfigError(
+            f"controller {name}: settings must be {expected.__name__}, got {type(given.settings).__name__}"
+        )
+    return entry.build(given)

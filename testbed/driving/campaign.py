@@ -10,7 +10,6 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
-import hashlib
 import multiprocessing
 import time
 from collections.abc import Callable
@@ -28,12 +27,13 @@ from testbed.data.trajectory import Trajectory, read_metadata
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import StepSink, simulate
 from testbed.driving.spec import CampaignSpec, RunSpec
-from testbed.errors import ConfigError, DataError, InputError, Interrupted, PhysicsDivergenceError, first_line
+from testbed.errors import SIMULATION_FAILURES, ConfigError, DataError, Interrupted, first_line
 from testbed.files import cleanup_temporaries, json_ready
 from testbed.locks import FolderLock
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import RealismProfile
 from testbed.signals import ignore_interrupts, spawning
+from testbed.store import NUMERICS_VERSION, file_sha256
 
 
 class Recorder(Protocol):
@@ -54,6 +54,7 @@ class CampaignResult:
     failed: int
     wall_s: float
     simulated_s: float
+    reused: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -63,13 +64,8 @@ class CampaignResult:
             "failed": self.failed,
             "wall_s": self.wall_s,
             "simulated_s": self.simulated_s,
+            "reused": self.reused,
         }
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file's bytes, hex."""
-    with path.open("rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def execute_run(
@@ -112,7 +108,7 @@ def execute_run(
                 realism=realism,
             )
         trajectory.to_parquet(data_path)
-    except (PhysicsDivergenceError, InputError, ConfigError) as error:
+    except (*SIMULATION_FAILURES, ConfigError) as error:
         return {
             "run_id": spec.run_id,
             "status": "failed",
@@ -233,7 +229,7 @@ def _run_locked(
     manifest = _open_manifest(spec, out, recording=recorder is not None, overwrite=overwrite)
     todo = [r for r in spec.runs if manifest["runs"][r.run_id]["status"] != "done"]
     todo.sort(key=lambda r: -r.duration_s)  # longest first: the pool's tail stays short
-    done = len(spec.runs) - len(todo)
+    done = reused = len(spec.runs) - len(todo)
     failed = 0
     if progress:
         progress(done, len(spec.runs), failed, 0.0)
@@ -284,6 +280,7 @@ def _run_locked(
         failed=statuses.count("failed"),
         wall_s=time.perf_counter() - start,
         simulated_s=sum(r.duration_s for r in spec.runs),
+        reused=reused,
     )
 
 
@@ -308,7 +305,9 @@ def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool, overwrite:
     done when its SHA-256 matches the manifest or, for a file written by a run that was killed before the
     manifest was updated, when it reads back as a run file (``recovered`` in its entry). A file whose
     fingerprint differs (another spec's, or an older testbed's without one) stops the campaign, naming the file
-    and the first differing field, unless ``overwrite`` (then it is replaced). Stray temporary and partial files
+    and the first differing field, unless ``overwrite`` (then it is replaced). The manifest records the
+    campaign stage's ``testbed.store.NUMERICS_VERSION`` (a manifest without one: version 1); after a change of
+    it the runs the manifest lists are stale and run again. Stray temporary and partial files
     of killed writers are removed: the caller holds the folder's lock (``testbed.locks``), so no live writer
     owns them.
 
@@ -327,7 +326,13 @@ def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool, overwrite:
             raise ConfigError(
                 f"{out} holds a different campaign ({old.get('spec', {}).get('name')!r}); use another --out"
             )
-    old_runs = {r["run_id"]: r for r in old.get("runs", []) if isinstance(r, dict) and "run_id" in r}
+    stale = old.get("numerics", 1) != NUMERICS_VERSION["campaign"]
+    old_runs = {} if stale else {r["run_id"]: r for r in old.get("runs", []) if isinstance(r, dict) and "run_id" in r}
+    if stale:
+        for entry in old.get("runs", []):
+            for name in (entry.get("file"), entry.get("rrd")) if isinstance(entry, dict) else ():
+                if isinstance(name, str) and "/" in name and ".." not in name:
+                    (out / name).unlink(missing_ok=True)
     runs: dict[str, dict[str, Any]] = {}
     for run in spec.runs:
         entry = {
@@ -359,6 +364,7 @@ def _open_manifest(spec: CampaignSpec, out: Path, *, recording: bool, overwrite:
         "format": MANIFEST_FORMAT,
         "name": spec.name,
         "package_version": __version__,
+        "numerics": NUMERICS_VERSION["campaign"],
         "spec": spec.to_dict(),
         "runs": runs,
     }

@@ -22,9 +22,9 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
-from testbed.errors import InputError
+from testbed.errors import ConfigError, InputError
 
 STATE_NAMES = ("x", "y", "theta", "v", "omega", "delta")
 """Names of the state components, in ``State.as_array`` order."""
@@ -85,9 +85,14 @@ class Plant(abc.ABC):
     preset: str
     """The registered name it was built by (``make_plant``); the type's name otherwise."""
 
-    def __init__(self, settings: Any, vehicle: VehicleSpec | None = None):
+    def __init__(self, settings: Any, vehicle: VehicleSpec):
+        if not isinstance(vehicle, VehicleSpec):
+            raise ConfigError(
+                f"a plant's vehicle must be a VehicleSpec (resolve a name or file with testbed.car.spec.load_vehicle), "
+                f"got {vehicle!r}"
+            )
         self.settings = settings
-        self.vehicle = load_vehicle(vehicle)
+        self.vehicle = vehicle
         self.preset = self.name
         self.control_period = 1.0 / settings.control_rate_hz
         self._state = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

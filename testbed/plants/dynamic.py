@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from testbed.car import vehicle
-from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.spec import VehicleSpec
 from testbed.car.speed_map import SpeedMap
 from testbed.car.vehicle import NIGEL
 from testbed.errors import ConfigError
@@ -161,8 +161,8 @@ class DynamicBicyclePlant(Plant):
     name = "dynamic-bicycle"
     settings_type = DynamicBicycleSettings
 
-    def __init__(self, settings: DynamicBicycleSettings | None = None, vehicle: VehicleSpec | None = None):
-        car = load_vehicle(vehicle)
+    def __init__(self, settings: DynamicBicycleSettings | None = None, vehicle: VehicleSpec = NIGEL):
+        car = vehicle
         settings = settings or DynamicBicycleSettings(**self.vehicle_settings(car))
         super().__init__(settings, car)
         self.speed_map = settings.speed_map()

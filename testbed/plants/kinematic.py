@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from testbed.car import vehicle
-from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.spec import VehicleSpec
 from testbed.car.speed_map import SpeedMap
 from testbed.car.vehicle import NIGEL
 from testbed.errors import ConfigError
@@ -79,8 +79,8 @@ class KinematicBicyclePlant(Plant):
     name = "kinematic-bicycle"
     settings_type = BicycleSettings
 
-    def __init__(self, settings: BicycleSettings | None = None, vehicle: VehicleSpec | None = None):
-        car = load_vehicle(vehicle)
+    def __init__(self, settings: BicycleSettings | None = None, vehicle: VehicleSpec = NIGEL):
+        car = vehicle
         settings = settings or BicycleSettings(**self.vehicle_settings(car))
         super().__init__(settings, car)
         self.speed_map = settings.speed_map()

@@ -16,9 +16,10 @@ import mujoco
 from testbed.angles import unwrap_next
 from testbed.car.rig import CarReadout, CarRig
 from testbed.car.slip_tires import SlipTires
-from testbed.car.spec import VehicleSpec, load_vehicle
+from testbed.car.spec import VehicleSpec
 from testbed.car.tire import TireParameters
 from testbed.car.variant import NigelVariant, load_model, model_hash, vehicle_defaults
+from testbed.car.vehicle import NIGEL
 from testbed.errors import PhysicsDivergenceError
 from testbed.plants.base import Plant, State, validate_reset
 
@@ -67,8 +68,8 @@ class MujocoPlant(Plant):
     name = "nigel"
     settings_type = NigelVariant
 
-    def __init__(self, variant: NigelVariant | None = None, vehicle: VehicleSpec | None = None):
-        car = load_vehicle(vehicle)
+    def __init__(self, variant: NigelVariant | None = None, vehicle: VehicleSpec = NIGEL):
+        car = vehicle
         variant = variant or NigelVariant(**vehicle_defaults(car))
         super().__init__(variant, car)
         _route_mujoco_warnings()

@@ -13,6 +13,7 @@ from typing import Any
 from testbed.car import vehicle
 from testbed.car.spec import VehicleSpec, load_vehicle
 from testbed.car.variant import NigelVariant
+from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping
 from testbed.errors import ConfigError
 from testbed.plants.base import Plant
@@ -70,8 +71,8 @@ PLANT_TYPES: Mapping[str, type[Plant]] = {
 """The plant types by name (each preset of ``PRESETS`` builds one of these)."""
 
 
-def parse_settings(plant: str, pairs: Mapping[str, Any], vehicle: VehicleSpec | None = None) -> Any:
-    """Settings of registered plant ``plant`` (a ``PRESETS`` name) for ``vehicle`` (Nigel if None): the
+def parse_settings(plant: str, pairs: Mapping[str, Any], vehicle: VehicleSpec = NIGEL) -> Any:
+    """Settings of registered plant ``plant`` (a ``PRESETS`` name) for ``vehicle`` (a resolved spec): the
     vehicle's figures, then the preset, then ``pairs``; string values are converted to the field's type.
 
     Raises:
@@ -80,7 +81,7 @@ def parse_settings(plant: str, pairs: Mapping[str, Any], vehicle: VehicleSpec | 
     if plant not in PRESETS:
         raise ConfigError(f"unknown plant {plant!r}; valid plants: {', '.join(PRESETS)}")
     kind, preset, _ = PRESETS[plant]
-    base = PLANT_TYPES[kind].vehicle_settings(load_vehicle(vehicle))
+    base = PLANT_TYPES[kind].vehicle_settings(vehicle)
     return from_mapping(PLANT_TYPES[kind].settings_type, {**base, **preset, **pairs}, f"plant {plant}")
 
 
@@ -88,7 +89,8 @@ def make_plant(
     name: str = "nigel", settings: Mapping[str, Any] | None = None, vehicle: str | VehicleSpec | None = None
 ) -> Plant:
     """Build the registered plant ``name`` for ``vehicle`` (a built-in name, a spec file or a spec; Nigel if
-    None) with ``settings`` (field: value; strings are converted).
+    None: the API's boundary, where a vehicle is resolved once; every plant below takes the resolved
+    ``VehicleSpec``) with ``settings`` (field: value; strings are converted).
 
     Raises:
         ConfigError: unknown plant or vehicle, or invalid settings.

@@ -1,27 +1,20 @@
-"""What the studies share: the tracked references, the Koopman fits they reuse, and the keys of tracking runs.
-
-A tracking run's result is reused only when its key still matches: the SHA-256 of the controller (its type,
-full settings and model matrices), the plant (name and settings) and the reference's samples.
-"""
+"""What the studies share: the plant they drive, the tracked references, the Koopman fits they reuse, and where
+their tracking runs go (each run is a ``testbed.tracking.job.TrackingJob``)."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from testbed.control.plan import Controller
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
-from testbed.files import digest
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.registry import make_dictionary
-from testbed.plants.registry import parse_settings
-from testbed.realism.profile import RealismProfile
 
+PLANT = "nigel"
+"""The plant Table 2's tracking runs drive."""
 TRACKED = ("skidpad", "slalom", "eight")
 """The maneuvers whose held-out runs are tracked (Table 2's)."""
 
@@ -61,37 +54,7 @@ def held_out_references(test: Dataset, per_maneuver: int) -> list[Trajectory]:
     return chosen
 
 
-def controller_key(controller: Controller, model: KoopmanEDMDc | None) -> str:
-    """SHA-256 of a controller's type and full settings (``describe()``) and its model's matrices (if any)."""
-    matrices = () if model is None else (model.A_, model.B_, model.C_)
-    return digest([type(controller).__name__, controller.describe()], *matrices)
-
-
-def run_key(
-    controller: str,
-    reference: Trajectory,
-    plant: str,
-    *,
-    realism: RealismProfile | None = None,
-    seed: int = 0,
-    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-    plant_settings: dict[str, Any] | None = None,
-) -> str:
-    """SHA-256 of a ``controller_key``, the plant's name and settings (``plant_settings`` over its preset), the
-    reference's samples and, where they differ from the plain loop, the realism profile and seed and the start
-    offset."""
-    settings = dataclasses.asdict(parse_settings(plant, dict(plant_settings or {})))
-    how: list[Any] = [controller, plant, settings]
-    if realism is not None and not realism.is_ideal:
-        how += [realism.to_dict(), int(seed)]
-    if any(start_offset):
-        how.append([float(v) for v in start_offset])
-    return digest(how, reference.t, reference.states, reference.inputs)
-
-
-def tracking_key(
-    controller: Controller, model: KoopmanEDMDc | None, reference: Trajectory, plant: str, **how: Any
-) -> str:
-    """``run_key(controller_key(controller, model), reference, plant, **how)``: a stored result with another key is
-    stale (``how``: ``realism``, ``seed``, ``start_offset``)."""
-    return run_key(controller_key(controller, model), reference, plant, **how)
+def tracking_path(folder: Path, method: str, reference: Trajectory, seed: int) -> Path:
+    """Where a study's tracking run of ``method`` on ``reference`` under ``seed`` goes: its ``.parquet`` (the
+    ``.json`` and ``.rrd`` beside it)."""
+    return folder / method / f"{reference.run_id}.seed{seed}.parquet"

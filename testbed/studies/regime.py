@@ -29,7 +29,7 @@ there.
 Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tune/`` (the tuning
 runs), ``runs/mu<mu>/<controller>[@x<scale>]/`` (each tracking run's Parquet, metrics JSON and recording; the
 folder names the weights' factor), ``regime.json``, ``regime.md`` and ``regime_<controller>.png``. Everything is
-reused when its inputs did not change (``testbed.studies.tracking``).
+reused when its inputs did not change (``testbed.tracking``).
 """
 
 from __future__ import annotations
@@ -54,10 +54,12 @@ from testbed.identify.dynamic import identify_dynamic_bicycle
 from testbed.identify.kinematic import identify_bicycle
 from testbed.outputs.regime_map import regime_heatmap
 from testbed.realism.profile import RealismProfile, load_profile
-from testbed.studies.common import fit_or_reuse
+from testbed.store import file_sha256
+from testbed.studies.common import fit_or_reuse, tracking_path
 from testbed.studies.regime_report import CONTROLLERS, summarize
 from testbed.studies.table2 import bootstrap_ci
-from testbed.studies.tracking import Job, job_key, job_path, method_key, run_jobs
+from testbed.tracking.job import TrackingJob
+from testbed.tracking.run import run_jobs
 
 PLANT = "nigel-fast"
 """The plant of the map."""
@@ -267,7 +269,7 @@ def _jobs(
     folder: Path,
     *,
     record: bool,
-) -> list[Job]:
+) -> list[TrackingJob]:
     """The tracking jobs of one method, its input-rate weights scaled by ``scale``, on ``references`` (recorded
     with ``record``)."""
     path, model = fitted["koopman"].get(method, (None, None))
@@ -277,35 +279,29 @@ def _jobs(
         settings = dataclasses.replace(settings, frame=KOOPMAN[method][1], p=tuple(scale * w for w in settings.p))
     else:
         settings = dataclasses.replace(settings, r=tuple(scale * w for w in settings.r))
-    fingerprint = method_key(controller, model, fitted["bicycle"], settings, fitted["car"])
     plant_settings = {"mu": mu}
     name = method if scale == 1 else f"{method}@x{scale:g}"
-    jobs = []
-    for reference in references:
-        for seed in range(config.seeds):
-            key = job_key(
-                fingerprint, reference, realism, seed, (0.0, 0.0, 0.0), plant=PLANT, plant_settings=plant_settings
-            )
-            jobs.append(
-                Job(
-                    method=name,
-                    controller=controller,
-                    model_path=str(path) if model is not None else None,
-                    bicycle=fitted["bicycle"],
-                    settings=settings,
-                    reference=reference,
-                    seed=seed,
-                    realism=realism,
-                    start_offset=(0.0, 0.0, 0.0),
-                    path=str(job_path(folder, name, reference, seed)),
-                    record=record,
-                    key=key,
-                    plant=PLANT,
-                    plant_settings=plant_settings,
-                    car=fitted["car"],
-                )
-            )
-    return jobs
+    sha256 = file_sha256(Path(path)) if model is not None else None
+    return [
+        TrackingJob(
+            controller=controller,
+            reference=reference,
+            settings=settings,
+            model_path=str(path) if model is not None else None,
+            model_sha256=sha256,
+            bicycle=fitted["bicycle"],
+            car=fitted["car"],
+            plant=PLANT,
+            plant_settings=plant_settings,
+            realism=realism,
+            seed=seed,
+            path=str(tracking_path(folder, name, reference, seed)),
+            record=record,
+            label={"method": name, "seed": seed},
+        )
+        for reference in references
+        for seed in range(config.seeds)
+    ]
 
 
 def _tuning(

@@ -12,7 +12,7 @@ Stages, each reused when its output is already there (so an interrupted reproduc
 3. tracking: ``references_per_maneuver`` held-out skidpad, slalom and eight runs (their true paths), each
    followed by every method under every seed, on the MuJoCo plant under the profile, in worker processes,
    ``OUT/tracking/<method>/<run>.seed<k>.parquet`` with a ``.json`` of metrics (and, for the first seed, an
-   ``.rrd`` recording; ``testbed.studies.tracking``);
+   ``.rrd`` recording; ``testbed.tracking``);
 4. the tables (``testbed.studies.table2``: means over references x seeds with 95 % bootstrap intervals, failed
    runs counted, never averaged) as ``OUT/table2.json``, ``table2.md``, ``table2.csv``, and the
    Figure-2-style ``OUT/figure2.png`` (first reference, first seed: true path, measured path faint).
@@ -40,9 +40,11 @@ from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.figures import tracking_figure
 from testbed.realism.profile import RealismProfile
-from testbed.studies.common import fit_or_reuse, held_out_references
+from testbed.store import file_sha256
+from testbed.studies.common import PLANT, fit_or_reuse, held_out_references, tracking_path
 from testbed.studies.table2 import GROUPS, METHOD, METHODS, Method, table2_csv, table2_markdown, table_rows
-from testbed.studies.tracking import Job, job_key, job_path, method_key, run_jobs
+from testbed.tracking.job import TrackingJob
+from testbed.tracking.run import run_jobs
 
 MODEL_FILES = {"lie-bilinear": "koopman", "lie-linear": "koopman-linear"}
 """File stems of the two models of Table 2 proper (the others are named by their model)."""
@@ -124,6 +126,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     result = run_campaign(spec, out / "campaign", workers=settings.workers)
     if result.failed:
         raise RuntimeError(f"campaign {campaign_name}: {result.failed} runs failed; see {out / 'campaign'}")
+    say(f"      {result.runs} runs: {result.reused} reused, {result.runs - result.reused} run")
     train, test = load_dataset(out / "campaign").split(test_fraction=0.2, seed=settings.seed, by=settings.split)
 
     specs = {m.model: m for m in methods if m.model is not None}
@@ -151,7 +154,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     metrics = run_jobs(jobs, workers=settings.workers, say=say)
     results: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for job, m in zip(jobs, metrics, strict=True):
-        results.setdefault((job.reference.meta["maneuver"], job.method), []).append(m)
+        results.setdefault((job.reference.meta["maneuver"], m["method"]), []).append(m)
 
     say(f"[4/4] tables and Figure 2 -> {out}")
     rows = table_rows(results, methods=methods, realism=settings.realism.name, seeds=seeds, split=settings.split)
@@ -179,43 +182,44 @@ def _jobs(
     seeds: Sequence[int],
     settings: ReproduceSettings,
     out: Path,
-) -> list[Job]:
-    """Every (method, reference, seed) job, its key computed once per method's controller."""
+) -> list[TrackingJob]:
+    """Every (method, reference, seed) job."""
     configs = settings.controllers()
     jobs = []
     for method in methods:
-        model = models.get(method.model) if method.model else None
-        config = None
-        if method.controller != "replay":
-            config = configs[method.controller]
-            if method.frame != "world":
-                config = dataclasses.replace(config, frame=method.frame)
-        fingerprint = method_key(method.controller, model, bicycle, config)
-        model_path = out / "models" / f"{MODEL_FILES.get(method.model, method.model)}.npz" if model else None
+        config = configs.get(method.controller)
+        if config is not None and method.frame != "world":
+            config = dataclasses.replace(config, frame=method.frame)
+        model_path = out / "models" / f"{MODEL_FILES.get(method.model, method.model)}.npz" if method.model else None
+        sha256 = file_sha256(model_path) if model_path else None
         for reference in references:
             for seed in seeds:
-                path = job_path(out / "tracking", method.key, reference, seed)
                 jobs.append(
-                    Job(
-                        method=method.key,
+                    TrackingJob(
                         controller=method.controller,
-                        model_path=str(model_path) if model_path else None,
-                        bicycle=bicycle,
-                        settings=config,
                         reference=reference,
-                        seed=seed,
+                        settings=config,
+                        model_path=str(model_path) if model_path else None,
+                        model_sha256=sha256,
+                        bicycle=bicycle,
+                        plant=PLANT,
                         realism=settings.realism,
+                        seed=seed,
                         start_offset=settings.start_offset,
-                        path=str(path),
+                        path=str(tracking_path(out / "tracking", method.key, reference, seed)),
                         record=settings.rrd and seed == seeds[0],
-                        key=job_key(fingerprint, reference, settings.realism, seed, settings.start_offset),
+                        label={"method": method.key, "seed": seed},
                     )
                 )
     return jobs
 
 
 def _figure(
-    jobs: Sequence[Job], metrics: Sequence[dict], methods: Sequence[Method], settings: ReproduceSettings, out: Path
+    jobs: Sequence[TrackingJob],
+    metrics: Sequence[dict],
+    methods: Sequence[Method],
+    settings: ReproduceSettings,
+    out: Path,
 ) -> Path | None:
     """Figure 2: per maneuver, its first reference under the first seed, Table 2's methods (the replay too
     under a profile that is not ``ideal``, where it is not the reference itself)."""
@@ -225,8 +229,8 @@ def _figure(
     for job, m in zip(jobs, metrics, strict=True):
         maneuver = job.reference.meta["maneuver"]
         first.setdefault(maneuver, job.reference.run_id)
-        if job.method in shown and job.seed == 0 and job.reference.run_id == first[maneuver] and m.get("steps"):
-            examples.setdefault(maneuver, {})[job.method] = pd.read_parquet(job.path)
+        if m["method"] in shown and job.seed == 0 and job.reference.run_id == first[maneuver] and m.get("steps"):
+            examples.setdefault(maneuver, {})[m["method"]] = pd.read_parquet(job.path)
     if not examples:
         return None
     labels = {m.key: m.label for m in methods}

@@ -24,7 +24,7 @@ import numpy as np
 from testbed.car.spec import VehicleSpec
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
-from testbed.errors import ConfigError, InputError, PhysicsDivergenceError, first_line
+from testbed.errors import SIMULATION_FAILURES, ConfigError, first_line
 from testbed.files import json_ready, write_text_atomic
 from testbed.outputs.figures import fidelity_figure
 from testbed.outputs.rerun.overlay import Compared, record_overlay
@@ -132,7 +132,7 @@ def log_fidelity(
         for plant in plants:
             try:
                 states = replay_log(plant, run, vehicle)
-            except (PhysicsDivergenceError, InputError) as error:
+            except SIMULATION_FAILURES as error:
                 scores[plant] = {"failed": first_line(error)}
                 continue
             paths[run.run_id][plant] = states

@@ -37,13 +37,12 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from testbed._version import __version__
 from testbed.errors import ConfigError
-from testbed.files import digest, write_unless_current
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rerun.columns import time_column
 from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, verify_rrd
 from testbed.outputs.rerun.views import description_view, log_description, series_view, up_to_cursor
+from testbed.store import result_key, write_unless_current
 
 DISTANCE_FLOOR_MM = 1.0
 """The least y span of a distance plot, mm: smaller distances are drawn on a 1 mm axis, as the near-zero they are
@@ -138,7 +137,7 @@ def record_overlay(
 
     Args:
         path: the ``.rrd`` file to write (replaced if it exists; kept as it is if it was written from the same
-            inputs by this version, which its folder's ``testbed.files.FINGERPRINTS`` file says).
+            inputs by this version, which its folder's ``testbed.store.FINGERPRINTS`` file says).
         t: the reference's times, shape ``(n,)``, s, from 0.
         reference_xy: the reference's positions, shape ``(n, >= 2)``, x and y first, m, world frame.
         paths: name (``name`` or ``panel/name``) -> the path and the reference at its times.
@@ -197,7 +196,7 @@ def record_overlay(
 
 def _fingerprint(reference: Compared, paths: Mapping[str, Compared], *labels: str) -> str:
     arrays = [array for c in (reference, *paths.values()) for array in (c.t, c.xy, c.reference_xy)]
-    return digest([__version__, *labels, list(paths)], *arrays)
+    return result_key("figure", [*labels, list(paths)], *arrays)
 
 
 def read_distances(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:

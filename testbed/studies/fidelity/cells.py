@@ -35,7 +35,7 @@ class Cell:
         max_pos_error_m: the largest distance from the reference, m.
         steps: control steps run. fallbacks: steps whose solve failed and fell back to the previous plan.
         solve_ms_median: the controller's median time per step, ms (not part of the results' identity).
-        fingerprint: what the cell was computed from (see ``cell_fingerprint``).
+        fingerprint: the key of its tracking run (``testbed.tracking.job.TrackingJob.key``).
     """
 
     controller: str
@@ -67,6 +67,26 @@ class Cell:
     def from_dict(cls, values: Mapping[str, Any]) -> Cell:
         floats = ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "solve_ms_median")
         return cls(**{k: (math.nan if k in floats and v is None else v) for k, v in values.items()})
+
+    @classmethod
+    def from_metrics(cls, metrics: Mapping[str, Any]) -> Cell:
+        """The cell of a tracking run's metrics (``testbed.tracking.run.run_job``; its ``method`` label is the
+        matrix's controller)."""
+        ran = bool(metrics["steps"])
+        return cls.from_dict(
+            {
+                "controller": metrics["method"],
+                "plant": metrics["plant"],
+                "reference": metrics["reference"],
+                "maneuver": metrics["maneuver"],
+                "status": "failed" if metrics["failed"] else "ok",
+                "error": metrics["failure"],
+                **{k: metrics[k] for k in ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "steps")},
+                "fallbacks": metrics["failures"],
+                "solve_ms_median": metrics["solve_ms"]["median"] if ran else None,
+                "fingerprint": metrics["key"],
+            }
+        )
 
 
 def matrix_rows(cells: Sequence[Cell], *, fit_plants: Mapping[str, str], plants: Sequence[str]) -> list[dict[str, Any]]:

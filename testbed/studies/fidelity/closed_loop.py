@@ -6,10 +6,10 @@ model). The kinematic-bicycle NMPC is identified once, on the reference plant's 
 ``bicycle@nigel``. Every controller tracks the same held-out runs of the reference plant (skidpad, slalom
 and eight runs, chosen as ``reproduce`` chooses Table 2's) on every plant of the set.
 
-One tracking run is a *cell*, ``OUT/closed_loop/cells/<controller>/<plant>/<reference>.json`` (its metrics
-and a fingerprint of the controller, plant and reference it was computed from) beside its ``.parquet``; a
-cell whose fingerprint still matches is reused, so an interrupted study resumes. A tracking run whose
-plant diverges is a failed cell (status and error recorded), not a failure of the study.
+One tracking run is a *cell*: a ``testbed.tracking.job.TrackingJob`` whose files are
+``OUT/closed_loop/cells/<controller>/<plant>/<reference>.parquet`` and ``.json`` (its metrics and key); a cell
+whose key still matches is reused from the store, so an interrupted study resumes. A tracking run whose plant
+diverges is a failed cell (status and error recorded), not a failure of the study.
 
 The matrix: rows are controllers, columns the driven plants, entries the mean over the references of the
 position MSE (x-MSE + y-MSE, m²) and of the wrapped-heading MSE (rad²), per maneuver and over all of them.
@@ -18,11 +18,8 @@ On the diagonal a model drives the plant it was identified on; the off-diagonal 
 
 from __future__ import annotations
 
-import collections
 import concurrent.futures
 import dataclasses
-import json
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -31,20 +28,19 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from testbed.control.registry import controller_settings, make_controller, track
+from testbed.control.registry import controller_settings
 from testbed.data.dataset import Dataset, load_dataset
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import load_spec
-from testbed.errors import InputError, PhysicsDivergenceError, SolverError, first_line
-from testbed.files import write_text_atomic
 from testbed.identify.kinematic import identify_bicycle
-from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import parse_settings
 from testbed.realism.profile import RealismProfile
-from testbed.studies.common import controller_key, fit_or_reuse, held_out_references, run_key
+from testbed.studies.common import fit_or_reuse, held_out_references
 from testbed.studies.fidelity.cells import Cell, matrix_rows
+from testbed.tracking.job import TrackingJob
+from testbed.tracking.run import run_jobs
 
 CLOSED_LOOP_PLANTS = ("nigel", "nigel-contact", "nigel-mu0.2", "kinematic-bicycle")
 """The full study's plants: the car (slip tires), the same car on MuJoCo's contact friction (the default before
@@ -68,8 +64,6 @@ class TrackingController:
         bicycle: the NMPC's identified bicycle (tau -> v map, speed lag).
         settings: the controller's settings (``LMPCSettings`` or ``NMPCSettings``).
         realism: the profile its tracking runs are driven under (seeded by the study's seed).
-        fingerprint: ``testbed.studies.common.controller_key``: the controller's type and full settings (the
-            NMPC's include the identified bicycle) and the model's matrices.
     """
 
     name: str
@@ -78,84 +72,24 @@ class TrackingController:
     model_path: str | None
     bicycle: BicycleSettings
     settings: Any
-    fingerprint: str
     realism: RealismProfile = dataclasses.field(default_factory=RealismProfile)
 
 
-CELL_FORMAT = 2
-"""Version of what a cell's ``.json`` means (2: a run that lost the car or mostly fell back is ``failed``); part of
-its fingerprint, so cells stored under another version are tracked again."""
-
-
-def cell_fingerprint(controller: TrackingController, plant: str, reference: Trajectory) -> str:
-    """``testbed.studies.common.run_key`` of the controller's key, the plant, the reference and the controller's
-    realism (as ``reproduce`` keys Table 2's tracking runs)."""
-    return run_key(
-        f"{controller.fingerprint}/{CELL_FORMAT}", reference, plant, realism=controller.realism, seed=STUDY_SEED
+def cell_job(controller: TrackingController, plant: str, reference: Trajectory, folder: Path) -> TrackingJob:
+    """The tracking run of one cell: ``controller`` follows ``reference`` on ``plant``, its files under
+    ``folder/<controller>/<plant>/<reference>``."""
+    return TrackingJob(
+        controller=controller.kind,
+        reference=reference,
+        settings=controller.settings,
+        model_path=controller.model_path,
+        bicycle=controller.bicycle,
+        plant=plant,
+        realism=controller.realism,
+        seed=STUDY_SEED,
+        path=str(folder / controller.name / plant / f"{reference.run_id}.parquet"),
+        label={"method": controller.name, "fit_plant": controller.fit_plant},
     )
-
-
-def track_cell(controller: TrackingController, plant: str, reference: Trajectory, folder: str) -> dict[str, Any]:
-    """Worker: track ``reference`` with ``controller`` on ``plant``; writes the cell's ``.parquet`` and ``.json``
-    (last, so that a ``.json`` means a finished cell) under ``folder``; returns ``Cell.to_dict()``."""
-    start = time.perf_counter()
-    base = Path(folder) / controller.name / plant
-    model = KoopmanEDMDc.load(controller.model_path) if controller.model_path else None
-    common = {
-        "controller": controller.name,
-        "plant": plant,
-        "reference": reference.run_id,
-        "maneuver": reference.meta.get("maneuver", "unknown"),
-        "fingerprint": cell_fingerprint(controller, plant, reference),
-    }
-    try:
-        closed = track(
-            controller.kind,
-            model,
-            controller.bicycle,
-            reference,
-            settings=controller.settings,
-            plant_name=plant,
-            realism=controller.realism,
-            seed=STUDY_SEED,
-        )
-    except (PhysicsDivergenceError, InputError, SolverError) as error:
-        nan = dict.fromkeys(("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "solve_ms_median"), math.nan)
-        reason = f"{type(error).__name__}: {first_line(error)}"
-        cell = Cell(**common, status="failed", error=reason, **nan, steps=0, fallbacks=0)
-    else:
-        closed.to_parquet(base / f"{reference.run_id}.parquet")
-        metrics, errors = closed.metrics(), closed.errors()
-        cell = Cell(
-            **common,
-            **{k: metrics[k] for k in ("x_mse", "y_mse", "theta_mse", "v_mse", "steps")},
-            status="failed" if metrics["failed"] else "ok",
-            error=metrics["failure"],
-            max_pos_error_m=float(np.hypot(errors[:, 0], errors[:, 1]).max()),
-            fallbacks=metrics["failures"],
-            solve_ms_median=metrics["solve_ms"]["median"],
-        )
-    settings = make_controller(controller.kind, model, controller.bicycle, controller.settings).describe()
-    values = {**cell.to_dict(), "controller_settings": settings, "wall_s": time.perf_counter() - start}
-    write_text_atomic(base / f"{reference.run_id}.json", json.dumps(values, indent=1))
-    return cell.to_dict()
-
-
-def _finished(path: Path, fingerprint: str) -> Cell | None:
-    """The cell stored at ``path`` (``.json``) if it was computed from ``fingerprint`` and is complete."""
-    if not path.exists():
-        return None
-    try:
-        values = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None
-    if values.get("fingerprint") != fingerprint:
-        return None
-    if values.get("status") == "ok" and not path.with_suffix(".parquet").exists():
-        return None
-    values.pop("wall_s", None)
-    values.pop("controller_settings", None)
-    return Cell.from_dict(values)
 
 
 Progress = Callable[[str], None]
@@ -316,7 +250,7 @@ def _koopman(
     plant: str, out: Path, train: Dataset, seed: int, settings: Any, realism: RealismProfile
 ) -> TrackingController:
     path = out / plant / "koopman.npz"
-    model = fit_or_reuse(path, LIFTING, "bilinear", train, seed)
+    fit_or_reuse(path, LIFTING, "bilinear", train, seed)
     return TrackingController(
         name=f"koopman@{plant}",
         kind="koopman",
@@ -324,7 +258,6 @@ def _koopman(
         model_path=str(path),
         bicycle=BicycleSettings(),
         settings=settings,
-        fingerprint=controller_key(make_controller("koopman", model, None, settings), model),
         realism=realism,
     )
 
@@ -337,7 +270,6 @@ def _bicycle(plant: str, bicycle: BicycleSettings, settings: Any, realism: Reali
         model_path=None,
         bicycle=bicycle,
         settings=settings,
-        fingerprint=controller_key(make_controller("bicycle", None, bicycle, settings), None),
         realism=realism,
     )
 
@@ -357,44 +289,16 @@ def _track_all(
     executor: concurrent.futures.Executor | None,
     say: Progress,
 ) -> list[Cell]:
-    """Every cell, in matrix order: reused from ``folder`` where finished, else tracked (longest first); says
-    each (controller, plant) pair's mean when its last reference finishes."""
-    everything = [(c, p, r) for c in controllers for p in plants for r in references]
-    cells: dict[tuple[str, str, str], Cell] = {}
-    todo = []
-    for c, p, r in everything:
-        found = _finished(folder / c.name / p / f"{r.run_id}.json", cell_fingerprint(c, p, r))
-        if found is None:
-            todo.append((c, p, r))
-        else:
-            cells[(c.name, p, r.run_id)] = found
-    say(
-        f"      tracking: {len(controllers)} controllers x {len(plants)} plants x {len(references)} references "
-        f"({len(cells)} cells reused, {len(todo)} to run)"
-    )
-    todo.sort(key=lambda task: -len(task[2].t) * (2.0 if task[0].kind == "bicycle" else 1.0))
-    left = collections.Counter((c.name, p) for c, p, _ in todo)
-    if executor is None:
-        results: Any = (track_cell(c, p, r, str(folder)) for c, p, r in todo)
-    else:
-        futures = [executor.submit(track_cell, c, p, r, str(folder)) for c, p, r in todo]
-        results = (future.result() for future in concurrent.futures.as_completed(futures))
-    start, pairs, tenths = time.perf_counter(), len(controllers) * len(plants), 0
-    for done, values in enumerate(results, 1):
-        cell = Cell.from_dict(values)
-        cells[(cell.controller, cell.plant, cell.reference)] = cell
-        if 10 * done // len(todo) > tenths and done < len(todo):
-            tenths = 10 * done // len(todo)
-            say(f"        {done}/{len(todo)} tracking runs, {time.perf_counter() - start:.0f} s")
-        pair = (cell.controller, cell.plant)
-        left[pair] -= 1
-        if not left[pair]:
-            group = [x for x in cells.values() if (x.controller, x.plant) == pair]
+    """Every cell, in matrix order: reused from ``folder`` where finished, else tracked (``run_jobs``); then each
+    (controller, plant) pair's mean."""
+    jobs = [cell_job(c, p, r, folder) for c in controllers for p in plants for r in references]
+    say(f"      tracking: {len(controllers)} controllers x {len(plants)} plants x {len(references)} references")
+    cells = [Cell.from_metrics(m) for m in run_jobs(jobs, executor=executor, say=say, what="cells")]
+    for c in controllers:
+        for p in plants:
+            group = [x for x in cells if (x.controller, x.plant) == (c.name, p)]
             ok = [x for x in group if x.status == "ok"]
             means = f"{np.mean([x.pos_mse for x in ok]):.2e} m², {np.mean([x.theta_mse for x in ok]):.2e} rad²"
-            say(
-                f"        {cell.controller} on {cell.plant}: {means if ok else 'all failed'}"
-                f"{f', {len(group) - len(ok)} failed' if ok and len(ok) < len(group) else ''} "
-                f"[{pairs - sum(1 for n in left.values() if n)}/{pairs}, {time.perf_counter() - start:.0f} s]"
-            )
-    return [cells[(c.name, p, r.run_id)] for c, p, r in everything]
+            failed = f", {len(group) - len(ok)} failed" if ok and len(ok) < len(group) else ""
+            say(f"        {c.name} on {p}: {means if ok else 'all failed'}{failed}")
+    return cells

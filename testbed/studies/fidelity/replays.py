@@ -23,13 +23,12 @@ import numpy as np
 from testbed._version import __version__
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
-from testbed.driving.campaign import file_sha256
 from testbed.errors import DataError
-from testbed.files import digest
 from testbed.plants.base import Plant
 from testbed.plants.mujoco import MujocoPlant
 from testbed.plants.registry import make_plant
 from testbed.plants.rollout import OpenLoopPath, OpenLoopRun, rollout_open_loop, step_open_loop
+from testbed.store import Tally, digest, file_sha256, result_key
 
 REPLAY_FORMAT = 1
 """Version of what a stored replay means; part of its key, so replays stored under another version are redone."""
@@ -58,8 +57,7 @@ def run_digest(run: Trajectory, source: str) -> str:
 
 def replay_key(source_sha256: str, plant: Plant) -> str:
     """The key of ``plant``'s replay of the run file whose SHA-256 is ``source_sha256`` (see the module docstring)."""
-    how = [REPLAY_FORMAT, source_sha256, plant.preset, plant.describe(), __version__]
-    return digest(how)
+    return result_key("replay", [REPLAY_FORMAT, source_sha256, plant.preset, plant.describe()])
 
 
 def replay_trajectory(run: Trajectory, path: OpenLoopPath, plant: Plant, key: str) -> Trajectory:
@@ -76,15 +74,21 @@ def replay_trajectory(run: Trajectory, path: OpenLoopPath, plant: Plant, key: st
     return Trajectory(t=path.t, states=path.states, inputs=path.applied, meta=meta, vy=path.vy)
 
 
-def stored_replay(path: Path, key: str) -> Trajectory | None:
-    """The replay stored at ``path`` if it was made with ``key`` (None if missing, unreadable or stale)."""
+def stored_replay(path: Path, key: str, tally: Tally | None = None) -> Trajectory | None:
+    """The replay stored at ``path`` if it was made with ``key`` (None if missing, unreadable or stale; counted
+    in ``tally``). A replay's record is its own metadata (``replay_key``): the file is the result."""
+    tally = tally if tally is not None else Tally()
     if not path.exists():
+        tally.count("new")
         return None
     try:
         stored = Trajectory.from_parquet(path)
     except DataError:
+        tally.count("incomplete")
         return None
-    return stored if stored.meta.get("replay_key") == key else None
+    same = stored.meta.get("replay_key") == key
+    tally.count("reused" if same else "stale")
+    return stored if same else None
 
 
 def _step_replays(plant_name: str, runs: Sequence[Trajectory]) -> list[OpenLoopPath]:
@@ -123,13 +127,16 @@ def replay_all(
     keys = {(name, run.run_id): replay_key(digests[run.run_id], plant) for name, plant in built.items() for run in runs}
     found: dict[tuple[str, str], Trajectory] = {}
     todo: list[tuple[str, Trajectory]] = []
+    tally = Tally()
     for (name, run_id), key in keys.items():
-        stored = None if cache is None else stored_replay(cache / name / f"{run_id}.parquet", key)
+        stored = None if cache is None else stored_replay(cache / name / f"{run_id}.parquet", key, tally)
         if stored is None:
             todo.append((name, runs[run_id]))
         else:
             found[(name, run_id)] = stored
     made: dict[tuple[str, str], OpenLoopPath] = {}
+    if progress and cache is not None:
+        progress(f"      {len(keys)} replays: {tally.line()}")
 
     def keep(name: str, run: Trajectory, path: OpenLoopPath) -> None:
         """Store a fresh replay (as it finishes, so that an interrupted study keeps it)."""

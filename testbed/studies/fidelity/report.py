@@ -14,13 +14,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from testbed._version import __version__
 from testbed.control.closed_loop import LOST_M
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
-from testbed.files import digest, json_ready, write_text_atomic, write_unless_current
+from testbed.files import json_ready, write_text_atomic
 from testbed.outputs.figures import closed_loop_figure, fidelity_figure
 from testbed.outputs.rerun.overlay import Compared, record_overlay
+from testbed.store import result_key, write_unless_current
 from testbed.studies.fidelity.cells import ALL, cell_path, matrix_arrays
 from testbed.studies.fidelity.closed_loop import LIFTING, ClosedLoopStudy
 from testbed.studies.fidelity.open_loop import Divergence, open_loop_markdown
@@ -31,7 +31,7 @@ def write_report(
     out: Path, table: list[Divergence], paths: dict[str, dict[str, np.ndarray]], test: Dataset, study: ClosedLoopStudy
 ) -> dict[str, Any]:
     """``fidelity.json``, ``fidelity.md``, both figures, and the open- and closed-loop overlay recordings (the
-    figures and recordings redrawn only when what they show changed: ``testbed.files.write_unless_current``)."""
+    figures and recordings redrawn only when what they show changed: ``testbed.store.write_unless_current``)."""
     names, plants = [c.name for c in study.controllers], list(study.plants)
     sentences = summarize(table, study.rows, reference_plant=study.reference_plant, spread=study.speed_map_spread)
     document = {"open_loop": [d.to_dict() for d in table], "closed_loop": study.to_dict(), "summary": sentences}
@@ -61,7 +61,7 @@ def write_report(
     how = [[m, run.run_id, list(drawn[m])] for m, run in shown.items()]
     write_unless_current(
         figure,
-        digest([__version__, figure.name, how], *(states for d in drawn.values() for states in d.values())),
+        result_key("figure", [figure.name, how], *(states for d in drawn.values() for states in d.values())),
         lambda: fidelity_figure(shown, paths, figure),
     )
     metrics = {
@@ -76,8 +76,9 @@ def write_report(
     panels = [(label, maneuver) for label, by_maneuver in metrics.items() for maneuver in by_maneuver]
     write_unless_current(
         heatmap,
-        digest(
-            [__version__, heatmap.name, names, plants, outlined, title, panels],
+        result_key(
+            "figure",
+            [heatmap.name, names, plants, outlined, title, panels],
             *(values for by_maneuver in metrics.values() for values in by_maneuver.values()),
         ),
         lambda: closed_loop_figure(metrics, names, plants, heatmap, outlined=outlined, title=title),
