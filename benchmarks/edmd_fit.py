@@ -31,6 +31,7 @@ import numpy as np
 
 from testbed.data.trajectory import Trajectory
 from testbed.koopman.edmd import KoopmanEDMDc
+from testbed.koopman.settings import EDMDSettings
 
 SIZES = (10_000, 100_000, 1_000_000, 10_000_000)
 POOL_RUNS = 64
@@ -99,7 +100,9 @@ def runs(pool: list[tuple[np.ndarray, np.ndarray, np.ndarray]], n_samples: int) 
 
 
 def fit(pool: list, n_samples: int, chunk_size: int) -> KoopmanEDMDc:
-    return KoopmanEDMDc(BenchmarkDictionary(), ridge=1e-8, chunk_size=chunk_size).fit(runs(pool, n_samples))
+    return KoopmanEDMDc(BenchmarkDictionary(), EDMDSettings(ridge=1e-8, chunk_size=chunk_size)).fit(
+        runs(pool, n_samples)
+    )
 
 
 def measure(pool: list, n_samples: int, chunk_size: int, repeats: int) -> dict[str, float]:

@@ -56,6 +56,7 @@ from testbed.control.lmpc import SOLVED, KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import lift_state
 from testbed.outputs.rerun.recording import RunRecorder
 
@@ -75,7 +76,7 @@ def synthetic_model(inputs: str) -> KoopmanEDMDc:
     """``lie-tower`` (N = 17) fitted on six 10 s kinematic-bicycle runs."""
     plant = KinematicBicyclePlant()
     runs = [simulate(plant, make_maneuver(n, p), duration_s=10, run_id=f"r{i}") for i, (n, p) in enumerate(TRAINING)]
-    return KoopmanEDMDc(make_dictionary("lie-tower"), ridge=1e-8, inputs=inputs).fit(runs)
+    return KoopmanEDMDc(make_dictionary("lie-tower"), EDMDSettings(ridge=1e-8, inputs=inputs)).fit(runs)
 
 
 def closed_loop(controller: Any, target: np.ndarray, each: Callable | None = None) -> dict[str, np.ndarray]:

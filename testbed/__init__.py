@@ -1,10 +1,10 @@
 """testbed: a MuJoCo physics testbed for data-driven control of small Ackermann-steered cars.
 
 The whole flow in one namespace: a plant (``make_plant``), maneuvers driven on it (``simulate``,
-``run_campaign``), the logged runs (``load_dataset``), a Koopman model fitted on them (``KoopmanEDMDc``
-with a dictionary from ``make_dictionary``), and controllers tracking held-out runs on a plant
-(``KoopmanLMPC``, ``BicycleNMPC``, ``run_closed_loop``). Each name lives in its stage's subpackage
-(``testbed.car``, ``plants``, ``data``, ``driving``, ``koopman``, ``control``, ``outputs``, ``studies``).
+``run_campaign``), the logged runs (``load_dataset``), a Koopman model fitted on them (``fit_model``, or
+``KoopmanEDMDc`` with a dictionary from ``make_dictionary`` and ``EDMDSettings``), and controllers tracking
+held-out runs on a plant (``KoopmanLMPC``, ``BicycleNMPC``, ``run_closed_loop``). Each name lives in its stage's
+subpackage (``testbed.car``, ``plants``, ``data``, ``driving``, ``koopman``, ``control``, ``outputs``, ``studies``).
 """
 
 from __future__ import annotations
@@ -32,6 +32,8 @@ _HOMES = {
     "Dataset": "testbed.data.dataset",
     "KinematicBicyclePlant": "testbed.plants.kinematic",
     "KoopmanEDMDc": "testbed.koopman.edmd",
+    "EDMDSettings": "testbed.koopman.settings",
+    "fit_model": "testbed.koopman.fit",
     "KoopmanLMPC": "testbed.control.lmpc",
     "LMPCSettings": "testbed.control.lmpc_settings",
     "MANEUVERS": "testbed.driving.maneuvers",
@@ -93,6 +95,7 @@ __all__ = [
     "ConfigError",
     "DataError",
     "Dataset",
+    "EDMDSettings",
     "InputError",
     "KinematicBicyclePlant",
     "KoopmanEDMDc",
@@ -110,6 +113,7 @@ __all__ = [
     "VehicleSpec",
     "__version__",
     "calibrate_to_logs",
+    "fit_model",
     "identify_bicycle",
     "import_logs",
     "load_dataset",

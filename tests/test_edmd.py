@@ -21,6 +21,7 @@ from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.inputs import INPUT_NAMES, input_names, lift_inputs
 from testbed.koopman.lifting.base import STATE_NAMES
 from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import STATE_COLUMNS, lift_state, prediction_windows, snapshot_pairs
 
 DT = 1.0 / 30.0
@@ -123,7 +124,7 @@ def test_lift_one_is_lift_of_one_row() -> None:
     runs = linear_runs(a, b)
     states = lift_state(runs[0].states[:20])
     for dictionary in (make_dictionary("lie-tower"), Identity()):  # with and without a transform_one
-        model = KoopmanEDMDc(dictionary, ridge=1e-6).fit(runs)
+        model = KoopmanEDMDc(dictionary, EDMDSettings(ridge=1e-6)).fit(runs)
         one = np.array([model.lift_one(x) for x in states])
         np.testing.assert_allclose(one, model.lift(states), rtol=1e-13, atol=1e-13)
     with pytest.raises(InputError, match=r"lift_one: x must have shape \(5,\)"):
@@ -135,7 +136,7 @@ def test_lift_one_is_lift_of_one_row() -> None:
 @pytest.mark.parametrize("chunk_size", [None, 7, 10_000])
 def test_recovers_a_known_linear_system(chunk_size: int | None) -> None:
     a, b = stable_system()
-    model = KoopmanEDMDc(Identity(), ridge=0.0, chunk_size=chunk_size or 10**9).fit(linear_runs(a, b))
+    model = KoopmanEDMDc(Identity(), EDMDSettings(ridge=0.0, chunk_size=chunk_size or 10**9)).fit(linear_runs(a, b))
     np.testing.assert_allclose(model.A_, a, atol=1e-8)
     np.testing.assert_allclose(model.B_, b, atol=1e-8)
     np.testing.assert_array_equal(model.C_, np.eye(5))
@@ -147,7 +148,7 @@ def test_recovers_a_known_linear_system(chunk_size: int | None) -> None:
 
 def test_recovers_a_linear_system_inside_a_larger_dictionary() -> None:
     a, b = stable_system()
-    model = KoopmanEDMDc(Quadratic(), ridge=0.0).fit(linear_runs(a, b, n_runs=6))
+    model = KoopmanEDMDc(Quadratic(), EDMDSettings(ridge=0.0)).fit(linear_runs(a, b, n_runs=6))
     np.testing.assert_allclose(model.A_[:5, :5], a, atol=1e-8)
     np.testing.assert_allclose(model.A_[:5, 5:], 0.0, atol=1e-8)
     np.testing.assert_allclose(model.B_[:5], b, atol=1e-8)
@@ -164,7 +165,7 @@ def test_identity_dictionary_equals_dmdc_by_lstsq() -> None:
         rows.append(np.hstack([x[:-1], run.inputs[:-1]]))
         targets.append(x[1:])
     w = np.linalg.lstsq(np.vstack(rows), np.vstack(targets), rcond=None)[0].T
-    model = KoopmanEDMDc(Identity(), ridge=0.0, chunk_size=13).fit(runs)
+    model = KoopmanEDMDc(Identity(), EDMDSettings(ridge=0.0, chunk_size=13)).fit(runs)
     np.testing.assert_allclose(model.A_, w[:, :5], rtol=0, atol=1e-10)
     np.testing.assert_allclose(model.B_, w[:, 5:], rtol=0, atol=1e-10)
 
@@ -173,8 +174,8 @@ def test_identity_dictionary_equals_dmdc_by_lstsq() -> None:
 def test_chunked_fit_equals_one_shot_fit(ridge: float) -> None:
     a, b = stable_system(5)
     runs = linear_runs(a, b, n_runs=6, steps=50, noise=0.1, seed=6)
-    one_shot = KoopmanEDMDc(Quadratic(), ridge=ridge, chunk_size=10**9).fit(runs)
-    chunked = KoopmanEDMDc(Quadratic(), ridge=ridge, chunk_size=7).fit(iter(runs))  # a one-shot iterator
+    one_shot = KoopmanEDMDc(Quadratic(), EDMDSettings(ridge=ridge, chunk_size=10**9)).fit(runs)
+    chunked = KoopmanEDMDc(Quadratic(), EDMDSettings(ridge=ridge, chunk_size=7)).fit(iter(runs))  # a one-shot iterator
     for name in ("A_", "B_", "z_scale_", "u_scale_"):
         reference = getattr(one_shot, name)
         np.testing.assert_allclose(getattr(chunked, name), reference, rtol=0, atol=1e-10 * np.abs(reference).max())
@@ -190,7 +191,7 @@ def test_no_pair_crosses_a_run_boundary() -> None:
         for p in pairs:
             np.testing.assert_allclose(p.x_next, p.x @ a.T + p.u @ b.T, rtol=1e-12, atol=1e-8)
             assert chunk_size is None or len(p.x) <= chunk_size
-    model = KoopmanEDMDc(Identity(), chunk_size=11).fit(runs)
+    model = KoopmanEDMDc(Identity(), EDMDSettings(chunk_size=11)).fit(runs)
     np.testing.assert_allclose(model.A_, a, atol=1e-8)
     np.testing.assert_allclose(model.B_, b, atol=1e-8)
 
@@ -222,7 +223,7 @@ def test_eq10_output_matrix_when_the_dictionary_does_not_start_with_the_state() 
 def test_predict_batch_equals_looping_predict() -> None:
     a, b = stable_system(9)
     runs = linear_runs(a, b, n_runs=3, steps=80, noise=0.05)
-    model = KoopmanEDMDc(Quadratic(), ridge=1e-4).fit(runs)
+    model = KoopmanEDMDc(Quadratic(), EDMDSettings(ridge=1e-4)).fit(runs)
     windows = prediction_windows(runs, horizon=15, stride=7)
     assert windows.u.shape == (len(windows.x0), 15, 2) and windows.truth.shape == (len(windows.x0), 16, 5)
     np.testing.assert_array_equal(windows.truth[:, 0], windows.x0)
@@ -260,11 +261,13 @@ def test_use_before_fit_raises() -> None:
 )
 def test_bad_settings_name_the_setting(options: dict[str, Any], field: str) -> None:
     with pytest.raises(ConfigError, match=field):
-        KoopmanEDMDc(Identity(), **options)
+        EDMDSettings(**options)
 
 
 def cv_model(runs: list[Trajectory], seed: int = 0) -> KoopmanEDMDc:
-    return KoopmanEDMDc(Quadratic(), ridge="cv", cv_folds=4, cv_horizon=10, cv_stride=5, seed=seed).fit(runs)
+    return KoopmanEDMDc(Quadratic(), EDMDSettings(ridge="cv", cv_folds=4, cv_horizon=10, cv_stride=5, seed=seed)).fit(
+        runs
+    )
 
 
 def test_ridge_cv_picks_more_regularization_on_noisy_data() -> None:
@@ -274,7 +277,7 @@ def test_ridge_cv_picks_more_regularization_on_noisy_data() -> None:
     noisy = cv_model(linear_runs(a, b, n_runs=8, steps=12, seed=11, noise=1.0))
     assert clean.ridge_ <= 1e-6 and min(clean.cv_.scores) < 1e-6
     assert noisy.ridge_ >= 1e-3
-    assert clean.cv_.ridge == clean.ridge_ and len(clean.cv_.scores) == len(clean.ridge_grid)
+    assert clean.cv_.ridge == clean.ridge_ and len(clean.cv_.scores) == len(clean.settings.ridge_grid)
     assert len(clean.cv_.fold_scores) == 4
     assert noisy.fit_metrics_["cv"]["ridge"] == noisy.ridge_
 
@@ -287,7 +290,7 @@ def test_ridge_cv_is_deterministic_for_a_seed() -> None:
     np.testing.assert_array_equal(first.A_, second.A_)
     table = first.cv_.to_pandas()
     assert list(table.columns) == ["ridge", "score", "fold_0", "fold_1", "fold_2", "fold_3"]
-    assert table["ridge"].tolist() == list(first.ridge_grid)
+    assert table["ridge"].tolist() == list(first.settings.ridge_grid)
     with pytest.raises(ConfigError, match="list or a Dataset"):
         cv_model(iter(runs))
 
@@ -295,7 +298,7 @@ def test_ridge_cv_is_deterministic_for_a_seed() -> None:
 def test_save_load_round_trip(tmp_path: Path) -> None:
     a, b = stable_system(14)
     runs = linear_runs(a, b, n_runs=5, steps=50, noise=0.05)
-    model = KoopmanEDMDc(Quadratic(), ridge="cv", cv_folds=3, cv_horizon=10).fit(runs)
+    model = KoopmanEDMDc(Quadratic(), EDMDSettings(ridge="cv", cv_folds=3, cv_horizon=10)).fit(runs)
     path = model.save(tmp_path / "model.npz")
     loaded = KoopmanEDMDc.load(path, dictionary_factory=factory)
     windows = prediction_windows(runs, horizon=20, stride=9)
@@ -396,7 +399,7 @@ def test_dictionary_is_copied_and_fitted_on_a_bounded_sample(one_shot: bool) -> 
     a, b = stable_system()
     runs = linear_runs(a, b, n_runs=4, steps=60)
     given = Recorder()
-    model = KoopmanEDMDc(given, dictionary_samples=50).fit(iter(runs) if one_shot else runs)
+    model = KoopmanEDMDc(given, EDMDSettings(dictionary_samples=50)).fit(iter(runs) if one_shot else runs)
     assert not hasattr(given, "fitted_on")  # the caller's dictionary is not touched
     states = np.concatenate([lift_state(run.states) for run in runs])
     expected = states[:50] if one_shot else states[::5]  # the first states, or every k-th of all runs
@@ -438,7 +441,7 @@ def test_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path) -> None
         states = np.zeros((50, 6))
         states[:, list(STATE_COLUMNS)] = x
         runs.append(Trajectory(np.arange(50) * DT, states, u, {"run_id": f"b{k}"}))
-    model = KoopmanEDMDc(Identity(), ridge=0.0, inputs="bilinear", chunk_size=13).fit(runs)
+    model = KoopmanEDMDc(Identity(), EDMDSettings(ridge=0.0, inputs="bilinear", chunk_size=13)).fit(runs)
     np.testing.assert_allclose(model.A_, a, atol=1e-8)
     np.testing.assert_allclose(model.B_, b, atol=1e-8)
     truth = lift_state(runs[0].states)
@@ -450,7 +453,7 @@ def test_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path) -> None
         loaded.predict(truth[0], runs[0].inputs[:-1]), model.predict(truth[0], runs[0].inputs[:-1])
     )
     with pytest.raises(ConfigError, match="inputs must be one of linear, bilinear"):
-        KoopmanEDMDc(Identity(), inputs="quadratic")
+        KoopmanEDMDc(Identity(), EDMDSettings(inputs="quadratic"))
 
 
 def test_generic_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path) -> None:
@@ -470,7 +473,7 @@ def test_generic_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path)
         states[:, list(STATE_COLUMNS)] = x
         runs.append(Trajectory(np.arange(60) * DT, states, u, {"run_id": f"g{k}"}))
     for chunk in (16384, 7):
-        model = KoopmanEDMDc(Identity(), ridge=0.0, inputs="generic", chunk_size=chunk).fit(runs)
+        model = KoopmanEDMDc(Identity(), EDMDSettings(ridge=0.0, inputs="generic", chunk_size=chunk)).fit(runs)
         np.testing.assert_allclose(model.A_, a, atol=1e-10)
         np.testing.assert_allclose(model.B_, np.hstack([b, n1, n2]), atol=1e-10)
     truth = lift_state(runs[0].states)
@@ -496,7 +499,7 @@ def test_a_lift_without_raw_theta_sees_theta_and_theta_plus_a_turn_alike(tmp_pat
             [np.cos(theta), np.sin(theta), theta, np.full_like(t, 0.2), 0 * t, np.full_like(t, 0.1)]
         )
         runs.append(Trajectory(t, states, rng.uniform(0, 1, (80, 2)), {"run_id": f"c{k}"}))
-    model = KoopmanEDMDc(make_dictionary("lie"), ridge=1e-6, raw_theta=False).fit(runs)
+    model = KoopmanEDMDc(make_dictionary("lie+no-raw-theta"), EDMDSettings(ridge=1e-6)).fit(runs)
     assert "theta" not in model.feature_names_ and {"cos(theta)", "sin(theta)"} <= set(model.feature_names_)
     x = np.array([0.1, 0.2, 0.5, 0.2, 0.1])
     turned = x + np.array([0, 0, 2 * np.pi, 0, 0])
@@ -504,12 +507,12 @@ def test_a_lift_without_raw_theta_sees_theta_and_theta_plus_a_turn_alike(tmp_pat
     np.testing.assert_allclose(model.lift_one(x), model.lift(x[None])[0], atol=1e-12)
     u = np.full((10, 2), 0.5)
     np.testing.assert_allclose(model.predict(x, u)[:, :2], model.predict(turned, u)[:, :2], atol=1e-10)
-    raw = KoopmanEDMDc(make_dictionary("lie"), ridge=1e-6).fit(runs)
+    raw = KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge=1e-6)).fit(runs)
     assert not np.allclose(raw.predict(x, u)[:, :2], raw.predict(turned, u)[:, :2], atol=1e-6)
     loaded = KoopmanEDMDc.load(model.save(tmp_path / "sincos.npz"))
     assert loaded.raw_theta is False and loaded.feature_names_ == model.feature_names_
     np.testing.assert_array_equal(loaded.predict(x, u), model.predict(x, u))
     with pytest.raises(ConfigError, match="cos\\(theta\\), sin\\(theta\\)"):
-        KoopmanEDMDc(Identity(), raw_theta=False).fit(runs)
-    with pytest.raises(ConfigError, match="raw_theta=False needs inputs"):
-        KoopmanEDMDc(make_dictionary("lie"), raw_theta=False, inputs="bilinear")
+        make_dictionary("identity+no-raw-theta")
+    with pytest.raises(ConfigError, match="'lie\\+no-raw-theta' has no raw theta; it needs inputs 'linear' or"):
+        KoopmanEDMDc(make_dictionary("lie+no-raw-theta"), EDMDSettings(inputs="bilinear"))

@@ -15,6 +15,7 @@ from testbed.errors import DataError, InputError
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.lifting.lateral import LATERAL_FEATURES
 from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import run_state
 from testbed.plants.registry import make_plant
 
@@ -32,7 +33,7 @@ def runs() -> list:
 
 
 def test_the_lateral_lift_appends_omega_vy_and_its_world_components(runs) -> None:
-    model = KoopmanEDMDc(make_dictionary("lie"), inputs="bilinear", lateral=True).fit(runs)
+    model = KoopmanEDMDc(make_dictionary("lie+lateral"), EDMDSettings(inputs="bilinear")).fit(runs)
     x = run_state(runs[1], True)
     z = model.lift(x)
     names = model.feature_names_
@@ -40,7 +41,7 @@ def test_the_lateral_lift_appends_omega_vy_and_its_world_components(runs) -> Non
     theta, omega, vy = x[:, 2], x[:, 5], x[:, 6]
     np.testing.assert_allclose(z[:, -4:], np.column_stack([omega, vy, vy * np.cos(theta), vy * np.sin(theta)]))
     np.testing.assert_allclose(
-        z[:, :14], KoopmanEDMDc(make_dictionary("lie"), inputs="bilinear").fit(runs).lift(x[:, :5])
+        z[:, :14], KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(inputs="bilinear")).fit(runs).lift(x[:, :5])
     )
     np.testing.assert_allclose(model.lift_one(x[7]), z[7])
     assert np.abs(vy).max() > 1e-4, "the runs slide a little, so the features carry something"
@@ -49,13 +50,13 @@ def test_the_lateral_lift_appends_omega_vy_and_its_world_components(runs) -> Non
 def test_a_lateral_fit_refuses_runs_without_vy_in_one_line(runs) -> None:
     old = [dataclasses.replace(runs[0], vy=None), *runs[1:]]
     with pytest.raises(DataError, match="no vy column") as error:
-        KoopmanEDMDc(make_dictionary("lie"), inputs="bilinear", lateral=True).fit(old)
+        KoopmanEDMDc(make_dictionary("lie+lateral"), EDMDSettings(inputs="bilinear")).fit(old)
     assert "\n" not in str(error.value)
-    KoopmanEDMDc(make_dictionary("lie"), inputs="bilinear").fit(old)  # a plain model does not need vy
+    KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(inputs="bilinear")).fit(old)  # a plain model does not need vy
 
 
 def test_a_lateral_model_file_keeps_its_lift(runs, tmp_path) -> None:
-    model = KoopmanEDMDc(make_dictionary("lie"), inputs="bilinear", lateral=True).fit(runs)
+    model = KoopmanEDMDc(make_dictionary("lie+lateral"), EDMDSettings(inputs="bilinear")).fit(runs)
     loaded = KoopmanEDMDc.load(model.save(tmp_path / "lateral.npz"))
     assert loaded.lateral and loaded.n_state == 7
     x = run_state(runs[2], True)
@@ -65,7 +66,7 @@ def test_a_lateral_model_file_keeps_its_lift(runs, tmp_path) -> None:
 
 
 def test_the_ltv_mpc_on_a_lateral_model_predicts_vy_where_it_is_not_measured(runs) -> None:
-    model = KoopmanEDMDc(make_dictionary("lie"), inputs="bilinear", lateral=True).fit(runs)
+    model = KoopmanEDMDc(make_dictionary("lie+lateral"), EDMDSettings(inputs="bilinear")).fit(runs)
     controller = KoopmanLMPC(model)
     assert controller.state_size == 7
     x = run_state(runs[0], True)[40]

@@ -21,6 +21,7 @@ from testbed.control.plan import osqp_solve, osqp_update
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.inputs import lift_inputs, phi_one
 from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import lift_state
 
 DT = 0.1
@@ -294,7 +295,7 @@ def fitted_bilinear() -> KoopmanEDMDc:
         ("eight", {"tau": 0.4}),
     ]
     runs = [simulate(plant, make_maneuver(n, p), duration_s=8, run_id=f"r{i}") for i, (n, p) in enumerate(maneuvers)]
-    return KoopmanEDMDc(make_dictionary("lie"), ridge=1e-8, inputs="bilinear").fit(runs)
+    return KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge=1e-8, inputs="bilinear")).fit(runs)
 
 
 def track(model: KoopmanEDMDc, settings: LMPCSettings, target: np.ndarray) -> tuple[float, KoopmanLMPC]:

@@ -22,6 +22,7 @@ from testbed.errors import ConfigError, InputError
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.inputs import lift_inputs
 from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import lift_state
 
 DT = 0.1
@@ -430,7 +431,7 @@ def test_bilinear_ltv_mpc_tracks_a_skidpad_on_the_kinematic_bicycle() -> None:
         ("straight", {"tau": 0.9}),
     ]
     runs = [simulate(plant, make_maneuver(n, p), duration_s=10, run_id=f"r{i}") for i, (n, p) in enumerate(maneuvers)]
-    model = KoopmanEDMDc(make_dictionary("lie"), ridge=1e-8, inputs="bilinear").fit(runs)
+    model = KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge=1e-8, inputs="bilinear")).fit(runs)
     target = lift_state(simulate(plant, make_maneuver("skidpad", {"delta": 0.3, "tau": 0.6}), duration_s=8).states)
     controller = KoopmanLMPC(model)
     x = lift_state(plant.reset().as_array())

@@ -15,7 +15,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from testbed import KoopmanEDMDc, Trajectory, load_dataset, make_dictionary, make_maneuver, make_plant, simulate
+from testbed import (
+    EDMDSettings,
+    KoopmanEDMDc,
+    Trajectory,
+    load_dataset,
+    make_dictionary,
+    make_maneuver,
+    make_plant,
+    simulate,
+)
 from testbed.cli import main as cli
 from testbed.control.closed_loop import neutral_input, run_closed_loop
 from testbed.control.lmpc import KoopmanLMPC
@@ -139,7 +148,7 @@ def test_the_loop_is_the_plain_plant_under_ideal() -> None:
 def model(quick: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     train, _ = load_dataset(quick).split(test_fraction=0.2, seed=0)
     path = tmp_path_factory.mktemp("model") / "koopman.npz"
-    KoopmanEDMDc(make_dictionary("lie"), ridge="cv", inputs="bilinear").fit(train).save(path)
+    KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge="cv", inputs="bilinear")).fit(train).save(path)
     return path
 
 

@@ -31,9 +31,11 @@ from testbed.errors import ConfigError
 from testbed.files import json_ready, write_text_atomic
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.evaluate import evaluate_models, example_predictions
+from testbed.koopman.fit import fit_model
 from testbed.koopman.lie.derive import derivation_report, derive
 from testbed.koopman.lie.systems import SYSTEMS
-from testbed.koopman.lifting.registry import describe_dictionaries, make_dictionary
+from testbed.koopman.lifting.registry import describe_dictionaries, describe_wrappers
+from testbed.koopman.settings import EDMDSettings
 from testbed.outputs.figures import campaign_overview, prediction_figure
 from testbed.outputs.rerun.recording import recording
 from testbed.plants.calibration import calibrate_plant
@@ -136,27 +138,15 @@ def fit(args: argparse.Namespace) -> int:
             ridge = float(ridge)
         except ValueError:
             raise ConfigError(f"--ridge must be a number >= 0 or 'cv', got {args.ridge!r}") from None
+    lifting = args.lifting + ("+no-raw-theta" if args.no_raw_theta else "") + ("+lateral" if args.lateral else "")
     data = load_dataset(*args.data)
     train, test = data.split(test_fraction=args.test_fraction, seed=args.seed, by=args.split)
-    car = data.vehicle()
-    params = parse_assignments(args.param, "--param")
-    if "wheelbase" in make_dictionary(args.lifting).to_dict().get("params", {}):  # the data's car by default
-        params = {"wheelbase": car.wheelbase_m, **params}
-    dictionary = make_dictionary(args.lifting, **params)
-    model = KoopmanEDMDc(
-        dictionary,
-        ridge=ridge,
-        seed=args.seed,
-        inputs=args.inputs,
-        raw_theta=not args.no_raw_theta,
-        lateral=args.lateral,
-        wheelbase=car.wheelbase_m,
-    )
-    model.fit(train)
+    settings = EDMDSettings(ridge=ridge, seed=args.seed, inputs=args.inputs)
+    model = fit_model(train, lifting, settings, params=parse_assignments(args.param, "--param"))
     model.save(out)
     result = {
         "out": str(out),
-        "lifting": args.lifting,
+        "lifting": model.lifting,
         "inputs": args.inputs,
         "n_observables": int(model.A_.shape[0]),
         "ridge": model.ridge_,
@@ -168,7 +158,7 @@ def fit(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         print(
-            f"fitted {args.lifting} ({result['n_observables']} observables, ridge {model.ridge_:g}) on "
+            f"fitted {model.lifting} ({result['n_observables']} observables, ridge {model.ridge_:g}) on "
             f"{len(train)} runs, {len(test)} held out; spectral radius {result['spectral_radius']:.5f}; wrote {out}"
         )
     return 0
@@ -304,14 +294,17 @@ def lifting(args: argparse.Namespace) -> int:
         derivation = derive(SYSTEMS[args.system]())
         print(json.dumps(derivation.to_dict(n_samples=200, seed=0)) if args.json else derivation_report(derivation))
         return 0
-    dictionaries = describe_dictionaries()
+    dictionaries, wrappers = describe_dictionaries(), describe_wrappers()
     if args.json:
-        print(json.dumps({"dictionaries": dictionaries}))
+        print(json.dumps({"dictionaries": dictionaries, "wrappers": wrappers}))
         return 0
     for d in dictionaries:
         params = ", ".join(f"{k}={v['default']}" for k, v in d["parameters"].items()) or "no parameters"
         size = d["n_features"] if d["n_features"] is not None else "depends"
         print(f"{d['name']:10s} N={size!s:3s} ({params}) {d['summary']}")
+    print(f"wrappers, written NAME+WRAPPER+... (each at most once; e.g. lie+{'+'.join(w['name'] for w in wrappers)}):")
+    for w in wrappers:
+        print(f"+{w['name']:13s} {w['example']} N={w['n_features']}: {w['summary']}")
     return 0
 
 

@@ -195,7 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
         JSON,
     )
     fit.add_argument("data", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet files")
-    fit.add_argument("--lifting", required=True, metavar="NAME", help="lifting dictionary (see `testbed lifting`)")
+    fit.add_argument(
+        "--lifting",
+        required=True,
+        metavar="NAME",
+        help="lifting dictionary, optionally wrapped: NAME[+no-raw-theta][+lateral], e.g. lie+lateral (see `testbed "
+        "lifting`)",
+    )
     fit.add_argument("--param", action="append", default=[], metavar="K=V", help="dictionary parameter (repeatable)")
     fit.add_argument(
         "--inputs",
@@ -208,13 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument(
         "--no-raw-theta",
         action="store_true",
-        help="drop the raw heading from the lift (cos and sin only; not with bilinear inputs)",
+        help="alias of --lifting NAME+no-raw-theta: drop the raw heading from the lift (cos and sin only; not with "
+        "bilinear inputs)",
     )
     fit.add_argument(
         "--lateral",
         action="store_true",
-        help="also lift the yaw rate and the lateral velocity (omega, vy, vy cos theta, vy sin theta): for the "
-        "fast car; needs runs with a vy column",
+        help="alias of --lifting NAME+lateral: also lift the yaw rate and the lateral velocity (omega, vy, "
+        "vy cos theta, vy sin theta): for the fast car; needs runs with a vy column",
     )
     fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
     fit.add_argument(

@@ -13,17 +13,22 @@ pairs taken within runs, never across a run boundary (docs/design.md §6):
 - ``ridge="cv"`` picks the ridge from a grid by k-fold cross-validation over runs (seeded), scoring the
   RMSE of open-loop predictions over ``cv_horizon`` steps on the held-out runs.
 
-A model file (docs/design.md §5) is an ``.npz`` read with ``allow_pickle=False`` (``testbed.koopman.model_file``).
-The snapshot pairs and windows are cut by ``testbed.koopman.snapshots``, the least squares is
-``testbed.koopman.lstsq``.
+The model's structure is its dictionary's: a registered dictionary, or one wrapped by name
+(``testbed.koopman.lifting.registry``: ``lie+no-raw-theta`` drops the raw heading, ``lie+lateral`` lifts the
+lateral motion); how it is fitted is ``EDMDSettings`` (``testbed.koopman.settings``). A model file
+(docs/design.md §5) is an ``.npz`` read with ``allow_pickle=False`` (``testbed.koopman.model_file``); it holds
+the base dictionary and the wrappers as the flags ``settings.raw_theta`` and ``settings.lateral``, as files did
+before wrappers had names. The snapshot pairs and windows are cut by ``testbed.koopman.snapshots``, the least
+squares is ``testbed.koopman.lstsq``; ``testbed.koopman.fit.fit_model`` fits a model of a dataset's car.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -33,25 +38,19 @@ from testbed.car.vehicle import WHEELBASE_M
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError, DataError, InputError, NotFittedError, first_line
 from testbed.files import json_ready, write_atomic
-from testbed.koopman.inputs import INPUT_LIFTINGS, input_names, n_lifted_inputs
+from testbed.koopman.inputs import input_names, n_lifted_inputs
 from testbed.koopman.lifting.base import STATE_NAMES
 from testbed.koopman.lifting.heading import WithoutRawTheta
 from testbed.koopman.lifting.lateral import LATERAL_STATE_NAMES, WithLateral
-from testbed.koopman.lifting.registry import dictionary_from_dict
-from testbed.koopman.lstsq import Accumulator, CVResult, Layout, dictionary_name, rollout, solve
+from testbed.koopman.lifting.registry import WRAPPERS, dictionary_from_dict
+from testbed.koopman.lifting.wrapper import dictionary_name, unwrap
+from testbed.koopman.lstsq import Accumulator, CVResult, Layout, rollout, solve
 from testbed.koopman.model_file import MODEL_FORMAT, read_model_file
-from testbed.koopman.snapshots import (
-    STATE_COLUMNS,
-    RunLog,
-    dictionary_sample,
-    pieces,
-    positive_int,
-    run_state,
-    windows,
-)
+from testbed.koopman.settings import EDMDSettings
+from testbed.koopman.snapshots import STATE_COLUMNS, RunLog, dictionary_sample, pieces, run_state, windows
 
-DEFAULT_RIDGE_GRID = (0.0, *(10.0**k for k in range(-10, 1)))
-"""Ridges tried by ``ridge="cv"``: per sample, on unit-RMS features and inputs."""
+SETTINGS_KEYS = tuple(f.name for f in dataclasses.fields(EDMDSettings))
+"""The ``EDMDSettings`` fields a model file's ``meta["settings"]`` may hold."""
 
 
 class KoopmanEDMDc:
@@ -60,91 +59,76 @@ class KoopmanEDMDc:
     Args:
         dictionary: the lifting psi: ``fit(X) -> self``, ``transform(X) -> (n, N)`` for X of shape
             ``(n, 5)``, ``feature_names``, ``n_features``, ``to_dict()``; it is copied, then fitted by ``fit``.
-        ridge: Tikhonov weight per sample on unit-RMS features and inputs (>= 0), or ``"cv"``.
-        ridge_grid: the ridges ``"cv"`` tries.
-        cv_folds: folds of runs for ``"cv"`` (fewer if there are fewer runs).
-        cv_horizon: open-loop horizon of the ``"cv"`` score, steps (30 = 1 s at 30 Hz).
-        cv_stride: steps between window starts in the held-out runs.
-        cv_columns: state columns whose RMSE is the score ((0, 1): position, m).
-        seed: seeds the assignment of runs to folds.
-        chunk_size: pairs lifted and folded into the R factor at a time (memory ~ chunk_size * 2N * 8 bytes).
-        dictionary_samples: at most this many states are passed to ``dictionary.fit``.
-        inputs: how the inputs enter (``testbed.koopman.inputs``): ``"linear"``, ``"bilinear"`` or ``"generic"``.
-        raw_theta: keep the raw (unwrapped) heading in the lift; False drops it, so the heading enters only
-            through the dictionary's cos(theta) and sin(theta) (which it must have), and theta and theta + 2 pi
-            lift alike. C is then regressed (eq. 10).
-        lateral: also lift the yaw rate and the lateral velocity (``testbed.koopman.lifting.lateral``): the model
-            lifts states (x, y, theta, v, delta, omega, vy), shape ``(n, 7)``, and fits only on runs with ``vy``.
-        wheelbase: the car's L in the bilinear input map phi (m; Nigel's by default, and then not written to the
-            model file, which reads as before vehicles were data).
+            A registered one or a composition of one (``make_dictionary("lie+no-raw-theta+lateral")``): with
+            ``no-raw-theta`` the lift has no raw heading, so theta and theta + 2 pi lift alike, C is regressed
+            (eq. 10) and the inputs cannot be bilinear (phi needs theta); with ``lateral`` the model lifts states
+            (x, y, theta, v, delta, omega, vy), shape ``(n, 7)``, and fits only on runs with ``vy``.
+        settings: how it is fitted (``EDMDSettings``; its defaults if None).
+
+    Attributes:
+        dictionary, settings: as given. lifting: the dictionary's (composed) name. inputs, wheelbase (m): the
+        settings', the wheelbase Nigel's if not set. raw_theta, lateral: whether the lift keeps the raw heading
+        and lifts the lateral motion (read from the dictionary's wrappers). n_state: the width of the states the
+        model lifts (5, or 7 with ``lateral``).
 
     Attributes (after ``fit`` or ``load``):
         A_: shape ``(N, N)``. B_: shape ``(N, 2)``. C_: shape ``(5, N)``.
         z_scale_, u_scale_: the training RMS of each feature and input, shapes ``(N,)``, ``(2,)``.
         ridge_: the ridge used. dt_: sample period, s. train_runs_: run ids fitted on.
-        fit_metrics_: JSON-ready dict. cv_: ``CVResult`` or None. dictionary_: the fitted dictionary.
+        fit_metrics_: JSON-ready dict. cv_: ``CVResult`` or None. dictionary_: the fitted dictionary (the lift).
 
     Raises:
-        ConfigError: a setting out of range (naming it).
+        ConfigError: a dictionary without the methods above, settings that are not ``EDMDSettings``, or a lift
+            without the raw heading with bilinear inputs.
     """
 
-    def __init__(
-        self,
-        dictionary: Any,
-        *,
-        ridge: float | str = 0.0,
-        ridge_grid: Sequence[float] = DEFAULT_RIDGE_GRID,
-        cv_folds: int = 5,
-        cv_horizon: int = 30,
-        cv_stride: int = 10,
-        cv_columns: Sequence[int] = (0, 1),
-        seed: int = 0,
-        chunk_size: int = 16384,
-        dictionary_samples: int = 100_000,
-        inputs: str = "linear",
-        raw_theta: bool = True,
-        lateral: bool = False,
-        wheelbase: float = WHEELBASE_M,
-    ) -> None:
+    def __init__(self, dictionary: Any, settings: EDMDSettings | None = None) -> None:
         for method in ("fit", "transform", "to_dict"):
             if not callable(getattr(dictionary, method, None)):
                 raise ConfigError(f"KoopmanEDMDc: dictionary {dictionary!r} has no {method}() method")
-        if ridge != "cv" and not (isinstance(ridge, int | float) and math.isfinite(ridge) and ridge >= 0):
-            raise ConfigError(f"KoopmanEDMDc: ridge must be a finite number >= 0 or 'cv', got {ridge!r}")
-        grid = tuple(float(r) for r in ridge_grid)
-        if not grid or not all(math.isfinite(r) and r >= 0 for r in grid):
-            raise ConfigError(f"KoopmanEDMDc: ridge_grid must be non-empty, finite and >= 0, got {ridge_grid!r}")
-        for name, value, low in (("cv_folds", cv_folds, 2), ("cv_horizon", cv_horizon, 1), ("cv_stride", cv_stride, 1)):
-            positive_int("KoopmanEDMDc", name, value, ConfigError, low)
-        positive_int("KoopmanEDMDc", "chunk_size", chunk_size, ConfigError)
-        positive_int("KoopmanEDMDc", "dictionary_samples", dictionary_samples, ConfigError)
-        positive_int("KoopmanEDMDc", "seed", seed, ConfigError, 0)
-        columns = tuple(cv_columns)
-        if not columns or not all(isinstance(c, int) and 0 <= c < len(STATE_NAMES) for c in columns):
-            raise ConfigError(f"KoopmanEDMDc: cv_columns must be state columns in 0..4, got {cv_columns!r}")
-        if inputs not in INPUT_LIFTINGS:
-            raise ConfigError(f"KoopmanEDMDc: inputs must be one of {', '.join(INPUT_LIFTINGS)}, got {inputs!r}")
-        if not isinstance(raw_theta, bool):
-            raise ConfigError(f"KoopmanEDMDc: raw_theta must be a bool, got {raw_theta!r}")
-        if not isinstance(lateral, bool):
-            raise ConfigError(f"KoopmanEDMDc: lateral must be a bool, got {lateral!r}")
-        if not (isinstance(wheelbase, int | float) and math.isfinite(wheelbase) and wheelbase > 0):
-            raise ConfigError(f"KoopmanEDMDc: wheelbase must be a positive length in m, got {wheelbase!r}")
-        if not raw_theta and inputs == "bilinear":
-            raise ConfigError("KoopmanEDMDc: raw_theta=False needs inputs 'linear' or 'generic' (phi needs theta)")
-        self.dictionary = dictionary
-        self.inputs = inputs
-        self.raw_theta, self.lateral = raw_theta, lateral
-        self.wheelbase = float(wheelbase)
-        self.n_state = len(LATERAL_STATE_NAMES) if lateral else len(STATE_NAMES)
-        self.ridge = ridge if ridge == "cv" else float(ridge)
-        self.ridge_grid = tuple(sorted(grid))
-        self.cv_folds, self.cv_horizon, self.cv_stride, self.cv_columns = cv_folds, cv_horizon, cv_stride, columns
-        self.seed, self.chunk_size, self.dictionary_samples = seed, chunk_size, dictionary_samples
+        settings = EDMDSettings() if settings is None else settings
+        if not isinstance(settings, EDMDSettings):
+            raise ConfigError(f"KoopmanEDMDc: settings must be an EDMDSettings, got {type(settings).__name__}")
+        self.dictionary, self.settings = dictionary, settings
+        if not self.raw_theta and settings.inputs == "bilinear":
+            raise ConfigError(
+                f"KoopmanEDMDc: {self.lifting!r} has no raw theta; it needs inputs 'linear' or 'generic' (phi needs "
+                "theta)"
+            )
+
+    @property
+    def lifting(self) -> str:
+        """The dictionary's name, its wrappers included (``lie+no-raw-theta+lateral``)."""
+        return dictionary_name(self.dictionary)
+
+    @property
+    def inputs(self) -> str:
+        """How the inputs enter (``settings.inputs``)."""
+        return self.settings.inputs
+
+    @property
+    def wheelbase(self) -> float:
+        """The car's L in the bilinear input map, m (``settings.wheelbase``, Nigel's if not set)."""
+        return WHEELBASE_M if self.settings.wheelbase is None else self.settings.wheelbase
+
+    @property
+    def raw_theta(self) -> bool:
+        """Whether the lift keeps the raw heading (no ``no-raw-theta`` wrapper)."""
+        return WithoutRawTheta.part not in unwrap(self.dictionary)[1]
+
+    @property
+    def lateral(self) -> bool:
+        """Whether the lift has the lateral motion (a ``lateral`` wrapper)."""
+        return WithLateral.part in unwrap(self.dictionary)[1]
+
+    @property
+    def n_state(self) -> int:
+        """The width of the states the model lifts: 5, or 7 (``LATERAL_STATE_NAMES``) with ``lateral``."""
+        return len(LATERAL_STATE_NAMES) if self.lateral else len(STATE_NAMES)
 
     def __repr__(self) -> str:
         state = f"N={self.A_.shape[0]}, ridge_={self.ridge_:.3g}" if hasattr(self, "A_") else "not fitted"
-        return f"KoopmanEDMDc({self.dictionary!r}, ridge={self.ridge!r}; {state})"
+        return f"KoopmanEDMDc({self.dictionary!r}, ridge={self.settings.ridge!r}; {state})"
 
     # ----------------------------------------------------------------------------------------------- fit
     def fit(self, runs: Iterable[Trajectory]) -> KoopmanEDMDc:
@@ -167,13 +151,13 @@ class KoopmanEDMDc:
                 ``transform`` disagrees with its ``n_features`` / ``feature_names``.
             DataError: no snapshot pairs; a bad run (see ``snapshot_pairs``); non-finite lifted features.
         """
-        if self.ridge == "cv":
+        settings = self.settings
+        if settings.ridge == "cv":
             if iter(runs) is runs:
                 raise ConfigError("KoopmanEDMDc.fit: ridge='cv' reads the runs twice; pass a list or a Dataset")
             runs = tuple(runs)
-        sample, runs = dictionary_sample(runs, self.dictionary_samples)
-        fitted = copy.deepcopy(self.dictionary).fit(sample)
-        dictionary = _lift_map(fitted, self.raw_theta, self.lateral)
+        sample, runs = dictionary_sample(runs, settings.dictionary_samples)
+        dictionary = copy.deepcopy(self.dictionary).fit(sample)
         names = [str(name) for name in dictionary.feature_names]
         probe = np.pad(sample[:64], ((0, 0), (0, self.n_state - 5)))
         lifted = np.asarray(dictionary.transform(probe), dtype=np.float64)
@@ -186,18 +170,20 @@ class KoopmanEDMDc:
         selects = n_features >= 5 and np.allclose(lifted[:, :5], sample[:64], rtol=1e-12, atol=1e-12)
         layout = Layout(n_features, n_lifted_inputs(self.inputs, n_features), 0 if selects else 5)
         seen, cv = RunLog(), None
-        if self.ridge == "cv":
+        if settings.ridge == "cv":
             total, cv = self._cross_validate(runs, dictionary, layout, seen)
             ridge = cv.ridge
         else:
-            total, ridge = Accumulator(dictionary, layout, self.chunk_size, self.inputs), self.ridge
-            for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral, self.wheelbase):
+            total, ridge = Accumulator(dictionary, layout, settings.chunk_size, self.inputs), settings.ridge
+            for piece in pieces(
+                runs, settings.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral, self.wheelbase
+            ):
                 total.add(piece)
             total.finish()
         if total.n == 0:
             raise DataError("KoopmanEDMDc.fit: no snapshot pairs (every run has fewer than 2 samples, or no runs)")
         solution = solve(total, ridge)
-        self.dictionary_, self._lift_map, self.feature_names_, self.cv_ = fitted, dictionary, names, cv
+        self.dictionary_, self.feature_names_, self.cv_ = dictionary, names, cv
         self.A_, self.B_, self.C_ = solution.A, solution.B, solution.C
         self.z_scale_, self.u_scale_ = solution.z_scale, solution.u_scale
         self.ridge_, self.dt_, self.train_runs_ = float(ridge), seen.dt, list(seen.run_ids)
@@ -218,29 +204,30 @@ class KoopmanEDMDc:
         """k-fold CV over runs: one pass builds each fold's R factor, a second scores the held-out runs."""
         if len(runs) < 2:
             raise ConfigError(f"KoopmanEDMDc.fit: ridge='cv' needs at least 2 runs, got {len(runs)}")
-        n_folds = min(self.cv_folds, len(runs))
+        settings = self.settings
+        n_folds = min(settings.cv_folds, len(runs))
         fold = np.empty(len(runs), dtype=int)
-        fold[np.random.default_rng(self.seed).permutation(len(runs))] = np.arange(len(runs)) % n_folds
-        folds = [Accumulator(dictionary, layout, self.chunk_size, self.inputs) for _ in range(n_folds)]
-        for piece in pieces(runs, self.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral, self.wheelbase):
+        fold[np.random.default_rng(settings.seed).permutation(len(runs))] = np.arange(len(runs)) % n_folds
+        folds = [Accumulator(dictionary, layout, settings.chunk_size, self.inputs) for _ in range(n_folds)]
+        for piece in pieces(runs, settings.chunk_size, STATE_COLUMNS, seen, self.inputs, self.lateral, self.wheelbase):
             folds[fold[piece.index]].add(piece)
         for accumulator in folds:
             accumulator.finish()
         models = []
         for f in range(n_folds):
             train = Accumulator.merge([a for g, a in enumerate(folds) if g != f])
-            models.append([solve(train, ridge) if train.n else None for ridge in self.ridge_grid])
-        sse = np.zeros((n_folds, len(self.ridge_grid)))
+            models.append([solve(train, ridge) if train.n else None for ridge in settings.ridge_grid])
+        sse = np.zeros((n_folds, len(settings.ridge_grid)))
         count = np.zeros(n_folds)
-        columns = list(self.cv_columns)
+        columns = list(settings.cv_columns)
         for index, run in enumerate(runs):
             x, u = run_state(run, self.lateral), np.asarray(run.inputs, dtype=np.float64)
-            x0, uw, truth = windows(x, u, self.cv_horizon, self.cv_stride)
+            x0, uw, truth = windows(x, u, settings.cv_horizon, settings.cv_stride)
             if not len(x0):
                 continue
             z0 = np.asarray(dictionary.transform(x0), dtype=np.float64)
             f = fold[index]
-            count[f] += len(x0) * self.cv_horizon
+            count[f] += len(x0) * settings.cv_horizon
             for j, model in enumerate(models[f]):
                 if model is None:
                     sse[f, j] = math.inf
@@ -251,22 +238,22 @@ class KoopmanEDMDc:
                     sse[f, j] += float(np.sum(error**2))
         if not count.any():
             raise ConfigError(
-                f"KoopmanEDMDc.fit: ridge='cv': no held-out run is longer than cv_horizon={self.cv_horizon} steps"
+                f"KoopmanEDMDc.fit: ridge='cv': no held-out run is longer than cv_horizon={settings.cv_horizon} steps"
             )
         sse[~np.isfinite(sse)] = math.inf
         scores = np.sqrt(sse.sum(axis=0) / count.sum())
         fold_scores = np.sqrt(np.divide(sse, count[:, None], out=np.full_like(sse, math.inf), where=count[:, None] > 0))
         best = len(scores) - 1 - int(np.argmin(scores[::-1]))  # ties go to the larger ridge
         result = CVResult(
-            ridge_grid=self.ridge_grid,
+            ridge_grid=settings.ridge_grid,
             scores=tuple(float(s) for s in scores),
             fold_scores=tuple(tuple(float(s) for s in row) for row in fold_scores),
-            ridge=self.ridge_grid[best],
+            ridge=settings.ridge_grid[best],
             folds=n_folds,
-            horizon=self.cv_horizon,
-            stride=self.cv_stride,
-            columns=self.cv_columns,
-            seed=self.seed,
+            horizon=settings.cv_horizon,
+            stride=settings.cv_stride,
+            columns=settings.cv_columns,
+            seed=settings.seed,
         )
         return Accumulator.merge(folds), result
 
@@ -277,7 +264,7 @@ class KoopmanEDMDc:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.n_state:
             raise InputError(f"KoopmanEDMDc.lift: x must have shape (n, {self.n_state}), got {x.shape}")
-        return np.asarray(self._lift_map.transform(x), dtype=np.float64)
+        return np.asarray(self.dictionary_.transform(x), dtype=np.float64)
 
     def lift_one(self, x: np.ndarray) -> np.ndarray:
         """psi(x) of one state, shape ``(5,)`` -> ``(N,)``: ``lift(x[None])[0]``, on the dictionary's
@@ -285,7 +272,7 @@ class KoopmanEDMDc:
         self._check_fitted("lift_one")
         if np.shape(x) != (self.n_state,):
             raise InputError(f"KoopmanEDMDc.lift_one: x must have shape ({self.n_state},), got {np.shape(x)}")
-        one = getattr(self._lift_map, "transform_one", None)  # a dictionary of our own kind has it
+        one = getattr(self.dictionary_, "transform_one", None)  # a dictionary of our own kind has it
         if one is None:
             return self.lift(np.reshape(x, (1, -1)))[0]
         return np.asarray(one(x), dtype=np.float64)
@@ -347,7 +334,7 @@ class KoopmanEDMDc:
         return json_ready(
             {
                 "format": MODEL_FORMAT,
-                "dictionary": self.dictionary_.to_dict(),
+                "dictionary": unwrap(self.dictionary_)[0].to_dict(),
                 "feature_names": self.feature_names_,
                 "state_names": list(STATE_NAMES),
                 **({"lift_state_names": list(LATERAL_STATE_NAMES)} if self.lateral else {}),
@@ -362,16 +349,7 @@ class KoopmanEDMDc:
                 "fit_metrics": self.fit_metrics_,
                 "ridge": self.ridge_,
                 "settings": {
-                    "ridge": self.ridge,
-                    "ridge_grid": list(self.ridge_grid),
-                    "cv_folds": self.cv_folds,
-                    "cv_horizon": self.cv_horizon,
-                    "cv_stride": self.cv_stride,
-                    "cv_columns": list(self.cv_columns),
-                    "seed": self.seed,
-                    "chunk_size": self.chunk_size,
-                    "dictionary_samples": self.dictionary_samples,
-                    "inputs": self.inputs,
+                    **{k: v for k, v in dataclasses.asdict(self.settings).items() if k != "wheelbase"},
                     "raw_theta": self.raw_theta,
                     **({"lateral": True} if self.lateral else {}),
                     **({"wheelbase": self.wheelbase} if self.wheelbase != WHEELBASE_M else {}),
@@ -416,18 +394,21 @@ class KoopmanEDMDc:
             int(dictionary.n_features)
         except (ValueError, TypeError, KeyError, AttributeError) as error:
             raise DataError(f"{path}: meta 'dictionary' cannot be rebuilt ({first_line(error)})") from None
-        settings = meta.get("settings") if isinstance(meta.get("settings"), dict) else {}
-        lift_map = _lift_map(dictionary, settings.get("raw_theta", True) is not False, settings.get("lateral") is True)
-        if lift_map.n_features != arrays["A"].shape[0]:
-            raise DataError(f"{path}: the dictionary has {lift_map.n_features} features but A is {arrays['A'].shape}")
-        known = ("ridge", "ridge_grid", "cv_folds", "cv_horizon", "cv_stride", "cv_columns", "seed", "chunk_size")
-        known += ("inputs", "raw_theta", "lateral", "wheelbase")
+        saved = meta.get("settings") if isinstance(meta.get("settings"), dict) else {}
+        structure = {
+            WithoutRawTheta.part: saved.get("raw_theta", True) is False,
+            WithLateral.part: saved.get("lateral") is True,
+        }
         try:
-            model = cls(dictionary, **{"ridge": meta["ridge"], **{k: settings[k] for k in known if k in settings}})
-        except ConfigError as error:
+            for part, wrap in WRAPPERS.items():
+                dictionary = wrap(dictionary) if structure[part] else dictionary
+            settings = EDMDSettings(**{"ridge": meta["ridge"], **{k: saved[k] for k in SETTINGS_KEYS if k in saved}})
+            model = cls(dictionary, settings)
+        except (ConfigError, TypeError) as error:
             raise DataError(f"{path}: meta 'settings': {first_line(error)}") from None
-        model.dictionary_, model._lift_map = dictionary, lift_map
-        model.feature_names_ = [str(n) for n in lift_map.feature_names]
+        if dictionary.n_features != arrays["A"].shape[0]:
+            raise DataError(f"{path}: the dictionary has {dictionary.n_features} features but A is {arrays['A'].shape}")
+        model.dictionary_, model.feature_names_ = dictionary, [str(n) for n in dictionary.feature_names]
         model.A_, model.B_, model.C_ = arrays["A"], arrays["B"], arrays["C"]
         model.z_scale_, model.u_scale_ = arrays["z_scale"], arrays["u_scale"]
         model.ridge_, model.dt_ = float(meta["ridge"]), float(meta["dt"])
@@ -437,9 +418,3 @@ class KoopmanEDMDc:
         except (KeyError, TypeError, ValueError) as error:
             raise DataError(f"{path}: meta 'fit_metrics.cv' is malformed ({first_line(error)})") from None
         return model
-
-
-def _lift_map(fitted: Any, raw_theta: bool, lateral: bool) -> Any:
-    """The lift of a fitted dictionary: without the raw heading, with the lateral motion, as the model asks."""
-    lift = fitted if raw_theta else WithoutRawTheta(fitted)
-    return WithLateral(lift) if lateral else lift

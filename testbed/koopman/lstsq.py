@@ -23,6 +23,7 @@ from testbed.car.vehicle import WHEELBASE_M
 from testbed.errors import DataError
 from testbed.files import json_ready
 from testbed.koopman.inputs import lift_inputs
+from testbed.koopman.lifting.wrapper import dictionary_name
 from testbed.koopman.snapshots import Piece
 
 
@@ -221,8 +222,3 @@ def solve(acc: Accumulator, ridge: float) -> Solution:
         "rank": int(np.sum(singular > singular[0] * p * np.finfo(float).eps)),
     }
     return Solution(a, b, c, z_scale, u_scale, metrics)
-
-
-def dictionary_name(dictionary: Any) -> str:
-    """A dictionary's registered name (its type's name if it has none), for messages."""
-    return str(dictionary.to_dict().get("name", type(dictionary).__name__))

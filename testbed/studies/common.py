@@ -11,7 +11,8 @@ from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.koopman.lifting.registry import make_dictionary
+from testbed.koopman.fit import fit_model
+from testbed.koopman.settings import EDMDSettings
 
 PLANT = "nigel"
 """The plant Table 2's tracking runs drive."""
@@ -30,10 +31,8 @@ def fit_or_reuse(
         same = same and model.raw_theta == raw_theta and model.lateral == lateral
         if same and sorted(model.train_runs_) == sorted(train.run_ids):
             return model
-    model = KoopmanEDMDc(
-        make_dictionary(lifting), ridge="cv", seed=seed, inputs=inputs, raw_theta=raw_theta, lateral=lateral
-    )
-    model.fit(train)
+    structure = ("" if raw_theta else "+no-raw-theta") + ("+lateral" if lateral else "")
+    model = fit_model(train, lifting + structure, EDMDSettings(ridge="cv", seed=seed, inputs=inputs))
     model.save(path)
     return model
 

@@ -27,8 +27,21 @@ Registered (``DICTIONARIES``; ``make_dictionary(name, **params)``; ``describe_di
 Theta is unwrapped (it grows by 2 pi a lap): trigonometric features are periodic in it, but ``poly`` and
 ``rbf`` see the raw angle, so laps the data did not cover lift to values it never showed.
 
+Wrappers change a dictionary's lift in its structure, and compose by name (``WRAPPERS``; ``describe_wrappers``):
+
+- ``no-raw-theta``: the lift without the raw heading column (``testbed.koopman.lifting.heading``): theta enters
+  only through cos(theta) and sin(theta); the dictionary must have both.
+- ``lateral``: the lift of (x, y, theta, v, delta, omega, vy), the yaw rate and the lateral velocity as well
+  (``testbed.koopman.lifting.lateral``); a model on it fits only on runs with a ``vy`` column.
+
+The grammar of a lifting name is ``BASE[+WRAPPER]...``: ``BASE`` a registered dictionary, each ``WRAPPER`` at
+most once and in any order (``lie+lateral``, ``lie+no-raw-theta+lateral``). The wrappers apply in the order of
+``WRAPPERS`` (they commute: no-raw-theta drops a column of the dictionary's part, lateral appends its own), and
+the lift's ``name`` lists them in that order, so one lift has one name. ``make_dictionary``'s parameters are the
+base dictionary's. A sum of dictionaries (``a + b``) has no name to parse; it is built in Python.
+
 This module holds the registry; the base class and ``Sum`` live in ``testbed.koopman.lifting.base``, the
-dictionaries in ``testbed.koopman.lifting.dictionaries``.
+dictionaries in ``testbed.koopman.lifting.dictionaries``, the wrappers' base in ``testbed.koopman.lifting.wrapper``.
 """
 
 from __future__ import annotations
@@ -40,6 +53,9 @@ from testbed.config import from_mapping, settable_fields, type_name
 from testbed.errors import ConfigError, DataError
 from testbed.koopman.lifting.base import Dictionary, Sum
 from testbed.koopman.lifting.dictionaries import Dubins, Identity, LieFeatures, LiePaper, LieTower, Poly, Rbf
+from testbed.koopman.lifting.heading import WithoutRawTheta
+from testbed.koopman.lifting.lateral import WithLateral
+from testbed.koopman.lifting.wrapper import Wrapper, dictionary_name
 
 DICTIONARIES: Mapping[str, type[Dictionary]] = {
     cls.name: cls for cls in (Identity, LieFeatures, LiePaper, LieTower, Dubins, Poly, Rbf)
@@ -47,16 +63,59 @@ DICTIONARIES: Mapping[str, type[Dictionary]] = {
 """Every registered dictionary by name."""
 
 
-def make_dictionary(name: str, **params: Any) -> Dictionary:
-    """The dictionary ``name`` with ``params`` (strings are converted, as given on the command line).
+WRAPPERS: Mapping[str, type[Wrapper]] = {cls.part: cls for cls in (WithoutRawTheta, WithLateral)}
+"""Every wrapper by its part of a composed name, in the order they apply."""
+
+
+def parse_lifting(name: str) -> tuple[str, tuple[str, ...]]:
+    """The base dictionary of the lifting name ``name`` (``BASE[+WRAPPER]...``) and its wrappers, in ``WRAPPERS``
+    order.
 
     Raises:
-        ConfigError: unknown name (the valid ones listed), unknown parameter (the valid ones listed),
-            wrong type or out of range (the message names the parameter).
+        ConfigError: an unknown base or wrapper (the valid ones listed), or a wrapper given twice.
     """
-    if name not in DICTIONARIES:
-        raise ConfigError(f"unknown lifting dictionary {name!r}; valid dictionaries: {', '.join(DICTIONARIES)}")
-    return from_mapping(DICTIONARIES[name], params, f"lifting {name!r}")
+    if not isinstance(name, str):
+        raise ConfigError(f"a lifting name must be a string like 'lie' or 'lie+lateral', got {name!r}")
+    base, *parts = name.split("+")
+    if base not in DICTIONARIES:
+        raise ConfigError(
+            f"unknown lifting dictionary {base!r}; valid dictionaries: {', '.join(DICTIONARIES)} "
+            f"(each may be wrapped: NAME+{'+'.join(WRAPPERS)})"
+        )
+    for part in parts:
+        if part not in WRAPPERS:
+            raise ConfigError(
+                f"lifting {name!r}: unknown wrapper {part!r}; valid wrappers: {', '.join(WRAPPERS)} "
+                f"(written NAME+WRAPPER+..., each at most once)"
+            )
+        if parts.count(part) > 1:
+            raise ConfigError(f"lifting {name!r}: the wrapper {part!r} is given twice; each applies at most once")
+    return base, tuple(part for part in WRAPPERS if part in parts)
+
+
+def make_dictionary(name: str, **params: Any) -> Dictionary | Wrapper:
+    """The lifting ``name`` (``BASE[+WRAPPER]...``, module docstring): the base dictionary with ``params`` (strings
+    are converted, as given on the command line), wrapped by each wrapper in ``WRAPPERS`` order.
+
+    Raises:
+        ConfigError: unknown dictionary or wrapper (the valid ones listed), a wrapper given twice, unknown
+            parameter (the valid ones listed), wrong type or out of range (the message names the parameter), a
+            wrapper the dictionary cannot take (``no-raw-theta`` without cos(theta) and sin(theta) features).
+    """
+    base, parts = parse_lifting(name)
+    dictionary: Any = from_mapping(DICTIONARIES[base], params, f"lifting {base!r}")
+    for part in parts:
+        dictionary = WRAPPERS[part](dictionary)
+    return dictionary
+
+
+def dictionary_parameters(name: str) -> tuple[str, ...]:
+    """The parameters ``make_dictionary(name, ...)`` takes: its base dictionary's.
+
+    Raises:
+        ConfigError: as ``parse_lifting``.
+    """
+    return tuple(settable_fields(DICTIONARIES[parse_lifting(name)[0]]))
 
 
 def describe_dictionaries() -> list[dict[str, Any]]:
@@ -79,22 +138,57 @@ def describe_dictionaries() -> list[dict[str, Any]]:
     return described
 
 
-def dictionary_from_dict(data: Mapping[str, Any]) -> Dictionary:
-    """Rebuild a dictionary from ``Dictionary.to_dict()`` (e.g. a model file's JSON meta).
+def describe_wrappers() -> list[dict[str, Any]]:
+    """Each wrapper: ``name`` (its part of a composed name), ``summary`` (its docstring's first line), and what it
+    makes of ``lie``: ``example`` (the composed name), ``n_features`` and ``feature_names``."""
+    described = []
+    for part, cls in WRAPPERS.items():
+        example = cls(LieFeatures())
+        described.append(
+            {
+                "name": part,
+                "summary": (cls.__doc__ or "").strip().splitlines()[0],
+                "example": example.name,
+                "n_features": example.n_features,
+                "feature_names": example.feature_names,
+            }
+        )
+    return described
+
+
+def dictionary_from_dict(data: Mapping[str, Any]) -> Dictionary | Wrapper:
+    """Rebuild a dictionary (or a wrapper of one) from its ``to_dict()`` (e.g. a model file's JSON meta).
 
     Raises:
-        DataError: not a mapping, unknown name, bad parameters, learned arrays of the wrong shape, or
-            feature names that differ from what this version of the package computes.
+        DataError: not a mapping, unknown name, bad parameters, learned arrays of the wrong shape, a wrapper
+            whose ``wraps`` is missing or named otherwise, or feature names that differ from what this version of
+            the package computes.
     """
     if not isinstance(data, Mapping) or not isinstance(data.get("name"), str):
         raise DataError(f"lifting dictionary must be a mapping with a 'name' string, got {data!r:.80}")
     name = data["name"]
-    if name == Sum.name:
+    dictionary: Any
+    if "+" in name:
+        inner, _, part = name.rpartition("+")
+        wrapped = data.get("wraps")
+        if part not in WRAPPERS or not isinstance(wrapped, Mapping):
+            raise DataError(
+                f"lifting {name!r}: a wrapper needs a known part ({', '.join(WRAPPERS)}) and 'wraps', the wrapped "
+                "dictionary"
+            )
+        base = dictionary_from_dict(wrapped)
+        if dictionary_name(base) != inner:
+            raise DataError(f"lifting {name!r}: 'wraps' holds {dictionary_name(base)!r}, expected {inner!r}")
+        try:
+            dictionary = WRAPPERS[part](base)
+        except ConfigError as error:
+            raise DataError(f"lifting {name!r}: {error}") from None
+    elif name == Sum.name:
         parts = data.get("parts")
         if not isinstance(parts, list) or not parts:
             raise DataError("lifting 'sum': 'parts' must be a non-empty list of dictionaries")
         try:
-            dictionary: Dictionary = Sum(parts=tuple(dictionary_from_dict(p) for p in parts))
+            dictionary = Sum(parts=tuple(dictionary_from_dict(p) for p in parts))
         except ConfigError as error:
             raise DataError(f"lifting 'sum': {error}") from None
     else:
