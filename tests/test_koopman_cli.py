@@ -94,18 +94,40 @@ def test_errors_grow_with_the_horizon(campaign: Path, tmp_path: Path, capsys) ->
 
 def test_lifting_lists_and_derives(capsys) -> None:
     assert cli.main(["lifting", "--json"]) == 0
-    names = [d["name"] for d in json.loads(capsys.readouterr().out)["dictionaries"]]
+    listed = json.loads(capsys.readouterr().out)
+    names = [d["name"] for d in listed["dictionaries"]]
     assert names == ["identity", "lie", "lie-paper", "lie-tower", "dubins", "poly", "rbf"]
+    assert [w["name"] for w in listed["wrappers"]] == ["no-raw-theta", "lateral"]
+    assert cli.main(["lifting"]) == 0
+    assert "+no-raw-theta  (lie+no-raw-theta: N=13)" in capsys.readouterr().out
     assert cli.main(["lifting", "--derive"]) == 0
     text = capsys.readouterr().out
     assert "g3 = [g1, g2] = (0, 0, 1/(L*cos(delta)**2), 0)" in text
     assert "det[g1 g2 g3 g4] = -1/(L**2*cos(delta)**4)" in text
 
 
+def test_a_composed_lifting_and_its_flag_aliases_fit_the_same_model(campaign: Path, tmp_path: Path, capsys) -> None:
+    """``--lifting lie+no-raw-theta+lateral`` and ``--lifting lie --no-raw-theta --lateral`` are one model."""
+    composed, flagged = tmp_path / "composed.npz", tmp_path / "flagged.npz"
+    common = ["fit", str(campaign), "--ridge", "1e-6", "--json", "--out"]
+    assert cli.main([*common, str(composed), "--lifting", "lie+lateral+no-raw-theta"]) == 0
+    assert json.loads(capsys.readouterr().out)["lifting"] == "lie+no-raw-theta+lateral"
+    assert cli.main([*common, str(flagged), "--lifting", "lie", "--no-raw-theta", "--lateral"]) == 0
+    capsys.readouterr()
+    model, alias = KoopmanEDMDc.load(composed), KoopmanEDMDc.load(flagged)
+    assert model.lifting == alias.lifting == "lie+no-raw-theta+lateral" and model.n_state == 7
+    for name in ("A_", "B_", "C_"):
+        np.testing.assert_array_equal(getattr(model, name), getattr(alias, name))
+
+
 def test_unknown_dictionary_lists_the_valid_ones(campaign: Path, tmp_path: Path, exits_2) -> None:
     exits_2(
         ["fit", str(campaign), "--lifting", "fourier", "--out", str(tmp_path / "m.npz")],
         "unknown lifting dictionary 'fourier'; valid dictionaries: identity, lie, lie-paper, lie-tower",
+    )
+    exits_2(
+        ["fit", str(campaign), "--lifting", "lie+sincos", "--out", str(tmp_path / "m.npz")],
+        "unknown wrapper 'sincos'; valid wrappers: no-raw-theta, lateral",
     )
     assert not (tmp_path / "m.npz").exists()
 

@@ -14,7 +14,17 @@ import sympy as sp
 from testbed.car import vehicle
 from testbed.errors import ConfigError, DataError, NotFittedError
 from testbed.koopman.lifting.base import STATE_NAMES, Dictionary
-from testbed.koopman.lifting.registry import DICTIONARIES, describe_dictionaries, dictionary_from_dict, make_dictionary
+from testbed.koopman.lifting.heading import WithoutRawTheta
+from testbed.koopman.lifting.lateral import LATERAL_FEATURES, WithLateral
+from testbed.koopman.lifting.registry import (
+    DICTIONARIES,
+    WRAPPERS,
+    describe_dictionaries,
+    describe_wrappers,
+    dictionary_from_dict,
+    dictionary_parameters,
+    make_dictionary,
+)
 
 LOW = np.array([-5.0, -5.0, -40.0, -0.3, -vehicle.STEER_MAX_RAD])
 HIGH = -LOW
@@ -342,3 +352,92 @@ def test_equal_expression_dictionaries_share_one_compilation() -> None:
     assert tower.feature_names != first.feature_names
     x = np.array([[0.1, -0.2, 0.3, 0.4, 0.05]])
     assert not np.allclose(other_car.transform(x), first.transform(x))
+
+
+# Wrappers: composed names (BASE+WRAPPER...), their lift, their saved forms.
+
+LIE = make_dictionary("lie")
+
+
+def lateral_states(seed: int = 1) -> np.ndarray:
+    """``X`` with a yaw rate and a lateral velocity appended: the states a lateral lift takes, shape ``(n, 7)``."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([X, rng.uniform(-2, 2, len(X)), rng.uniform(-0.3, 0.3, len(X))])
+
+
+def test_a_composed_name_wraps_the_base_in_one_order_whatever_order_it_is_written_in() -> None:
+    lie = make_dictionary("lie", wheelbase=0.3)
+    both = make_dictionary("lie+no-raw-theta+lateral", wheelbase=0.3)
+    assert both == WithLateral(WithoutRawTheta(lie)) == make_dictionary("lie+lateral+no-raw-theta", wheelbase=0.3)
+    assert both.name == "lie+no-raw-theta+lateral" and make_dictionary("lie+lateral") == WithLateral(LIE)
+    assert both.feature_names == [n for n in lie.feature_names if n != "theta"] + list(LATERAL_FEATURES)
+    assert both.n_features == len(both.feature_names) == lie.n_features - 1 + 4
+    assert dictionary_parameters("lie+lateral") == ("wheelbase",) and dictionary_parameters("dubins+lateral") == ()
+
+
+def test_the_wrapped_lift_is_the_bases_without_theta_and_with_the_lateral_features() -> None:
+    """Reference equivalence: the composed lift equals the base's lift with column 2 deleted and omega, vy,
+    vy cos(theta), vy sin(theta) appended, by rows and one state at a time."""
+    states = lateral_states()
+    theta, omega, vy = states[:, 2], states[:, 5], states[:, 6]
+    by_hand = np.column_stack(
+        [np.delete(LIE.transform(X), 2, axis=1), omega, vy, vy * np.cos(theta), vy * np.sin(theta)]
+    )
+    both = make_dictionary("lie+no-raw-theta+lateral")
+    np.testing.assert_array_equal(both.transform(states), by_hand)
+    one = np.array([both.transform_one(row) for row in states])
+    np.testing.assert_allclose(one, by_hand, rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(make_dictionary("lie+no-raw-theta").transform(X), np.delete(LIE.transform(X), 2, 1))
+
+
+def test_a_wrapper_fits_its_base_in_place_and_round_trips_through_json_and_pickle() -> None:
+    states = lateral_states()
+    wrapped = make_dictionary("rbf+lateral", n_centers=5)
+    assert wrapped.fit(states) is wrapped and wrapped.base.is_fitted()  # fitted on the first five columns
+    np.testing.assert_array_equal(wrapped.base.transform(X), make_dictionary("rbf", n_centers=5).fit(X).transform(X))
+    for dictionary in (wrapped, make_dictionary("lie+no-raw-theta+lateral")):
+        saved = json.loads(json.dumps(dictionary.to_dict()))
+        assert saved["name"] == dictionary.name and saved["feature_names"] == dictionary.feature_names
+        rebuilt = dictionary_from_dict(saved)
+        assert rebuilt.to_dict() == saved
+        np.testing.assert_array_equal(rebuilt.transform(states), dictionary.transform(states))
+        np.testing.assert_array_equal(
+            pickle.loads(pickle.dumps(dictionary)).transform(states), rebuilt.transform(states)
+        )
+        np.testing.assert_array_equal(copy.deepcopy(dictionary).transform(states), rebuilt.transform(states))
+
+
+def test_bad_composed_names_are_refused_in_one_line_naming_the_valid_parts() -> None:
+    for name, message in [
+        ("lie+sincos", "lifting 'lie\\+sincos': unknown wrapper 'sincos'; valid wrappers: no-raw-theta, lateral"),
+        ("lie+poly", "unknown wrapper 'poly'.*a sum of dictionaries, a \\+ b, is built in Python"),
+        ("lie+lateral+lateral", "the wrapper 'lateral' is given twice"),
+        ("lie+", "unknown wrapper ''"),
+        ("fourier+lateral", "unknown lifting dictionary 'fourier'; valid dictionaries: identity, lie"),
+        ("identity+no-raw-theta", "no-raw-theta: dictionary 'identity' must have the state first and cos\\(theta\\)"),
+    ]:
+        with pytest.raises(ConfigError, match=message) as error:
+            make_dictionary(name)
+        assert "\n" not in str(error.value)
+    assert list(WRAPPERS) == ["no-raw-theta", "lateral"]
+
+
+def test_saved_wrappers_that_do_not_fit_are_refused() -> None:
+    saved = make_dictionary("lie+lateral").to_dict()
+    with pytest.raises(DataError, match="'wraps' holds 'dubins', expected 'lie'"):
+        dictionary_from_dict({**saved, "wraps": make_dictionary("dubins").to_dict()})
+    with pytest.raises(DataError, match="needs a known part"):
+        dictionary_from_dict({key: value for key, value in saved.items() if key != "wraps"})
+    with pytest.raises(DataError, match="feature names differ"):
+        dictionary_from_dict({**saved, "feature_names": ["x"]})
+    with pytest.raises(DataError, match="must have the state first and cos"):
+        dictionary_from_dict({**saved, "name": "identity+no-raw-theta", "wraps": make_dictionary("identity").to_dict()})
+
+
+def test_describe_lists_every_wrapper_with_what_it_makes_of_lie() -> None:
+    described = {w["name"]: w for w in describe_wrappers()}
+    assert list(described) == list(WRAPPERS)
+    assert described["no-raw-theta"]["example"] == "lie+no-raw-theta" and described["no-raw-theta"]["n_features"] == 13
+    assert described["lateral"]["feature_names"][-4:] == list(LATERAL_FEATURES)
+    assert described["lateral"]["n_features"] == 18 and "omega, vy" in described["lateral"]["summary"]
+    json.dumps(described)

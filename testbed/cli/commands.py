@@ -304,7 +304,7 @@ def lifting(args: argparse.Namespace) -> int:
         print(f"{d['name']:10s} N={size!s:3s} ({params}) {d['summary']}")
     print(f"wrappers, written NAME+WRAPPER+... (each at most once; e.g. lie+{'+'.join(w['name'] for w in wrappers)}):")
     for w in wrappers:
-        print(f"+{w['name']:13s} {w['example']} N={w['n_features']}: {w['summary']}")
+        print(f"  +{w['name']:13s} ({w['example']}: N={w['n_features']}) {w['summary']}")
     return 0
 
 

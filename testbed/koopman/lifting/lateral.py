@@ -31,7 +31,8 @@ def lateral_features(X: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class WithLateral(Wrapper):
-    """The lift of (x, y, theta, v, delta, omega, vy): the wrapped lift of the first five, then ``LATERAL_FEATURES``."""
+    """The lift of (x, y, theta, v, delta, omega, vy): the wrapped lift of the first five, then omega, vy, vy cos(theta)
+    and vy sin(theta) (``LATERAL_FEATURES``)."""
 
     part = "lateral"
 

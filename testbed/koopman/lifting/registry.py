@@ -86,7 +86,7 @@ def parse_lifting(name: str) -> tuple[str, tuple[str, ...]]:
         if part not in WRAPPERS:
             raise ConfigError(
                 f"lifting {name!r}: unknown wrapper {part!r}; valid wrappers: {', '.join(WRAPPERS)} "
-                f"(written NAME+WRAPPER+..., each at most once)"
+                "(written NAME+WRAPPER+..., each at most once; a sum of dictionaries, a + b, is built in Python)"
             )
         if parts.count(part) > 1:
             raise ConfigError(f"lifting {name!r}: the wrapper {part!r} is given twice; each applies at most once")
@@ -139,15 +139,15 @@ def describe_dictionaries() -> list[dict[str, Any]]:
 
 
 def describe_wrappers() -> list[dict[str, Any]]:
-    """Each wrapper: ``name`` (its part of a composed name), ``summary`` (its docstring's first line), and what it
-    makes of ``lie``: ``example`` (the composed name), ``n_features`` and ``feature_names``."""
+    """Each wrapper: ``name`` (its part of a composed name), ``summary`` (its docstring's first sentence), and what
+    it makes of ``lie``: ``example`` (the composed name), ``n_features`` and ``feature_names``."""
     described = []
     for part, cls in WRAPPERS.items():
         example = cls(LieFeatures())
         described.append(
             {
                 "name": part,
-                "summary": (cls.__doc__ or "").strip().splitlines()[0],
+                "summary": " ".join((cls.__doc__ or "").split("\n\n")[0].split()),
                 "example": example.name,
                 "n_features": example.n_features,
                 "feature_names": example.feature_names,
