@@ -4,8 +4,8 @@ linearization along a plan and its condensed form over a horizon (``Condensing``
 The model is z_k+1 = A z_k + B g(z_k, u_k) with g the input lifting of ``testbed.koopman.inputs``: u itself
 (``"linear"``), phi(C z, u) (``"bilinear"``) or (u, u_1 z, u_2 z) (``"generic"``). The tracked outputs are
 (x, y, theta, v) = C_r z, the first four rows of C, or, for a model whose lift has no raw heading
-(``KoopmanEDMDc(raw_theta=False)``), (x, y, cos theta, sin theta, v) read from the lift's own features: the
-heading is then tracked through its cosine and sine (an error of e rad costs 2 (1 - cos e) ~ e^2).
+(a ``+no-raw-theta`` dictionary: ``model.raw_theta`` False), (x, y, cos theta, sin theta, v) read from the lift's
+own features: the heading is then tracked through its cosine and sine (an error of e rad costs 2 (1 - cos e) ~ e^2).
 
 A frame moves and turns the coordinates the model plans in (``LMPCSettings.frame``): the anchor pose
 (x_a, y_a, theta_a) becomes the origin with heading 0; plans are turned back to the world before they leave.

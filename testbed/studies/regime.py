@@ -3,7 +3,7 @@
 ``run_regime`` drives the built-in ``fast`` campaign (``nigel-fast`` over mu = 1.0, 0.6, 0.4, 0.2), and for each
 mu fits and identifies every controller's model on that mu's runs at the training speeds (0.3, 0.75, 1.25,
 1.75, 2.25 m/s): two Koopman models for the LTV-MPC (the paper's ``lie`` dictionary with bilinear inputs, and the
-same with the lateral features of ``KoopmanEDMDc(lateral=True)``, planning in the car's frame), the kinematic
+same with the lateral features, ``lie+lateral``, planning in the car's frame), the kinematic
 bicycle (tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``).
 
 Every controller's input-rate weights were chosen for Nigel at 0.27 m/s; the fast car's throttle is 11 times
