@@ -488,7 +488,7 @@ def test_generic_bilinear_inputs_recover_a_known_bilinear_system(tmp_path: Path)
 
 
 def test_a_lift_without_raw_theta_sees_theta_and_theta_plus_a_turn_alike(tmp_path: Path) -> None:
-    """raw_theta=False drops the heading column: the lift has cos and sin only, so theta and theta + 2 pi lift and
+    """``lie+no-raw-theta`` drops the heading column: the lift has cos and sin only, so theta and theta + 2 pi lift and
     predict alike (with the raw heading they do not); it survives a reload; it needs cos and sin features."""
     rng = np.random.default_rng(4)
     runs = []

@@ -1,1 +1,2 @@
-"""Lifting dictionaries Psi: the base class, the concrete dictionaries and their registry."""
+"""Lifting dictionaries Psi: the base class, the concrete dictionaries, the wrappers (no raw heading, the lateral
+motion) and their registry of names."""
