@@ -156,6 +156,7 @@ def test_a_numerics_change_recomputes_that_stage_and_says_what_it_reused(
     reproduce(settings, progress=said.append)
     assert any("6 tracking runs: 0 reused, 6 to compute (6 stale)" in line for line in said), said
     assert any(f"{len(data)} runs: {len(data)} reused, 0 run" in line for line in said), said
+    assert any("1 fits: 1 reused, 0 to compute" in line for line in said), said
     assert {p: p.stat().st_mtime_ns for p in data} == data and {p: p.stat().st_mtime_ns for p in models} == models
     redone = [p for p in runs if p.stat().st_mtime_ns != runs[p]]
     assert len(redone) == 6 and all(p.parent.name in ("koopman-linear", "replay") for p in redone)

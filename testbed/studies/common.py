@@ -3,6 +3,7 @@ their tracking runs go (each run is a ``testbed.tracking.job.TrackingJob``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from testbed.errors import ConfigError
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.fit import fit_model
 from testbed.koopman.settings import EDMDSettings
+from testbed.store import Tally, put, result_key
 
 PLANT = "nigel"
 """The plant Table 2's tracking runs drive."""
@@ -21,19 +23,31 @@ TRACKED = ("skidpad", "slalom", "eight")
 
 
 def fit_or_reuse(
-    path: Path, lifting: str, inputs: str, train: Dataset, seed: int, *, raw_theta: bool = True, lateral: bool = False
+    path: Path,
+    lifting: str,
+    inputs: str,
+    train: Dataset,
+    seed: int,
+    *,
+    raw_theta: bool = True,
+    lateral: bool = False,
+    tally: Tally | None = None,
 ) -> KoopmanEDMDc:
-    """The model at ``path`` if it has this dictionary, inputs and heading and was fit on exactly ``train``'s runs;
-    else a new fit (ridge by cross-validation, ``seed``), saved to ``path``."""
-    if path.exists():
-        model = KoopmanEDMDc.load(path)
-        same = model.meta()["dictionary"]["name"] == lifting and model.inputs == inputs
-        same = same and model.raw_theta == raw_theta and model.lateral == lateral
-        if same and sorted(model.train_runs_) == sorted(train.run_ids):
-            return model
+    """The model at ``path`` if the store's record beside it (``<stem>.json``) says it was fit with this dictionary,
+    input lifting, structure and seed on exactly ``train``'s runs and samples (``testbed.store.result_key("fit",
+    ...)``); else a new fit (ridge by cross-validation, ``seed``), saved to ``path`` with its record. Counted in
+    ``tally``."""
     structure = ("" if raw_theta else "+no-raw-theta") + ("+lateral" if lateral else "")
-    model = fit_model(train, lifting + structure, EDMDSettings(ridge="cv", seed=seed, inputs=inputs))
+    settings = EDMDSettings(ridge="cv", seed=seed, inputs=inputs)
+    how = {"lifting": lifting + structure, "settings": dataclasses.asdict(settings), "runs": sorted(train.run_ids)}
+    runs = sorted(train, key=lambda run: run.run_id)
+    key = result_key("fit", how, *(a for run in runs for a in (run.t, run.states, run.inputs)))
+    record = path.with_suffix(".json")
+    if (tally or Tally()).lookup(record, key, [path]) is not None:
+        return KoopmanEDMDc.load(path)
+    model = fit_model(train, lifting + structure, settings)
     model.save(path)
+    put(record, key, {"model": path.name, **how})
     return model
 
 

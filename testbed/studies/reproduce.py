@@ -40,7 +40,7 @@ from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.figures import tracking_figure
 from testbed.realism.profile import RealismProfile
-from testbed.store import file_sha256
+from testbed.store import Tally, file_sha256
 from testbed.studies.common import PLANT, fit_or_reuse, held_out_references, tracking_path
 from testbed.studies.table2 import GROUPS, METHOD, METHODS, Method, table2_csv, table2_markdown, table_rows
 from testbed.tracking.job import TrackingJob
@@ -131,6 +131,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
 
     specs = {m.model: m for m in methods if m.model is not None}
     say(f"[2/4] {len(specs)} Koopman fits on {len(train)} training runs -> {out / 'models'}")
+    fits = Tally()
     models = {
         stem: fit_or_reuse(
             out / "models" / f"{MODEL_FILES.get(stem, stem)}.npz",
@@ -139,9 +140,11 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
             train,
             settings.seed,
             raw_theta=m.raw_theta,
+            tally=fits,
         )
         for stem, m in specs.items()
     }
+    say(f"      {len(specs)} fits: {fits.line()}")
     bicycle = identify_bicycle(train)
 
     references = held_out_references(test, per_maneuver)
