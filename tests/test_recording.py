@@ -21,7 +21,7 @@ from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.outputs.rerun.layout import PATHS, SIGNALS
 from testbed.outputs.rerun.recording import RunRecorder, record_trajectory
 from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
-from testbed.outputs.rerun.views import read_blueprint
+from tests.support.blueprints import read_blueprint
 
 STEPS = 300
 FLUSH_EVERY = 30
