@@ -77,6 +77,19 @@ def _track(quick: Path, out: Path, *extra: str, controller: str = "koopman") -> 
     return _run([*argv, *extra])
 
 
+def test_track_replays_the_reference_through_the_registry_entry_that_has_no_controller(
+    quick: Path, tmp_path: Path
+) -> None:
+    """``track --controller replay``: the baseline is a registry entry like the others; on the plant that drove the
+    reference, under ``ideal``, it is the reference itself."""
+    replay = _track(quick, tmp_path / "replay", controller="replay")
+    assert replay["steps"] > 100 and replay["controller"] == "replay" and not replay["failed"]
+    assert replay["x_mse"] == replay["y_mse"] == replay["theta_mse"] == 0.0
+    (run,) = (tmp_path / "replay").glob("*.parquet")
+    assert read_metadata(run)["track"]["controller"] == "replay"
+    assert json.loads(run.with_suffix(".json").read_text())["key"] == replay["key"]
+
+
 def test_half_friction_closed_loop_runs_on_the_plant_it_names(quick: Path, tmp_path: Path) -> None:
     low = _track(quick, tmp_path / "low", "--set", "mu=0.2", "--rrd")
     base = _track(quick, tmp_path / "base")

@@ -54,7 +54,7 @@ from testbed.identify.dynamic import identify_dynamic_bicycle
 from testbed.identify.kinematic import identify_bicycle
 from testbed.outputs.regime_map import regime_heatmap
 from testbed.realism.profile import RealismProfile, load_profile
-from testbed.store import file_sha256
+from testbed.store import Tally, file_sha256
 from testbed.studies.common import fit_or_reuse, tracking_path
 from testbed.studies.regime_report import CONTROLLERS, summarize
 from testbed.studies.table2 import bootstrap_ci
@@ -194,16 +194,18 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
     say("[2/5] fits per mu: Koopman (lie, bilinear; and with the lateral features), kinematic and dynamic bicycle")
     fitted: dict[float, dict[str, Any]] = {}
     models: dict[str, Any] = {}
+    fits = Tally()
     for mu in mus:
         train = _training(runs, mu, config.speeds())
         koopman = {}
         for method, (lateral, _) in KOOPMAN.items():
             path = out / "models" / f"{method}_mu{mu:g}.npz"
-            koopman[method] = (path, fit_or_reuse(path, "lie", "bilinear", train, 0, lateral=lateral))
+            koopman[method] = (path, fit_or_reuse(path, "lie", "bilinear", train, 0, lateral=lateral, tally=fits))
         bicycle = identify_bicycle(train)
         car, fit = identify_dynamic_bicycle(train)
         fitted[mu] = {"koopman": koopman, "bicycle": bicycle, "car": car}
         models[f"{mu:g}"] = {"dynamic_bicycle": dataclasses.asdict(car), "tire_fit": fit.to_dict()}
+    say(f"      {len(mus) * len(KOOPMAN)} Koopman fits: {fits.line()}")
     scales = config.tune_scales()
     tune_mus = tuple(mu for mu in TUNE_MUS if mu in mus) or mus[:1]
     validation = {mu: _references(runs, mu, config.tune_speeds(), config.steer_rad) for mu in tune_mus}

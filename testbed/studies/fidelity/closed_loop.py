@@ -37,6 +37,7 @@ from testbed.identify.kinematic import identify_bicycle
 from testbed.plants.kinematic import BicycleSettings
 from testbed.plants.registry import parse_settings
 from testbed.realism.profile import RealismProfile
+from testbed.store import Tally
 from testbed.studies.common import fit_or_reuse, held_out_references
 from testbed.studies.fidelity.cells import Cell, matrix_rows
 from testbed.tracking.job import TrackingJob
@@ -211,7 +212,9 @@ def closed_loop_study(
     splits = {plant: data.split(test_fraction=0.2, seed=seed, by=split) for plant, data in datasets.items()}
 
     say(f"      fits: {LIFTING} (bilinear inputs) on each plant's training runs; NMPC on {reference_plant}'s")
-    controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"], profile) for plant in plants]
+    fits = Tally()
+    controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"], profile, fits) for plant in plants]
+    say(f"      {len(plants)} Koopman fits: {fits.line()}")
     bicycle = identify_bicycle(splits[reference_plant][0])
     controllers.append(_bicycle(reference_plant, bicycle, configs["bicycle"], profile))
     spread = {plant: _speed_map_spread(identify_bicycle(splits[plant][0]), bicycle) for plant in plants}
@@ -247,10 +250,10 @@ def campaign_progress(say: Progress) -> Callable[[int, int, int, float], None]:
 
 
 def _koopman(
-    plant: str, out: Path, train: Dataset, seed: int, settings: Any, realism: RealismProfile
+    plant: str, out: Path, train: Dataset, seed: int, settings: Any, realism: RealismProfile, fits: Tally
 ) -> TrackingController:
     path = out / plant / "koopman.npz"
-    fit_or_reuse(path, LIFTING, "bilinear", train, seed)
+    fit_or_reuse(path, LIFTING, "bilinear", train, seed, tally=fits)
     return TrackingController(
         name=f"koopman@{plant}",
         kind="koopman",
