@@ -11,7 +11,7 @@ import mujoco.rollout
 import numpy as np
 import pytest
 
-from testbed import InputError, MujocoPlant, NigelVariant, PhysicsDivergenceError, make_maneuver, simulate
+from testbed import InputError, MujocoPlant, NigelVariant, PhysicsDivergenceError, make_maneuver, simulate, store
 from testbed.car import vehicle
 from testbed.data.dataset import load_dataset
 from testbed.data.trajectory import Trajectory
@@ -190,6 +190,9 @@ def test_fidelity_replays_are_stored_and_reused_until_the_run_file_changes(
     _maneuver("skidpad", {"tau": 0.4, "delta": 0.2}, 2.0).to_parquet(tmp_path / "runs" / "skidpad.parquet")
     open_loop_study(load_dataset(tmp_path / "runs"), plants=plants, cache=cache)
     assert replayed == [2], "the changed run on the two MuJoCo plants, nothing else"
-    monkeypatch.setattr(replays, "__version__", "0.0.0-other")
+    monkeypatch.setattr(store, "NUMERICS_VERSION", {**store.NUMERICS_VERSION, "replay": 2})
     open_loop_study(load_dataset(tmp_path / "runs"), plants=plants, cache=cache)
-    assert replayed == [2, 4], "another package version replays everything"
+    assert replayed == [2, 4], "another numerics version of the replays replays everything"
+    monkeypatch.setattr(store, "__version__", "0.0.0-other")
+    open_loop_study(load_dataset(tmp_path / "runs"), plants=plants, cache=cache)
+    assert replayed == [2, 4, 4], "another package version replays everything"

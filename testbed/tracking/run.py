@@ -33,8 +33,9 @@ from testbed.signals import spawning
 from testbed.store import Tally, get, put
 from testbed.tracking.job import TrackingJob
 
-BATCHES_PER_WORKER = 3
-"""``run_jobs`` hands each worker about this many batches (a batch loads each of its models once)."""
+BATCHES_PER_WORKER = 8
+"""``run_jobs`` hands each worker about this many batches: a batch loads its model once (a worker process compiles
+a dictionary once, so later loads are cheap), and more batches balance the workers' tails and report progress finer."""
 
 
 class ModelCache:
