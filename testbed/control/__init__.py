@@ -1,0 +1,1 @@
+"""Control: the tracking controllers (the Koopman LMPC, the bicycle NMPCs), their registry and the closed loop."""
