@@ -3,33 +3,21 @@
 from __future__ import annotations
 
 import contextlib
-import io
-import json
 import signal
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from testbed import MujocoPlant, Plant
+from testbed import MujocoPlant
 from testbed.cli.main import main
+from tests.support.cli import run_json
 
 # A shell starts a background job (``make test &``, ``nohup``) with SIGINT ignored, and every child inherits
 # that; the tests that stop a subprocess with SIGINT need it to arrive, so this process takes it back (a
 # signal handler, unlike an ignored signal, is reset to the default in a child).
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
-def drive(plant: Plant, inputs: np.ndarray) -> np.ndarray:
-    """Step ``plant`` through ``inputs`` (shape ``(n, 2)``: tau, delta_cmd); states shape ``(n, 6)``."""
-    return np.array([plant.step(tau, delta).as_array() for tau, delta in inputs])
-
-
-def constant(tau: float, delta: float, seconds: float, rate_hz: float = 30.0) -> np.ndarray:
-    """Constant inputs for ``seconds`` at ``rate_hz``, shape ``(n, 2)``."""
-    return np.tile([tau, delta], (round(seconds * rate_hz), 1))
 
 
 @pytest.fixture(scope="module")
@@ -63,14 +51,6 @@ def exits_2(capsys: pytest.CaptureFixture[str]) -> ExitTwo:
         return err.strip()
 
     return check
-
-
-def run_json(argv: list) -> dict:
-    """``testbed ARGV --json`` in this process (it must exit 0); its printed JSON."""
-    stdout = io.StringIO()
-    with contextlib.redirect_stdout(stdout):
-        assert main([*map(str, argv), "--json"]) == 0
-    return json.loads(stdout.getvalue())
 
 
 @pytest.fixture(scope="session")

@@ -11,12 +11,12 @@ import math
 import mujoco
 import numpy as np
 import pytest
-from conftest import constant, drive
 
 from testbed import ConfigError, MujocoPlant, NigelVariant, load_model, make_plant
 from testbed.car import vehicle
 from testbed.car.rig import CarRig
 from testbed.car.variant import SCENE_XML, SPRUNG_BODY, SUSPENSION_JOINTS, build_spec, model_hash
+from tests.support.plants import constant, drive
 
 HZ = 4.0
 ZETA = 0.5

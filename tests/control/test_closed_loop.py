@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import run_json
 
 from testbed import KinematicBicyclePlant, Trajectory, make_maneuver, make_plant, simulate
 from testbed.control.closed_loop import extrapolate, replay_reference
@@ -24,6 +23,7 @@ from testbed.outputs.rerun.rrd_files import verify_rrd
 from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import load_profile
 from testbed.tracking.job import TrackingJob
+from tests.support.cli import run_json
 
 _run = run_json
 

@@ -19,6 +19,7 @@ from testbed.data.trajectory import read_metadata
 from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import load_spec
 from testbed.locks import LOCK_NAME, FolderLock
+from tests.support.paths import REPO
 
 SPEC = """name = "race"
 root_seed = 5
@@ -54,7 +55,7 @@ def test_two_campaigns_on_one_folder_one_refused_naming_the_other(tmp_path: Path
     """``scripts/lock_race.py`` with three tries (each is two interpreters starting MuJoCo; the script's default is
     twenty): in each, one campaign exits 2 naming the other's PID in one line without a traceback, the other's run
     files have the SHA-256 of an undisturbed run, and no lock file is left."""
-    script = Path(__file__).parents[1] / "scripts" / "lock_race.py"
+    script = REPO / "scripts" / "lock_race.py"
     done = subprocess.run(
         [sys.executable, str(script), "--tries", "3", "--out", str(tmp_path / "race")], capture_output=True, text=True
     )

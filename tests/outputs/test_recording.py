@@ -22,10 +22,10 @@ from testbed.outputs.rerun.layout import PATHS, SIGNALS
 from testbed.outputs.rerun.recording import RunRecorder, record_trajectory
 from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
 from tests.support.blueprints import read_blueprint
+from tests.support.paths import REPO
 
 STEPS = 300
 FLUSH_EVERY = 30
-REPO = Path(__file__).resolve().parents[1]
 STATIC = {PATHS.map, PATHS.car_body, PATHS.car_heading, PATHS.track, PATHS.description}
 TEMPORAL = {PATHS.car, PATHS.trail, *(getattr(PATHS, name) for name in SIGNALS)}
 

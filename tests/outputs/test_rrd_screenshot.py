@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from testbed.outputs.rerun.overlay import Compared, record_overlay
+from tests.support.paths import REPO
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "rrd_screenshot.py"
+SCRIPT = REPO / "scripts" / "rrd_screenshot.py"
 
 
 def run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:

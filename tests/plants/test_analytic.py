@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 import pytest
-from conftest import constant, drive
 
 from testbed import BicycleSettings, ConfigError, KinematicBicyclePlant
 from testbed.car import vehicle
 from testbed.plants.calibration import fit_circle
 from testbed.plants.kinematic import bicycle_rollout
+from tests.support.plants import constant, drive
 
 
 def test_speed_follows_first_order_lag_to_the_speed_map() -> None:

@@ -7,11 +7,11 @@ import math
 import mujoco
 import numpy as np
 import pytest
-from conftest import constant, drive
 
 from testbed import InputError, KinematicBicyclePlant, MujocoPlant, NigelVariant, PhysicsDivergenceError, make_plant
 from testbed.car import vehicle
 from testbed.plants.calibration import fit_circle
+from tests.support.plants import constant, drive
 
 
 def test_zero_steer_drives_straight(nigel: MujocoPlant) -> None:

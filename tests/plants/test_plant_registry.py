@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 import pytest
-from conftest import constant, drive
 
 from testbed import InputError, make_plant
 from testbed.car import vehicle
 from testbed.plants.calibration import fit_circle
 from testbed.plants.registry import PRESETS
+from tests.support.plants import constant, drive
 
 
 @pytest.mark.parametrize("name", list(PRESETS))

@@ -32,9 +32,10 @@ from testbed.driving.spec import load_spec
 from testbed.realism.loop import RealismLoop
 from testbed.realism.profile import RealismProfile, load_profile
 from testbed.tracking.job import TrackingJob
+from tests.support.paths import GOLDENS
 
-GOLDEN = Path(__file__).parent / "data" / "quick_sha256.json"
-GOLDEN_DATA = Path(__file__).parent / "data" / "quick_data_sha256.json"
+GOLDEN = GOLDENS / "quick_sha256.json"
+GOLDEN_DATA = GOLDENS / "quick_data_sha256.json"
 """The quick campaign's numbers (columns and values, no metadata) as the code wrote them before fingerprints."""
 """SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed
 and regenerated when run files gained their ``vy`` column (every other column was checked equal) and when the

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import run_json
 from PIL import Image
 
 from testbed import store
@@ -24,6 +23,7 @@ from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.studies.common import TRACKED
 from testbed.studies.reproduce import ReproduceSettings, reproduce
 from testbed.studies.table2 import METHODS, bootstrap_ci
+from tests.support.cli import run_json
 
 CI_KEYS = ("x_mse_ci95", "y_mse_ci95", "theta_mse_ci95")
 
