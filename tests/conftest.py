@@ -1,15 +1,20 @@
-"""Shared fixtures and helpers for the test suite."""
+"""Shared fixtures for the test suite: the plant, the CLI's exit-2 check, and what the end-to-end tests share, made
+once per session in a temporary folder: the quick campaign, a model fitted on it, the quick reproduction.
+
+The campaign and the model are read-only to the tests that share them: a test that changes either fails at the end
+of the session, naming the files it changed. A test that needs to change a campaign makes its own."""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
-from testbed import MujocoPlant
+from testbed import EDMDSettings, KoopmanEDMDc, MujocoPlant, load_dataset, make_dictionary
 from testbed.cli.main import main
 from tests.support.cli import run_json
 
@@ -60,3 +65,45 @@ def quick_reproduction(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("reproduce") / "quick"
     run_json(["reproduce", "--quick", "--out", out])
     return out
+
+
+def _fingerprint(folder: Path) -> dict[str, str]:
+    """SHA-256 of every file under ``folder``, by path relative to it."""
+    return {
+        str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
+
+
+@contextlib.contextmanager
+def _read_only(fixture: str, folder: Path) -> Iterator[Path]:
+    """``folder`` (what the session fixture ``fixture`` made), checked unchanged when the session ends (file
+    permissions would not stop root)."""
+    before = _fingerprint(folder)
+    yield folder
+    after = _fingerprint(folder)
+    changed = sorted(name for name in before.keys() | after.keys() if before.get(name) != after.get(name))
+    assert not changed, f"a test changed {fixture} (read-only to the tests): {', '.join(changed)} in {folder}"
+
+
+@pytest.fixture(scope="session")
+def quick_campaign(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """``testbed campaign quick`` (the built-in quick campaign, ``ideal``), run once per test session; read-only."""
+    out = tmp_path_factory.mktemp("campaign") / "quick"
+    run_json(["campaign", "quick", "--out", out])
+    with _read_only("quick_campaign", out):
+        yield out
+
+
+@pytest.fixture(scope="session")
+def quick_model(quick_campaign: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A ``lie`` model with bilinear inputs and ridge by cross-validation, fitted on the training split of the quick
+    campaign (``test_fraction=0.2, seed=0``), saved once per test session; read-only."""
+    train, _ = load_dataset(quick_campaign).split(test_fraction=0.2, seed=0)
+    folder = tmp_path_factory.mktemp("model")
+    KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge="cv", inputs="bilinear")).fit(train).save(
+        folder / "koopman.npz"
+    )
+    with _read_only("quick_model", folder):
+        yield folder / "koopman.npz"

@@ -99,6 +99,7 @@ def test_speed_car_kinematic_plant_follows_the_speed_law_integrated_finely() -> 
     assert speeds[1] == pytest.approx(2 * limit * plant.control_period, rel=1e-12)  # on the ramp: (5 - 2) / a_max
 
 
+@pytest.mark.integration
 def test_campaign_quick_on_f1tenth_reaches_the_commanded_speed(tmp_path: Path, capsys) -> None:
     out = tmp_path / "quick"
     assert cli.main(["campaign", "quick", "--vehicle", "f1tenth", "--out", str(out), "--json"]) == 0
@@ -151,6 +152,7 @@ def test_servo_gain_and_offset_set_the_circle() -> None:
     assert radius == pytest.approx(vehicle.WHEELBASE_M / math.tan(delta), rel=1e-9)
 
 
+@pytest.mark.integration
 def test_speed_car_logs_without_omega_delta_or_tau_import_fit_and_evaluate(tmp_path: Path, capsys) -> None:
     root = tmp_path / "logs"
     for k, (name, params) in enumerate(

@@ -153,6 +153,7 @@ def test_an_os_error_names_the_path_the_user_gave(error: OSError, named: str) ->
     assert describe_os_error(error).startswith(named)
 
 
+@pytest.mark.integration
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
 def test_an_os_error_in_a_command_is_one_line_without_a_traceback(tmp_path: Path) -> None:
     """End to end, as a user sees it: a folder that cannot be made (/proc refuses new entries, which a writable

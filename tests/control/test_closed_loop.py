@@ -103,6 +103,7 @@ def test_half_friction_closed_loop_runs_on_the_plant_it_names(quick: Path, tmp_p
     verify_rrd(run.with_suffix(".rrd"))
 
 
+@pytest.mark.integration
 def test_controller_settings_reach_the_controller_and_every_output(quick: Path, tmp_path: Path) -> None:
     shorter = _track(quick, tmp_path / "h12", "--controller-set", "horizon=12", "--controller-set", "q=1e4,1e4,300,10")
     assert shorter["controller_settings"] == {
@@ -146,6 +147,7 @@ def test_the_replay_of_a_reference_on_its_own_plant_is_the_reference() -> None:
     assert all(m["x_mse"] + m["y_mse"] > 1e-8 for m in paper) and paper[0]["x_mse"] != paper[1]["x_mse"]
 
 
+@pytest.mark.integration
 def test_bad_track_input_exits_2(quick: Path, tmp_path: Path, exits_2) -> None:
     model = str(quick / "models" / "koopman.npz")
     good = _reference(quick, "slalom")

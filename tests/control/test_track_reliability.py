@@ -104,6 +104,7 @@ def _failed_in_one_line(status: int, err: str) -> str:
     return err
 
 
+@pytest.mark.integration
 def test_an_unstable_model_fails_with_exit_1_and_is_never_scored_perfect(tiny: dict[str, Path], tmp_path) -> None:
     unstable = _edited(tiny["bilinear"], tmp_path / "unstable.npz", scale_a=1.5)
     status, out, err = _cli([*_track(tiny, tmp_path / "o", "--json"), "--model", unstable])
@@ -115,6 +116,7 @@ def test_an_unstable_model_fails_with_exit_1_and_is_never_scored_perfect(tiny: d
     assert json.loads(stored.read_text())["failed"] is True
 
 
+@pytest.mark.integration
 def test_a_run_the_solver_never_drove_fails_though_its_fallbacks_would_hold_a_circle(
     tiny: dict[str, Path], tmp_path
 ) -> None:
@@ -139,6 +141,7 @@ def _solve_failing(every: int, start: int = 0):
     return solve
 
 
+@pytest.mark.integration
 def test_a_fallback_holds_the_neutral_input_then_the_previous_plan_never_the_references(
     tiny: dict[str, Path], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -165,6 +168,7 @@ def test_a_fallback_holds_the_neutral_input_then_the_previous_plan_never_the_ref
     np.testing.assert_allclose(held.trajectory.inputs, np.tile(neutral, (120, 1)), atol=1e-9)
 
 
+@pytest.mark.integration
 def test_the_fallback_share_is_a_setting_of_the_loop_and_of_track(
     tiny: dict[str, Path], tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -188,6 +192,7 @@ def test_the_fallback_share_is_a_setting_of_the_loop_and_of_track(
     assert json.loads(out)["max_fallback_share"] == 0.25
 
 
+@pytest.mark.integration
 def test_track_outputs_are_keyed_by_what_made_them_and_say_it(tiny: dict[str, Path], tmp_path) -> None:
     out = tmp_path / "o"
     runs = {
@@ -231,6 +236,7 @@ def test_track_outputs_are_keyed_by_what_made_them_and_say_it(tiny: dict[str, Pa
     assert json.loads((out / "low-friction.json").read_text())["plant_settings"]["mu"] == 0.6
 
 
+@pytest.mark.integration
 def test_a_relabelled_model_file_is_refused_in_one_line(tiny: dict[str, Path], tmp_path, exits_2) -> None:
     relabelled = _edited(tiny["bilinear"], tmp_path / "relabelled.npz", settings_inputs="linear")
     needles = (str(relabelled), "B has 7 input columns", "'linear' lifts the inputs to 2")
@@ -239,6 +245,7 @@ def test_a_relabelled_model_file_is_refused_in_one_line(tiny: dict[str, Path], t
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.integration
 def test_a_model_at_another_period_than_the_plants_is_refused_naming_both(
     tiny: dict[str, Path], tmp_path, exits_2
 ) -> None:

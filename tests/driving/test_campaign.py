@@ -65,6 +65,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "out"
 
 
+@pytest.mark.integration
 def test_campaign_writes_data_and_manifest(reference: Path) -> None:
     manifest = json.loads((reference / "manifest.json").read_text())
     assert manifest["format"] == "testbed-campaign/1"
@@ -76,6 +77,7 @@ def test_campaign_writes_data_and_manifest(reference: Path) -> None:
     assert len({r["seed"] for r in eights}) == 2
 
 
+@pytest.mark.integration
 def test_same_seed_gives_bit_identical_parquet(reference: Path, tmp_path: Path) -> None:
     spec = load_spec(_write(tmp_path, SMALL))
     run_campaign(spec, tmp_path / "again", workers=1)
@@ -86,6 +88,7 @@ def test_same_seed_gives_bit_identical_parquet(reference: Path, tmp_path: Path) 
         ).read_bytes()
 
 
+@pytest.mark.integration
 def test_another_root_seed_changes_the_eights_only(reference: Path, tmp_path: Path) -> None:
     """Only the eight's driver draws random numbers; open-loop runs are the same data (their files
     differ only by the seed in the metadata)."""
@@ -98,6 +101,7 @@ def test_another_root_seed_changes_the_eights_only(reference: Path, tmp_path: Pa
         assert same == (not run_id.startswith("eight")), run_id
 
 
+@pytest.mark.integration
 def test_dask_local_scheduler_gives_the_same_data(reference: Path, tmp_path: Path) -> None:
     status = cli.main(
         [
@@ -117,6 +121,7 @@ def test_dask_local_scheduler_gives_the_same_data(reference: Path, tmp_path: Pat
     assert _files(tmp_path / "dask") == _files(reference) | {"overview.png"}  # the command draws the overview
 
 
+@pytest.mark.integration
 @pytest.mark.slow
 def test_sigkill_part_way_then_rerun_gives_exactly_the_uninterrupted_data(reference: Path, tmp_path: Path) -> None:
     spec_path = _write(tmp_path, SMALL)
@@ -148,6 +153,7 @@ def test_sigkill_part_way_then_rerun_gives_exactly_the_uninterrupted_data(refere
     assert _files(out) == _files(reference), "no stray temporary or partial files"
 
 
+@pytest.mark.integration
 def test_rerun_verifies_and_repairs_what_is_there(reference: Path, tmp_path: Path) -> None:
     spec_path = _write(tmp_path, SMALL)
     out = tmp_path / "repair"
@@ -162,6 +168,7 @@ def test_rerun_verifies_and_repairs_what_is_there(reference: Path, tmp_path: Pat
     assert not list((out / "data").glob(".tmp-*"))
 
 
+@pytest.mark.integration
 def test_failed_runs_are_recorded_and_the_campaign_goes_on(tmp_path: Path) -> None:
     spec = SMALL.replace("root_seed = 11", "root_seed = 11\n[variant]\nmotor_gain = 1e6")
     status = cli.main(["campaign", str(_write(tmp_path, spec)), "--out", str(tmp_path / "fail"), "--json"])
@@ -171,6 +178,7 @@ def test_failed_runs_are_recorded_and_the_campaign_goes_on(tmp_path: Path) -> No
     assert all(r["status"] == "failed" and "diverged" in r["error"] for r in manifest["runs"])
 
 
+@pytest.mark.integration
 def test_out_dir_of_another_campaign_is_refused(reference: Path, tmp_path: Path, capsys) -> None:
     other = SMALL.replace("duration_s = 5", "duration_s = 6")
     assert cli.main(["campaign", str(_write(tmp_path, other)), "--out", str(reference)]) == 2
@@ -229,6 +237,7 @@ def test_malformed_campaign_files_exit_2_with_one_line(tmp_path: Path, text: str
     assert not (tmp_path / "out").exists(), "nothing runs before the spec is valid"
 
 
+@pytest.mark.integration
 def test_missing_campaign_file_exit_2_from_the_console(tmp_path: Path) -> None:
     out = subprocess.run(
         [sys.executable, "-m", "testbed.cli", "campaign", str(tmp_path / "nope.toml")], capture_output=True, text=True
@@ -238,6 +247,7 @@ def test_missing_campaign_file_exit_2_from_the_console(tmp_path: Path) -> None:
     assert len(out.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.integration
 def test_rrd_campaign_writes_a_verified_recording_per_run(reference: Path, tmp_path: Path) -> None:
     out = tmp_path / "rrd"
     result = run_campaign(load_spec(_write(tmp_path, SMALL)), out, workers=2, recorder=recording)
@@ -253,6 +263,7 @@ def test_rrd_campaign_writes_a_verified_recording_per_run(reference: Path, tmp_p
     assert not list((out / "rrd").glob("*.partial.rrd"))
 
 
+@pytest.mark.integration
 def test_variants_repeat_every_run_per_plant_setting_and_reach_the_plant(tmp_path: Path) -> None:
     text = (
         'name = "v"\nvariants = { mu = [1.0, 0.2] }\n[[maneuvers]]\nmaneuver = "straight"\n'

@@ -51,6 +51,7 @@ def undisturbed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[st
     return root / "race.toml", _hashes(root / "undisturbed")
 
 
+@pytest.mark.integration
 def test_two_campaigns_on_one_folder_one_refused_naming_the_other(tmp_path: Path) -> None:
     """``scripts/lock_race.py`` with three tries (each is two interpreters starting MuJoCo; the script's default is
     twenty): in each, one campaign exits 2 naming the other's PID in one line without a traceback, the other's run
@@ -63,6 +64,7 @@ def test_two_campaigns_on_one_folder_one_refused_naming_the_other(tmp_path: Path
     assert "3 of 3 tries: one refused naming the other" in done.stdout
 
 
+@pytest.mark.integration
 def test_a_stale_lock_is_taken_over_and_said(undisturbed, tmp_path: Path, capsys) -> None:
     spec, reference = undisturbed
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
@@ -76,6 +78,7 @@ def test_a_stale_lock_is_taken_over_and_said(undisturbed, tmp_path: Path, capsys
     assert _hashes(out) == reference and not (out / LOCK_NAME).exists()
 
 
+@pytest.mark.integration
 def test_wait_waits_for_the_holder_then_runs(undisturbed, tmp_path: Path) -> None:
     spec, reference = undisturbed
     out = tmp_path / "wait"
@@ -94,6 +97,7 @@ def test_wait_waits_for_the_holder_then_runs(undisturbed, tmp_path: Path) -> Non
     assert second.returncode == 0 and json.loads(stdout)["succeeded"] == 4 and _hashes(out) == reference
 
 
+@pytest.mark.integration
 def test_a_file_of_another_spec_is_not_adopted(undisturbed, tmp_path: Path, capsys) -> None:
     spec, _ = undisturbed
     out = tmp_path / "foreign"
@@ -128,6 +132,7 @@ def _alive(pid: int) -> bool:
     return stat.split(") ")[1][0] != "Z"  # a zombie is dead, waiting to be reaped
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(("how", "status"), [("term", 143), ("int", 130), ("dask", 143)])
 def test_a_signal_stops_the_workers_and_says_in_one_line_what_was_done(how: str, status: int, tmp_path: Path) -> None:
     spec = tmp_path / "long.toml"
@@ -161,6 +166,7 @@ def test_a_signal_stops_the_workers_and_says_in_one_line_what_was_done(how: str,
     assert not (out / LOCK_NAME).exists(), "the lock is released"
 
 
+@pytest.mark.integration
 def test_a_command_run_in_process_leaves_the_signal_handlers_as_they_were(tmp_path: Path, capsys) -> None:
     before = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
     spec = tmp_path / "race.toml"

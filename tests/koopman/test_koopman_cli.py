@@ -40,6 +40,7 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "data"
 
 
+@pytest.mark.integration
 def test_fit_then_evaluate_writes_model_table_and_figure(campaign: Path, tmp_path: Path, capsys) -> None:
     model = tmp_path / "lie.npz"
     assert cli.main(["fit", str(campaign), "--lifting", "lie", "--out", str(model), "--json"]) == 0
@@ -81,6 +82,7 @@ def test_fit_then_evaluate_writes_model_table_and_figure(campaign: Path, tmp_pat
     assert "| kinematic bicycle |" in table and "| lie |" in table
 
 
+@pytest.mark.integration
 def test_errors_grow_with_the_horizon(campaign: Path, tmp_path: Path, capsys) -> None:
     # lie, not lie-tower: on this 9-run campaign of the slip-tire car lie-tower (17 observables) fits badly
     # (0.35 m at 0.5 s, 0.19 m at 1 s, 6.9 m at 3 s), which is the model, not the evaluation, failing
@@ -132,6 +134,7 @@ def test_unknown_dictionary_lists_the_valid_ones(campaign: Path, tmp_path: Path,
     assert not (tmp_path / "m.npz").exists()
 
 
+@pytest.mark.integration
 def test_damaged_model_files_are_refused(campaign: Path, tmp_path: Path, exits_2) -> None:
     good = tmp_path / "good.npz"
     assert cli.main(["fit", str(campaign), "--lifting", "identity", "--ridge", "0", "--out", str(good)]) == 0
@@ -147,6 +150,7 @@ def test_damaged_model_files_are_refused(campaign: Path, tmp_path: Path, exits_2
     exits_2(["evaluate", str(pickled), str(campaign)], str(pickled))
 
 
+@pytest.mark.integration
 def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Path, exits_2) -> None:
     source = next((campaign / "data").glob("slalom*.parquet"))
     bad = tmp_path / "nan" / source.name
@@ -161,6 +165,7 @@ def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Pat
     )
 
 
+@pytest.mark.integration
 def test_fit_and_evaluate_split_alike_and_evaluate_refuses_a_model_fit_on_its_test_runs(
     campaign: Path, tmp_path: Path, capsys, exits_2
 ) -> None:

@@ -23,24 +23,28 @@ def report() -> dict:
     return parsed
 
 
+@pytest.mark.integration
 def test_json_has_the_documented_keys(report: dict) -> None:
     assert {"v_ss", "rise_time_s", "slew_rate_radps", "ackermann_max_error_rad", "skidpad"} <= report.keys()
     assert [set(r) >= {"tau", "measured_mps", "target_mps"} for r in report["v_ss"]] == [True] * 10
     assert [set(r) >= {"tau", "delta", "radius_m", "kinematic_radius_m"} for r in report["skidpad"]] == [True] * 3
 
 
+@pytest.mark.integration
 def test_every_steady_state_speed_within_3_percent(report: dict) -> None:
     assert [r["tau"] for r in report["v_ss"]] == pytest.approx(list(vehicle.SPEED_TABLE_TAU))
     for row in report["v_ss"]:
         assert row["measured_mps"] == pytest.approx(row["target_mps"], rel=0.03)
 
 
+@pytest.mark.integration
 def test_rise_time_slew_rate_and_ackermann_within_targets(report: dict) -> None:
     assert 0.05 <= report["rise_time_s"] <= 0.25
     assert report["slew_rate_radps"] == pytest.approx(vehicle.STEER_SLEW_RADPS, rel=0.02)
     assert 0.0 < report["ackermann_max_error_rad"] <= 1e-3
 
 
+@pytest.mark.integration
 def test_skidpad_radius_within_3_percent_of_kinematic(report: dict) -> None:
     assert [r["delta"] for r in report["skidpad"]] == [0.1047, 0.3142, 0.5236]
     for row in report["skidpad"]:
@@ -48,6 +52,7 @@ def test_skidpad_radius_within_3_percent_of_kinematic(report: dict) -> None:
         assert row["radius_m"] == pytest.approx(vehicle.WHEELBASE_M / math.tan(row["delta"]), rel=0.03)
 
 
+@pytest.mark.integration
 def test_calibrate_runs_on_other_plants_and_variants(capsys: pytest.CaptureFixture[str]) -> None:
     status = cli.main(["calibrate", "--plant", "kinematic-bicycle", "--json"])
     bicycle = json.loads(capsys.readouterr().out)
@@ -81,6 +86,7 @@ def test_bad_input_exits_2_with_one_line(argv: list[str], needle: str, exits_2) 
     exits_2(argv, needle)
 
 
+@pytest.mark.integration
 def test_cornering_stiffness_is_identified_and_checked_against_autodrives(report: dict, capsys) -> None:
     """The ramp-steer recovers the dynamic bicycle's 22.48 N/rad on both axles (within 10 %: the check passes),
     and the slip-tire car's at 0.3, 1 and 2 m/s; the contact car's friction gives over one and a half times that

@@ -189,6 +189,7 @@ def test_without_a_measured_vy_the_dynamic_nmpc_uses_its_own_prediction(fast_car
     assert controller._initial_state(x)[4] == -0.04
 
 
+@pytest.mark.integration
 def test_track_cli_runs_the_dynamic_nmpc_identified_from_a_campaign(tmp_path, capsys) -> None:
     import json
 

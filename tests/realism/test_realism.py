@@ -16,11 +16,8 @@ import pandas as pd
 import pytest
 
 from testbed import (
-    EDMDSettings,
     KoopmanEDMDc,
     Trajectory,
-    load_dataset,
-    make_dictionary,
     make_maneuver,
     make_plant,
     simulate,
@@ -55,14 +52,12 @@ def _profile(tmp_path: Path, text: str, name: str = "custom.toml") -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("realism") / "quick"
-    status, _ = _json(["campaign", "quick", "--out", out])
-    assert status == 0
-    return out
+@pytest.fixture
+def quick(quick_campaign: Path) -> Path:
+    return quick_campaign
 
 
+@pytest.mark.integration
 def test_ideal_writes_exactly_what_the_code_wrote_before_profiles(quick: Path, tmp_path: Path) -> None:
     manifest = json.loads((quick / "manifest.json").read_text())
     assert {r["run_id"]: r["sha256"] for r in manifest["runs"]} == json.loads(GOLDEN.read_text())
@@ -145,14 +140,12 @@ def test_the_loop_is_the_plain_plant_under_ideal() -> None:
         assert observation.truth == state and np.array_equal(observation.seen, state.as_array())
 
 
-@pytest.fixture(scope="module")
-def model(quick: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    train, _ = load_dataset(quick).split(test_fraction=0.2, seed=0)
-    path = tmp_path_factory.mktemp("model") / "koopman.npz"
-    KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge="cv", inputs="bilinear")).fit(train).save(path)
-    return path
+@pytest.fixture
+def model(quick_model: Path) -> Path:
+    return quick_model
 
 
+@pytest.mark.integration
 def test_a_real_loop_costs_both_controllers_and_delay_compensation_wins_back(
     quick: Path, model: Path, tmp_path: Path
 ) -> None:
@@ -174,6 +167,7 @@ def test_a_real_loop_costs_both_controllers_and_delay_compensation_wins_back(
         assert scores[controller, "paper"] < scores[controller, "paper, not compensated"], scores
 
 
+@pytest.mark.integration
 def test_the_controller_starts_from_a_neutral_input_not_the_references(quick: Path, model: Path) -> None:
     reference = Trajectory.from_parquet(next((quick / "data").glob("slalom*.parquet")))
     controller = KoopmanLMPC(KoopmanEDMDc.load(model))
@@ -185,6 +179,7 @@ def test_the_controller_starts_from_a_neutral_input_not_the_references(quick: Pa
     assert recorded[0][1] == 0.0 and not np.allclose(recorded[0], reference.inputs[0])
 
 
+@pytest.mark.integration
 def test_a_run_that_only_falls_back_fails_and_track_exits_1(quick: Path, model: Path, tmp_path: Path) -> None:
     """One OSQP iteration per solve: no step is solved, every step holds the previous plan (which, on a
     constant-input skidpad, would reproduce the reference: the score would be perfect)."""
@@ -220,6 +215,7 @@ def test_bad_profiles_exit_2_naming_the_file_and_key(text: str, needle: str, tmp
     exits_2(["simulate", "--maneuver", "straight", "--realism", "nope", "--out", tmp_path / "x.parquet"], "'nope'")
 
 
+@pytest.mark.integration
 def test_track_starts_off_the_reference_and_comes_back(quick: Path, model: Path, tmp_path: Path, exits_2) -> None:
     """--start-offset 0,0.1,0.1: the car starts 10 cm left of the reference's first pose, turned 0.1 rad, and the
     controller brings it back (the last second within 2 cm); the offset is part of the result's identity."""

@@ -30,6 +30,8 @@ from testbed.studies.fidelity.summary import findings, summarize
 from testbed.tracking.job import TrackingJob
 from testbed.tracking.run import track
 
+pytestmark = pytest.mark.integration
+
 CONTROLLERS = [*(f"koopman@{p}" for p in QUICK_CLOSED_LOOP_PLANTS), "bicycle@nigel"]
 
 

@@ -11,6 +11,8 @@ import pytest
 from testbed.cli import main as cli
 from testbed.studies.regime import LOST_M, lost
 
+pytestmark = pytest.mark.integration
+
 KEYS = {
     "plant",
     "mu",

@@ -25,6 +25,8 @@ from testbed.studies.reproduce import ReproduceSettings, reproduce
 from testbed.studies.table2 import METHODS, bootstrap_ci
 from tests.support.cli import run_json
 
+pytestmark = pytest.mark.integration
+
 CI_KEYS = ("x_mse_ci95", "y_mse_ci95", "theta_mse_ci95")
 
 

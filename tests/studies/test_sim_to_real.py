@@ -17,6 +17,8 @@ from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
 from testbed.plants.registry import make_plant
 
+pytestmark = pytest.mark.integration
+
 MANEUVERS = [("skidpad", {"tau": 0.6, "delta": 0.3}), ("slalom", {"tau": 0.8}), ("eight", {"tau": 0.8})]
 
 
