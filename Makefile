@@ -1,4 +1,4 @@
-# Set-up and the two entry points. `make run` and `make test` create the virtual environment in
+# Set-up and the entry points. `make run`, `make check` and `make test` create the virtual environment in
 # .venv and install the locked dependencies (requirements.lock) the first time, then reuse it.
 
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
@@ -6,7 +6,12 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench bench-studies koopman docs regime sim2real screenshots clean
+.PHONY: setup run check test lint bench bench-studies koopman docs regime sim2real screenshots clean
+
+LINTED := testbed tests tools benchmarks scripts
+# pytest's workers (pytest-xdist): the suite's tests write only under their own temporary folders
+WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -n $(WORKERS) --dist loadscope --no-loadscope-reorder
 
 DICTIONARIES := identity lie lie-paper lie-tower dubins poly rbf
 BILINEAR := lie lie-paper lie-tower dubins
@@ -24,11 +29,22 @@ $(STAMP): requirements.lock pyproject.toml
 run: $(STAMP)
 	$(BIN)/testbed reproduce --realism paper --seeds 5 --out runs/reproduce
 
+## setup: the virtual environment with the locked dependencies (every other target makes it first)
+setup: $(STAMP)
+
+## lint: ruff, and the layering rule (lint-imports: the contracts in pyproject.toml)
+lint: $(STAMP)
+	$(BIN)/ruff check $(LINTED)
+	$(BIN)/ruff format --check $(LINTED)
+	$(BIN)/lint-imports --no-cache
+
+## check: lint, then the fast tier of the tests (all but those marked integration)
+check: lint
+	$(PYTEST) -m "not integration"
+
 ## test: lint, then the whole test suite
-test: $(STAMP)
-	$(BIN)/ruff check testbed tests benchmarks scripts
-	$(BIN)/ruff format --check testbed tests benchmarks scripts
-	$(BIN)/python -m pytest
+test: lint
+	$(PYTEST)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/plant_speed.py

@@ -2,12 +2,17 @@
 once per session in a temporary folder: the quick campaign, a model fitted on it, the quick reproduction.
 
 The campaign and the model are read-only to the tests that share them: a test that changes either fails at the end
-of the session, naming the files it changed. A test that needs to change a campaign makes its own."""
+of the session, naming the files it changed. A test that needs to change a campaign makes its own. Under
+pytest-xdist the workers share them too (the first to need one makes it); the quick reproduction, which tests
+change and put back, is each worker's own."""
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
+import os
+import shutil
 import signal
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -87,23 +92,51 @@ def _read_only(fixture: str, folder: Path) -> Iterator[Path]:
     assert not changed, f"a test changed {fixture} (read-only to the tests): {', '.join(changed)} in {folder}"
 
 
+def _made_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], object]) -> Path:
+    """The folder ``name`` that ``make(folder)`` fills, made once per test run: in the session's temporary folder,
+    or under pytest-xdist in the one its workers share, by the first worker that needs it while the others wait."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        folder = tmp_path_factory.mktemp(name, numbered=False)
+        make(folder)
+        return folder
+    shared = tmp_path_factory.getbasetemp().parent
+    folder, done = shared / name, shared / f"{name}.done"
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            make(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def quick_campaign(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """``testbed campaign quick`` (the built-in quick campaign, ``ideal``), run once per test session; read-only."""
-    out = tmp_path_factory.mktemp("campaign") / "quick"
-    run_json(["campaign", "quick", "--out", out])
+    """``testbed campaign quick`` (the built-in quick campaign, ``ideal``), run once per test run; read-only."""
+    folder = _made_once(tmp_path_factory, "quick_campaign", lambda f: run_json(["campaign", "quick", "--out", f / "q"]))
+    out = folder / "q"
     with _read_only("quick_campaign", out):
         yield out
 
 
+def _fit_quick_model(campaign: Path, folder: Path) -> None:
+    train, _ = load_dataset(campaign).split(test_fraction=0.2, seed=0)
+    model = KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge="cv", inputs="bilinear")).fit(train)
+    model.save(folder / "koopman.npz")
+
+
 @pytest.fixture(scope="session")
 def quick_model(quick_campaign: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """A ``lie`` model with bilinear inputs and ridge by cross-validation, fitted on the training split of the quick
-    campaign (``test_fraction=0.2, seed=0``), saved once per test session; read-only."""
-    train, _ = load_dataset(quick_campaign).split(test_fraction=0.2, seed=0)
-    folder = tmp_path_factory.mktemp("model")
-    KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge="cv", inputs="bilinear")).fit(train).save(
-        folder / "koopman.npz"
-    )
+    """``koopman.npz``: a ``lie`` model with bilinear inputs and ridge by cross-validation, fitted on the training
+    split of the quick campaign (``test_fraction=0.2, seed=0``), once per test run; read-only."""
+    folder = _made_once(tmp_path_factory, "quick_model", lambda out: _fit_quick_model(quick_campaign, out))
     with _read_only("quick_model", folder):
         yield folder / "koopman.npz"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The modules that hold integration tests run first (each module's tests in their order): the long work starts
+    at once, and pytest-xdist's workers (``--dist loadscope``: a module to one worker) end on short modules."""
+    heavy = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("integration")}
+    items.sort(key=lambda item: item.nodeid.split("::")[0] not in heavy)

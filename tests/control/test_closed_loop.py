@@ -28,9 +28,15 @@ from tests.support.cli import run_json
 _run = run_json
 
 
-@pytest.fixture
-def quick(quick_reproduction: Path) -> Path:
-    return quick_reproduction
+@pytest.fixture(scope="module")
+def quick(quick_campaign: Path, quick_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's quick campaign and model, laid out as a reproduction lays out its own (``campaign/``,
+    ``models/koopman.npz``)."""
+    root = tmp_path_factory.mktemp("quick")
+    (root / "campaign").symlink_to(quick_campaign, target_is_directory=True)
+    (root / "models").mkdir()
+    (root / "models" / "koopman.npz").symlink_to(quick_model)
+    return root
 
 
 def _errors(frame: pd.DataFrame) -> np.ndarray:
