@@ -43,7 +43,7 @@
       <freejoint name="chassis_free"/>
       <!-- 2.499 kg of the car's 2.68 kg; with wheels, knuckles and steering link the whole car has
            its CG 0.0623 m behind the front axle, 0.055 m above the floor, and yaw inertia
-           0.0194 kg m^2 about the CG (checked by tests/test_model.py). -->
+           0.0194 kg m^2 about the CG (checked by tests/car/test_model.py). -->
       <inertial pos="0.079218 0 0.02413" mass="2.499" diaginertia="0.0054 0.0146 0.017398"/>
       <geom name="chassis_plate" type="box" pos="0.07075 0 0.0125" size="0.159 0.0875 0.004"
             rgba="0.2 0.2 0.22 1"/>

@@ -46,6 +46,7 @@ def _errors(frame: pd.DataFrame) -> np.ndarray:
     return e
 
 
+@pytest.mark.integration
 def test_tracking_key_follows_settings_model_reference_and_plant(quick: Path, tmp_path: Path) -> None:
     path = quick / "models" / "koopman.npz"
     reference = Trajectory.from_parquet(_reference(quick, "slalom"))
@@ -83,6 +84,7 @@ def _track(quick: Path, out: Path, *extra: str, controller: str = "koopman") -> 
     return _run([*argv, *extra])
 
 
+@pytest.mark.integration
 def test_track_replays_the_reference_through_the_registry_entry_that_has_no_controller(
     quick: Path, tmp_path: Path
 ) -> None:
@@ -96,6 +98,7 @@ def test_track_replays_the_reference_through_the_registry_entry_that_has_no_cont
     assert json.loads(run.with_suffix(".json").read_text())["key"] == replay["key"]
 
 
+@pytest.mark.integration
 def test_half_friction_closed_loop_runs_on_the_plant_it_names(quick: Path, tmp_path: Path) -> None:
     low = _track(quick, tmp_path / "low", "--set", "mu=0.2", "--rrd")
     base = _track(quick, tmp_path / "base")

@@ -108,6 +108,7 @@ def test_lifting_lists_and_derives(capsys) -> None:
     assert "det[g1 g2 g3 g4] = -1/(L**2*cos(delta)**4)" in text
 
 
+@pytest.mark.integration
 def test_a_composed_lifting_and_its_flag_aliases_fit_the_same_model(campaign: Path, tmp_path: Path, capsys) -> None:
     """``--lifting lie+no-raw-theta+lateral`` and ``--lifting lie --no-raw-theta --lateral`` are one model."""
     composed, flagged = tmp_path / "composed.npz", tmp_path / "flagged.npz"
@@ -122,6 +123,7 @@ def test_a_composed_lifting_and_its_flag_aliases_fit_the_same_model(campaign: Pa
         np.testing.assert_array_equal(getattr(model, name), getattr(alias, name))
 
 
+@pytest.mark.integration
 def test_unknown_dictionary_lists_the_valid_ones(campaign: Path, tmp_path: Path, exits_2) -> None:
     exits_2(
         ["fit", str(campaign), "--lifting", "fourier", "--out", str(tmp_path / "m.npz")],

@@ -20,9 +20,10 @@ from testbed.koopman.fit import fit_model
 from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import run_state
+from tests.support.paths import GOLDENS
 
 DT = 1.0 / 30.0
-DATA = Path(__file__).parent / "data"
+DATA = GOLDENS
 F1TENTH = load_vehicle("f1tenth")
 
 
