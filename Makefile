@@ -47,6 +47,7 @@ test: lint
 	$(PYTEST)
 
 bench: $(STAMP)
+	$(BIN)/python benchmarks/startup.py
 	$(BIN)/python benchmarks/plant_speed.py
 	$(BIN)/python benchmarks/campaign_speed.py
 	$(BIN)/python benchmarks/rollout_speed.py

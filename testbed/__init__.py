@@ -10,7 +10,10 @@ subpackage (``testbed.car``, ``plants``, ``data``, ``driving``, ``koopman``, ``c
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.util
 import os
+import sys
 from typing import Any
 
 # dm_control's import picks an OpenGL backend and fails on a machine without a display unless
@@ -132,7 +135,31 @@ __all__ = [
     "track",
 ]
 
-# Gymnasium environments by id: gymnasium.make("testbed/Nigel-v0", realism="paper").
-from testbed.envs.registration import register as _register_gymnasium_environments  # noqa: E402
 
-_register_gymnasium_environments()
+# Gymnasium environments by id: gymnasium.make("testbed/Nigel-v0", realism="paper") after ``import testbed``. The id is
+# registered when Gymnasium is imported (now, if it already is), so that ``import testbed`` (and ``testbed --help``)
+# does not import Gymnasium for a user who never makes an environment.
+class _RegisterWithGymnasium(importlib.abc.MetaPathFinder):
+    """Finds nothing itself: when ``gymnasium`` is about to be imported, it wraps the module's loader so that the
+    testbed's environment id is registered as soon as the module has run (``testbed.envs.registration``)."""
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
+        if name != "gymnasium":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        if spec is not None and spec.loader is not None:
+            run = spec.loader.exec_module
+
+            def exec_module(module: Any) -> None:
+                run(module)
+                importlib.import_module("testbed.envs.registration").register()
+
+            spec.loader.exec_module = exec_module  # type: ignore[method-assign]
+        return spec
+
+
+if "gymnasium" in sys.modules:
+    importlib.import_module("testbed.envs.registration").register()
+elif not any(isinstance(finder, _RegisterWithGymnasium) for finder in sys.meta_path):
+    sys.meta_path.insert(0, _RegisterWithGymnasium())

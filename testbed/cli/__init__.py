@@ -1,7 +1,8 @@
 """The `testbed` command line: the parser and exit codes (`main`), and the subcommands (`commands`).
 
-``run`` is the console script: it imports the command line (which takes a few seconds: MuJoCo, pandas, ...)
-so that a Ctrl-C during that start-up ends it with one line and exit 130, not an import traceback.
+``run`` is the console script. Building the parser imports none of the stages (``--help`` is instant); a subcommand
+imports what it uses when it runs (``testbed.cli.commands``), and a Ctrl-C during start-up ends it with one line and
+exit 130, not an import traceback.
 """
 
 import sys

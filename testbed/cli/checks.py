@@ -14,7 +14,6 @@ import argparse
 import os
 from pathlib import Path
 
-from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError, first_line
 from testbed.files import TEMPORARY_PREFIX
 
@@ -42,6 +41,8 @@ def outputs(args: argparse.Namespace) -> list[tuple[str, Path, str]]:
     if command == "evaluate" and len(args.paths) > 1:
         return [("--out (default: the first model's folder)", Path(args.paths[0]).parent, "folder")]
     if command == "campaign":
+        from testbed.driving.spec import load_spec  # the stages load only when a command runs
+
         return [("--out (default: runs/<name>)", Path("runs") / load_spec(args.config).name, "folder")]
     return []
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from testbed.driving.spec import load_spec
 from testbed.errors import Interrupted
 from testbed.locks import FolderLock
 from testbed.signals import stop_on_signals
@@ -39,6 +39,8 @@ def output_folder(args: argparse.Namespace) -> Path | None:
     if args.command not in LOCKED:
         return None
     if args.command == "campaign" and not args.out:
+        from testbed.driving.spec import load_spec  # the stages load only when a command runs
+
         return Path("runs") / load_spec(args.config).name
     return Path(args.out) if args.out else None
 
@@ -46,7 +48,7 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 def run_guarded(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     """Run ``args.handler(args)`` holding its output folder, stopping cleanly on SIGINT/SIGTERM (module
     docstring); returns the exit status."""
-    handler: Any = args.handler
+    handler: Any = getattr(importlib.import_module("testbed.cli.commands"), args.handler)
     folder = output_folder(args)
     words = " ".join(sys.argv[1:] if argv is None else argv)
     lock = FolderLock(folder, f"testbed {words}", wait=args.wait) if folder else contextlib.nullcontext()

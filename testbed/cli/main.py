@@ -13,14 +13,10 @@ from collections.abc import Sequence
 from typing import Any
 
 from testbed._version import __version__
-from testbed.cli import commands
 from testbed.cli.checks import check_arguments, describe_os_error
 from testbed.cli.guard import add_wait_options, run_guarded
-from testbed.control.closed_loop import MOSTLY
-from testbed.control.registry import REGISTRY
-from testbed.driving.maneuvers import MANEUVERS
+from testbed.cli.names import CONTROLLER_SUMMARIES, MANEUVER_NAMES, METHOD_KEYS, MOSTLY
 from testbed.errors import ConfigError, DataError, InputError
-from testbed.studies.table2 import METHOD
 
 
 class _Parser(argparse.ArgumentParser):
@@ -113,14 +109,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"testbed {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def command(name: str, handler: Any, help: str, *parents: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    def command(name: str, handler: str, help: str, *parents: argparse.ArgumentParser) -> argparse.ArgumentParser:
+        """A subcommand whose ``handler`` is a function of ``testbed.cli.commands``, imported when it runs."""
         chosen = sub.add_parser(name, help=help, parents=list(parents))
         chosen.set_defaults(handler=handler)
         return chosen
 
     calibrate = command(
         "calibrate",
-        commands.calibrate,
+        "calibrate",
         "drive a plant through the calibration experiments; print measured against target (--to-logs: fit a "
         "vehicle spec to logged runs)",
         PLANT,
@@ -149,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     simulate = command(
         "simulate",
-        commands.simulate_run,
+        "simulate_run",
         "drive one maneuver on a plant into a Parquet file",
         PLANT,
         REALISM,
@@ -157,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
         JSON,
     )
     source = simulate.add_mutually_exclusive_group(required=True)
-    source.add_argument("--maneuver", choices=[m for m in MANEUVERS if m != "replay"], help="maneuver name")
+    source.add_argument("--maneuver", choices=[m for m in MANEUVER_NAMES if m != "replay"], help="maneuver name")
     source.add_argument("--inputs", metavar="FILE.csv", help="replay a CSV of t, tau, delta_cmd")
     simulate.add_argument(
         "--param",
@@ -172,14 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=int, default=0, help="seed of the driver (default 0)")
     simulate.add_argument("--rrd", default=None, metavar="RUN.rrd", help="also stream a Rerun recording here")
 
-    dataset = command(
-        "dataset", commands.dataset, "check a campaign directory or Parquet files and summarize them", JSON
-    )
+    dataset = command("dataset", "dataset", "check a campaign directory or Parquet files and summarize them", JSON)
     dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
 
     imported = command(
         "import",
-        commands.import_logs,
+        "import_logs",
         "turn recorded logs (CSV, Parquet) into a dataset directory, as a mapping file says",
         _out("DIR", "dataset directory to write", required=True),
         JSON,
@@ -188,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = command(
         "fit",
-        commands.fit,
+        "fit",
         "fit a Koopman EDMDc model on a dataset's training split",
         SPLIT,
         _out("MODEL.npz", "output model file", required=True),
@@ -231,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = command(
         "evaluate",
-        commands.evaluate,
+        "evaluate",
         "open-loop prediction errors of models on held-out runs",
         SPLIT,
         _out("DIR", "where the table and figure go (default: the first model's folder)"),
@@ -252,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     track = command(
         "track",
-        commands.track_run,
+        "track_run",
         "track a reference run with a controller on a plant",
         PLANT,
         CONTROLLER_SET,
@@ -264,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument(
         "--controller",
         required=True,
-        help="; ".join(f"{name}: {entry.summary}" for name, entry in REGISTRY.items()),
+        help="; ".join(f"{name}: {summary}" for name, summary in CONTROLLER_SUMMARIES.items()),
     )
     track.add_argument("--model", default=None, metavar="MODEL.npz", help="Koopman model (for the Koopman LMPCs)")
     track.add_argument("--reference", required=True, metavar="RUN.parquet", help="the run to follow")
@@ -295,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     repro = command(
         "reproduce",
-        commands.reproduce_paper,
+        "reproduce_paper",
         "the paper end to end: campaign, fit, tracking, Table 2, figures",
         SPLIT,
         CONTROLLER_SET,
@@ -318,13 +313,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--methods",
         default=None,
         metavar="A,B,...",
-        help="the rows to track (default all): " + ", ".join(METHOD),
+        help="the rows to track (default all): " + ", ".join(METHOD_KEYS),
     )
     repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
 
     regime = command(
         "regime",
-        commands.regime,
+        "regime",
         "the regime map: the fast car over speed x mu with the Koopman, kinematic and dynamic controllers",
         REALISM,
         _out("DIR", "output folder (default runs/regime)", default="runs/regime"),
@@ -346,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fidelity = command(
         "fidelity",
-        commands.fidelity,
+        "fidelity",
         "the same inputs and the same controllers on plants of different fidelity",
         SPLIT,
         CONTROLLER_SET,
@@ -378,13 +373,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="worker processes for campaigns, replays and tracking; threads of the MuJoCo replays (default 2)",
     )
 
-    lifting = command("lifting", commands.lifting, "list the lifting dictionaries, or derive the Lie-bracket one", JSON)
+    lifting = command("lifting", "lifting", "list the lifting dictionaries, or derive the Lie-bracket one", JSON)
     lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")
     lifting.add_argument("--system", default="ackermann", help="system to derive (ackermann, unicycle)")
 
     campaign = command(
         "campaign",
-        commands.campaign,
+        "campaign",
         "run a campaign of maneuvers (TOML file or built-in name)",
         VEHICLE,
         REALISM,

@@ -1,0 +1,56 @@
+"""Start-up: ``testbed --help`` and a subcommand's ``--help`` import none of the heavy libraries (the subcommands
+import what they use when they run), the names the help lists are their home tables', and Gymnasium still finds
+the environment after ``import testbed``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from testbed.cli.names import CONTROLLER_SUMMARIES, MANEUVER_NAMES, METHOD_KEYS, MOSTLY
+
+HEAVY = ("sympy", "numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "scipy", "mujoco", "pandas")
+"""Libraries that take from a tenth of a second to seconds to import."""
+
+_HELP = """
+import contextlib, io, json, sys
+from testbed.cli.main import main
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    try:
+        main(sys.argv[1:])
+    except SystemExit as stop:
+        code = stop.code
+print(json.dumps({"code": code, "printed": len(out.getvalue()), "modules": sorted(sys.modules)}))
+"""
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["simulate", "--help"], ["track", "--help"], ["fidelity", "--help"]])
+def test_help_imports_none_of_the_heavy_libraries(argv: list[str]) -> None:
+    done = subprocess.run([sys.executable, "-c", _HELP, *argv], capture_output=True, text=True, check=True)
+    seen = json.loads(done.stdout)
+    assert seen["code"] == 0 and seen["printed"] > 200
+    loaded = {name.split(".")[0] for name in seen["modules"]}
+    assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
+    assert "testbed.cli.commands" not in seen["modules"], "the subcommands are imported when one runs"
+
+
+def test_the_names_the_help_lists_are_their_tables() -> None:
+    from testbed.control.closed_loop import MOSTLY as FALLBACKS
+    from testbed.control.registry import REGISTRY
+    from testbed.driving.maneuvers import MANEUVERS
+    from testbed.studies.table2 import METHOD
+
+    assert MANEUVER_NAMES == tuple(MANEUVERS)
+    assert CONTROLLER_SUMMARIES == {name: entry.summary for name, entry in REGISTRY.items()}
+    assert METHOD_KEYS == tuple(METHOD)
+    assert MOSTLY == FALLBACKS
+
+
+def test_gymnasium_finds_the_environment_whichever_is_imported_first() -> None:
+    for first, second in (("testbed", "gymnasium"), ("gymnasium", "testbed")):
+        script = f"import {first}, {second}, sys; print(gymnasium.spec('testbed/Nigel-v0').entry_point)"
+        done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+        assert done.stdout.strip() == "testbed.envs.gym:NigelEnv", (first, done.stderr)
