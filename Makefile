@@ -18,9 +18,12 @@ BILINEAR := lie lie-paper lie-tower dubins
 
 $(STAMP): requirements.lock pyproject.toml
 	$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required")'
+	@echo "set-up 1/3: a virtual environment in $(VENV)"
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -r requirements.lock
+	@echo "set-up 2/3: the $$(grep -c '==' requirements.lock) locked packages of requirements.lock (a minute or two)"
+	$(BIN)/python -m pip install --progress-bar off -r requirements.lock
+	@echo "set-up 3/3: the testbed package itself (editable)"
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
