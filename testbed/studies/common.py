@@ -11,7 +11,6 @@ import numpy as np
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
-from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.koopman.fit import fit_model
 from testbed.koopman.settings import EDMDSettings
 from testbed.store import Tally, put, result_key
@@ -32,23 +31,21 @@ def fit_or_reuse(
     raw_theta: bool = True,
     lateral: bool = False,
     tally: Tally | None = None,
-) -> KoopmanEDMDc:
-    """The model at ``path`` if the store's record beside it (``<stem>.json``) says it was fit with this dictionary,
-    input lifting, structure and seed on exactly ``train``'s runs and samples (``testbed.store.result_key("fit",
-    ...)``); else a new fit (ridge by cross-validation, ``seed``), saved to ``path`` with its record. Counted in
-    ``tally``."""
+) -> Path:
+    """``path``, holding a model fit with this dictionary, input lifting, structure and seed on exactly ``train``'s
+    runs and samples: kept if the store's record beside it (``<stem>.json``, ``testbed.store.result_key("fit",
+    ...)``) says so (it is not loaded here: the tracking jobs load it), else fitted anew (ridge by cross-validation,
+    ``seed``) and saved with its record. Counted in ``tally``."""
     structure = ("" if raw_theta else "+no-raw-theta") + ("+lateral" if lateral else "")
     settings = EDMDSettings(ridge="cv", seed=seed, inputs=inputs)
     how = {"lifting": lifting + structure, "settings": dataclasses.asdict(settings), "runs": sorted(train.run_ids)}
     runs = sorted(train, key=lambda run: run.run_id)
     key = result_key("fit", how, *(a for run in runs for a in (run.t, run.states, run.inputs)))
     record = path.with_suffix(".json")
-    if (tally or Tally()).lookup(record, key, [path]) is not None:
-        return KoopmanEDMDc.load(path)
-    model = fit_model(train, lifting + structure, settings)
-    model.save(path)
-    put(record, key, {"model": path.name, **how})
-    return model
+    if (tally or Tally()).lookup(record, key, [path]) is None:
+        fit_model(train, lifting + structure, settings).save(path)
+        put(record, key, {"model": path.name, **how})
+    return path
 
 
 def held_out_references(test: Dataset, per_maneuver: int) -> list[Trajectory]:

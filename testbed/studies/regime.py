@@ -200,7 +200,7 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
         koopman = {}
         for method, (lateral, _) in KOOPMAN.items():
             path = out / "models" / f"{method}_mu{mu:g}.npz"
-            koopman[method] = (path, fit_or_reuse(path, "lie", "bilinear", train, 0, lateral=lateral, tally=fits))
+            koopman[method] = fit_or_reuse(path, "lie", "bilinear", train, 0, lateral=lateral, tally=fits)
         bicycle = identify_bicycle(train)
         car, fit = identify_dynamic_bicycle(train)
         fitted[mu] = {"koopman": koopman, "bicycle": bicycle, "car": car}
@@ -274,22 +274,22 @@ def _jobs(
 ) -> list[TrackingJob]:
     """The tracking jobs of one method, its input-rate weights scaled by ``scale``, on ``references`` (recorded
     with ``record``)."""
-    path, model = fitted["koopman"].get(method, (None, None))
-    controller = "koopman" if model is not None else method
+    path = fitted["koopman"].get(method)  # the model file of a Koopman method, None for an NMPC
+    controller = "koopman" if path is not None else method
     settings = controller_settings({}, [controller], realism=realism)[controller]  # delay-aware defaults
-    if model is not None:
+    if path is not None:
         settings = dataclasses.replace(settings, frame=KOOPMAN[method][1], p=tuple(scale * w for w in settings.p))
     else:
         settings = dataclasses.replace(settings, r=tuple(scale * w for w in settings.r))
     plant_settings = {"mu": mu}
     name = method if scale == 1 else f"{method}@x{scale:g}"
-    sha256 = file_sha256(Path(path)) if model is not None else None
+    sha256 = file_sha256(path) if path is not None else None
     return [
         TrackingJob(
             controller=controller,
             reference=reference,
             settings=settings,
-            model_path=str(path) if model is not None else None,
+            model_path=str(path) if path is not None else None,
             model_sha256=sha256,
             bicycle=fitted["bicycle"],
             car=fitted["car"],

@@ -37,7 +37,6 @@ from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
 from testbed.identify.kinematic import identify_bicycle
-from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.figures import tracking_figure
 from testbed.realism.profile import RealismProfile
 from testbed.store import Tally, file_sha256
@@ -132,8 +131,8 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
     specs = {m.model: m for m in methods if m.model is not None}
     say(f"[2/4] {len(specs)} Koopman fits on {len(train)} training runs -> {out / 'models'}")
     fits = Tally()
-    models = {
-        stem: fit_or_reuse(
+    for stem, m in specs.items():
+        fit_or_reuse(
             out / "models" / f"{MODEL_FILES.get(stem, stem)}.npz",
             m.lifting,
             m.inputs,
@@ -142,8 +141,6 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
             raw_theta=m.raw_theta,
             tally=fits,
         )
-        for stem, m in specs.items()
-    }
     say(f"      {len(specs)} fits: {fits.line()}")
     bicycle = identify_bicycle(train)
 
@@ -153,7 +150,7 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
         f"[3/4] tracking {len(references)} held-out references x {len(seeds)} seeds x {len(methods)} methods "
         f"({settings.realism.name})"
     )
-    jobs = _jobs(methods, models, bicycle, references, seeds, settings, out)
+    jobs = _jobs(methods, bicycle, references, seeds, settings, out)
     metrics = run_jobs(jobs, workers=settings.workers, say=say)
     results: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for job, m in zip(jobs, metrics, strict=True):
@@ -179,7 +176,6 @@ def reproduce(settings: ReproduceSettings, *, progress: Progress | None = None) 
 
 def _jobs(
     methods: Sequence[Method],
-    models: Mapping[str, KoopmanEDMDc],
     bicycle: Any,
     references: Sequence[Any],
     seeds: Sequence[int],

@@ -58,18 +58,11 @@ class TrackingResult:
     Attributes:
         metrics: the run's JSON: ``ClosedLoopResult.metrics()`` (or the failed run's), the job's identity, its
             ``key`` and ``wall_s``.
-        closed: the run itself (None when it was reused, failed before its first step, or ran in a worker).
-        reused: whether it came from the store.
+        closed: the run itself (None when it failed before its first step).
     """
 
     metrics: dict[str, Any]
     closed: ClosedLoopResult | None = None
-    reused: bool = False
-
-    @property
-    def failed(self) -> bool:
-        """Whether the run failed (diverged, refused, lost the car or mostly fell back)."""
-        return bool(self.metrics.get("failed"))
 
 
 def track(job: TrackingJob, *, model: KoopmanEDMDc | None = None, recorder: PlanSink | None = None) -> ClosedLoopResult:
