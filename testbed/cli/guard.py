@@ -46,9 +46,9 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 
 
 def run_guarded(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
-    """Run ``args.handler(args)`` holding its output folder, stopping cleanly on SIGINT/SIGTERM (module
-    docstring); returns the exit status."""
-    handler: Any = getattr(importlib.import_module("testbed.cli.commands"), args.handler)
+    """Run ``testbed.cli.commands.<args.handler>.run(args)`` holding its output folder, stopping cleanly on
+    SIGINT/SIGTERM (module docstring); returns the exit status."""
+    handler: Any = importlib.import_module(f"testbed.cli.commands.{args.handler}").run
     folder = output_folder(args)
     words = " ".join(sys.argv[1:] if argv is None else argv)
     lock = FolderLock(folder, f"testbed {words}", wait=args.wait) if folder else contextlib.nullcontext()

@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def command(name: str, handler: str, help: str, *parents: argparse.ArgumentParser) -> argparse.ArgumentParser:
-        """A subcommand whose ``handler`` is a function of ``testbed.cli.commands``, imported when it runs."""
+        """A subcommand whose ``handler`` names its module of ``testbed.cli.commands``, imported when it runs."""
         chosen = sub.add_parser(name, help=help, parents=list(parents))
         chosen.set_defaults(handler=handler)
         return chosen
@@ -146,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     simulate = command(
         "simulate",
-        "simulate_run",
+        "simulate",
         "drive one maneuver on a plant into a Parquet file",
         PLANT,
         REALISM,
@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     track = command(
         "track",
-        "track_run",
+        "track",
         "track a reference run with a controller on a plant",
         PLANT,
         CONTROLLER_SET,
@@ -290,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     repro = command(
         "reproduce",
-        "reproduce_paper",
+        "reproduce",
         "the paper end to end: campaign, fit, tracking, Table 2, figures",
         SPLIT,
         CONTROLLER_SET,

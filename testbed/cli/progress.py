@@ -1,7 +1,9 @@
-"""The campaign's progress line on the terminal."""
+"""Progress on the terminal: the campaign's progress line, and the studies' progress lines."""
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from typing import Any
 
 
@@ -34,3 +36,8 @@ class ProgressBar:
         """End the bar's line on a terminal."""
         if self._tty:
             self._stream.write("\n")
+
+
+def say_unless_json(args: Any) -> Callable[[str], None] | None:
+    """Progress lines on stderr, or None under ``--json`` (whose stdout is one JSON object)."""
+    return None if args.json else (lambda message: print(message, file=sys.stderr, flush=True))

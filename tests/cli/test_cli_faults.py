@@ -8,6 +8,7 @@ handler by one that fails: a check that came after the work would fail the test.
 from __future__ import annotations
 
 import errno
+import importlib
 import json
 import os
 import subprocess
@@ -17,8 +18,9 @@ from pathlib import Path
 import pytest
 
 from testbed import Trajectory
-from testbed.cli import commands
 from testbed.cli.checks import describe_os_error
+from testbed.cli.commands import campaign as campaign_command
+from testbed.cli.commands import simulate as simulate_command
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import MAX_STEPS, check_steps, simulate
 from testbed.driving.spec import BUILTIN_DIR, builtin_names, load_spec, parse_spec
@@ -27,12 +29,12 @@ from testbed.plants.registry import make_plant
 
 HANDLERS = (
     "calibrate",
-    "simulate_run",
+    "simulate",
     "import_logs",
     "fit",
     "evaluate",
-    "track_run",
-    "reproduce_paper",
+    "track",
+    "reproduce",
     "regime",
     "fidelity",
     "campaign",
@@ -49,7 +51,7 @@ def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
         raise AssertionError("the command started its work")
 
     for name in HANDLERS:
-        monkeypatch.setattr(commands, name, refuse)
+        monkeypatch.setattr(importlib.import_module(f"testbed.cli.commands.{name}"), "run", refuse)
 
 
 def _writers(out: Path) -> list[list[object]]:
@@ -121,7 +123,7 @@ def test_an_output_of_the_wrong_kind_exits_2(
 def test_inputs_that_are_a_directory_exit_2_before_simulating(
     tmp_path: Path, exits_2, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(commands, "simulate", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(simulate_command, "simulate", lambda *a, **k: pytest.fail("simulated"))
     exits_2(["simulate", "--inputs", tmp_path, "--out", tmp_path / "x.parquet"], f"inputs file {tmp_path}: a directory")
 
 
@@ -191,7 +193,7 @@ def test_simulate_refuses_a_negative_seed() -> None:
 def test_a_duration_whose_rows_do_not_fit_exits_2_with_their_size(
     tmp_path: Path, exits_2, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(commands, "simulate", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(simulate_command, "simulate", lambda *a, **k: pytest.fail("simulated"))
     out, rrd = tmp_path / "x.parquet", tmp_path / "x.rrd"
     argv = ["simulate", "--maneuver", "straight", "--duration", "1e9", "--out", out, "--rrd", rrd]
     exits_2(argv, "'duration_s'", "3e+10 control steps", "2.18 TiB", f"{MAX_STEPS:,}")
@@ -201,7 +203,7 @@ def test_a_duration_whose_rows_do_not_fit_exits_2_with_their_size(
 def test_an_inputs_file_of_huge_times_exits_2_naming_the_file(
     tmp_path: Path, exits_2, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(commands, "simulate", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(simulate_command, "simulate", lambda *a, **k: pytest.fail("simulated"))
     inputs = tmp_path / "inputs.csv"
     inputs.write_text("t,tau,delta_cmd\n0,0.5,0\n1e9,0.5,0\n")
     exits_2(["simulate", "--inputs", inputs, "--out", tmp_path / "x.parquet"], f"inputs file {inputs}", "TiB")
@@ -218,7 +220,7 @@ def test_check_steps_counts_the_rows_and_refuses_past_the_limit() -> None:
 def test_a_spec_duration_whose_rows_do_not_fit_exits_2_before_any_worker(
     tmp_path: Path, exits_2, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(commands, "run_campaign", lambda *a, **k: pytest.fail("the campaign started"))
+    monkeypatch.setattr(campaign_command, "run_campaign", lambda *a, **k: pytest.fail("the campaign started"))
     spec = tmp_path / "big.toml"
     spec.write_text(TINY.replace("duration_s = 0.5", "duration_s = 1e9"))
     exits_2(["campaign", spec, "--out", tmp_path / "out"], f"campaign file {spec}", "maneuvers[0] (straight)", "TiB")

@@ -34,7 +34,7 @@ def test_help_imports_none_of_the_heavy_libraries(argv: list[str]) -> None:
     assert seen["code"] == 0 and seen["printed"] > 200
     loaded = {name.split(".")[0] for name in seen["modules"]}
     assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
-    assert "testbed.cli.commands" not in seen["modules"], "the subcommands are imported when one runs"
+    assert not [m for m in seen["modules"] if m.startswith("testbed.cli.commands")], "imported when one runs"
 
 
 def test_the_names_the_help_lists_are_their_tables() -> None:
@@ -54,3 +54,36 @@ def test_gymnasium_finds_the_environment_whichever_is_imported_first() -> None:
         script = f"import {first}, {second}, sys; print(gymnasium.spec('testbed/Nigel-v0').entry_point)"
         done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
         assert done.stdout.strip() == "testbed.envs.gym:NigelEnv", (first, done.stderr)
+
+
+NOT_USED = {
+    "dataset": {"sympy", "numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco"},
+    "import_logs": {"sympy", "numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco"},
+    "lifting": {"numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco", "pandas"},
+    "fit": {"numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco"},
+    "evaluate": {"numba", "rerun", "distributed", "osqp", "gymnasium", "mujoco"},
+    "simulate": {"sympy", "rerun", "matplotlib", "distributed", "osqp", "gymnasium"},
+    "calibrate": {"sympy", "rerun", "matplotlib", "distributed", "osqp", "gymnasium"},
+    "campaign": {"sympy", "rerun", "distributed", "osqp", "gymnasium"},
+    "track": {"matplotlib", "distributed", "gymnasium"},
+    "reproduce": {"distributed", "gymnasium"},
+    "regime": {"distributed", "gymnasium"},
+    "fidelity": {"distributed", "gymnasium"},
+}
+"""For each subcommand's module, heavy libraries it does not use (Dask only with ``campaign --scheduler``, Rerun
+only with ``--rrd`` where recording is optional, sympy only for the Lie-bracket dictionaries)."""
+
+
+def test_each_subcommand_imports_only_what_it_uses() -> None:
+    from testbed.cli.main import build_parser
+
+    chosen = build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+    handlers = {parser.get_default("handler") for parser in chosen.values()}
+    assert handlers == set(NOT_USED), "every subcommand has a row"
+    script = "import importlib, json, sys; importlib.import_module(sys.argv[1]); print(json.dumps(sorted(sys.modules)))"
+    for handler, unused in NOT_USED.items():
+        argv = [sys.executable, "-c", script, f"testbed.cli.commands.{handler}"]
+        loaded = {
+            name.split(".")[0] for name in json.loads(subprocess.run(argv, capture_output=True, check=True).stdout)
+        }
+        assert not loaded & unused, (handler, sorted(loaded & unused))

@@ -1,4 +1,5 @@
-"""``testbed calibrate --to-logs DIR --out V-fit.toml``: a vehicle spec fitted to logged runs
+"""``testbed calibrate``: drive a plant through the calibration experiments and print measured against target
+(exit 1 when a target is missed); with ``--to-logs DIR``, fit a vehicle spec to logged runs
 (``testbed.identify.calibrate_logs``; docs/calibrate-to-logs.md)."""
 
 from __future__ import annotations
@@ -8,10 +9,13 @@ import json
 from pathlib import Path
 
 from testbed.car.spec import load_vehicle
+from testbed.car.vehicle import NIGEL
+from testbed.cli.arguments import parse_assignments
 from testbed.data.dataset import load_dataset
 from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
 from testbed.identify.calibrate_logs import calibrate_to_logs
+from testbed.plants.calibration import calibrate_plant
 
 LOG_OPTIONS = ("to_logs", "out", "seed", "validation_fraction")
 """The ``calibrate`` options that belong to ``--to-logs`` (None when not given)."""
@@ -59,3 +63,16 @@ def calibrate_to_logs_command(args: argparse.Namespace) -> int:
         print(result.to_text())
         print(f"wrote {out} (vehicle {result.spec.name})")
     return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if uses_logs(args):
+        return calibrate_to_logs_command(args)
+    if args.vehicle is not None and load_vehicle(args.vehicle) != NIGEL:
+        raise ConfigError(
+            f"--vehicle {args.vehicle}: the calibration experiments measure a plant against Nigel's published figures; "
+            "calibrate another vehicle to its logs with --to-logs DIR"
+        )
+    report = calibrate_plant(args.plant, parse_assignments(args.set))
+    print(json.dumps(report.to_dict()) if args.json else report.to_text())
+    return 0 if all(report.checks().values()) else 1

@@ -46,7 +46,7 @@ def check_name(name: str) -> None:
         raise ConfigError(f"--name must be a plain file name (no folder separators), got {name!r}")
 
 
-def track_run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """``testbed track`` (module docstring): exit 0, or 1 for a failed run."""
     entry = entry_of(args.controller)
     check_share(args.max_fallback_share, "--max-fallback-share")
