@@ -16,7 +16,20 @@ or after ``time_limit_s``. ``info`` holds ``"t"`` (the instant's true time, s) a
 
 Seeding, as Gymnasium expects: ``reset(seed=s)`` reseeds ``np_random``; every reset draws its episode's realism
 seed from ``np_random``, so the same seed gives the same episode bit for bit, and a reset without a seed goes on
-to the next episode of the seeded sequence. The environment never renders (``render_mode`` None only).
+to the next episode of the seeded sequence.
+
+The observation's heading is wrapped to [-pi, pi) (``testbed.angles.wrap_angle``), so every channel of the
+observation space is bounded; ``info["truth"]`` keeps the plant's unwrapped heading, which counts the turns.
+
+Rendering: ``render_mode="rgb_array"`` makes ``render()`` return the true car and its path since the reset as an
+RGB array, shape ``(240, 320, 3)``, uint8 (``testbed.envs.render``). ``renderer`` picks how: ``"auto"`` (the
+default) uses MuJoCo's offscreen renderer (``mujoco.Renderer``, a camera following the car from above) when the
+plant is a MuJoCo car and MuJoCo has an OpenGL backend, and otherwise draws the car from above with numpy. MuJoCo
+takes its backend from ``MUJOCO_GL`` when it is first imported and ``import testbed`` sets that to ``disabled``
+unless it is set, so by default the frame is the top-down drawing and ``MUJOCO_GL=egl`` (headless) gives MuJoCo's
+picture.
+``"mujoco"`` insists on MuJoCo's (``ConfigError`` without a backend) and ``"top-down"`` on the drawing;
+``env.unwrapped.renderer.name`` and ``.why`` say which one was used and why.
 """
 
 from __future__ import annotations
@@ -29,21 +42,24 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from testbed.angles import wrap_angle
 from testbed.car.spec import VehicleSpec
-from testbed.envs.dmc import TIME_TOLERANCE_S, as_action, check_task, cruise_reward
+from testbed.envs.dmc import OBSERVATION_NAMES, TIME_TOLERANCE_S, as_action, check_task, cruise_reward
+from testbed.envs.render import RENDERERS, make_renderer
 from testbed.errors import ConfigError
+from testbed.plants.base import State
 from testbed.plants.registry import make_plant
 from testbed.realism.loop import Observation, RealismLoop
 from testbed.realism.profile import RealismProfile, load_profile
 
-"""The environment's Gymnasium id (``register``)."""
-OBSERVATION_HIGH = (1e6, 1e6, 1e6, 1e3, 1e3, 10.0)
+OBSERVATION_HIGH = (1e6, 1e6, np.pi, 1e3, 1e3, 10.0)
 """Bounds of the observation space, +- these, per channel (x, y, theta, v, omega, delta), ``[m, m, rad, m/s, rad/s,
-rad]``: wide enough for hours of driving of a car that has not diverged (the plant raises beyond 100 m/s; theta
-is unwrapped, so it grows with every turn), not limits the car meets."""
+rad]``: theta is wrapped to [-pi, pi); the others are wide enough for hours of driving of a car that has not
+diverged (the plant raises beyond 100 m/s), not limits the car meets."""
 START_KEYS = ("x", "y", "theta", "v", "delta")
 """The ``reset`` options that move the episode's start (``Plant.reset``'s arguments)."""
 _SEED_BOUND = 2**63 - 1
+_THETA = OBSERVATION_NAMES.index("theta")
 
 
 class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
@@ -56,14 +72,18 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         realism: realism profile: a built-in name (``ideal``, ``paper``, ``harsh``), a TOML file, a mapping or a
             ``RealismProfile``; None is ``ideal``.
         target_speed: speed the reward asks for, m/s.
-        time_limit_s: episode length, s (``inf``: never truncated).
-        render_mode: None (the environment does not render).
+        time_limit_s: episode length, s (``inf``: never truncated by the environment itself).
+        render_mode: None, or ``"rgb_array"``: ``render()`` returns a frame (module docstring).
+        vehicle: see ``plant``.
+        renderer: with ``"rgb_array"``, how frames are made: ``"auto"``, ``"mujoco"`` or ``"top-down"``
+            (``testbed.envs.render.RENDERERS``).
 
     Raises:
-        ConfigError: an unknown plant or profile, a non-positive target speed or time limit, a render mode.
+        ConfigError: an unknown plant, profile or renderer, a non-positive target speed or time limit, a render
+            mode other than None and ``"rgb_array"``, ``renderer="mujoco"`` without a MuJoCo car or OpenGL backend.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(
         self,
@@ -73,13 +93,18 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         time_limit_s: float = 30.0,
         render_mode: str | None = None,
         vehicle: str | Path | VehicleSpec | None = None,
+        renderer: str = "auto",
     ):
-        if render_mode is not None:
-            raise ConfigError(f"render_mode must be None (NigelEnv does not render), got {render_mode!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if renderer not in RENDERERS:
+            raise ConfigError(f"renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
         self.time_limit_s, self.target_speed = check_task(time_limit_s, target_speed)
         self.profile = load_profile(realism)
         self.plant = make_plant(plant, vehicle=vehicle)
-        self.render_mode = None
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.plant.control_period}
+        self.renderer = None if render_mode is None else make_renderer(self.plant, renderer)
         car = self.plant.vehicle
         low, high = car.drive_range
         self.action_space = spaces.Box(
@@ -88,6 +113,9 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         bound = np.array(OBSERVATION_HIGH)
         self.observation_space = spaces.Box(low=-bound, high=bound, dtype=np.float64)
         self._loop: RealismLoop | None = None
+        self._path: list[tuple[float, float]] = []
+        self._truth: State | None = None
+        self._closed = False
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -107,6 +135,8 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         episode_seed = int(self.np_random.integers(_SEED_BOUND))
         self._loop = RealismLoop(self.plant, self.profile, seed=episode_seed)
         observed = self._loop.reset(**{k: float(v) for k, v in start.items()})
+        self._path = []
+        self._remember(observed.truth)
         return self._seen(observed), self._info(observed)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -121,13 +151,44 @@ class NigelEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if self._loop is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
         observed = self._loop.step(*as_action(action))
+        self._remember(observed.truth)
         reward = cruise_reward(observed.truth.v, self.target_speed)
         truncated = observed.t >= self.time_limit_s - TIME_TOLERANCE_S
         return self._seen(observed), reward, False, bool(truncated), self._info(observed)
 
+    def render(self) -> np.ndarray | None:
+        """The frame of the true car and its path since the reset, shape ``(240, 320, 3)``, uint8, under
+        ``render_mode="rgb_array"``; None under ``render_mode=None``.
+
+        Raises:
+            gymnasium.error.ResetNeeded: before the first ``reset``.
+            gymnasium.error.ClosedEnvironmentError: after ``close``.
+        """
+        if self.renderer is None:
+            return None
+        if self._closed:
+            raise gymnasium.error.ClosedEnvironmentError("render() after close(): make a new environment")
+        if self._truth is None:
+            raise gymnasium.error.ResetNeeded("call reset() before render()")
+        truth = self._truth
+        return self.renderer.frame(np.array(self._path), (truth.x, truth.y, truth.theta, truth.delta))
+
+    def close(self) -> None:
+        """Release the renderer (its OpenGL context, if MuJoCo's); closing twice is allowed."""
+        if self.renderer is not None and not self._closed:
+            self.renderer.close()
+        self._closed = True
+
+    def _remember(self, truth: State) -> None:
+        self._truth = truth
+        if self.render_mode is not None:
+            self._path.append((truth.x, truth.y))
+
     @staticmethod
     def _seen(observed: Observation) -> np.ndarray:
-        return np.array(observed.seen, dtype=np.float64)
+        seen = np.array(observed.seen, dtype=np.float64)
+        seen[_THETA] = wrap_angle(seen[_THETA])
+        return seen
 
     @staticmethod
     def _info(observed: Observation) -> dict[str, Any]:

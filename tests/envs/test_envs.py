@@ -1,9 +1,11 @@
 """The reinforcement-learning environments: the dm_env contract (checked by dm_env's own test mixin) and
-Gymnasium's (``check_env``), equality with the plant under ``ideal``, the realism loop's noise and timing under
-``paper`` with rewards on the true speed, seeding, and bad input."""
+Gymnasium's (``check_env``, rendering included), equality with the plant under ``ideal``, the realism loop's noise
+and timing under ``paper`` with rewards on the true speed, seeding, bad input, the step limit of
+``gymnasium.make`` and the wrapped heading (rendering itself: ``test_render``)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import unittest
 
@@ -14,6 +16,7 @@ from dm_env import test_utils
 from gymnasium.utils.env_checker import check_env
 
 from testbed import ConfigError, InputError, MujocoPlant
+from testbed.angles import wrap_angle
 from testbed.envs import dmc, registration
 from testbed.envs import gym as nigel_gym
 from testbed.realism.profile import CHANNELS, builtin_profiles, load_profile
@@ -163,10 +166,11 @@ def test_dm_bad_inputs_raise() -> None:
         dmc.load(time_limit=-1.0)
 
 
+@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
 @pytest.mark.parametrize("realism", builtin_profiles())
-def test_gym_env_passes_check_env(realism: str) -> None:
-    env = gymnasium.make(registration.ENV_ID, realism=realism, time_limit_s=1.0)
-    check_env(env.unwrapped)
+def test_gym_env_passes_check_env(realism: str, render_mode: str | None) -> None:
+    env = gymnasium.make(registration.ENV_ID, realism=realism, time_limit_s=1.0, render_mode=render_mode)
+    check_env(env.unwrapped)  # its warnings are errors here
     env.close()
 
 
@@ -216,7 +220,9 @@ def test_gym_env_under_ideal_steps_exactly_like_the_plant() -> None:
         action = rng.uniform([-0.5, -0.6], [1.0, 0.6])
         observation, _, _, truncated, info = env.step(action)
         state = plant.step(*action)
-        np.testing.assert_array_equal(observation, state.as_array())
+        seen = state.as_array()
+        seen[2] = wrap_angle(state.theta)
+        np.testing.assert_array_equal(observation, seen)
         np.testing.assert_array_equal(info["truth"], state.as_array())
         assert info["t"] == state.t
 
@@ -241,6 +247,8 @@ def test_gym_bad_inputs_raise() -> None:
         env.step(np.array([0.0, math.inf]))
     with pytest.raises(ConfigError, match="render_mode"):
         nigel_gym.NigelEnv(render_mode="human")
+    with pytest.raises(ConfigError, match="renderer"):
+        nigel_gym.NigelEnv(render_mode="rgb_array", renderer="opengl")
     with pytest.raises(ConfigError, match="no-such-plant"):
         nigel_gym.NigelEnv(plant="no-such-plant")
     with pytest.raises(ConfigError, match="time_limit"):
@@ -251,4 +259,50 @@ def test_register_is_idempotent() -> None:
     registration.register()  # again, after the fixture: no error, and no warning (warnings are errors here)
     spec = gymnasium.spec(registration.ENV_ID)
     assert spec.entry_point == "testbed.envs.gym:NigelEnv"
+    assert spec.max_episode_steps == registration.MAX_EPISODE_STEPS == 900
     assert isinstance(gymnasium.make(registration.ENV_ID, plant="kinematic-bicycle").unwrapped, nigel_gym.NigelEnv)
+
+
+def steps_until_truncated(env: gymnasium.Env, action=(1.0, 0.0)) -> tuple[int, dict]:
+    """(steps from the reset to the first truncation, the last info); fails on termination."""
+    env.reset(seed=0)
+    for steps in itertools.count(1):
+        _, _, terminated, truncated, info = env.step(np.array(action))
+        assert not terminated
+        if truncated:
+            return steps, info
+    raise AssertionError("unreachable")
+
+
+def test_make_truncates_at_max_episode_steps() -> None:
+    # The environment's own limit off: only gymnasium.make's TimeLimit wrapper truncates.
+    steps, info = steps_until_truncated(gymnasium.make(registration.ENV_ID, time_limit_s=math.inf))
+    assert steps == registration.MAX_EPISODE_STEPS
+    assert info["t"] == pytest.approx(30.0)
+    steps, _ = steps_until_truncated(gymnasium.make(registration.ENV_ID, time_limit_s=math.inf, max_episode_steps=7))
+    assert steps == 7
+    # Under paper's 23-26 Hz the environment's 30 s come first.
+    steps, info = steps_until_truncated(gymnasium.make(registration.ENV_ID, realism="paper"))
+    assert steps < registration.MAX_EPISODE_STEPS and info["t"] >= 30.0
+
+
+@pytest.mark.parametrize("realism", builtin_profiles())
+def test_heading_observation_stays_wrapped_while_the_car_spins(realism: str) -> None:
+    env = gymnasium.make(registration.ENV_ID, realism=realism, time_limit_s=60.0, max_episode_steps=None)
+    observation, info = env.reset(seed=0)
+    headings, truths = [observation[2]], [info["truth"][2]]
+    truncated = False
+    while not truncated:
+        observation, _, _, truncated, info = env.step(np.array([1.0, 0.5]))  # full throttle, near full lock left
+        assert observation in env.observation_space
+        headings.append(observation[2])
+        truths.append(info["truth"][2])
+    headings, truths = np.array(headings), np.array(truths)
+    assert truths[-1] > 8 * math.pi  # more than four turns, unwrapped in info
+    assert np.all((-math.pi <= headings) & (headings < math.pi))
+    assert np.ptp(headings) > 6.0  # every heading visited, not stuck at a bound
+    if realism == "ideal":
+        np.testing.assert_array_equal(headings, wrap_angle(truths))
+    else:  # the noisy reading, wrapped: within a few noise deviations of the true heading on the circle
+        assert np.max(np.abs(wrap_angle(headings - truths))) < 0.5
+    np.testing.assert_array_equal(env.observation_space.high[2], math.pi)
