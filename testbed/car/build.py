@@ -19,6 +19,7 @@ import numpy as np
 
 from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
+from testbed.errors import ConfigError
 
 WHEEL_BODIES = ("rear_left_wheel", "rear_right_wheel", "front_left_wheel", "front_right_wheel")
 KNUCKLE_BODIES = ("front_left_knuckle", "front_right_knuckle")
@@ -40,7 +41,12 @@ def ackermann_polycoef(wheelbase: float, track: float, steer_max: float) -> np.n
 
 
 def reshape(spec: mujoco.MjSpec, car: VehicleSpec) -> None:
-    """Reshape the Nigel template ``spec`` (the scene, not compiled) into ``car`` (module docstring)."""
+    """Reshape the Nigel template ``spec`` (the scene, not compiled) into ``car`` (module docstring).
+
+    Raises:
+        ConfigError: the car's mass or yaw inertia is less than its wheels, knuckles and steering link take (their
+            masses scale with the wheel radius cubed), naming the field, what the parts take and what the car has.
+    """
     length, half_track, radius = car.wheelbase_m, car.track_m / 2, car.wheel_radius_m
     size = radius / NIGEL.wheel_radius_m
     chassis = spec.body("chassis")
@@ -71,8 +77,18 @@ def reshape(spec: mujoco.MjSpec, car: VehicleSpec) -> None:
     z_c = car.mass_kg * cg_z / mass
     yaw = car.yaw_inertia_kgm2 - sum(m * ((x - cg_x) ** 2 + y**2) + i for m, x, y, i in parts)
     yaw -= mass * (x_c - cg_x) ** 2
-    if mass <= 0 or yaw <= 0:
-        raise ValueError(f"vehicle {car.name}: its mass and yaw inertia are too small for its wheels")
+    parts_mass = car.mass_kg - mass
+    if mass <= 0:
+        raise ConfigError(
+            f"vehicle {car.name}: 'mass_kg' {car.mass_kg:g} kg is no more than its wheels, knuckles and steering "
+            f"link weigh ({parts_mass:.3g} kg at a wheel radius of {radius:g} m); give the whole car's mass"
+        )
+    if yaw <= 0:
+        raise ConfigError(
+            f"vehicle {car.name}: 'yaw_inertia_kgm2' {car.yaw_inertia_kgm2:g} kg m² is no more than its wheels, "
+            f"knuckles and steering link take about its CG ({car.yaw_inertia_kgm2 - yaw:.3g} kg m²); give the whole "
+            "car's yaw inertia"
+        )
     old = np.array(chassis.inertia)
     chassis.mass = mass
     chassis.ipos = [x_c, 0.0, z_c]

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.car.bounds import check_bounds
 from testbed.car.speed_map import SpeedMap
 from testbed.errors import ConfigError
 
@@ -192,6 +193,7 @@ class VehicleSpec:
             self._check_throttle(where)
         else:
             self._check_speed(where)
+        check_bounds(self, where)
 
     def _resolve_tires(self, where: str) -> None:
         """Fill the slip tire's derived defaults (module docstring) and check its fields."""

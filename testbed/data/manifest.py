@@ -5,17 +5,25 @@ the package version, its spec, and one entry per run (``run_id``, ``status``, ``
 ``rows``, ...). ``read_manifest_runs`` reads the entries a dataset loader needs, checked field by field;
 ``read_manifest`` reads the document for a campaign resuming, its shape checked (``RECOVER`` says what to do with
 one that is not a manifest); ``write_manifest`` writes it.
+
+A campaign still being written (its folder's lock, ``testbed.locks``, held by another live process) is refused by
+``read_manifest_runs``: its runs change while they are read, so what is fitted on them could not be told from the
+folder afterwards. An interrupted campaign (pending runs, no writer) reads as the runs it finished.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 from testbed.errors import DataError
 from testbed.files import write_text_atomic
+from testbed.locks import LOCK_NAME
 
 MANIFEST_NAME = "manifest.json"
 """File name of a campaign's manifest."""
@@ -90,7 +98,8 @@ def read_manifest_runs(manifest: Path) -> list[dict[str, Any]]:
 
     Raises:
         DataError: unreadable or not JSON, wrong ``format``, ``runs`` not a list, or an entry's field of the
-            wrong type (``"<manifest>: field 'runs[k].<name>': expected ..., got ..."``), duplicate run ids.
+            wrong type (``"<manifest>: field 'runs[k].<name>': expected ..., got ..."``), duplicate run ids; the
+            campaign is still being written (module docstring), naming its writer and how many runs are done.
     """
     document = _read_object(Path(manifest), lambda problem: DataError(f"{manifest}: {problem}"))
     if document.get("format") != MANIFEST_FORMAT:
@@ -108,7 +117,42 @@ def read_manifest_runs(manifest: Path) -> list[dict[str, Any]]:
                 f"{manifest}: field 'runs[{k}].run_id': {entry['run_id']!r} is also runs[{seen[entry['run_id']]}]"
             )
         seen[entry["run_id"]] = k
+    writer = _writer(Path(manifest).parent)
+    if writer is not None:
+        done = sum(entry["status"] == "done" for entry in entries)
+        raise DataError(
+            f"{manifest}: the campaign is still being written ({done} of {len(entries)} runs done) by {writer}; "
+            "wait for it to finish, or pass its finished data/*.parquet files"
+        )
     return entries
+
+
+def _writer(folder: Path) -> str | None:
+    """Who holds ``folder``'s lock, if another live process does (None where none does, or this process)."""
+    try:
+        fd = os.open(folder / LOCK_NAME, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:  # a shared lock is refused while a writer holds its exclusive one, and taken (then let go) otherwise
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _read_holder(fd)
+            if holder.get("pid") == os.getpid():
+                return None
+            return f"PID {holder.get('pid', '?')} ({holder.get('command', 'another process')})"
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def _read_holder(fd: int) -> dict[str, Any]:
+    with contextlib.suppress(OSError, UnicodeDecodeError, json.JSONDecodeError):
+        holder = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+        if isinstance(holder, dict):
+            return holder
+    return {}
 
 
 def _check_entry(manifest: Path, k: int, entry: Any) -> None:

@@ -1,13 +1,14 @@
-"""ROS 2 bags into the importer's signals: one topic of one bag as ``{signal: array}`` in canonical units.
+"""ROS bags into the importer's signals: one topic of one bag as ``{signal: array}`` in canonical units.
 
-A bag is a rosbag2 directory (``metadata.yaml`` beside .db3 or .mcap storage) or a single .mcap file. A mapping
-entry names the topic and, per signal, a dotted attribute path into the deserialized message
+A bag is a rosbag2 directory (``metadata.yaml`` beside .db3 or .mcap storage), a single .mcap file or a ROS 1
+``.bag`` file. A mapping entry names the topic and, per signal, a dotted attribute path into the deserialized message
 (``pose.pose.position.x``) or ``yaw(Q)`` of a quaternion field ``Q``: atan2(2(wz + xy), 1 - 2(y² + z²)). The time
 "t" is the message's ``header.stamp`` (``stamp = "header"``, the default where the message has one) or the time the
 bag logged it (``stamp = "receive"``), in seconds after the bag's first logged message: one origin for all topics of
 a bag, and small numbers (seconds since the epoch in float64 resolve only 0.2 µs, too coarse for a fixed grid).
-Messages are deserialized with the types of ROS 2 Humble, ``ackermann_msgs`` (``ACKERMANN_MSGS``) and, for a type
-neither holds, the definition the bag carries.
+ROS 2 messages are deserialized with the types of ROS 2 Humble, ``ackermann_msgs`` (``ACKERMANN_MSGS``) and, for a
+type neither holds, the definition the bag carries; ROS 1 messages with the definitions a ROS 1 bag always carries
+(its types named the ROS 2 way, ``nav_msgs/msg/Odometry``, as rosbags reads them).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from rosbags.interfaces import Connection, MessageDefinitionFormat, Nodetype
+from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -43,9 +45,18 @@ NUMERIC = {
 _YAW = re.compile(r"yaw\((.+)\)")
 
 
+BAG_SUFFIXES = (".mcap", ".bag")
+"""The suffixes of single-file bags: MCAP (ROS 2) and ROS 1."""
+
+
 def is_bag(path: Path) -> bool:
-    """Whether ``path`` is a ROS 2 bag: a directory holding ``metadata.yaml`` or a ``.mcap`` file."""
-    return (path.is_dir() and (path / "metadata.yaml").is_file()) or (path.is_file() and path.suffix == ".mcap")
+    """Whether ``path`` is a bag: a directory holding ``metadata.yaml``, a ``.mcap`` or a ROS 1 ``.bag`` file."""
+    return (path.is_dir() and (path / "metadata.yaml").is_file()) or (path.is_file() and path.suffix in BAG_SUFFIXES)
+
+
+def bag_kind(path: Path) -> str:
+    """What kind of bag ``path`` is read as, for messages: ``"ROS 1 bag"`` or ``"ROS 2 bag"``."""
+    return "ROS 1 bag" if path.suffix == ".bag" and not path.is_dir() else "ROS 2 bag"
 
 
 def read_topic(
@@ -59,7 +70,7 @@ def read_topic(
     """The signals of one topic of a bag: "t" (s after the bag's start, the stamp ``stamp`` names) and one per column.
 
     Args:
-        path: the bag (a rosbag2 directory or a .mcap file).
+        path: the bag (a rosbag2 directory, a .mcap file or a ROS 1 .bag file).
         topic: the topic, e.g. ``"/odom"``.
         columns: signal -> field path (``"twist.twist.linear.x"``) or ``"yaw(pose.pose.orientation)"``.
         stamp: ``"header"``, ``"receive"`` or None (the header stamp where the message type has one).
@@ -72,8 +83,9 @@ def read_topic(
         DataError: the bag cannot be read, has no such topic (the message lists the ones it has) or no messages on
             it, a field path is not in the message type, a field is not a number, or a value is not finite.
     """
+    ros1 = bag_kind(path) == "ROS 1 bag"
     try:
-        with Reader(path) as reader:
+        with Reader1(path) if ros1 else Reader(path) as reader:
             connections = [c for c in reader.connections if c.topic == topic]
             if not connections:
                 topics = ", ".join(sorted(reader.topics)) or "none"
@@ -82,7 +94,8 @@ def read_topic(
             if len(msgtypes) > 1:
                 raise DataError(f"{path}: topic {topic!r} carries several message types ({', '.join(msgtypes)})")
             msgtype = msgtypes[0]
-            typestore = _typestore(path, connections)
+            typestore = _ros1_typestore(connections) if ros1 else _typestore(path, connections)
+            deserialize = typestore.deserialize_ros1 if ros1 else typestore.deserialize_cdr
             where = f"{path}: topic {topic!r} ({msgtype})"
             has_header = _leaf(typestore, msgtype, "header.stamp") == (Nodetype.NAME, "builtin_interfaces/msg/Time")
             if stamp == "header" and not has_header:
@@ -93,7 +106,7 @@ def read_topic(
             ]
             stamps, rows = [], []
             for connection, logged_ns, raw in reader.messages(connections=connections):
-                message = typestore.deserialize_cdr(raw, connection.msgtype)
+                message = deserialize(raw, connection.msgtype)
                 if from_header:
                     stamps.append(message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec)
                 else:
@@ -104,7 +117,7 @@ def read_topic(
         raise
     except Exception as error:  # corrupt storage makes rosbags raise anything from KeyError to SyntaxError
         kind = type(error).__name__
-        raise DataError(f"{path}: cannot read it as a ROS 2 bag ({kind}: {first_line(error)})") from error
+        raise DataError(f"{path}: cannot read it as a {bag_kind(path)} ({kind}: {first_line(error)})") from error
     if not rows:
         raise DataError(f"{where}: no messages on the topic")
     values = np.asarray(rows, dtype=float).reshape(len(rows), len(getters))
@@ -141,6 +154,16 @@ def _typestore(path: Path, connections: list[Connection]) -> Typestore:
                 f"{path}: topic {connection.topic!r}: message type {connection.msgtype} is not a ROS 2 Humble or "
                 "ackermann_msgs type and the bag carries no definition of it"
             )
+        typestore.register({name: tree for name, tree in types.items() if name not in typestore.types})
+    return typestore
+
+
+def _ros1_typestore(connections: list[Connection]) -> Typestore:
+    """The types of a ROS 1 bag's connections, from the definitions it carries (ROS 1 types differ from ROS 2's:
+    its ``std_msgs/Header`` has a ``seq``)."""
+    typestore = get_typestore(Stores.EMPTY)
+    for connection in connections:
+        types = get_types_from_msg(connection.msgdef.data, connection.msgtype)
         typestore.register({name: tree for name, tree in types.items() if name not in typestore.types})
     return typestore
 
