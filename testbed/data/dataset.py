@@ -7,7 +7,8 @@ fails with a one-line ``DataError`` naming the file, the column and the problem;
 checked too (each "done" run's file exists and matches its recorded sha256 and row count).
 
 ``split`` divides a dataset into train and test sets (never inside a run), holding out whole conditions or
-runs (``testbed.data.splits``), reproducible from a seed.
+runs (``testbed.data.splits``), reproducible from a seed, or by lists of run ids; its ``DatasetSplit`` says in
+one line what it held out and why.
 """
 
 from __future__ import annotations
@@ -27,11 +28,12 @@ from testbed.angles import wrap_angle
 from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
 from testbed.data.manifest import MANIFEST_NAME, read_manifest_runs
-from testbed.data.splits import held_out_run_ids
-from testbed.data.trajectory import COLUMNS, Trajectory, columns_for
+from testbed.data.splits import hold_out, listed
+from testbed.data.trajectory import COLUMNS, IDENTITY_COLUMNS, PARAM_PREFIX, Trajectory
 from testbed.errors import ConfigError, DataError
 
-UNKNOWN_MANEUVER = "unknown"
+TEST_FRACTION = 0.2
+"""The share of the runs (or of the throttle levels) ``split`` holds out unless told otherwise."""
 _DT_RTOL = 1e-6  # the relative tolerance validate_frame allows within a run
 
 
@@ -128,7 +130,7 @@ class Dataset:
     @property
     def maneuvers(self) -> tuple[str, ...]:
         """Each run's maneuver (``meta["maneuver"]``, ``"unknown"`` if absent), in order."""
-        return tuple(_maneuver(run) for run in self.runs)
+        return tuple(run.maneuver for run in self.runs)
 
     @property
     def dt(self) -> float:
@@ -151,14 +153,23 @@ class Dataset:
         keep = [
             k
             for k, run in enumerate(self.runs)
-            if (wanted_maneuvers is None or _maneuver(run) in wanted_maneuvers)
+            if (wanted_maneuvers is None or run.maneuver in wanted_maneuvers)
             and (wanted_ids is None or run.run_id in wanted_ids)
         ]
         return self._subset(keep)
 
-    def split(self, *, test_fraction: float = 0.2, seed: int, by: str = "condition") -> tuple[Dataset, Dataset]:
-        """(train, test), whole conditions (the default) or runs held out; see ``split``."""
-        return split(self, test_fraction=test_fraction, seed=seed, by=by)
+    def split(
+        self,
+        *,
+        test_fraction: float | None = None,
+        seed: int | None = None,
+        by: str | None = None,
+        train_runs: str | Iterable[str] | None = None,
+        test_runs: str | Iterable[str] | None = None,
+    ) -> DatasetSplit:
+        """(train, test) with what was held out and why: whole conditions (the default) or runs held out, or the
+        runs listed; see ``split``."""
+        return split(self, test_fraction=test_fraction, seed=seed, by=by, train_runs=train_runs, test_runs=test_runs)
 
     def summary(self) -> dict[str, Any]:
         """Runs, rows, the sample period and, per maneuver, runs and simulated seconds; JSON-ready."""
@@ -182,17 +193,22 @@ class Dataset:
         return summary
 
     def to_pandas(self) -> pd.DataFrame:
-        """All runs in one long frame: columns ``run_id, maneuver`` then ``COLUMNS``, one row per step."""
-        lengths = [len(run.t) for run in self.runs]
-        values = (
-            np.concatenate([np.column_stack([run.t, run.states, run.inputs]) for run in self.runs])
-            if self.runs
-            else np.empty((0, len(COLUMNS)))
-        )
-        frame = pd.DataFrame(values, columns=list(columns_for(self.runs[0].meta) if self.runs else COLUMNS))
-        frame.insert(0, "maneuver", np.repeat(np.array(self.maneuvers, dtype=object), lengths))
-        frame.insert(0, "run_id", np.repeat(np.array(self.run_ids, dtype=object), lengths))
-        return frame
+        """All runs in one long frame, one row per step, in the runs' order: columns ``run_id, maneuver``, then
+        every logged column of the runs (``COLUMNS``, ``vy``, ...), then their maneuvers' parameters
+        (``param_tau``, ...), each as ``Trajectory.to_pandas`` gives it. A run without a column has NaN there
+        (None in a column of strings)."""
+        if not self.runs:
+            empty = {c: pd.Series(dtype=object) for c in IDENTITY_COLUMNS}
+            return pd.DataFrame(empty | {c: pd.Series(dtype=float) for c in COLUMNS})
+        frames = [run.to_pandas() for run in self.runs]
+        names = list(dict.fromkeys(c for frame in frames for c in frame.columns if c not in IDENTITY_COLUMNS))
+        names.sort(key=lambda c: c.startswith(PARAM_PREFIX))  # stable: the logged columns, then the parameters
+        lengths = [len(frame) for frame in frames]
+        columns = {
+            name: _concatenated([frame[name].to_numpy() if name in frame else None for frame in frames], lengths)
+            for name in (*IDENTITY_COLUMNS, *names)
+        }
+        return pd.DataFrame(columns)
 
     def _subset(self, keep: Iterable[int]) -> Dataset:
         keep = list(keep)
@@ -233,34 +249,93 @@ def load_dataset(*sources: str | Path) -> Dataset:
     return Dataset(tuple(runs), sources=tuple(files))
 
 
-def split(dataset: Dataset, *, test_fraction: float = 0.2, seed: int, by: str = "condition") -> tuple[Dataset, Dataset]:
-    """Split a dataset into train and test sets: by run, or by condition (``testbed.data.splits``).
+@dataclasses.dataclass(frozen=True, eq=False)
+class DatasetSplit:
+    """A dataset's runs split into training and test sets, and what was held out and why.
+
+    Unpacks and indexes as the pair ``(train, test)``: ``train, test = dataset.split(seed=0)``.
+
+    Attributes:
+        train: the training runs, in the dataset's order.
+        test: the held-out runs, in the dataset's order (empty for ``test_fraction=0``).
+        description: one line for a command to print, e.g. ``"held out 11 of 25 runs: the whole throttle level
+            tau=0.8, every maneuver and direction (split by condition, test_fraction 0.2, seed 0)"``.
+    """
+
+    train: Dataset
+    test: Dataset
+    description: str
+
+    def __iter__(self) -> Iterator[Dataset]:
+        return iter((self.train, self.test))
+
+    def __len__(self) -> int:
+        return 2
+
+    def __getitem__(self, index: int) -> Dataset:
+        return (self.train, self.test)[index]
+
+
+def split(
+    dataset: Dataset,
+    *,
+    test_fraction: float | None = None,
+    seed: int | None = None,
+    by: str | None = None,
+    train_runs: str | Iterable[str] | None = None,
+    test_runs: str | Iterable[str] | None = None,
+) -> DatasetSplit:
+    """Split a dataset into train and test sets: by condition, by run (``testbed.data.splits``), or as listed.
 
     ``"condition"`` (the default) holds out whole throttle levels, so that no test run has its mirror image or a
     repeat in the training set; ``"run"`` draws runs per maneuver (round(test_fraction * k) of a maneuver's k
     runs, at least 1 and at most k - 1; a maneuver with one run trains). Either depends only on the seed and
-    the runs' ids, maneuvers and parameters, not on load order.
+    the runs' ids, maneuvers and parameters, not on load order. With ``train_runs`` or ``test_runs`` the lists
+    decide instead (``testbed.data.splits.listed``).
 
     Args:
         dataset: the runs to split.
-        test_fraction: share of the runs (or of the throttle levels) to hold out, in (0, 1).
-        seed: non-negative integer seed.
-        by: ``"condition"`` or ``"run"``.
+        test_fraction: share of the runs (or of the throttle levels) to hold out, in [0, 1) (default
+            ``TEST_FRACTION``); 0 holds out nothing (every run trains).
+        seed: non-negative integer seed; required unless the runs are listed (then unused).
+        by: ``"condition"`` (default) or ``"run"``.
+        train_runs: ids of the runs to train on (a string: one id); the others are held out unless
+            ``test_runs`` is given too.
+        test_runs: ids of the runs to hold out; the others train unless ``train_runs`` is given too.
 
     Returns:
-        (train, test): disjoint, together all runs, each in the dataset's order.
+        (train, test) and its description: disjoint, each in the dataset's order; together all runs, except the
+        runs in neither list when both lists are given.
 
     Raises:
-        ConfigError: an unknown ``by``, ``test_fraction`` outside (0, 1), ``seed`` not a non-negative integer,
-            or (by condition) maneuvers that share no throttle level.
+        ConfigError: an unknown ``by``, ``test_fraction`` outside [0, 1), ``seed`` missing or not a non-negative
+            integer, (by condition) maneuvers that share no throttle level; lists given with ``by`` or
+            ``test_fraction``, a listed id that is no run of the dataset, an id in both lists, or lists that
+            leave no run to train on. One line, naming the argument (and the id).
     """
-    params = [run.meta.get("params") or {} for run in dataset.runs]
-    test_ids = held_out_run_ids(
-        dataset.run_ids, dataset.maneuvers, params, by=by, test_fraction=test_fraction, seed=seed
-    )
-    train = [k for k, run_id in enumerate(dataset.run_ids) if run_id not in test_ids]
-    test = [k for k, run_id in enumerate(dataset.run_ids) if run_id in test_ids]
-    return dataset._subset(train), dataset._subset(test)
+    if train_runs is not None or test_runs is not None:
+        given = [
+            f"{name}={value!r}" for name, value in (("by", by), ("test_fraction", test_fraction)) if value is not None
+        ]
+        if given:
+            raise ConfigError(f"split: train_runs/test_runs replace by and test_fraction; got {', '.join(given)} too")
+        held = listed(dataset.run_ids, train_runs=train_runs, test_runs=test_runs)
+    else:
+        if seed is None:
+            raise ConfigError("split: seed must be given (a non-negative integer), or the runs listed (test_runs=...)")
+        params = [run.meta.get("params") or {} for run in dataset.runs]
+        fraction = TEST_FRACTION if test_fraction is None else test_fraction
+        held = hold_out(
+            dataset.run_ids,
+            dataset.maneuvers,
+            params,
+            by="condition" if by is None else by,
+            test_fraction=fraction,
+            seed=seed,
+        )
+    train = [k for k, run_id in enumerate(dataset.run_ids) if run_id in held.train]
+    test = [k for k, run_id in enumerate(dataset.run_ids) if run_id in held.test]
+    return DatasetSplit(dataset._subset(train), dataset._subset(test), held.description)
 
 
 def _load_source(source: Path) -> list[tuple[Trajectory, Path]]:
@@ -320,6 +395,13 @@ def _read_run(path: Path, *, defaults: Mapping[str, Any] | None = None) -> Traje
     return run
 
 
+def _concatenated(parts: list[np.ndarray | None], lengths: list[int]) -> np.ndarray:
+    """The runs' values of one column, end to end; a run without it (None) gets NaN, or None among strings."""
+    numeric = all(part is None or part.dtype.kind in "fiub" for part in parts)
+    fill, dtype = (np.nan, float) if numeric else (None, object)
+    return np.concatenate([np.full(n, fill, dtype) if p is None else p for p, n in zip(parts, lengths, strict=True)])
+
+
 def _rmse(errors: np.ndarray) -> dict[str, float]:
     """RMS of (x, y, theta, v, omega, delta) errors ``(n, 6)``: ``position_m`` (Euclidean), ``theta_rad`` (wrapped),
     ``v_mps``, ``omega_radps``, ``delta_rad``."""
@@ -337,10 +419,6 @@ def _name_set(names: str | Iterable[str] | None) -> set[str] | None:
     if names is None:
         return None
     return {names} if isinstance(names, str) else set(names)
-
-
-def _maneuver(run: Trajectory) -> str:
-    return str(run.meta.get("maneuver") or UNKNOWN_MANEUVER)
 
 
 def _check_common_dt(runs: tuple[Trajectory, ...], sources: tuple[str, ...]) -> None:

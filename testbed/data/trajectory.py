@@ -17,13 +17,20 @@ profile's range; the metadata's ``nominal_period_s`` is the plant's control peri
 The lateral velocity of the rear-axle point in the body frame (the sideslip follows from it and v) is logged
 as ``vy`` (``true_vy`` under realism: the profiles model no lateral-velocity sensor, so it is the truth). Files
 written before it was logged load with ``vy`` None; the stages that need it say so.
+
+A file is self-describing: every row also carries the run's ``run_id`` and ``maneuver`` (``IDENTITY_COLUMNS``,
+constant strings, last), so the rows of a campaign's ``data/`` folder read with pandas tell the runs apart, and
+each column's Arrow field metadata holds its ``unit`` and ``description`` (``FIELDS``). Files written before
+either was added load alike (the readers take the run's identity from the metadata).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -48,6 +55,42 @@ TRUE_VY_COLUMN = "true_vy"
 METADATA_KEY = b"testbed"
 SPEED_COMMAND_COLUMN = "speed_cmd"
 """A speed-commanded vehicle's drive input (m/s): its run files carry it where a throttle car's carry ``tau``."""
+IDENTITY_COLUMNS = ("run_id", "maneuver")
+"""The run's id and maneuver, repeated on every row of its file and its frame (strings)."""
+PARAM_PREFIX = "param_"
+"""``to_pandas`` names the column of the maneuver's parameter ``p`` ``param_p`` (``tau`` is the applied throttle)."""
+UNKNOWN_MANEUVER = "unknown"
+"""The maneuver of a run whose metadata names none."""
+
+_STATE_FIELDS = {
+    "x": ("m", "position of the rear-axle centre, world frame"),
+    "y": ("m", "position of the rear-axle centre, world frame"),
+    "theta": ("rad", "yaw, counter-clockwise positive, unwrapped"),
+    "v": ("m/s", "forward speed of the rear-axle centre, body frame"),
+    "omega": ("rad/s", "yaw rate"),
+    "delta": ("rad", "actual bicycle-equivalent steering angle, > 0 turns left"),
+    "vy": ("m/s", "lateral velocity of the rear-axle centre, body frame, > 0 to the left"),
+}
+_FIELDS: dict[str, tuple[str | None, str]] = {
+    "t": ("s", "time of the control step (under realism: the logger's time stamp)"),
+    **_STATE_FIELDS,
+    "tau": ("1", "normalized throttle applied over [t_k, t_k+1), after saturation"),
+    SPEED_COMMAND_COLUMN: ("m/s", "speed command applied over [t_k, t_k+1), after saturation"),
+    "delta_cmd": ("rad", "steering command over [t_k, t_k+1), clipped to the range, before the slew limit"),
+    "true_t": ("s", "true time of the control step"),
+    **{f"true_{name}": (unit, f"true {text}") for name, (unit, text) in _STATE_FIELDS.items()},
+    **{f"est_{name}": (unit, f"estimate: {text}") for name, (unit, text) in _STATE_FIELDS.items() if name != "vy"},
+    "run_id": (None, "the run's id (its metadata's run_id), the same on every row"),
+    "maneuver": (None, "the run's maneuver (its metadata's maneuver), the same on every row"),
+}
+FIELDS: Mapping[str, Mapping[bytes, bytes]] = MappingProxyType(
+    {
+        name: MappingProxyType({**({b"unit": unit.encode()} if unit else {}), b"description": text.encode()})
+        for name, (unit, text) in _FIELDS.items()
+    }
+)
+"""Arrow field metadata of the columns a run file can have: ``unit`` (SI; ``1``: dimensionless; none for the
+strings) and ``description``, e.g. ``pq.read_schema(path).field("x").metadata == {b"unit": b"m", ...}``."""
 
 
 def drive_column(meta: Any) -> str:
@@ -129,6 +172,11 @@ class Trajectory:
         return str(self.meta.get("run_id", ""))
 
     @property
+    def maneuver(self) -> str:
+        """The run's maneuver from its metadata (``UNKNOWN_MANEUVER`` if none)."""
+        return str(self.meta.get("maneuver") or UNKNOWN_MANEUVER)
+
+    @property
     def dt(self) -> float:
         """Sample period, s: the metadata's ``nominal_period_s`` (a run under timing jitter), else t_1 - t_0."""
         nominal = self.meta.get("nominal_period_s")
@@ -137,8 +185,23 @@ class Trajectory:
         return float(self.t[1] - self.t[0]) if len(self.t) > 1 else float("nan")
 
     def to_pandas(self) -> pd.DataFrame:
-        """One row per control step, columns ``COLUMNS`` (then ``vy``, or ``TRUE_COLUMNS`` and ``true_vy``, and
-        ``ESTIMATE_COLUMNS`` where the run has them); metadata in ``DataFrame.attrs['testbed']``."""
+        """One row per control step: the logged columns, ``COLUMNS`` (then ``vy``, or ``TRUE_COLUMNS`` and
+        ``true_vy``, and ``ESTIMATE_COLUMNS`` where the run has them), float64; then the same on every row,
+        ``run_id``, ``maneuver`` and each of the maneuver's parameters as ``param_<name>`` (``param_tau``,
+        ``param_delta``, ``param_direction``: a number, string or flag as it is, anything else as its JSON).
+        The frames of several runs concatenate (``pd.concat``) into one that tells them apart. The metadata is
+        in ``DataFrame.attrs['testbed']``."""
+        frame = self._logged_frame()
+        frame["run_id"], frame["maneuver"] = self.run_id, self.maneuver
+        params = self.meta.get("params")
+        for name, value in params.items() if isinstance(params, dict) else ():
+            scalar = value is None or isinstance(value, str | bool | int | float)
+            frame[f"{PARAM_PREFIX}{name}"] = value if scalar else json.dumps(value, sort_keys=True)
+        frame.attrs["testbed"] = self.meta
+        return frame
+
+    def _logged_frame(self) -> pd.DataFrame:
+        """``to_pandas``'s logged columns only."""
         frame = pd.DataFrame(self.rows(), columns=list(columns_for(self.meta)))
         if self.vy is not None and self.truth is None:
             frame[VY_COLUMN] = self.vy
@@ -148,12 +211,13 @@ class Trajectory:
                 frame[TRUE_VY_COLUMN] = self.vy
         if self.estimates is not None:
             frame[list(ESTIMATE_COLUMNS)] = self.estimates
-        frame.attrs["testbed"] = self.meta
         return frame
 
     def to_parquet(self, path: str | Path) -> Path:
-        """Write the run file atomically (temporary file in the same folder, then rename)."""
-        return write_parquet(path, self.to_pandas(), self.meta)
+        """Write the run file atomically (temporary file in the same folder, then rename): the logged columns, then
+        ``run_id`` and ``maneuver`` (``write_parquet``); the parameters stay in the metadata (as columns they would
+        differ from maneuver to maneuver, and a folder's files would not read as one table)."""
+        return write_parquet(path, self._logged_frame(), self.meta)
 
     @classmethod
     def from_parquet(cls, path: str | Path) -> Trajectory:
@@ -200,15 +264,26 @@ class Trajectory:
         return dataclasses.replace(run, truth=truth, estimates=estimates, vy=vy)
 
 
-def write_parquet(path: str | Path, frame: pd.DataFrame, meta: dict[str, Any]) -> Path:
+def write_parquet(
+    path: str | Path, frame: pd.DataFrame, meta: dict[str, Any], *, fields: Mapping[str, Mapping[bytes, bytes]] = FIELDS
+) -> Path:
     """Write ``frame`` (without its index) atomically as a zstd-compressed Parquet file with ``meta`` as JSON
-    in the schema metadata under ``METADATA_KEY``; returns the path."""
+    in the schema metadata under ``METADATA_KEY``; returns the path.
+
+    The file's last columns are ``IDENTITY_COLUMNS`` from ``meta`` (``run_id``, or the file's name without
+    ``.parquet`` where it has none, as ``load_dataset`` names such a run; ``maneuver``, or ``UNKNOWN_MANEUVER``),
+    replacing any ``frame`` has. A column named in ``fields`` gets that Arrow field metadata (unit, description).
+    """
     path = Path(path)
-    table = pa.Table.from_pandas(frame, preserve_index=False)
+    table = pa.Table.from_pandas(frame.drop(columns=[c for c in IDENTITY_COLUMNS if c in frame]), preserve_index=False)
+    identity = (str(meta.get("run_id") or path.stem), str(meta.get("maneuver") or UNKNOWN_MANEUVER))
+    for name, value in zip(IDENTITY_COLUMNS, identity, strict=True):
+        table = table.append_column(name, pa.repeat(pa.scalar(value, pa.string()), table.num_rows))
     metadata = dict(table.schema.metadata or {})
     metadata.pop(b"pandas", None)
     metadata[METADATA_KEY] = json.dumps(meta, sort_keys=True).encode()
-    table = table.replace_schema_metadata(metadata)
+    schema = pa.schema([f.with_metadata(dict(fields[f.name])) if f.name in fields else f for f in table.schema])
+    table = pa.Table.from_arrays(table.columns, schema=schema.with_metadata(metadata))
     write_atomic(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
     return path
 

@@ -22,7 +22,7 @@ import pytest
 from matplotlib import image
 
 from testbed.data.dataset import Dataset, load_dataset, split
-from testbed.data.splits import condition, held_out_run_ids
+from testbed.data.splits import condition, hold_out
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.driving.spec import load_spec
 from testbed.errors import ConfigError, DataError
@@ -377,8 +377,8 @@ def test_select_by_maneuver_and_run_id() -> None:
 def test_to_pandas_is_one_long_frame(campaign: Path) -> None:
     dataset = load_dataset(campaign)
     frame = dataset.to_pandas()
-    assert list(frame.columns) == ["run_id", "maneuver", *COLUMNS]
-    assert frame.shape == (5 * 60, 2 + len(COLUMNS))
+    assert list(frame.columns) == ["run_id", "maneuver", *COLUMNS, "param_tau"]  # COLUMNS keep their places
+    assert frame.shape == (5 * 60, 3 + len(COLUMNS))
     assert frame["run_id"].tolist() == [run_id for run_id in RUNS for _ in range(60)]
     assert frame.groupby("maneuver").size().to_dict() == {"skidpad": 120, "slalom": 60, "straight": 120}
     skidpad = frame[frame["run_id"] == "skidpad-0"]
@@ -424,7 +424,13 @@ def test_split_of_a_maneuver_ignores_load_order_and_other_maneuvers() -> None:
 
 @pytest.mark.parametrize(
     ("options", "field"),
-    [({"test_fraction": 0.0}, "test_fraction"), ({"seed": -1}, "seed"), ({"by": "maneuver"}, "by")],
+    [
+        ({"test_fraction": 1.0}, "test_fraction"),
+        ({"test_fraction": -0.1}, "test_fraction"),
+        ({"seed": -1}, "seed"),
+        ({"seed": None}, "seed"),
+        ({"by": "maneuver"}, "by"),
+    ],
 )
 def test_split_rejects_bad_options(options: dict, field: str) -> None:
     with pytest.raises(ConfigError, match=field):
@@ -435,7 +441,7 @@ def _table1_split(by: str, seed: int = 0) -> tuple[list, list]:
     """(train, test) conditions of the ``table1`` spec's runs (a split needs ids, maneuvers and params only)."""
     runs = load_spec("table1").runs
     ids, maneuvers, params = [r.run_id for r in runs], [r.maneuver for r in runs], [r.params for r in runs]
-    test = held_out_run_ids(ids, maneuvers, params, by=by, test_fraction=0.2, seed=seed)
+    test = hold_out(ids, maneuvers, params, by=by, test_fraction=0.2, seed=seed).test
     train_c = [condition(r.maneuver, r.params) for r in runs if r.run_id not in test]
     test_c = [condition(r.maneuver, r.params) for r in runs if r.run_id in test]
     return train_c, test_c
@@ -514,7 +520,7 @@ def test_run_files_carry_vy_and_files_without_it_still_load(tmp_path: Path) -> N
     np.testing.assert_array_equal(loaded.vy, with_vy.vy)
     assert "vy" in pd.read_parquet(tmp_path / "vy.parquet").columns
     old = Trajectory.from_parquet(run.to_parquet(tmp_path / "old.parquet"))  # as written before vy was logged
-    assert old.vy is None and list(pd.read_parquet(tmp_path / "old.parquet").columns) == list(COLUMNS)
+    assert old.vy is None and list(pd.read_parquet(tmp_path / "old.parquet").columns)[:-2] == list(COLUMNS)
     truth = np.column_stack([run.t, run.states])
     real = dataclasses.replace(with_vy, truth=truth)
     frame = real.to_pandas()

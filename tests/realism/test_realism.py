@@ -35,8 +35,9 @@ GOLDEN = GOLDENS / "quick_sha256.json"
 GOLDEN_DATA = GOLDENS / "quick_data_sha256.json"
 """The quick campaign's numbers (columns and values, no metadata) as the code wrote them before fingerprints."""
 """SHA-256 of every Parquet file of `testbed campaign quick`, written by the code before realism profiles existed
-and regenerated when run files gained their ``vy`` column (every other column was checked equal) and when the
-vehicle spec gained its tire and drivetrain fields (metadata only: ``GOLDEN_DATA``, the numbers, held)."""
+and regenerated when run files gained their ``vy`` column (every other column was checked equal), when the
+vehicle spec gained its tire and drivetrain fields (metadata only: ``GOLDEN_DATA``, the numbers, held) and when
+run files gained their ``run_id`` and ``maneuver`` columns and units (the numbers held)."""
 
 
 def _json(argv: list) -> tuple[int, dict]:
@@ -64,7 +65,7 @@ def test_ideal_writes_exactly_what_the_code_wrote_before_profiles(quick: Path, t
     # the numbers alone, whatever the metadata (the files changed when run fingerprints were added; these not)
     data = {}
     for path in sorted((quick / "data").glob("*.parquet")):
-        frame = pd.read_parquet(path)
+        frame = pd.read_parquet(path).drop(columns=["run_id", "maneuver"])
         digest = hashlib.sha256(",".join(frame.columns).encode())
         digest.update(np.ascontiguousarray(frame.to_numpy(dtype=float)).tobytes())
         data[path.stem] = digest.hexdigest()
