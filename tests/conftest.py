@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from testbed import EDMDSettings, KoopmanEDMDc, MujocoPlant, load_dataset, make_dictionary
+from testbed import EDMDSettings, MujocoPlant, load_dataset
 from testbed.cli.main import main
+from testbed.koopman.fit import fit_model
 from tests.support.cli import run_json
 
 # A shell starts a background job (``make test &``, ``nohup``) with SIGINT ignored, and every child inherits
@@ -121,9 +122,11 @@ def quick_campaign(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 def _fit_quick_model(campaign: Path, folder: Path) -> None:
-    train, _ = load_dataset(campaign).split(test_fraction=0.2, seed=0)
-    model = KoopmanEDMDc(make_dictionary("lie"), EDMDSettings(ridge="cv", inputs="bilinear")).fit(train)
-    model.save(folder / "koopman.npz")
+    chosen = load_dataset(campaign).split(test_fraction=0.2, seed=0)
+    split = {"description": chosen.description, "test": list(chosen.test.run_ids)}
+    fit_model(chosen.train, "lie", EDMDSettings(ridge="cv", inputs="bilinear"), split=split).save(
+        folder / "koopman.npz"
+    )
 
 
 @pytest.fixture(scope="session")

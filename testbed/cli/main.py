@@ -10,12 +10,23 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from typing import Any
 
 from testbed._version import __version__
 from testbed.cli.checks import check_arguments, describe_os_error
+from testbed.cli.data_parsers import add_data_commands
 from testbed.cli.guard import add_wait_options, run_guarded
 from testbed.cli.names import CONTROLLER_SUMMARIES, MANEUVER_NAMES, METHOD_KEYS, MOSTLY
+from testbed.cli.options import (
+    CONTROLLER_SET,
+    JSON,
+    OFFSET,
+    PLANT,
+    REALISM,
+    SPLIT,
+    VEHICLE,
+    VEHICLE_HELP,
+    out_option,
+)
 from testbed.errors import ConfigError, DataError, InputError
 
 
@@ -24,83 +35,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"testbed: error: {message} (see `{self.prog} --help`)\n")
-
-
-def _parent(*options: tuple[tuple[str, ...], dict[str, Any]]) -> argparse.ArgumentParser:
-    """A parent parser (no help of its own) holding ``options``: (flags, ``add_argument`` keywords) pairs."""
-    parent = argparse.ArgumentParser(add_help=False)
-    for flags, keywords in options:
-        parent.add_argument(*flags, **keywords)
-    return parent
-
-
-JSON = _parent((("--json",), {"action": "store_true", "help": "print one JSON object; no progress"}))
-VEHICLE_HELP = "vehicle: a built-in (nigel, f1tenth) or a vehicle spec file (default: nigel)"
-VEHICLE = _parent((("--vehicle",), {"default": None, "metavar": "NAME|FILE.toml", "help": VEHICLE_HELP}))
-PLANT = _parent(
-    (("--plant",), {"default": "nigel", "help": "registered plant name (default: nigel)"}),
-    (("--vehicle",), {"default": None, "metavar": "NAME|FILE.toml", "help": VEHICLE_HELP}),
-    (
-        ("--set",),
-        {
-            "action": "append",
-            "default": [],
-            "metavar": "K=V",
-            "help": "plant setting, e.g. mu=0.2, mass_kg=3.0, tire=sphere (repeatable)",
-        },
-    ),
-)
-CONTROLLER_SET = _parent(
-    (
-        ("--controller-set",),
-        {
-            "action": "append",
-            "default": [],
-            "metavar": "[NAME.]K=V",
-            "help": "controller setting, e.g. horizon=12 or bicycle.r=0.01,0.001 (tuples as comma lists; "
-            "NAME. picks one controller; repeatable)",
-        },
-    ),
-)
-
-
-REALISM = _parent(
-    (
-        ("--realism",),
-        {
-            "default": None,
-            "metavar": "NAME|FILE.toml",
-            "help": "realism profile: sensors, latency, timing jitter, disturbances, estimator "
-            "(built-in: ideal, paper, harsh; default ideal)",
-        },
-    ),
-)
-OFFSET = _parent(
-    (
-        ("--start-offset",),
-        {
-            "default": None,
-            "metavar": "DX,DY,DTHETA",
-            "help": "start the car off the reference's first pose: forward and leftward [m], heading [rad]",
-        },
-    ),
-)
-SPLIT = _parent(
-    (
-        ("--split",),
-        {
-            "default": "condition",
-            "choices": ["condition", "run"],
-            "help": "hold out whole conditions (throttle levels: no test run has its mirror image or a repeat in "
-            "training; default) or runs",
-        },
-    ),
-)
-
-
-def _out(metavar: str, help: str, *, default: str | None = None, required: bool = False) -> argparse.ArgumentParser:
-    """A parent parser with the command's ``--out``."""
-    return _parent((("--out",), {"default": default, "required": required, "metavar": metavar, "help": help}))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -150,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
         "drive one maneuver on a plant into a Parquet file",
         PLANT,
         REALISM,
-        _out("RUN.parquet", "output Parquet file", required=True),
+        out_option("RUN.parquet", "output Parquet file", required=True),
         JSON,
     )
     source = simulate.add_mutually_exclusive_group(required=True)
@@ -169,81 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=int, default=0, help="seed of the driver (default 0)")
     simulate.add_argument("--rrd", default=None, metavar="RUN.rrd", help="also stream a Rerun recording here")
 
-    dataset = command("dataset", "dataset", "check a campaign directory or Parquet files and summarize them", JSON)
-    dataset.add_argument("sources", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet file")
-
-    imported = command(
-        "import",
-        "import_logs",
-        "turn recorded logs (CSV, Parquet) into a dataset directory, as a mapping file says",
-        _out("DIR", "dataset directory to write", required=True),
-        JSON,
-    )
-    imported.add_argument("mapping", metavar="MAPPING.toml", help="which column of which file is which signal")
-
-    fit = command(
-        "fit",
-        "fit",
-        "fit a Koopman EDMDc model on a dataset's training split",
-        SPLIT,
-        _out("MODEL.npz", "output model file", required=True),
-        JSON,
-    )
-    fit.add_argument("data", nargs="+", metavar="DATA", help="campaign directory, folder or .parquet files")
-    fit.add_argument(
-        "--lifting",
-        required=True,
-        metavar="NAME",
-        help="lifting dictionary, optionally wrapped: NAME[+no-raw-theta][+lateral], e.g. lie+lateral (see `testbed "
-        "lifting`)",
-    )
-    fit.add_argument("--param", action="append", default=[], metavar="K=V", help="dictionary parameter (repeatable)")
-    fit.add_argument(
-        "--inputs",
-        default="linear",
-        choices=["linear", "bilinear", "generic"],
-        help="how inputs enter: linear, z+ = Az + Bu (the paper's EDMDc, default); bilinear, "
-        "z+ = Az + B phi(x, u) with the state-input products of the car's kinematics; or generic, "
-        "z+ = Az + Bu + sum_i u_i N_i z",
-    )
-    fit.add_argument(
-        "--no-raw-theta",
-        action="store_true",
-        help="alias of --lifting NAME+no-raw-theta: drop the raw heading from the lift (cos and sin only; not with "
-        "bilinear inputs)",
-    )
-    fit.add_argument(
-        "--lateral",
-        action="store_true",
-        help="alias of --lifting NAME+lateral: also lift the yaw rate and the lateral velocity (omega, vy, "
-        "vy cos theta, vy sin theta): for the fast car; needs runs with a vy column",
-    )
-    fit.add_argument("--ridge", default="cv", help="ridge (Tikhonov) weight, or 'cv' to pick it by run (default)")
-    fit.add_argument(
-        "--test-fraction", type=float, default=0.2, help="share of runs (of throttle levels, by condition) held out"
-    )
-    fit.add_argument("--seed", type=int, default=0, help="seed of the split and the cross-validation folds")
-
-    evaluate = command(
-        "evaluate",
-        "evaluate",
-        "open-loop prediction errors of models on held-out runs",
-        SPLIT,
-        _out("DIR", "where the table and figure go (default: the first model's folder)"),
-        JSON,
-    )
-    evaluate.add_argument("paths", nargs="+", metavar="MODEL... DATA", help="one or more model files, then DATA")
-    evaluate.add_argument(
-        "--horizon",
-        type=float,
-        action="append",
-        default=None,
-        metavar="S",
-        help="prediction horizon in s (repeatable; default 0.5, 1, 3)",
-    )
-    evaluate.add_argument("--stride", type=int, default=15, help="control steps between window starts")
-    evaluate.add_argument("--test-fraction", type=float, default=0.2, help="as for `fit`: the split's held-out share")
-    evaluate.add_argument("--seed", type=int, default=0, help="as for `fit`: the split's seed (default 0)")
+    add_data_commands(command)
 
     track = command(
         "track",
@@ -253,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
         CONTROLLER_SET,
         REALISM,
         OFFSET,
-        _out("DIR", "output folder", required=True),
+        out_option("DIR", "output folder", required=True),
         JSON,
     )
     track.add_argument(
@@ -296,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         CONTROLLER_SET,
         REALISM,
         OFFSET,
-        _out("DIR", "output folder (default runs/reproduce)", default="runs/reproduce"),
+        out_option("DIR", "output folder (default runs/reproduce)", default="runs/reproduce"),
         JSON,
     )
     repro.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
@@ -322,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
         "regime",
         "the regime map: the fast car over speed x mu with the Koopman, kinematic and dynamic controllers",
         REALISM,
-        _out("DIR", "output folder (default runs/regime)", default="runs/regime"),
+        out_option("DIR", "output folder (default runs/regime)", default="runs/regime"),
         JSON,
     )
     regime.add_argument("--quick", action="store_true", help="one cell per maneuver (the tests run it)")
@@ -346,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
         SPLIT,
         CONTROLLER_SET,
         REALISM,
-        _out("DIR", "output folder (default runs/fidelity)", default="runs/fidelity"),
+        out_option("DIR", "output folder (default runs/fidelity)", default="runs/fidelity"),
         JSON,
     )
     fidelity.add_argument("--quick", action="store_true", help="a small version (the tests run it)")
@@ -373,17 +233,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="worker processes for campaigns, replays and tracking; threads of the MuJoCo replays (default 2)",
     )
 
-    lifting = command("lifting", "lifting", "list the lifting dictionaries, or derive the Lie-bracket one", JSON)
-    lifting.add_argument("--derive", action="store_true", help="derive fields, brackets, rank and dictionary")
-    lifting.add_argument("--system", default="ackermann", help="system to derive (ackermann, unicycle)")
-
     campaign = command(
         "campaign",
         "campaign",
         "run a campaign of maneuvers (TOML file or built-in name)",
         VEHICLE,
         REALISM,
-        _out("DIR", "campaign directory (default runs/<name>)"),
+        out_option("DIR", "campaign directory (default runs/<name>)"),
         JSON,
     )
     campaign.add_argument("config", metavar="CONFIG", help="campaign TOML file, or a built-in name such as table1")

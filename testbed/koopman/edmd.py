@@ -75,6 +75,8 @@ class KoopmanEDMDc:
         A_: shape ``(N, N)``. B_: shape ``(N, 2)``. C_: shape ``(5, N)``.
         z_scale_, u_scale_: the training RMS of each feature and input, shapes ``(N,)``, ``(2,)``.
         ridge_: the ridge used. dt_: sample period, s. train_runs_: run ids fitted on.
+        training_: what ``testbed.koopman.fit.fit_model`` recorded of the training data (the split, each run's
+            samples digest, the bicycle identified on them; ``{}`` for a model fitted otherwise or saved before).
         fit_metrics_: JSON-ready dict. cv_: ``CVResult`` or None. dictionary_: the fitted dictionary (the lift).
 
     Raises:
@@ -187,6 +189,7 @@ class KoopmanEDMDc:
         self.A_, self.B_, self.C_ = solution.A, solution.B, solution.C
         self.z_scale_, self.u_scale_ = solution.z_scale, solution.u_scale
         self.ridge_, self.dt_, self.train_runs_ = float(ridge), seen.dt, list(seen.run_ids)
+        self.training_: dict[str, Any] = {}
         self.fit_metrics_ = {
             "n_runs": len(seen.run_ids),
             "n_samples": total.n,
@@ -346,6 +349,7 @@ class KoopmanEDMDc:
                     "note": "A, B, C act on unscaled features; z_scale, u_scale are the RMS the ridge was applied at",
                 },
                 "train_runs": self.train_runs_,
+                **({"training": self.training_} if getattr(self, "training_", None) else {}),
                 "fit_metrics": self.fit_metrics_,
                 "ridge": self.ridge_,
                 "settings": {
@@ -413,6 +417,7 @@ class KoopmanEDMDc:
         model.z_scale_, model.u_scale_ = arrays["z_scale"], arrays["u_scale"]
         model.ridge_, model.dt_ = float(meta["ridge"]), float(meta["dt"])
         model.train_runs_, model.fit_metrics_ = list(meta["train_runs"]), dict(meta["fit_metrics"])
+        model.training_ = dict(meta["training"]) if isinstance(meta.get("training"), dict) else {}
         try:
             model.cv_ = CVResult.from_dict(meta["fit_metrics"]["cv"]) if "cv" in meta["fit_metrics"] else None
         except (KeyError, TypeError, ValueError) as error:

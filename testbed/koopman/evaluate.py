@@ -23,11 +23,12 @@ from testbed.car.vehicle import NIGEL
 from testbed.data.dataset import Dataset
 from testbed.data.trajectory import Trajectory
 from testbed.errors import ConfigError
-from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.snapshots import prediction_windows
 from testbed.plants.kinematic import BicycleSettings, bicycle_rollout
 
 DEFAULT_HORIZONS_S = (0.5, 1.0, 3.0)
+BOOTSTRAP = 1000
+"""Resamples of the runs behind each position RMSE's 95 % interval."""
 
 
 class Predictor(Protocol):
@@ -58,13 +59,19 @@ class HorizonScore:
     pos_rmse_m: float
     theta_rmse_rad: float
     v_rmse_mps: float
+    pos_rmse_ci95_m: tuple[float, float]
+    """The 2.5 and 97.5 percentiles of the position RMSE over ``BOOTSTRAP`` resamples of the runs (with
+    replacement; a run's windows go together); both equal the RMSE for one run."""
+    runs: int
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "pos_rmse_m": self.pos_rmse_m,
+            "pos_rmse_ci95_m": list(self.pos_rmse_ci95_m),
             "theta_rmse_rad": self.theta_rmse_rad,
             "v_rmse_mps": self.v_rmse_mps,
             "windows": self.windows,
+            "runs": self.runs,
         }
 
 
@@ -74,8 +81,10 @@ def score(
     *,
     horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
     stride: int = 15,
+    seed: int = 0,
 ) -> dict[float, HorizonScore]:
-    """Open-loop prediction RMSE of ``predictor`` at each horizon over the windows of ``runs``.
+    """Open-loop prediction RMSE of ``predictor`` at each horizon over the windows of ``runs``, the position's
+    with its bootstrap interval over runs (drawn with ``seed``).
 
     Raises:
         ConfigError: a non-positive horizon, or one longer than every run.
@@ -94,18 +103,38 @@ def score(
             raise ConfigError(f"horizon {horizon} s is longer than every evaluation run")
         e = predictor.predict_batch(batch.x0, batch.u)[:, -1] - batch.truth[:, -1]
         heading = wrap_angle(e[:, 2])
+        squared = e[:, 0] ** 2 + e[:, 1] ** 2
         out[float(horizon)] = HorizonScore(
             horizon_s=float(horizon),
             windows=len(e),
-            pos_rmse_m=float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))),
+            pos_rmse_m=float(np.sqrt(np.mean(squared))),
             theta_rmse_rad=float(np.sqrt(np.mean(heading**2))),
             v_rmse_mps=float(np.sqrt(np.mean(e[:, 3] ** 2))),
+            pos_rmse_ci95_m=bootstrap_rmse(squared, batch.run_index, seed=seed),
+            runs=len(np.unique(batch.run_index)),
         )
     return out
 
 
+def bootstrap_rmse(squared: np.ndarray, groups: np.ndarray, *, seed: int = 0) -> tuple[float, float]:
+    """The 95 % percentile interval of sqrt(mean(``squared``)) over ``BOOTSTRAP`` resamples of the groups (runs),
+    each resample drawing as many groups as there are, with replacement, and keeping each group's windows."""
+    names, index = np.unique(groups, return_inverse=True)
+    sums = np.bincount(index, weights=squared, minlength=len(names))
+    counts = np.bincount(index, minlength=len(names)).astype(np.float64)
+    draws = np.random.default_rng(seed).integers(0, len(names), size=(BOOTSTRAP, len(names)))
+    rmse = np.sqrt(sums[draws].sum(axis=1) / counts[draws].sum(axis=1))
+    low, high = np.percentile(rmse, [2.5, 97.5])
+    return float(low), float(high)
+
+
 def score_by_maneuver(
-    predictor: Predictor, dataset: Dataset, *, horizons_s: Sequence[float] = DEFAULT_HORIZONS_S, stride: int = 15
+    predictor: Predictor,
+    dataset: Dataset,
+    *,
+    horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
+    stride: int = 15,
+    seed: int = 0,
 ) -> dict[str, dict[float, HorizonScore]]:
     """``score`` per maneuver of ``dataset`` (maneuvers whose runs are all shorter than a horizon are skipped)."""
     out = {}
@@ -114,7 +143,7 @@ def score_by_maneuver(
         longest = max(len(r.t) for r in subset) * dataset.dt
         usable = [h for h in horizons_s if h < longest]
         if usable:
-            out[maneuver] = score(predictor, subset, horizons_s=usable, stride=stride)
+            out[maneuver] = score(predictor, subset, horizons_s=usable, stride=stride, seed=seed)
     return out
 
 
@@ -155,6 +184,8 @@ class Evaluation:
     horizons_s: tuple[float, ...]
     bicycle_predictor: BicyclePredictor
     """The reference bicycle, its tau -> v map identified from the training runs."""
+    selection: str = ""
+    """How the test runs were chosen, and where the bicycle's map came from (one line each, ``; `` joined)."""
 
     def to_dict(self) -> dict[str, Any]:
         """docs/design.md §8's keys for the first model (``model``, ``horizons``, ``bicycle``), then ``models``."""
@@ -166,6 +197,7 @@ class Evaluation:
             "models": [m.to_dict() for m in self.models],
             "bicycle_by_maneuver": {m: scores_to_dict(s) for m, s in self.bicycle.by_maneuver.items()},
             "test_runs": self.test_runs,
+            "selection": self.selection,
         }
 
     def rows(self) -> list[dict[str, Any]]:
@@ -173,12 +205,16 @@ class Evaluation:
         out = []
         for m in [*self.models, self.bicycle]:
             for h, s in m.overall.items():
-                out.append({"model": m.name, "horizon_s": h, **s.to_dict()})
+                low, high = s.pos_rmse_ci95_m
+                scores = {k: v for k, v in s.to_dict().items() if k != "pos_rmse_ci95_m"}
+                out.append({"model": m.name, "horizon_s": h, **scores, "pos_ci95_low_m": low, "pos_ci95_high_m": high})
         return out
 
     def to_pandas(self) -> pd.DataFrame:
-        """``rows()`` as a frame: columns ``model, horizon_s, pos_rmse_m, theta_rmse_rad, v_rmse_mps, windows``."""
-        columns = ["model", "horizon_s", "pos_rmse_m", "theta_rmse_rad", "v_rmse_mps", "windows"]
+        """``rows()`` as a frame: columns ``model, horizon_s, pos_rmse_m, pos_ci95_low_m, pos_ci95_high_m,
+        theta_rmse_rad, v_rmse_mps, windows, runs``."""
+        columns = ["model", "horizon_s", "pos_rmse_m", "pos_ci95_low_m", "pos_ci95_high_m", "theta_rmse_rad"]
+        columns += ["v_rmse_mps", "windows", "runs"]
         return pd.DataFrame(self.rows(), columns=columns)
 
     def to_csv(self) -> str:
@@ -207,7 +243,7 @@ class Evaluation:
         hs = self.horizons_s
         head = (
             "| model | "
-            + " | ".join(f"pos {h:g} s [mm]" for h in hs)
+            + " | ".join(f"pos {h:g} s [mm] (95 % CI)" for h in hs)
             + " | "
             + " | ".join(f"θ {h:g} s [mrad]" for h in hs)
             + " | "
@@ -220,9 +256,12 @@ class Evaluation:
         lines = [head, rule]
         for m in entries:
             pos = [
-                f"**{m.overall[h].pos_rmse_m * 1e3:.2f}**"
-                if m.overall[h].pos_rmse_m == best[h]
-                else f"{m.overall[h].pos_rmse_m * 1e3:.2f}"
+                (
+                    f"**{m.overall[h].pos_rmse_m * 1e3:.2f}**"
+                    if m.overall[h].pos_rmse_m == best[h]
+                    else f"{m.overall[h].pos_rmse_m * 1e3:.2f}"
+                )
+                + f" ({_mm(m.overall[h].pos_rmse_ci95_m)})"
                 for h in hs
             ]
             theta = [f"{m.overall[h].theta_rmse_rad * 1e3:.1f}" for h in hs]
@@ -233,53 +272,55 @@ class Evaluation:
         lines.append(
             f"{len(self.test_runs)} held-out runs; windows per horizon: "
             + ", ".join(f"{h:g} s: {n}" for h, n in windows.items())
-            + "."
+            + f". The 95 % intervals are a bootstrap over the runs ({BOOTSTRAP} resamples; a run's windows go "
+            "together)."
         )
+        if self.selection:
+            lines += ["", self.selection + "."]
         return "\n".join(lines) + "\n"
 
 
 def evaluate_models(
     models: Sequence[tuple[str, str, Predictor]],
-    dataset: Dataset,
-    train_runs: Sequence[str],
+    test: Dataset,
+    bicycle: BicycleSettings,
     *,
     horizons_s: Sequence[float] = DEFAULT_HORIZONS_S,
     stride: int = 15,
-    test_runs: Sequence[str] | None = None,
+    seed: int = 0,
+    selection: str = "",
 ) -> Evaluation:
-    """Score ``models`` ((name, source, predictor)) and the identified bicycle on the runs of ``dataset``
-    in ``test_runs`` (default: those not in ``train_runs``); the bicycle's tau -> v map comes from the training
-    runs' straight runs.
+    """Score ``models`` ((name, source, predictor)) and the kinematic ``bicycle`` on every run of ``test`` (the
+    caller chose them, and checked that no model was fitted on them); ``selection`` says how, for the report.
 
     Raises:
-        ConfigError: no held-out runs, or a test run in ``train_runs``.
+        ConfigError: no runs in ``test``; a horizon as ``score`` refuses.
     """
-    train = set(train_runs)
-    if test_runs is not None and train & set(test_runs):
-        raise ConfigError(f"a model was fit on held-out run {sorted(train & set(test_runs))[0]}")
-    held_out = [r for r in dataset.run_ids if r not in train] if test_runs is None else list(test_runs)
-    test = dataset.select(run_ids=held_out)
     if len(test) == 0:
-        raise ConfigError("no held-out runs: every run of DATA was used to fit the model")
-    training = dataset.select(run_ids=[r for r in dataset.run_ids if r in train])
-    bicycle = BicyclePredictor(identify_bicycle(training if len(training) else dataset), dataset.vehicle())
+        raise ConfigError("no runs to evaluate on")
+    reference = BicyclePredictor(bicycle, test.vehicle())
     horizons = tuple(float(h) for h in horizons_s)
 
     def scored(name: str, source: str, predictor: Predictor) -> ModelScores:
         return ModelScores(
             name,
             source,
-            score(predictor, test, horizons_s=horizons, stride=stride),
-            score_by_maneuver(predictor, test, horizons_s=horizons, stride=stride),
+            score(predictor, test, horizons_s=horizons, stride=stride, seed=seed),
+            score_by_maneuver(predictor, test, horizons_s=horizons, stride=stride, seed=seed),
         )
 
     return Evaluation(
         models=[scored(*m) for m in models],
-        bicycle=scored("kinematic bicycle", "identified tau->v map", bicycle),
+        bicycle=scored("kinematic bicycle", "identified tau->v map", reference),
         test_runs=list(test.run_ids),
         horizons_s=horizons,
-        bicycle_predictor=bicycle,
+        bicycle_predictor=reference,
+        selection=selection,
     )
+
+
+def _mm(interval: tuple[float, float]) -> str:
+    return f"{interval[0] * 1e3:.2f}–{interval[1] * 1e3:.2f}"
 
 
 def example_predictions(

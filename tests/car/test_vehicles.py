@@ -191,7 +191,7 @@ def test_speed_car_logs_without_omega_delta_or_tau_import_fit_and_evaluate(tmp_p
     assert meta["dictionary"]["params"]["wheelbase"] == F1TENTH.wheelbase_m
     assert meta["settings"]["wheelbase"] == F1TENTH.wheelbase_m
     out = tmp_path / "eval"
-    assert cli.main(["evaluate", str(model), str(data), "--split", "run", "--out", str(out), "--json"]) == 0
+    assert cli.main(["evaluate", str(model), str(data), "--out", str(out), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["bicycle"]["1.0"]["pos_rmse_m"] < 0.05  # the baseline knows the car: its lag from the logs
     assert math.isfinite(result["horizons"]["1.0"]["pos_rmse_m"])

@@ -61,6 +61,8 @@ NOT_USED = {
     "import_logs": {"sympy", "numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco"},
     "lifting": {"numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco", "pandas"},
     "fit": {"numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco"},
+    "split": {"sympy", "numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "mujoco"},
+    "predict": {"distributed", "osqp", "gymnasium", "mujoco"},
     "evaluate": {"numba", "rerun", "distributed", "osqp", "gymnasium", "mujoco"},
     "simulate": {"sympy", "rerun", "matplotlib", "distributed", "osqp", "gymnasium"},
     "calibrate": {"sympy", "rerun", "matplotlib", "distributed", "osqp", "gymnasium"},

@@ -168,11 +168,12 @@ def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Pat
 
 
 @pytest.mark.integration
-def test_fit_and_evaluate_split_alike_and_evaluate_refuses_a_model_fit_on_its_test_runs(
+def test_evaluate_scores_every_run_no_model_was_fitted_on_and_refuses_a_training_run(
     campaign: Path, tmp_path: Path, capsys, exits_2
 ) -> None:
-    """Both default to the condition split (whole throttle levels held out); a model fit by run has seen some of
-    those runs, and `evaluate` says so in one line rather than scoring it on its own training data."""
+    """By default `evaluate` scores the runs of DATA that are not among the model's training runs (by id and
+    samples): the condition split's held-out throttle level for a model fitted by condition, the drawn runs for one
+    fitted by run; a training run asked for by name exits 2 naming it."""
     by_condition, by_run = tmp_path / "condition.npz", tmp_path / "run.npz"
     assert cli.main(["fit", str(campaign), "--lifting", "lie", "--out", str(by_condition)]) == 0
     assert cli.main(["fit", str(campaign), "--lifting", "lie", "--split", "run", "--out", str(by_run)]) == 0
@@ -183,6 +184,17 @@ def test_fit_and_evaluate_split_alike_and_evaluate_refuses_a_model_fit_on_its_te
         json.loads(pq.read_schema(campaign / "data" / f"{r}.parquet").metadata[b"testbed"])["params"]["tau"]
         for r in report["test_runs"]
     }
-    assert len(taus) == 1 and set(report["test_runs"]).isdisjoint(KoopmanEDMDc.load(by_condition).train_runs_)
-    exits_2(["evaluate", str(by_run), str(campaign), "--out", str(tmp_path / "e2")], str(by_run), "--split condition")
-    assert cli.main(["evaluate", str(by_run), str(campaign), "--split", "run", "--out", str(tmp_path / "e3")]) == 0
+    model = KoopmanEDMDc.load(by_condition)
+    assert len(taus) == 1 and set(report["test_runs"]).isdisjoint(model.train_runs_)
+    assert set(report["test_runs"]) | set(model.train_runs_) == {p.stem for p in (campaign / "data").glob("*.parquet")}
+    assert report["test_runs"] == model.training_["split"]["test"], "the model file records its held-out runs"
+    assert cli.main(["evaluate", str(by_run), str(campaign), "--out", str(tmp_path / "e3"), "--json"]) == 0
+    scored = json.loads(capsys.readouterr().out)["test_runs"]
+    assert scored == KoopmanEDMDc.load(by_run).training_["split"]["test"]
+    trained = model.train_runs_[0]
+    exits_2(
+        ["evaluate", by_condition, campaign, "--test-runs", trained, "--out", tmp_path / "e4"],
+        f"run {trained!r}",
+        "was in training",
+        str(by_condition),
+    )
