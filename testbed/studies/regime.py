@@ -17,10 +17,10 @@ plant of their cell, under the realism profile and seeds asked for. Under a prof
 through the same loop (as Table 2's): the models are fitted on measured states; the logs' ``vy`` is the true
 one (a motion-capture-grade velocity), while the controllers see no vy and predict their own.
 
-A cell is (mu, speed, maneuver, controller). A run is *lost* when the car was ever more than ``LOST_M`` from the
-reference or its heading more than pi/2 off (a spin), when the plant diverged, or when most of its steps fell
-back to the previous plan; ``lost_fraction`` counts those (``failed`` counts the runs that failed by the closed
-loop's own rule, ``ClosedLoopResult.failure``, whose distance is Nigel's 0.3 m), and the cell's ``pos_mse`` (x
+A cell is (mu, speed, maneuver, controller). A run is *lost* when it failed by the one rule every study and
+``testbed track`` use (``testbed.tracking.run``, ``ClosedLoopResult.failure``): the car was ever more than
+``testbed.control.closed_loop.LOST_M`` from the reference, most of its steps fell back to the previous plan, or
+the plant diverged. ``lost_fraction`` counts those, and the cell's ``pos_mse`` (x
 and y MSEs summed, m^2) and ``theta_mse`` average the runs that were not lost (None when every run was);
 ``pos_mse_ci95`` is the bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``). A
 reference whose own car slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip
@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.control.closed_loop import LOST_M
 from testbed.control.registry import controller_settings
 from testbed.data.dataset import Dataset, load_dataset
 from testbed.data.trajectory import Trajectory
@@ -71,10 +72,6 @@ MANEUVERS = ("skidpad", "slalom")
 """The maneuvers tracked in every cell."""
 KOOPMAN = {"koopman": (False, "world"), "koopman-lateral": (True, "car")}
 """Each Koopman method's model (lateral or not) and the frame its LTV-MPC plans in."""
-LOST_M = 0.5
-"""A run ever this far from the reference lost the car, m."""
-SPIN_RAD = math.pi / 2
-"""A run whose heading was ever this far off the reference's spun."""
 TUNE_SPEEDS = (1.25, 1.75)
 """The speeds of the runs the input-rate weights are tuned on: training speeds, never a map speed."""
 TUNE_MUS = (1.0, 0.4)
@@ -174,11 +171,8 @@ def _sideslip(run: Trajectory) -> float:
 
 
 def lost(metrics: dict[str, Any]) -> bool:
-    """Whether a tracking run lost the car (module docstring)."""
-    if not metrics.get("steps") or metrics.get("max_pos_error_m") is None:
-        return True
-    mostly = metrics.get("failed") and "fell back" in str(metrics.get("failure"))
-    return bool(mostly or metrics["max_pos_error_m"] > LOST_M or metrics.get("max_theta_error_rad", 0.0) > SPIN_RAD)
+    """Whether a tracking run lost the car: it failed (module docstring), or never ran a step."""
+    return bool(not metrics.get("steps") or metrics.get("failed"))
 
 
 def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict[str, Any]:

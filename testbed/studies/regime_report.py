@@ -53,8 +53,8 @@ def summarize(report: dict[str, Any]) -> str:
         "speeds, and its input-rate weights scaled by the factor that did best on training runs ("
         + ", ".join(f"{LABELS.get(m, m)} x{t['chosen_scale']:g}" for m, t in report.get("tuning", {}).items())
         + "). Score: position MSE "
-        "(m^2) of the runs that kept the car; a run is lost beyond "
-        f"{report['lost_m']} m or a heading error over 90 degrees (counted, never scored). "
+        "(m^2) of the runs that kept the car; a run is lost (failed: counted, never scored) when the car was ever "
+        f"more than {report['lost_m']} m from the reference, most steps fell back, or the plant diverged. "
         f"{max(n_refs.values()) if n_refs else 0} reference(s) per cell x {report['seeds']} seed(s); "
         "`pos_mse_ci95` in regime.json is the bootstrap interval over them. Trivial baselines: replaying the "
         "reference's recorded inputs scores 0 under `ideal` (the plant is deterministic), holding still loses "

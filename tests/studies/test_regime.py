@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from testbed.cli import main as cli
-from testbed.studies.regime import LOST_M, lost
+from testbed.control.closed_loop import LOST_M
+from testbed.studies.regime import lost
 
 pytestmark = pytest.mark.integration
 
@@ -60,13 +61,18 @@ def test_quick_regime_resumes_without_tracking_again(quick: Path, capsys) -> Non
     assert json.loads(before)["cells"] == json.loads((quick / "regime.json").read_text())["cells"]
 
 
-def test_a_run_far_off_or_spun_or_never_started_is_lost() -> None:
+def test_a_run_lost_is_a_run_failed_by_the_closed_loops_rule_or_never_started() -> None:
     fine = {"steps": 240, "max_pos_error_m": 0.1, "max_theta_error_rad": 0.2, "failed": False, "failure": None}
     assert not lost(fine)
-    assert lost(fine | {"max_pos_error_m": LOST_M + 0.01})
-    assert lost(fine | {"max_theta_error_rad": 1.6})
+    assert lost(fine | {"max_pos_error_m": LOST_M + 0.01, "failed": True, "failure": "lost the car: ..."})
     assert lost(fine | {"steps": 0, "max_pos_error_m": None})
     assert lost(fine | {"failed": True, "failure": "200 of 240 steps fell back to the previous plan"})
+
+
+def test_the_regime_map_loses_a_car_where_the_closed_loop_does(quick: Path) -> None:
+    report = json.loads((quick / "regime.json").read_text())
+    assert report["lost_m"] == LOST_M == 0.3
+    assert f"more than {LOST_M} m from the reference" in (quick / "regime.md").read_text()
 
 
 def test_quick_regime_under_a_realism_profile_logs_and_tracks_through_the_loop(tmp_path: Path) -> None:
