@@ -1,6 +1,7 @@
 """``testbed predict`` (``testbed.cli.commands.predict.run``) on imported logs: a Parquet file whose first row is the
 logged state, a figure and a recording per run; JSON and text reports that agree with the files; ``--no-rrd`` writes
-no recording and loads no Rerun; bad input raises the documented error naming what is wrong and writes nothing."""
+no recording and loads no Rerun; bad input raises the documented error naming what is wrong and writes nothing, and
+through ``testbed predict`` exits 2 in one line."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from testbed.koopman.lifting.registry import make_dictionary
 from testbed.koopman.settings import EDMDSettings
 from testbed.koopman.snapshots import lift_state
 from testbed.plants.registry import make_plant
+from tests.support.cli import run_json
 
 MANEUVERS = [("skidpad", {"tau": 0.6, "delta": 0.3}), ("slalom", {"tau": 0.8}), ("straight", {"tau": 0.5})]
 
@@ -159,4 +161,31 @@ def test_bad_input_names_what_is_wrong_and_writes_nothing(
     with pytest.raises(error) as raised:
         predict(args(chosen, runs, tmp_path / "out", **options))
     assert needle in str(raised.value) and "\n" not in str(raised.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_command_line_runs_it(model, imported, tmp_path) -> None:
+    report = run_json(["predict", model, imported, "--horizon", "0.5", "--out", tmp_path / "out", "--no-rrd"])
+    assert [r["run_id"] for r in report["runs"]] == ["measurement_0", "measurement_1", "measurement_2"]
+    assert all(r["horizon_steps"] == 15 == r["every_steps"] for r in report["runs"])
+    assert sorted(report["files"]) == sorted(str(p) for p in (tmp_path / "out").iterdir())
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--horizon", "-2"], "--horizon must be a positive number of seconds, got -2.0"),
+        (["--horizon", "20"], "is longer than run 'measurement_0'"),
+        (["--every", "0"], "--every must be a positive number of seconds, got 0.0"),
+    ],
+)
+def test_the_command_line_exits_2_in_one_line_and_writes_nothing(
+    model, imported, tmp_path, exits_2, argv, needle
+) -> None:
+    exits_2(["predict", model, imported, "--out", tmp_path / "out", *argv], "testbed predict: error: ", needle)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_command_line_refuses_a_model_of_another_rate(slow_model, imported, tmp_path, exits_2) -> None:
+    exits_2(["predict", slow_model, imported, "--out", tmp_path / "out"], "but the model was fitted at 0.0666667 s")
     assert not (tmp_path / "out").exists()
