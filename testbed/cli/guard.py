@@ -20,7 +20,7 @@ from testbed.errors import Interrupted
 from testbed.locks import FolderLock
 from testbed.signals import stop_on_signals
 
-LOCKED = ("campaign", "reproduce", "fidelity", "track", "regime", "import")
+LOCKED = ("campaign", "reproduce", "fidelity", "track", "regime", "import", "predict")
 """The commands that write an output folder, and lock it."""
 RESUMABLE = ("campaign", "reproduce", "fidelity", "regime")
 """The commands that reuse what an interrupted run of them finished."""

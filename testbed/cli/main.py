@@ -89,7 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     source = simulate.add_mutually_exclusive_group(required=True)
     source.add_argument("--maneuver", choices=[m for m in MANEUVER_NAMES if m != "replay"], help="maneuver name")
-    source.add_argument("--inputs", metavar="FILE.csv", help="replay a CSV of t, tau, delta_cmd")
+    source.add_argument(
+        "--inputs",
+        metavar="FILE.csv",
+        help="replay a CSV of t, tau (or speed_cmd for a speed-commanded vehicle), delta_cmd",
+    )
     simulate.add_argument(
         "--param",
         action="append",

@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from testbed.car import vehicle
-from testbed.car.spec import VehicleSpec
+from testbed.car.spec import DRIVE_INPUTS, VehicleSpec
 from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping
 from testbed.driving import tracks
@@ -373,15 +373,21 @@ class LaneChange(PathFollowing):
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Replay(Maneuver):
-    """Any (t, tau, delta_cmd) sequence from a CSV file, held piecewise-constant and played open-loop."""
+    """Any (t, drive, delta_cmd) sequence from a CSV file, held piecewise-constant and played open-loop. The drive
+    column is named by the vehicle's input (``VehicleSpec.drive_input``): ``tau`` for a throttle car, ``speed_cmd``
+    for a speed-commanded one; a file of the other kind is refused when the run's vehicle is known."""
 
     name = "replay"
     path: str = ""
 
     def __post_init__(self) -> None:
         if not self.path:
-            raise ConfigError("'path' must name a CSV file with columns t, tau, delta_cmd")
+            raise ConfigError("'path' must name a CSV file with columns t, tau (or speed_cmd), delta_cmd")
         self.table()
+
+    def drive_column(self) -> str:
+        """The file's drive column: ``tau`` or ``speed_cmd``."""
+        return "speed_cmd" if "speed_cmd" in self.table().columns else "tau"
 
     def table(self) -> pd.DataFrame:
         """The validated inputs table.
@@ -400,9 +406,14 @@ class Replay(Maneuver):
             raise InputError(f"inputs file {path}: cannot read it ({error.strerror or first_line(error)})") from None
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
             raise InputError(f"inputs file {path}: not a CSV table ({first_line(error)})") from None
-        for column in ("t", "tau", "delta_cmd"):
+        drives = [c for c in DRIVE_INPUTS.values() if c in frame.columns]
+        if len(drives) > 1:
+            raise InputError(f"inputs file {path}: columns 'tau' and 'speed_cmd': give one drive input, not both")
+        for column in ("t", drives[0] if drives else "tau", "delta_cmd"):
             if column not in frame.columns:
-                raise InputError(f"inputs file {path}: column {column!r}: missing (expected t, tau, delta_cmd)")
+                raise InputError(
+                    f"inputs file {path}: column {column!r}: missing (expected t, tau or speed_cmd, delta_cmd)"
+                )
             values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
             if not np.isfinite(values).all():
                 row = int(np.argmax(~np.isfinite(values)))
@@ -423,7 +434,14 @@ class Replay(Maneuver):
 
     def driver(self, seed: int, control_period: float, car: VehicleSpec = NIGEL) -> Driver:
         frame = self.table()
-        times, tau, delta = (frame[c].to_numpy() for c in ("t", "tau", "delta_cmd"))
+        drive = self.drive_column()
+        if drive != car.drive_input:
+            kind = "a throttle" if drive == "tau" else "a speed command"
+            raise InputError(
+                f"inputs file {self.path}: column {drive!r} is {kind}, but vehicle {car.name} takes "
+                f"{car.drive_input!r} ({car.actuation} actuation): name its drive column {car.drive_input!r}"
+            )
+        times, tau, delta = (frame[c].to_numpy() for c in ("t", drive, "delta_cmd"))
 
         def profile(t: float) -> tuple[float, float]:
             i = max(0, int(np.searchsorted(times, t + 1e-9, side="right")) - 1)

@@ -284,7 +284,8 @@ class KoopmanEDMDc:
         """Open-loop prediction x_k = C A^k psi(x0) + ..., from one state under an input sequence.
 
         Args:
-            x0: initial state, shape ``(5,)``, ``[m, m, rad, m/s, rad]`` (``lift_state`` of a Trajectory row).
+            x0: initial state, shape ``(n_state,)``: ``(x, y, theta, v, delta)`` [m, m, rad, m/s, rad]
+                (``lift_state`` of a Trajectory row), and for a lateral model also ``(omega, vy)`` [rad/s, m/s].
             u: inputs, shape ``(H, 2)``, ``[-, rad]``.
 
         Returns:

@@ -59,6 +59,24 @@ def test_simulate_replays_an_inputs_file_on_another_plant(run_file: Path, tmp_pa
     assert replay.meta["plant"] == "kinematic-bicycle"
 
 
+def test_simulate_inputs_take_the_vehicles_drive_name_and_refuse_the_other_kind(tmp_path: Path, exits_2) -> None:
+    csv = tmp_path / "speed.csv"
+    pd.DataFrame({"t": [0.0, 1.0], "speed_cmd": [1.0, 2.0], "delta_cmd": [0.1, 0.0]}).to_csv(csv, index=False)
+    out = tmp_path / "f1.parquet"
+    argv = ["simulate", "--plant", "dynamic-bicycle", "--vehicle", "f1tenth", "--inputs", csv, "--duration", "2"]
+    assert cli.main([str(a) for a in [*argv, "--out", out]]) == 0
+    run = Trajectory.from_parquet(out)
+    assert run.inputs[0].tolist() == [1.0, 0.1] and run.inputs[-1].tolist() == [2.0, 0.0]
+    exits_2(
+        ["simulate", "--plant", "dynamic-bicycle", "--inputs", csv, "--out", tmp_path / "n.parquet"],
+        "column 'speed_cmd' is a speed command, but vehicle nigel takes 'tau'",
+    )
+    both = tmp_path / "both.csv"
+    pd.DataFrame({"t": [0.0], "tau": [0.5], "speed_cmd": [1.0], "delta_cmd": [0.0]}).to_csv(both, index=False)
+    exits_2(["simulate", "--inputs", both, "--out", tmp_path / "b.parquet"], "give one drive input, not both")
+    assert not (tmp_path / "n.parquet").exists() and not (tmp_path / "b.parquet").exists()
+
+
 def _damage(source: Path, folder: Path, how: str) -> Path:
     path = folder / f"{how}.parquet"
     table = pq.read_table(source)
