@@ -17,7 +17,9 @@ import sys
 from typing import Any
 
 # dm_control's import picks an OpenGL backend and fails on a machine without a display unless
-# MUJOCO_GL is set; the testbed never renders, so it defaults to none (a user's setting wins).
+# MUJOCO_GL is set. The physics needs none, so it defaults to none (a user's setting wins); the Gymnasium
+# environment's rgb_array frames are then its top-down drawing, and MuJoCo's renderer with MUJOCO_GL=egl
+# (testbed.envs.render).
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
 from testbed._version import __version__
