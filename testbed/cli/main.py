@@ -24,7 +24,6 @@ from testbed.cli.options import (
     REALISM,
     SPLIT,
     VEHICLE,
-    VEHICLE_HELP,
     out_option,
 )
 from testbed.errors import ConfigError, DataError, InputError
@@ -221,7 +220,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="sim-to-real instead: replay the logs of dataset DIR (testbed import) on the vehicle's plants and "
         "score them against the logs (plants default: nigel, kinematic-bicycle, dynamic-bicycle)",
     )
-    fidelity.add_argument("--vehicle", default=None, metavar="NAME|FILE.toml", help="with --logs: " + VEHICLE_HELP)
+    fidelity.add_argument(
+        "--vehicle",
+        default=None,
+        metavar="NAME|FILE.toml",
+        help="with --logs: the vehicle whose plants replay the logs, a built-in (nigel, f1tenth) or a vehicle spec "
+        "file (default: the logs' own vehicle, from their metadata)",
+    )
     fidelity.add_argument("--no-rrd", action="store_true", help="with --logs: no recordings")
     fidelity.add_argument(
         "--plants",

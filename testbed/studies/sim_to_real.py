@@ -147,6 +147,19 @@ def log_fidelity(
     return LogFidelity(vehicle, logs, tuple(plants), per_log, summary, paths)
 
 
+def plant_label(plant: str, vehicle: VehicleSpec) -> str:
+    """What a plant of ``vehicle`` is called in the tables, figure and recordings: the MuJoCo presets (named for
+    Nigel, ``nigel``, ``nigel-contact``, ...) as ``mujoco`` ..., each with the vehicle's name, so that a row says
+    which car it simulated (``mujoco (f1tenth)``, ``kinematic-bicycle (f1tenth)``)."""
+    shown = "mujoco" + plant[len("nigel") :] if plant.startswith("nigel") else plant
+    return f"{shown} ({vehicle.name})"
+
+
+def _mm(value: float, digits: int) -> str:
+    """A length in mm, or "—" where there is none (every log shorter than the horizon)."""
+    return f"{value * 1e3:.{digits}f}" if math.isfinite(value) else "—"
+
+
 def _mean(values: list[float]) -> float:
     finite = [v for v in values if math.isfinite(v)]
     return float(np.mean(finite)) if finite else math.nan
@@ -158,17 +171,19 @@ def log_fidelity_markdown(result: LogFidelity) -> str:
     lines = [
         f"Sim-to-real, open loop: {n} logs from `{result.logs}`; each log's commands replayed on each plant of "
         f"vehicle `{result.vehicle.name}` from the log's first state, at the log's rate; errors against the log "
-        f"(mean over the logs a plant did not fail on). `{HOLD_STILL}`: a car that never leaves the first pose.",
+        f"(mean over the logs a plant did not fail on; — where every log is shorter than the horizon). "
+        f"`{HOLD_STILL}`: a car that never leaves the first pose.",
         "",
         "| plant | logs | failed | pos error 1 s [mm] | pos error 5 s [mm] | pos error end [mm] | θ RMSE [mrad] "
         "| v RMSE [mm/s] |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for plant, s in result.summary.items():
+        label = plant if plant == HOLD_STILL else plant_label(plant, result.vehicle)
         lines.append(
-            f"| {plant} | {s['logs']} | {s['failed']} | {s['pos_error_1s_m'] * 1e3:.2f} | "
-            f"{s['pos_error_5s_m'] * 1e3:.2f} | {s['pos_error_end_m'] * 1e3:.1f} | {s['theta_rmse_rad'] * 1e3:.1f} | "
-            f"{s['v_rmse_mps'] * 1e3:.2f} |"
+            f"| {label} | {s['logs']} | {s['failed']} | {_mm(s['pos_error_1s_m'], 2)} | "
+            f"{_mm(s['pos_error_5s_m'], 2)} | {_mm(s['pos_error_end_m'], 1)} | {_mm(s['theta_rmse_rad'], 1)} | "
+            f"{_mm(s['v_rmse_mps'], 2)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -180,11 +195,19 @@ def write_log_fidelity(result: LogFidelity, dataset: Dataset, out: Path, *, reco
     write_text_atomic(out / "sim_to_real.md", log_fidelity_markdown(result))
     outputs = {"json": str(out / "sim_to_real.json"), "markdown": str(out / "sim_to_real.md")}
     shown = {f"log {i + 1}": run for i, run in enumerate(list(dataset)[:6])}
-    outputs["figure"] = str(fidelity_figure(shown, result.paths, out / "sim_to_real.png"))
+    labelled = {
+        run_id: {p if p == "log" else plant_label(p, result.vehicle): states for p, states in paths.items()}
+        for run_id, paths in result.paths.items()
+    }
+    outputs["figure"] = str(fidelity_figure(shown, labelled, out / "sim_to_real.png"))
     if recordings:
         (out / "rrd").mkdir(exist_ok=True)
         for run in dataset:
-            plants = {p: Compared(run.t, s, run.states) for p, s in result.paths[run.run_id].items() if p != "log"}
+            plants = {
+                plant_label(p, result.vehicle): Compared(run.t, s, run.states)
+                for p, s in result.paths[run.run_id].items()
+                if p != "log"
+            }
             if not plants:  # every plant failed on this log: nothing to compare
                 continue
             record_overlay(

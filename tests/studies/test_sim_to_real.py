@@ -70,6 +70,12 @@ def test_speed_car_logs_replay_on_its_plants_and_refuse_a_throttle_car(tmp_path:
     result = json.loads(capsys.readouterr().out)
     assert result["summary"]["nigel"]["pos_error_end_m"] < 1e-9  # the f1tenth MuJoCo car, read from the logs
     assert json.loads((out / "sim_to_real.json").read_text())["vehicle"]["name"] == "f1tenth"
+    table = (out / "sim_to_real.md").read_text()
+    rows = {
+        line.split(" | ")[0].lstrip("| "): line.split(" | ") for line in table.splitlines() if line.startswith("| ")
+    }
+    assert {"mujoco (f1tenth)", "kinematic-bicycle (f1tenth)", "dynamic-bicycle (f1tenth)", "hold-still"} <= set(rows)
+    assert all(row[4] == "—" for name, row in rows.items() if name != "plant"), "5 s logs have no 5 s error"
     assert cli.main(["fidelity", "--logs", str(data), "--vehicle", "nigel", "--out", str(tmp_path / "x")]) == 2
     message = capsys.readouterr().err.strip()
     assert len(message.splitlines()) == 1 and "throttle-commanded" in message and "speed_cmd" in message
