@@ -102,7 +102,7 @@ def run_job(job: TrackingJob, *, key: str | None = None, models: ModelCache | No
     model = (models or ModelCache()).load(job.model_path) if job.model_path else None
     path = Path(job.path) if job.path else None
     opened = (
-        recording(path.with_suffix(".rrd"), run_id=job.name, reference_xy=job.reference.states[:, :2])
+        recording(path.with_suffix(".rrd"), run_id=job.name, reference=job.reference)
         if job.record and path is not None
         else contextlib.nullcontext()
     )

@@ -1,8 +1,8 @@
 """The layout a user sees, read back from the recordings (not from a screenshot): every signal plot spans the whole
 run (absolute [0, t_end] on ``sim_time``) with a y range no narrower than its signal's floor and centred on the
-data; the map, the follow view and the description show the documented entities; the follow view's data is in
-the car's body frame; the description names the run, its controller, plant, realism profile and scores; every
-recording written here verifies."""
+data (a tracking run's error plots: on zero); the map, the follow view and the description show the documented
+entities; the follow view's data is in the car's body frame; the description names the run, its controller, plant,
+realism profile and scores; every recording written here verifies."""
 
 from __future__ import annotations
 
@@ -15,8 +15,11 @@ import pytest
 from testbed import make_maneuver, make_plant, simulate
 from testbed.errors import DataError
 from testbed.outputs.rerun.layout import (
+    ERROR_PLOTS,
     FLOORS,
     FOLLOW_HALF_WIDTH_M,
+    FOLLOW_VIEW,
+    MAP_VIEW,
     PATHS,
     PLOTS,
     SOLVE_PLOT,
@@ -72,7 +75,7 @@ def runs(folder: Path) -> dict[str, Path]:
     maneuver = make_maneuver("skidpad", {"tau": 0.6, "delta": 0.3})
     with RunRecorder(folder / "skidpad.rrd", run_id="skidpad") as sink:
         reference = simulate(plant, maneuver, duration_s=3.0, run_id="skidpad", sink=sink, realism=paper, seed=2)
-    with recording(folder / "tracked.rrd", run_id="tracked", reference_xy=reference.states[:, :2]) as recorder:
+    with recording(folder / "tracked.rrd", run_id="tracked", reference=reference) as recorder:  # as run_job does
         job = TrackingJob(controller="bicycle", reference=reference, bicycle=BicycleSettings(),
                           plant="kinematic-bicycle", realism=paper, seed=3)  # fmt: skip
         track(job, recorder=recorder)
@@ -106,13 +109,23 @@ def recordings(circle: Path, runs: dict[str, Path]) -> dict[str, Path]:
     return {"circle": circle, **runs}
 
 
+def plots_of(name: str) -> dict[str, tuple[str, ...]]:
+    """The time-series views of recording ``name``, title -> signals, in layout order: a tracking run's error column
+    (the speed plot with the reference's speed) before its other plots."""
+    if name == "campaign":
+        return dict(PLOTS)
+    if name == "tracking":
+        return dict([*ERROR_PLOTS, *PLOTS[1:], SOLVE_PLOT])
+    return dict([*PLOTS, SOLVE_PLOT])
+
+
 @pytest.mark.parametrize("name", ["circle", "campaign", "tracking"])
 def test_every_signal_plot_spans_the_whole_run_with_a_floored_centred_y_range(
     name: str, circle: Path, runs: dict[str, Path]
 ) -> None:
     path = recordings(circle, runs)[name]
     views = [v for v in read_blueprint(path) if v.kind == "TimeSeries"]
-    plots = dict([*PLOTS, SOLVE_PLOT] if name != "campaign" else PLOTS)
+    plots = plots_of(name)
     assert [v.name for v in views] == list(plots)
     t_end = scalars(path, PATHS.v)[0].max()
     for view in views:
@@ -128,7 +141,11 @@ def test_every_signal_plot_spans_the_whole_run_with_a_floored_centred_y_range(
         floor = max(FLOORS[s] for s in plots[view.name])
         assert high - low >= floor * (1 - 1e-9), view.name
         assert low <= values.min() and values.max() <= high, view.name
-        assert 0.5 * (low + high) == pytest.approx(0.5 * (values.min() + values.max()), abs=1e-9), view.name
+        if view.name in dict(ERROR_PLOTS) and view.name != ERROR_PLOTS[0][0]:  # an error: centred on zero
+            largest = max(abs(values.min()), abs(values.max()))
+            assert (low, high) == pytest.approx((-high, max(largest * (1 + 2 * MARGIN), 0.5 * floor))), view.name
+        else:
+            assert 0.5 * (low + high) == pytest.approx(0.5 * (values.min() + values.max()), abs=1e-9), view.name
 
 
 def test_a_steady_run_is_plotted_flat_not_as_float_noise(circle: Path) -> None:
@@ -145,11 +162,11 @@ def test_the_layout_shows_the_documented_entities(name: str, circle: Path, runs:
     closed_loop = name != "campaign"
     spatial = [v for v in views if v.kind == "2D"]
     (text,) = [v for v in views if v.kind == "TextDocument"]
-    assert [v.name for v in spatial] == (["map", "follow: around the car, body frame"] if closed_loop else ["map"])
+    assert [v.name for v in spatial] == ([MAP_VIEW, FOLLOW_VIEW] if closed_loop else [MAP_VIEW])
     map_view = spatial[0]
     assert (map_view.origin, map_view.contents) == ("/", (f"/{PATHS.map}/**",))
     assert map_view.time_ranges[TIMELINE] == (Boundary("infinite"), Boundary("cursor", 0.0))
-    assert {PATHS.car, PATHS.car_body, PATHS.trail, PATHS.measured} <= entities
+    assert {PATHS.car, PATHS.car_body, PATHS.trail, PATHS.measured, PATHS.grid} <= entities
     assert (text.origin, PATHS.description in entities) == (f"/{PATHS.description}", True)
     for view in views:
         for query in view.contents:
@@ -166,7 +183,9 @@ def test_the_layout_shows_the_documented_entities(name: str, circle: Path, runs:
     assert x_low == -x_high and y_low == -y_high == x_low
     assert FOLLOW_HALF_WIDTH_M[0] <= x_high <= FOLLOW_HALF_WIDTH_M[1]
     drawn = {PATHS.plan, PATHS.plan_window, PATHS.plan_trail, PATHS.plan_car, PATHS.plan_measured, PATHS.solve_ms}
-    assert drawn <= entities
+    assert drawn | {PATHS.plan_grid} <= entities
+    errors = {PATHS.ref_v, PATHS.along_mm, PATHS.cross_mm, PATHS.heading_mrad}
+    assert (errors <= entities) == (name == "tracking"), "a tracking run (given its reference) has its errors"
     if name == "circle":
         assert PATHS.plan_estimate in entities
 
@@ -283,7 +302,7 @@ def test_the_map_view_frames_everything_drawn(name: str, circle: Path, runs: dic
     """The map's visual bounds hold the whole driven path and the reference (in the view's y-down coordinates:
     the map's y-flip), with a margin of at least a car length, and no more than a quarter of the extent."""
     path = recordings(circle, runs)[name]
-    (view,) = [v for v in read_blueprint(path) if v.name == "map"]
+    (view,) = [v for v in read_blueprint(path) if v.name == MAP_VIEW]
     assert view.visual_bounds is not None
     (x0, x1), (y0, y1) = view.visual_bounds
     driven = np.array([p[-1] for p in positions(path, "map/trail", "LineStrips2D:strips")])

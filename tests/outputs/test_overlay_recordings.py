@@ -1,7 +1,9 @@
 """Overlay recordings (``testbed.outputs.rerun.overlay``), read back from the file: every path under its entity on the
-map, animated on ``sim_time``, its distance from the reference equal to the one it was made from, the map's key naming
-the colours the plots use, the description's scores, and the blueprint's views (the map up to the cursor, the
-description, a distance plot per panel spanning the whole run from 0 mm) as the viewer gets them."""
+map, animated on ``sim_time``, its distance from the reference equal to the one it was made from, its deviation from
+the reference magnified by the factor the view's title and the paths' labels state, every plot's legend naming the
+colours the maps use, a metre grid on both maps, the description's scores, and the blueprint's views (the map and the
+magnified view up to the cursor, the description, a distance plot per panel spanning the whole run from 0 mm to a
+1-2-5 ceiling) as the viewer gets them."""
 
 from __future__ import annotations
 
@@ -11,15 +13,17 @@ import numpy as np
 import pytest
 
 from testbed.errors import ConfigError
+from testbed.outputs.rerun.description import rms_after_start
 from testbed.outputs.rerun.overlay import (
     DISTANCE_FLOOR_MM,
+    MAGNIFIED_PERCENTILE,
     OVERLAY_PATHS,
     Compared,
     read_distances,
     record_overlay,
-    rms_after_start,
 )
 from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.rerun.scales import MAGNIFIED_SHARE, nice_ceiling
 from testbed.outputs.rerun.views import DESCRIPTION_PATH
 from tests.support.blueprints import Boundary, read_blueprint
 
@@ -71,7 +75,9 @@ def test_every_path_is_animated_and_its_distance_is_the_one_it_was_made_from(clo
     path, distances, t = closed_loop
     verify_rrd(path)
     rows = read_recording(path)
-    assert rows[OVERLAY_PATHS.reference] == 0 and rows[OVERLAY_PATHS.key] == 0  # static
+    assert rows[OVERLAY_PATHS.reference] == 0 and rows[OVERLAY_PATHS.grid] == 0  # static
+    assert rows[f"{OVERLAY_PATHS.magnified}/grid"] == rows[OVERLAY_PATHS.magnified_reference] == 0
+    assert not any(entity.endswith("/key") for entity in rows), "no key floating on the map: the legends name colours"
     assert rows[OVERLAY_PATHS.reference_trail] == rows[OVERLAY_PATHS.reference_position] == N
     assert rows[DESCRIPTION_PATH] == 0
     for name in distances:
@@ -79,6 +85,7 @@ def test_every_path_is_animated_and_its_distance_is_the_one_it_was_made_from(clo
         assert rows[OVERLAY_PATHS.path("closed_loop", name, "trail")] == N, "a segment per step: the trail grows"
         assert rows[OVERLAY_PATHS.path("closed_loop", name, "position")] == N, "a dot placed at each step"
         assert rows[OVERLAY_PATHS.series(name)] == N
+        assert rows[OVERLAY_PATHS.path("closed_loop", name, "trail", root=OVERLAY_PATHS.magnified)] == N
     logged = read_distances(path)
     assert set(logged) == set(distances)
     for name, d in distances.items():
@@ -87,23 +94,51 @@ def test_every_path_is_animated_and_its_distance_is_the_one_it_was_made_from(clo
         np.testing.assert_allclose(values, d, atol=1e-9)  # mm, from positions rounded to float64 metres
 
 
-def test_the_key_and_the_legend_name_the_same_colours(closed_loop) -> None:
+def test_every_plot_has_a_legend_naming_the_colours_of_the_paths(closed_loop) -> None:
     path, _, _ = closed_loop
     static = _static(path)
-    key = static[OVERLAY_PATHS.key]
-    assert key["Points2D:labels"] == ["reference", *CONTROLLERS] and key["Points2D:show_labels"] == [True]
-    key_colour = dict(zip(key["Points2D:labels"], key["Points2D:colors"], strict=True))
-    assert len(set(key_colour.values())) == len(key_colour), "a colour per controller, the reference apart"
+    plots = [v for v in read_blueprint(path) if v.kind == "TimeSeries"]
+    assert len(plots) == len(PLANTS) and all(plot.legend_visible for plot in plots)
+    colour_of: dict[str, list] = {}
     for plant in PLANTS:
         for controller in CONTROLLERS:
             name = f"{plant}/{controller}"
             line = static[OVERLAY_PATHS.series(name)]
             assert line["SeriesLines:names"] == [controller]
-            assert line["SeriesLines:colors"] == [key_colour[controller]]
-            trail = static[OVERLAY_PATHS.path("closed_loop", name, "trail")]
-            assert trail["LineStrips2D:colors"] == [key_colour[controller]]
+            colour_of.setdefault(controller, line["SeriesLines:colors"])
+            assert line["SeriesLines:colors"] == colour_of[controller], "a controller's colour in every plot"
+            for root in (OVERLAY_PATHS.map, OVERLAY_PATHS.magnified):
+                trail = static[OVERLAY_PATHS.path("closed_loop", name, "trail", root=root)]
+                assert trail["LineStrips2D:colors"] == colour_of[controller], root
             dot = static[OVERLAY_PATHS.path("closed_loop", name, "position")]
             assert dot["Points2D:labels"] == [f"{plant} / {controller}"], "named on hover"
+    assert len({str(c) for c in colour_of.values()}) == len(CONTROLLERS)
+
+
+def test_the_magnified_view_draws_each_deviation_times_the_factor_its_title_states(closed_loop) -> None:
+    """The made-up deviations reach 4.5 mm on a 1 m-scale map: magnified by the largest 1-2-5 factor that keeps the
+    ``MAGNIFIED_PERCENTILE`` of them within ``MAGNIFIED_SHARE`` of the map, each path at reference + N (path -
+    reference), N in the view's title and in every magnified path's label; the map's grid and the magnified view's
+    are labelled in metres."""
+    path, distances, t = closed_loop
+    (view,) = [v for v in read_blueprint(path) if v.kind == "2D" and v.contents == ("/magnified/**",)]
+    factor = float(view.name.split("×")[1].split()[0])
+    (x0, x1), (y0, y1) = next(v for v in read_blueprint(path) if v.kind == "2D").visual_bounds
+    size = max(x1 - x0, y1 - y0)
+    typical = 1e-3 * np.percentile(np.concatenate(list(distances.values())), MAGNIFIED_PERCENTILE)
+    assert factor > 1 and factor * typical <= MAGNIFIED_SHARE * size < nice_ceiling(1.01 * factor) * typical
+    reference = circle(t)
+    static = _static(path)
+    for name, d in distances.items():
+        root = OVERLAY_PATHS.magnified
+        whole = static[OVERLAY_PATHS.path("closed_loop", name, "path", root=root)]
+        drawn = np.array(whole["LineStrips2D:strips"][0])
+        expected = reference + factor * (offset(t, reference, 1e-3 * d) - reference)
+        np.testing.assert_allclose(drawn, expected, atol=1e-5)
+        assert whole["LineStrips2D:labels"] == [f"{name.replace('/', ' / ')}, deviation ×{factor:g}"]
+    for grid in (OVERLAY_PATHS.grid, f"{OVERLAY_PATHS.magnified}/grid"):
+        labels = static[f"{grid}/labels"]["Points2D:labels"]
+        assert labels and all(label.endswith(" m") for label in labels), grid
 
 
 def test_the_description_says_what_the_panels_show_and_scores_every_path(closed_loop) -> None:
@@ -126,26 +161,33 @@ def test_the_description_says_what_the_panels_show_and_scores_every_path(closed_
 def test_the_blueprint_shows_the_map_up_to_the_cursor_and_a_whole_run_plot_per_plant(closed_loop) -> None:
     path, distances, t = closed_loop
     views = read_blueprint(path)
-    assert [v.kind for v in views] == ["2D", "TextDocument", "TimeSeries", "TimeSeries"]
-    map_view, text, *plots = views
+    assert [v.kind for v in views] == ["2D", "2D", "TextDocument", "TimeSeries", "TimeSeries"]
+    map_view, magnified, text, *plots = views
+    assert magnified.time_ranges[TIMELINE] == (Boundary("infinite"), Boundary("cursor", 0.0))
     assert map_view.origin == "/" and map_view.contents == (f"/{OVERLAY_PATHS.map}/**",)
     assert map_view.time_ranges[TIMELINE] == (Boundary("infinite"), Boundary("cursor", 0.0))
-    (x_low, x_high), (y_low, y_high) = map_view.visual_bounds
-    key = np.array(_static(path)[OVERLAY_PATHS.key]["Points2D:positions"])
-    for xy in (circle(t), key):  # the view's y is the world's -y (the map's y-flip)
-        assert x_low < xy[:, 0].min() and xy[:, 0].max() < x_high
-        assert y_low < -xy[:, 1].max() and -xy[:, 1].min() < y_high
+    static = _static(path)
+    for view, root in ((map_view, OVERLAY_PATHS.map), (magnified, OVERLAY_PATHS.magnified)):
+        (x_low, x_high), (y_low, y_high) = view.visual_bounds
+        drawn = [np.array(static[OVERLAY_PATHS.path("closed_loop", n, "path", root=root)]["LineStrips2D:strips"][0])
+                 for n in distances]  # fmt: skip
+        for xy in (circle(t), *drawn):  # the view's y is the world's -y (the map's y-flip)
+            assert x_low < xy[:, 0].min() and xy[:, 0].max() < x_high, root
+            assert y_low < -xy[:, 1].max() and -xy[:, 1].min() < y_high, root
+        size = max(np.ptp(np.concatenate(drawn), axis=0))
+        assert max(x_high - x_low, y_high - y_low) < 1.3 * size, "fitted to the paths: no room for a key"
     assert text.origin == f"/{DESCRIPTION_PATH}"
     for plant, plot in zip(PLANTS, plots, strict=True):
         assert plot.origin == f"/{OVERLAY_PATHS.distance}/{plant}" and plot.name.endswith(f"driven on {plant}")
         assert plot.time_axis == (Boundary("absolute", 0.0), Boundary("absolute", pytest.approx(t[-1])))
         low, high = plot.y_range
         largest = max(distances[f"{plant}/{c}"].max() for c in CONTROLLERS)
-        assert low <= 0.0 and high >= max(largest, DISTANCE_FLOOR_MM), "from 0 mm to the largest distance"
-        assert high - low < 1.2 * max(largest, DISTANCE_FLOOR_MM), "and not much beyond"
+        top = nice_ceiling(max(largest, DISTANCE_FLOOR_MM))
+        assert largest <= top < 2.5 * largest, "1, 2 or 5 of a decade: ticks 0, 1, 2 or 0 to 5, never just 0 and 1"
+        assert (low, high) == pytest.approx((-0.05 * top, 1.05 * top)), "from 0 mm to the top, and a margin"
 
 
-def test_plain_names_make_one_plot_and_a_small_distance_keeps_the_floor(tmp_path: Path) -> None:
+def test_plain_names_make_one_plot_that_small_distances_fill_down_to_the_floor(tmp_path: Path) -> None:
     t = DT * np.arange(N)
     reference = circle(t)
     paths = {p: Compared(t, offset(t, reference, np.full(N, 1e-5 * (k + 1))), reference) for k, p in enumerate(PLANTS)}
@@ -156,10 +198,16 @@ def test_plain_names_make_one_plot_and_a_small_distance_keeps_the_floor(tmp_path
     assert {OVERLAY_PATHS.path("plants", p, "trail") for p in PLANTS} <= set(rows)
     (plot,) = [v for v in read_blueprint(path) if v.kind == "TimeSeries"]
     assert plot.origin == f"/{OVERLAY_PATHS.distance}" and plot.name == "distance from the reference [mm]"
-    low, high = plot.y_range
-    assert high - low == pytest.approx(DISTANCE_FLOOR_MM * 1.1), "0.02 mm drawn on the 1 mm floor, not magnified"
+    assert plot.y_range[1] == pytest.approx(0.02 * 1.05), "0.01 and 0.02 mm fill a 0.02 mm axis: its ticks say so"
     (text,) = _static(path)[DESCRIPTION_PATH]["TextDocument:text"]
     assert "| nigel-mu0.2 | 0.02 | 0.02 | 0.02 |" in text and "the log in black" in text
+    same = {"nigel": Compared(t, offset(t, reference, np.full(N, 1e-15)), reference)}
+    path = record_overlay(tmp_path / "same.rrd", t, reference, same, group="plants", reference_label="log", title="t",
+                          what="w.")  # fmt: skip
+    (plot,) = [v for v in read_blueprint(path) if v.kind == "TimeSeries"]
+    assert plot.y_range[1] == pytest.approx(DISTANCE_FLOOR_MM * 1.05), "float noise is drawn as the zero it is"
+    (magnified,) = [v for v in read_blueprint(path) if v.contents == ("/magnified/**",)]
+    assert "×1 " in magnified.name, "nothing to magnify: no factor of 1e14"
 
 
 def test_bad_inputs_are_refused(tmp_path: Path) -> None:

@@ -27,6 +27,7 @@ from tests.support.paths import REPO
 STEPS = 300
 FLUSH_EVERY = 30
 STATIC = {PATHS.map, PATHS.car_body, PATHS.car_heading, PATHS.track, PATHS.description}
+STATIC |= {PATHS.grid, f"{PATHS.grid}/labels"}
 TEMPORAL = {PATHS.car, PATHS.trail, *(getattr(PATHS, name) for name in SIGNALS)}
 
 

@@ -37,6 +37,7 @@ class ViewInfo:
         y_range: a time-series view's y-axis range (low, high), or None if unset.
         visual_bounds: a 2-D view's ((x_min, x_max), (y_min, y_max)), m, or None if unset.
         time_ranges: the data each entity shows, per timeline: timeline -> (start, end).
+        legend_visible: a time-series view's legend visibility, or None if unset (the viewer's default: shown).
     """
 
     kind: str
@@ -47,6 +48,7 @@ class ViewInfo:
     y_range: tuple[float, float] | None = None
     visual_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
     time_ranges: dict[str, tuple[Boundary, Boundary]] = dataclasses.field(default_factory=dict)
+    legend_visible: bool | None = None
 
 
 def read_blueprint(path: str | Path) -> list[ViewInfo]:
@@ -124,6 +126,7 @@ def _collect(entity: str, fields: dict[str, dict[str, Any]], views: list[ViewInf
     y = _values(part("ScalarAxis"), "ScalarAxis:range")
     bounds = _values(part("VisualBounds2D"), "VisualBounds2D:range")
     ranges = part("VisibleTimeRanges").get("VisibleTimeRanges:ranges")
+    legend = _values(part("PlotLegend"), "PlotLegend:visible")
     views.append(
         ViewInfo(
             kind=(_values(own, "ViewBlueprint:class_identifier") or [""])[0],
@@ -136,6 +139,7 @@ def _collect(entity: str, fields: dict[str, dict[str, Any]], views: list[ViewInf
             time_ranges={}
             if ranges is None
             else {ranges.field("timeline")[i].as_py(): _range(ranges.field("range"), i) for i in range(len(ranges))},
+            legend_visible=bool(legend[0]) if legend else None,
         )
     )
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -33,7 +32,15 @@ import rerun.blueprint as rrb
 
 from testbed.car import vehicle
 from testbed.outputs.rerun.rrd_files import TIMELINE
-from testbed.outputs.rerun.views import DESCRIPTION_PATH, description_view, follow_view, series_view, up_to_cursor
+from testbed.outputs.rerun.scales import grid_step, log_grid
+from testbed.outputs.rerun.tracking_errors import ERROR_FLOORS
+from testbed.outputs.rerun.views import (
+    DESCRIPTION_PATH,
+    description_view,
+    follow_view,
+    series_view,
+    up_to_cursor,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +73,12 @@ class Paths:
         delta_cmd: steering command, rad.
         tau: throttle applied, [-].
         solve_ms: the controller's time per step (lift, update, solve), ms.
+        ref_v: a tracking run's reference speed at each step, m/s.
+        along_mm, cross_mm, heading_mrad: its errors against the reference at each step, in the reference's frame
+            (``testbed.outputs.rerun.tracking_errors``): along-track (> 0 ahead) and cross-track (> 0 left), mm, and
+            the wrapped heading error, mrad.
+        grid: the map's metre grid and its labels (``testbed.outputs.rerun.scales``), static.
+        plan_grid: the follow view's grid in the body frame, static.
     """
 
     map: str = "map"
@@ -93,6 +106,12 @@ class Paths:
     delta_cmd: str = "signals/delta_cmd"
     tau: str = "signals/tau"
     solve_ms: str = "signals/solve_ms"
+    ref_v: str = "signals/ref_v"
+    along_mm: str = "signals/error/along"
+    cross_mm: str = "signals/error/cross"
+    heading_mrad: str = "signals/error/heading"
+    grid: str = "map/grid"
+    plan_grid: str = "plan/grid"
 
 
 PATHS = Paths()
@@ -101,8 +120,13 @@ PATHS = Paths()
 SIGNALS = ("v", "omega", "delta", "delta_cmd", "tau")
 """The signals logged per step: ``Paths`` attributes, and columns of ``testbed.data.trajectory.COLUMNS``."""
 
-FLOORS = {"v": 0.05, "omega": 0.05, "delta": 0.05, "delta_cmd": 0.05, "tau": 0.1, "solve_ms": 1.0}
-"""The least y span of each signal's plot, in its unit (m/s, rad/s, rad, rad, -, ms)."""
+ERROR_SIGNALS = ("ref_v", "along_mm", "cross_mm", "heading_mrad")
+"""What a tracking run's recording adds per step (``Paths`` attributes; ``TrackingErrors`` fields)."""
+
+FLOORS = {"v": 0.05, "omega": 0.05, "delta": 0.05, "delta_cmd": 0.05, "tau": 0.1, "solve_ms": 1.0, "ref_v": 0.05}
+"""The least y span of each signal's plot, in its unit (m/s, rad/s, rad, rad, -, ms, m/s); the errors' are
+``ERROR_FLOORS``."""
+FLOORS |= ERROR_FLOORS
 
 PLOTS = (  # title, signals; the y range spans all of them
     ("speed v [m/s]", ("v",)),
@@ -112,6 +136,16 @@ PLOTS = (  # title, signals; the y range spans all of them
 )
 """The time-series views of every recording; a closed loop adds ``SOLVE_PLOT``."""
 SOLVE_PLOT = ("controller time [ms]", ("solve_ms",))
+ERROR_PLOTS = (
+    ("speed v and the reference's ref_v [m/s]", ("v", "ref_v")),
+    ("position error [mm]: along (+ ahead), cross (+ left)", ("along_mm", "cross_mm")),
+    ("heading error [mrad], wrapped (+ counter-clockwise)", ("heading_mrad",)),
+)
+"""A tracking run's error views (in the place of the speed plot): their y ranges are symmetric about zero."""
+
+MAP_VIEW = "map (grid in m)"
+FOLLOW_VIEW = "follow (body frame, grid in m)"
+"""The titles of the map and the follow view."""
 
 FOLLOW_HALF_WIDTH_M = (0.25, 0.6)
 """The least and the most half width of the follow view, m: 1.5 times the typical reach of the plan and the
@@ -128,6 +162,12 @@ _SERIES_STYLE = (  # signal, legend, colour
     ("delta_cmd", "delta_cmd [rad]", (255, 127, 14)),
     ("tau", "tau [-]", (148, 103, 189)),
 )
+_ERROR_STYLE = (  # a tracking run's
+    ("ref_v", "reference ref_v [m/s]", (40, 40, 40)),
+    ("along_mm", "along-track [mm]", (31, 119, 180)),
+    ("cross_mm", "cross-track [mm]", (214, 39, 40)),
+    ("heading_mrad", "heading [mrad]", (148, 103, 189)),
+)
 _CAR_COLOR = (31, 119, 180)
 _FOLLOW_CAR_COLOR = (130, 170, 215)
 _TRAIL_COLOR = (255, 127, 14)
@@ -136,14 +176,6 @@ _PLAN_COLOR = (214, 39, 40)
 _WINDOW_COLOR = (150, 150, 150)
 _MEASURED_COLOR = (190, 40, 160)
 _ESTIMATE_COLOR = (44, 160, 44)
-_SCORES = (  # a closed loop's metrics (ClosedLoopResult.metrics) in its description
-    ("x_mse", "x-MSE {:.2e} m²"),
-    ("y_mse", "y-MSE {:.2e} m²"),
-    ("theta_mse", "theta-MSE {:.2e} rad²"),
-    ("max_pos_error_m", "max position error {:.3f} m"),
-    ("failures", "{} fallbacks"),
-    ("solve_median", "median step time {:.2f} ms"),
-)
 _OVERHANG_M = 0.04
 """Body length beyond each axle, m (drawing only)."""
 
@@ -165,37 +197,49 @@ def body_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return np.column_stack([c * dx + s * dy, c * dy - s * dx]).astype(np.float32)
 
 
-def map_bounds(ranges: Mapping[str, tuple[float, float]]) -> rrb.VisualBounds2D | None:
-    """The map view's bounds: everything drawn ("x" and "y" of ``ranges``: the path, the track, the reference)
-    with a margin of a car length and 5 %, in the view's coordinates (the map's y-flip); None without them."""
+def map_extent(ranges: Mapping[str, tuple[float, float]]) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """What the map shows, ((x_min, x_max), (y_min, y_max)), m, world frame: everything drawn ("x" and "y" of
+    ``ranges``: the path, the track, the reference) with a margin of a car length and 5 %; None without them."""
     if "x" not in ranges or "y" not in ranges:
         return None
     (x0, x1), (y0, y1) = ranges["x"], ranges["y"]
     margin = vehicle.WHEELBASE_M + 2.0 * _OVERHANG_M + 0.05 * max(x1 - x0, y1 - y0)
-    return rrb.VisualBounds2D(x_range=(x0 - margin, x1 + margin), y_range=(-y1 - margin, -y0 + margin))
+    return (x0 - margin, x1 + margin), (y0 - margin, y1 + margin)
+
+
+def map_bounds(ranges: Mapping[str, tuple[float, float]]) -> rrb.VisualBounds2D | None:
+    """The map view's bounds: ``map_extent`` in the view's coordinates (the map's y-flip); None without it."""
+    extent = map_extent(ranges)
+    if extent is None:
+        return None
+    (x0, x1), (y0, y1) = extent
+    return rrb.VisualBounds2D(x_range=(x0, x1), y_range=(-y1, -y0))
 
 
 def blueprint(
     *,
     closed_loop: bool = False,
+    errors: bool = False,
     t_end_s: float | None = None,
     ranges: Mapping[str, tuple[float, float]] | None = None,
     follow_half_width_m: float = FOLLOW_HALF_WIDTH_M[1],
 ) -> rrb.Blueprint:
     """The viewer layout: the map (car, trail, track) and the description beside speed, yaw rate, steering and
-    throttle; for a closed loop also the follow view (module docstring) and the controller's time.
+    throttle; for a closed loop also the follow view (module docstring) and the controller's time; with ``errors``
+    (a tracking run) a column of ``ERROR_PLOTS`` between the map and the other plots.
 
     Args:
         closed_loop: add the follow view and the controller-time plot.
+        errors: add the error column (``ERROR_PLOTS``; the speed plot moves there, with the reference's speed).
         t_end_s: the run's last time, s: the plots span [0, t_end_s]; None (the provisional layout while the
             run proceeds) leaves the plots to the viewer's defaults.
-        ranges: each signal's (min, max) over the run (``SIGNALS`` and ``solve_ms``; missing ones use the floor),
-            and the map's extent, "x" and "y" (``map_bounds``).
+        ranges: each signal's (min, max) over the run (``SIGNALS``, ``ERROR_SIGNALS`` and ``solve_ms``; missing
+            ones use the floor), and the map's extent, "x" and "y" (``map_bounds``).
         follow_half_width_m: the follow view's half width, m (``follow_half_width``).
     """
     ranges = ranges or {}
     map_view = rrb.Spatial2DView(
-        name="map",
+        name=MAP_VIEW,
         origin="/",
         contents=f"/{PATHS.map}/**",
         time_ranges=up_to_cursor(),
@@ -209,81 +253,37 @@ def blueprint(
             return rrb.TimeSeriesView(name=title, origin=f"/{PATHS.signals}", contents=contents)
         spans = [ranges[name] for name in names if name in ranges]
         span = (min(s[0] for s in spans), max(s[1] for s in spans)) if spans else None
+        if span is not None and set(names) <= set(ERROR_FLOORS):  # an error: symmetric about zero
+            span = (-max(abs(span[0]), abs(span[1])), max(abs(span[0]), abs(span[1])))
         floor = max(FLOORS[name] for name in names)
         return series_view(title, f"/{PATHS.signals}", contents, t_end_s=t_end_s, data_range=span, floor=floor)
 
-    signals = rrb.Vertical(*(series(title, names) for title, names in plots))
     if closed_loop:
         follow = follow_view(
-            "follow: around the car, body frame",
+            FOLLOW_VIEW,
             "/",
             f"/{PATHS.plan_root}/**",
             half_width_m=follow_half_width_m,
         )
-        below = rrb.Horizontal(follow, description_view(), column_shares=[3, 2])
-        column = rrb.Vertical(map_view, below, row_shares=[1, 1])
+        if errors:  # a narrower column: one view under the other
+            column = rrb.Vertical(map_view, follow, description_view(), row_shares=[5, 3, 4])
+        else:
+            below = rrb.Horizontal(follow, description_view(), column_shares=[3, 2])
+            column = rrb.Vertical(map_view, below, row_shares=[1, 1])
     else:
         column = rrb.Vertical(map_view, description_view(), row_shares=[4, 1])
-    return rrb.Blueprint(  # the side panels collapsed: the views get the width (the overlays' convention too)
-        rrb.Horizontal(column, signals, column_shares=[3, 2]),
+    if errors:
+        inputs = rrb.Vertical(*(series(title, names) for title, names in plots[1:]))
+        checks = rrb.Vertical(*(series(title, names) for title, names in ERROR_PLOTS))
+        layout = rrb.Horizontal(column, checks, inputs, column_shares=[6, 7, 7])  # plots wide enough for time ticks
+    else:
+        layout = rrb.Horizontal(column, rrb.Vertical(*(series(t, n) for t, n in plots)), column_shares=[3, 2])
+    return rrb.Blueprint(  # the panels collapsed (the time panel to its slider): the views get the room
+        layout,
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=TIMELINE),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
     )
-
-
-def describe_run(
-    run_id: str, facts: Mapping[str, Any], *, steps: int, t_end_s: float, closed_loop: bool, stopped: bool
-) -> str:
-    """The recording's description (markdown, one paragraph of panels after one of the run): what each panel
-    shows, and the run's id, maneuver or controller and reference, plant, vehicle, realism profile and scores
-    where ``facts`` (a run's metadata, plus ``metrics`` for a closed loop) has them."""
-    realism = facts.get("realism") if isinstance(facts.get("realism"), Mapping) else None
-    profile = (realism or {}).get("profile", {}).get("name", "?") if realism else "ideal"
-    car = facts.get("vehicle")
-    run = [f"**{run_id}**:"]
-    if "campaign" in facts:
-        run.append(f"campaign `{facts['campaign']}`,")
-    if "controller" in facts:
-        run.append(f"controller `{facts['controller']}` tracking reference `{facts.get('reference', '?')}`")
-        run.append(f"(maneuver {facts.get('maneuver', 'unknown')}),")
-    elif "maneuver" in facts:
-        params = _pairs(facts.get("params"))
-        run.append(f"maneuver `{facts['maneuver']}`" + (f" ({params})," if params else ","))
-    variant = _pairs(facts.get("variant"))
-    run.append(f"plant `{facts.get('plant', 'unknown')}`" + (f" ({variant})," if variant else ","))
-    run.append(f"vehicle {car.get('name', '?') if isinstance(car, Mapping) else vehicle.NIGEL.name},")
-    run.append(f"realism `{profile}`" + (f" (seed {realism.get('seed')})," if realism else ","))
-    run.append(f"{steps} steps over {t_end_s:.2f} s" + (" (stopped early by an error)." if stopped else "."))
-    metrics = facts.get("metrics")
-    if isinstance(metrics, Mapping):
-        numbers = {**metrics, **{f"solve_{k}": v for k, v in (metrics.get("solve_ms") or {}).items()}}
-        scores = [
-            template.format(numbers[key])
-            for key, template in _SCORES
-            if isinstance(numbers.get(key), int | float) and not isinstance(numbers.get(key), bool)
-        ]
-        if scores:
-            run.append("Scores (true state): " + ", ".join(scores) + ".")
-        if metrics.get("failed"):
-            run.append(f"Failed: {metrics.get('failure')}.")
-    panels = [
-        "**map**: the car (blue; arrow: heading) at the time cursor, the path driven up to it (orange)"
-        + (", the reference (grey)" if closed_loop else ", the track (grey) if any")
-        + (", the measured (magenta) and estimated (green) positions" if realism else "")
-    ]
-    if closed_loop:
-        panels.append(
-            "**follow**: around the car in its body frame (forward to the right, left up): the predicted path "
-            f"(red), the reference window the controller saw (grey dots), the last {TRAIL_STEPS} steps driven "
-            "(orange)" + (", measured and estimated positions" if realism else "")
-        )
-    panels.append(
-        "**plots**: speed, yaw rate, steering angle and command, throttle"
-        + (", controller time" if closed_loop else "")
-        + " over the whole run"
-    )
-    return " ".join(run) + "\n\n" + "; ".join(panels) + "."
 
 
 def log_measurement_style(stream: rr.RecordingStream, *, follow: bool = False) -> None:
@@ -333,9 +333,25 @@ def log_reference(stream: rr.RecordingStream, reference: np.ndarray) -> None:
     stream.log(PATHS.solve_ms, rr.SeriesLines(names="controller [ms]", colors=[_PLAN_COLOR]), static=True, strict=True)
 
 
-def _pairs(values: Any) -> str:
-    """``"k1 v1, k2 v2"`` of a mapping ("" for anything else)."""
-    return ", ".join(f"{k} {v}" for k, v in values.items()) if isinstance(values, Mapping) else ""
+def log_error_style(stream: rr.RecordingStream) -> None:
+    """The names and colours of a tracking run's reference speed and errors (static)."""
+    for name, legend, color in _ERROR_STYLE:
+        stream.log(getattr(PATHS, name), rr.SeriesLines(names=legend, colors=[color]), static=True, strict=True)
+
+
+def log_map_grid(stream: rr.RecordingStream, x: tuple[float, float] | None, y: tuple[float, float] | None) -> None:
+    """The map's grid (``testbed.outputs.rerun.scales``) over the extent ``x`` by ``y`` (m, world frame; None: 1 m)
+    widened as ``map_bounds`` widens the view, static (logged again, it replaces the last)."""
+    extent = map_extent({"x": x or (0.0, 1.0), "y": y or (0.0, 1.0)})
+    if extent is not None:
+        log_grid(stream, PATHS.grid, *extent)
+
+
+def log_follow_grid(stream: rr.RecordingStream, half_width_m: float) -> None:
+    """The follow view's grid in the car's body frame over ``half_width_m`` each way, static: half as many lines as a
+    map's (the view is small)."""
+    span = (-half_width_m, half_width_m)
+    log_grid(stream, PATHS.plan_grid, span, span, step=grid_step(4.0 * half_width_m))
 
 
 def _footprint(color: tuple[int, ...], *, radii: float | None = None, draw_order: float | None = None) -> rr.Boxes2D:

@@ -1,29 +1,34 @@
 """Overlay recordings: many paths over one reference in one ``.rrd``, and each one's distance from it over time.
 
-An overlay compares paths that differ by millimetres on a 2 m track, so it shows them two ways: on the map,
-animated on the ``sim_time`` timeline (scrub the time cursor), and as each path's distance from the reference
-at the same time, mm, one labelled series per path. The fidelity study's open loop compares every plant's
-replay of a run with the reference plant's; its closed loop every plant x controller tracking run with the
-reference it tracked; sim-to-real every plant's replay of a log with the log.
+An overlay compares paths that differ by millimetres on a 2 m track, so it shows them three ways: on the map,
+animated on the ``sim_time`` timeline (scrub the time cursor); magnified, each path's deviation from the reference
+at the same time drawn ``magnification`` times its size around the reference (the factor, in the view's title and the
+paths' labels, that draws the ``MAGNIFIED_PERCENTILE`` of the distances at ``scales.MAGNIFIED_SHARE`` of the map; 1 when
+that distance is below ``DISTANCE_FLOOR_MM``); and as each path's distance from the reference at
+the same time, mm, one labelled series per path. The fidelity study's open loop compares every plant's replay of a
+run with the reference plant's; its closed loop every plant x controller tracking run with the reference it tracked;
+sim-to-real every plant's replay of a log with the log.
 
 A path is named ``name`` or ``panel/name`` (e.g. ``plant/controller``): the plots have one view per panel, the
-colour (``testbed.outputs.figures.plant_colours``, the same on the map, in its key and in the plots' legend)
+colour (``testbed.outputs.figures.plant_colours``, the same on the maps and in every plot's legend, which names it)
 follows the name's last part. Entity paths (``OVERLAY_PATHS``; the parts of a path's name nest and are escaped):
 
 - ``map``: the world frame, with a static y-flip so that y points up on screen;
-- ``map/reference``: the whole reference path (static, grey); ``map/reference/trail``: one segment per step
-  (black; the map shows everything up to the cursor, so it grows); ``map/reference/position``: its dot;
-- ``map/key``: the key, a static column of labelled dots beside the paths (the reference, then each colour);
-- ``map/<group>/<name>/path``: the whole path, static and faint; ``.../trail``: one segment per step (the map
-  shows everything up to the cursor, so the trail grows); ``.../position``: a dot placed at each step by a
-  ``Transform3D`` (the viewer resolves transforms at the cursor, so the dot is where the path is now), its
-  label shown on hover only (paths millimetres apart would stack their labels);
+- ``map/reference``: the whole reference path (static, grey); ``map/reference/trail``: one segment per step (black;
+  the map shows everything up to the cursor, so it grows); ``map/reference/position``: its dot;
+- ``map/grid``: the map's metre grid (``testbed.outputs.rerun.scales``), static;
+- ``map/<group>/<name>/path``: the whole path, static and faint; ``.../trail``: one segment per step (the map shows
+  everything up to the cursor, so the trail grows); ``.../position``: a dot placed at each step by a ``Transform3D``
+  (the viewer resolves transforms at the cursor, so the dot is where the path is now), its label shown on hover only
+  (paths millimetres apart would stack their labels);
+- ``magnified``: the magnified view's frame (a static y-flip), with ``magnified/reference`` (static), its grid and
+  ``magnified/<group>/<name>/{path,trail,position}`` as on the map, at reference + N (path - reference);
 - ``distance/<name>``: the distance from the reference at each step, mm (``Scalars``; a ``SeriesLines`` name);
 - ``description`` (``testbed.outputs.rerun.views``): what the panels show, the paths and their scores, markdown.
 
-The map view spans the whole run up to the cursor, its bounds fitted to the paths and the key; each plot the
-whole run, t = 0 to the last step, with a y range from 0 to the largest distance in it, at least
-``DISTANCE_FLOOR_MM``; the first plot holds the legend. ``read_distances`` reads the series back.
+The maps span the whole run up to the cursor, their bounds fitted to the paths; each plot the whole run, t = 0 to
+the last step, with a y range from 0 to ``nice_ceiling`` of the largest distance in it (at least
+``DISTANCE_FLOOR_MM``), and a legend naming its lines. ``read_distances`` reads the series back.
 """
 
 from __future__ import annotations
@@ -40,21 +45,27 @@ import rerun.blueprint as rrb
 from testbed.errors import ConfigError
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rerun.columns import time_column
+from testbed.outputs.rerun.description import describe, panels_of
 from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, verify_rrd
+from testbed.outputs.rerun.scales import log_grid, magnification, nice_ceiling
 from testbed.outputs.rerun.views import description_view, log_description, series_view, up_to_cursor
 from testbed.store import result_key, write_unless_current
 
-DISTANCE_FLOOR_MM = 1.0
-"""The least y span of a distance plot, mm: smaller distances are drawn on a 1 mm axis, as the near-zero they are
-on a 2 m track, instead of magnified to fill the plot."""
+DISTANCE_FLOOR_MM = 0.01
+"""The least top of a distance plot's y axis, mm: 10 µm, a hundred-thousandth of the 1 m scale of the car's paths;
+smaller distances (the float-level differences of plants that agree) are drawn on it, as the near-zero they are,
+instead of magnified to fill the plot."""
+MAGNIFIED_PERCENTILE = 90.0
+"""The percentile of all the distances that the magnified view draws at ``MAGNIFIED_SHARE`` of the map's size: a
+start's transient, larger than the rest, may reach further."""
+_LAYOUT_VERSION = 2
+"""Part of a recording's fingerprint: bumped when what a recording holds changes for the same inputs."""
 
 _REFERENCE_COLOUR = (0, 0, 0)
 _REFERENCE_AHEAD = (170, 170, 170)
 _FAINT_ALPHA = 50
 _MIN_MAP_SIZE_M = 0.5
 """The least extent of the map's frame, m (a straight run is a line)."""
-_KEY_WIDTH = 0.65
-"""The map's room to the right of the paths for the key, as a fraction of the paths' extent."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,20 +74,24 @@ class OverlayPaths:
 
     Attributes:
         map: the world frame (static y-flip). reference: the whole reference path. reference_trail: its trail.
-        reference_position: its position.
-        key: the map's key. distance: the root of the distance series.
+        reference_position: its position. grid: the map's grid.
+        magnified: the magnified view's frame (static y-flip). magnified_reference: the reference in it.
+        distance: the root of the distance series.
     """
 
     map: str = "map"
     reference: str = "map/reference"
     reference_trail: str = "map/reference/trail"
     reference_position: str = "map/reference/position"
-    key: str = "map/key"
+    grid: str = "map/grid"
+    magnified: str = "magnified"
+    magnified_reference: str = "magnified/reference"
     distance: str = "distance"
 
-    def path(self, group: str, name: str, part: str) -> str:
-        """``map/<group>/<name>/<part>`` (``part``: ``path``, ``trail`` or ``position``), escaped."""
-        return "/".join([self.map, *_escaped(group), *_escaped(name), part])
+    def path(self, group: str, name: str, part: str, *, root: str = "map") -> str:
+        """``<root>/<group>/<name>/<part>`` (``part``: ``path``, ``trail`` or ``position``; ``root``: ``map`` or
+        ``magnified``), escaped."""
+        return "/".join([root, *_escaped(group), *_escaped(name), part])
 
     def series(self, name: str) -> str:
         """``distance/<name>``, escaped."""
@@ -160,27 +175,35 @@ def record_overlay(
     rgb = np.round(plant_colours(len(last))[:, :3] * 255).astype(np.uint8)
     colours = {name: rgb[last.index(name.split("/")[-1])] for name in paths}
     t_end = max(float(reference.t[-1]), *(float(p.t[-1]) for p in paths.values()))
-    description = describe(distances, t_end_s=t_end, reference_label=reference_label, title=title, what=what)
-    keys = [(reference_label, np.array(_REFERENCE_COLOUR, np.uint8)), *zip(last, rgb, strict=True)]
-    key_xy, bounds = _key_and_bounds([reference.xy, *(p.xy for p in paths.values())], len(keys))
+    extent = _extent([reference.xy, *(p.xy for p in paths.values())])
+    size = max(extent[0][1] - extent[0][0], extent[1][1] - extent[1][0])
+    typical_mm = float(np.percentile(np.concatenate(list(distances.values())), MAGNIFIED_PERCENTILE))
+    factor = magnification(1e-3 * typical_mm, size) if typical_mm >= DISTANCE_FLOOR_MM else 1.0  # not float noise
+    magnified = {name: Compared(p.t, p.reference_xy + factor * (p.xy - p.reference_xy), p.reference_xy) for
+                 name, p in paths.items()}  # fmt: skip
+    zoomed = _extent([reference.xy, *(p.xy for p in magnified.values())])
+    options = {"reference_label": reference_label, "title": title, "what": what, "magnified": factor}
+    options |= {"floor_mm": DISTANCE_FLOOR_MM}
+    description = describe(distances, t_end_s=t_end, **options)
     path = Path(path)
-    fingerprint = _fingerprint(reference, paths, group, reference_label, title, what)
+    fingerprint = _fingerprint(reference, paths, group, reference_label, title, what, f"layout {_LAYOUT_VERSION}")
 
     def write() -> None:
         stream = rr.RecordingStream(f"testbed-overlay-{group}", recording_id=f"overlay-{group}-{path.stem}")
         stream.save(path)
         try:
-            layout = overlay_blueprint(distances, t_end_s=t_end, map_bounds=bounds)
+            layout = overlay_blueprint(
+                distances, t_end_s=t_end, map_bounds=_view(extent), magnified=(factor, _view(zoomed))
+            )
             stream.send_blueprint(layout, make_active=True, make_default=True)
             stream.send_recording_name(title)
             log_description(stream, description)
             _log_reference(stream, reference.t, reference.xy, reference_label)
-            key = rr.Points2D(
-                key_xy, colors=[c for _, c in keys], radii=-6.0, labels=[k for k, _ in keys], show_labels=True
-            )
-            stream.log(OVERLAY_PATHS.key, key, static=True)
+            log_grid(stream, OVERLAY_PATHS.grid, *extent)
+            log_grid(stream, f"{OVERLAY_PATHS.magnified}/grid", *zoomed)
             for name, compared in paths.items():
                 _log_path(stream, group, name, compared, colours[name])
+                _log_path(stream, group, name, magnified[name], colours[name], magnified=factor)
                 series = OVERLAY_PATHS.series(name)
                 line = rr.SeriesLines(names=name.split("/")[-1], colors=[colours[name]], widths=2.0)
                 stream.log(series, line, static=True)
@@ -223,38 +246,47 @@ def read_distances(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]
 
 
 def overlay_blueprint(
-    distances: Mapping[str, np.ndarray], *, t_end_s: float, map_bounds: tuple[tuple[float, float], ...] | None = None
+    distances: Mapping[str, np.ndarray],
+    *,
+    t_end_s: float,
+    map_bounds: tuple[tuple[float, float], ...] | None = None,
+    magnified: tuple[float, tuple[tuple[float, float], ...] | None] | None = None,
 ) -> rrb.Blueprint:
-    """The map (the whole run up to the cursor) above the description, beside the distance plots, one per panel.
+    """The map and the magnified view (the whole run up to the cursor) above the description, beside the distance
+    plots, one per panel.
 
     Args:
         distances: name -> distance from the reference at each step, mm (names as in ``record_overlay``).
         t_end_s: the last time, s: every plot spans [0, t_end_s].
         map_bounds: the map's visual bounds ((x_min, x_max), (y_min, y_max)) in the view's frame (y down), or None
             to let the viewer fit them.
+        magnified: the magnification and the magnified view's bounds (as ``map_bounds``); None: no magnified view.
     """
-    bounds = None if map_bounds is None else rrb.VisualBounds2D(x_range=map_bounds[0], y_range=map_bounds[1])
-    map_view = rrb.Spatial2DView(
-        name="map (up to the time cursor)",
-        origin="/",
-        contents=f"/{OVERLAY_PATHS.map}/**",
-        time_ranges=up_to_cursor(),
-        visual_bounds=bounds,
-    )
+
+    def spatial(name: str, root: str, bounds: tuple[tuple[float, float], ...] | None) -> rrb.Spatial2DView:
+        visual = None if bounds is None else rrb.VisualBounds2D(x_range=bounds[0], y_range=bounds[1])
+        return rrb.Spatial2DView(
+            name=name, origin="/", contents=f"/{root}/**", time_ranges=up_to_cursor(), visual_bounds=visual
+        )
+
+    maps = [spatial("map, true scale (grid in m)", OVERLAY_PATHS.map, map_bounds)]
+    if magnified is not None:  # the reference at true scale, the deviations from it magnified
+        title = f"deviation ×{magnified[0]:g} from the reference (grid in m)"
+        maps.append(spatial(title, OVERLAY_PATHS.magnified, magnified[1]))
     plots = []
-    for i, (panel, names) in enumerate(_panels(distances).items()):
+    for panel, names in panels_of(distances).items():
         largest = max((float(np.max(distances[n], initial=0.0)) for n in names), default=0.0)
         plot = series_view(
             "distance from the reference [mm]" + (f", driven on {panel}" if panel else ""),
             "/" + (OVERLAY_PATHS.series(panel) if panel else OVERLAY_PATHS.distance),
             ["$origin/**"],
             t_end_s=t_end_s,
-            data_range=(0.0, max(largest, DISTANCE_FLOOR_MM)),
+            data_range=(0.0, nice_ceiling(max(largest, DISTANCE_FLOOR_MM))),
             floor=DISTANCE_FLOOR_MM,
-            legend=rrb.PlotLegend(corner="LeftTop", visible=i == 0),  # one legend: the colours are shared
+            legend=rrb.PlotLegend(corner="RightTop", visible=True),  # on every plot: it names the colours
         )
         plots.append(plot)
-    left = rrb.Vertical(map_view, description_view(), row_shares=[3, 2])
+    left = rrb.Vertical(rrb.Horizontal(*maps), description_view(), row_shares=[3, 2])
     layout = rrb.Horizontal(left, rrb.Vertical(*plots), column_shares=[1, 1])
     return rrb.Blueprint(
         layout,
@@ -264,52 +296,13 @@ def overlay_blueprint(
     )
 
 
-def describe(
-    distances: Mapping[str, np.ndarray], *, t_end_s: float, reference_label: str, title: str, what: str
-) -> str:
-    """The description (markdown): a paragraph on what each panel shows and the closest and furthest paths, then
-    each path's RMS (``rms_after_start``) and largest distance from the reference, mm."""
-    panels = _panels(distances)
-    nested = any(panels)
-    last = list(dict.fromkeys(name.split("/")[-1] for name in distances))
-    rms = {name: rms_after_start(d) for name, d in distances.items()}
-    best, worst = min(rms, key=rms.__getitem__), max(rms, key=rms.__getitem__)
-    plots = (
-        f"one plot per driven plant ({', '.join(panels)}), one line per controller ({', '.join(last)})"
-        if nested
-        else f"one line per plant ({', '.join(last)})"
-    )
-    paragraph = (
-        f"**{title}** ({t_end_s:.1f} s). {what} **Map**: the {reference_label} in black and each path in its "
-        "colour (the key beside it; the same colours in the plots), solid up to the time cursor and faint (grey for "
-        "the reference) beyond it, with a dot where it is at the cursor (hover for its name). **Plots**: each path's "
-        f"distance from the {reference_label} at the same time, mm, {plots}; a y axis spans at least "
-        f"{DISTANCE_FLOOR_MM:g} mm. Drag the time cursor to replay. Closest: {_named(best)} (RMS {rms[best]:.3g} mm "
-        f"over the steps after the start); furthest: {_named(worst)} (RMS {rms[worst]:.3g} mm)."
-    )
-    if nested:
-        header = "| RMS (max) [mm] | " + " | ".join(panels) + " |"
-        lines = [header, "|---" * (len(panels) + 1) + "|"]
-        for name in last:
-            cells = [_score(distances.get(f"{panel}/{name}")) for panel in panels]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    else:
-        lines = ["| path | RMS [mm] | max [mm] | at the end [mm] |", "|---|---|---|---|"]
-        lines += [f"| {n} | {rms[n]:.3g} | {np.max(d):.3g} | {d[-1]:.3g} |" for n, d in distances.items()]
-    return paragraph + "\n\n" + "\n".join(lines) + "\n"
-
-
-def rms_after_start(distance: np.ndarray) -> float:
-    """The RMS of a distance series over the steps after the first (the shared start), as the tracking MSEs
-    (``ClosedLoopResult.errors``) are; a single step's own value."""
-    tail = distance[1:] if len(distance) > 1 else distance
-    return float(np.sqrt(np.mean(np.square(tail))))
-
-
 def _log_reference(stream: rr.RecordingStream, t: np.ndarray, reference: np.ndarray, label: str) -> None:
     """The y-flip, the whole reference (static, grey), its trail up to the cursor (black) and its dot."""
     paths = OVERLAY_PATHS
     stream.log(paths.map, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+    stream.log(paths.magnified, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+    line = rr.LineStrips2D([reference], colors=[_REFERENCE_COLOUR], radii=0.002, labels=[label], show_labels=False)
+    stream.log(paths.magnified_reference, line, static=True)
     stream.log(paths.reference, rr.LineStrips2D([reference], colors=[_REFERENCE_AHEAD], radii=0.003), static=True)
     stream.log(paths.reference_trail, rr.LineStrips2D.from_fields(colors=[_REFERENCE_COLOUR], radii=0.004), static=True)
     stream.send_columns(paths.reference_trail, time_column(t), rr.LineStrips2D.columns(strips=_segments(reference)))
@@ -321,48 +314,56 @@ def _segments(xy: np.ndarray) -> np.ndarray:
     return np.stack([np.vstack([xy[:1], xy[:-1]]), xy], axis=1)
 
 
-def _log_path(stream: rr.RecordingStream, group: str, name: str, compared: Compared, colour: np.ndarray) -> None:
-    """The whole path (static, faint), its trail (a segment per step) and its dot."""
+def _log_path(
+    stream: rr.RecordingStream,
+    group: str,
+    name: str,
+    compared: Compared,
+    colour: np.ndarray,
+    *,
+    magnified: float | None = None,
+) -> None:
+    """The whole path (static, faint), its trail (a segment per step) and its dot, on the map or (``magnified``:
+    the factor its deviation was magnified by) in the magnified view."""
     xy, paths = compared.xy, OVERLAY_PATHS
+    root = paths.map if magnified is None else paths.magnified
+    label = name.replace("/", " / ") + ("" if magnified is None else f", deviation ×{magnified:g}")
     faint = [*colour[:3], _FAINT_ALPHA]
-    stream.log(paths.path(group, name, "path"), rr.LineStrips2D([xy], colors=[faint], radii=0.002), static=True)
-    trail = paths.path(group, name, "trail")
+    whole = rr.LineStrips2D([xy], colors=[faint], radii=0.002, labels=[label], show_labels=False)
+    stream.log(paths.path(group, name, "path", root=root), whole, static=True)
+    trail = paths.path(group, name, "trail", root=root)
     stream.log(trail, rr.LineStrips2D.from_fields(colors=[colour], radii=0.003), static=True)
     stream.send_columns(trail, time_column(compared.t), rr.LineStrips2D.columns(strips=_segments(xy)))
-    _log_position(stream, paths.path(group, name, "position"), compared.t, xy, colour, name.replace("/", " / "))
+    _log_position(stream, paths.path(group, name, "position", root=root), compared.t, xy, colour, label)
 
 
 def _log_position(
     stream: rr.RecordingStream, entity: str, t: np.ndarray, xy: np.ndarray, colour: object, label: str
 ) -> None:
     """A dot at the frame's origin (static; its label shows on hover: paths millimetres apart would stack their
-    labels, so the map's key names the colours) and the frame at each step's position."""
+    labels, so the plots' legends name the colours) and the frame at each step's position."""
     dot = rr.Points2D([[0.0, 0.0]], colors=[colour], radii=-4.0, labels=[label], show_labels=False)
     stream.log(entity, dot, static=True)
     translation = np.column_stack([xy, np.zeros(len(xy))])
     stream.send_columns(entity, time_column(t), rr.Transform3D.columns(translation=translation))
 
 
-def _key_and_bounds(paths: list[np.ndarray], n_keys: int) -> tuple[np.ndarray, tuple[tuple[float, float], ...]]:
-    """The key's dots, a column to the right of the paths, shape ``(n_keys, 2)``, m, and the map's visual bounds
-    around paths and key in the view's frame (the y-flip puts world y down: the view's y is -y)."""
+def _extent(paths: list[np.ndarray]) -> tuple[tuple[float, float], tuple[float, float]]:
+    """What a map of ``paths`` (each shape ``(m, 2)``, m) shows, ((x_min, x_max), (y_min, y_max)), m, world frame: the
+    paths with a margin of 8 % of their size (at least ``_MIN_MAP_SIZE_M``), centred."""
     points = np.concatenate(paths)
     low, high = points.min(axis=0), points.max(axis=0)
-    size = max(float(np.max(high - low)), _MIN_MAP_SIZE_M)
-    step = 0.07 * size
-    key = np.column_stack([np.full(n_keys, high[0] + 0.3 * size), high[1] - step * np.arange(n_keys)])
-    margin = 0.08 * size
-    x_range = (float(low[0] - margin), float(high[0] + _KEY_WIDTH * size))
-    y_low, y_high = min(float(low[1]), float(key[-1, 1])) - margin, float(high[1]) + margin
-    return key, (x_range, (-y_high, -y_low))
+    centre, half = 0.5 * (low + high), 0.5 * np.maximum(high - low, _MIN_MAP_SIZE_M)
+    margin = 0.08 * float(np.max(2.0 * half))
+    x0, y0 = centre - half - margin
+    x1, y1 = centre + half + margin
+    return (float(x0), float(x1)), (float(y0), float(y1))
 
 
-def _panels(distances: Mapping[str, np.ndarray]) -> dict[str, list[str]]:
-    """panel -> the names in it, in order; a single panel ``""`` when the names do not nest."""
-    panels: dict[str, list[str]] = {}
-    for name in distances:
-        panels.setdefault(name.split("/")[0] if "/" in name else "", []).append(name)
-    return panels
+def _view(extent: tuple[tuple[float, float], tuple[float, float]]) -> tuple[tuple[float, float], ...]:
+    """An extent in the view's frame: the y-flip puts world y down, so the view's y is -y."""
+    (x0, x1), (y0, y1) = extent
+    return (x0, x1), (-y1, -y0)
 
 
 def _check_names(paths: Mapping[str, Compared]) -> None:
@@ -375,15 +376,3 @@ def _check_names(paths: Mapping[str, Compared]) -> None:
 
 def _escaped(name: str) -> list[str]:
     return [rr.escape_entity_path_part(part) for part in name.split("/")]
-
-
-def _named(name: str) -> str:
-    panel, _, last = name.rpartition("/")
-    return f"{last} on {panel}" if panel else name
-
-
-def _score(distance: np.ndarray | None) -> str:
-    """``RMS (max)`` of a distance series, mm; a dash where the path is missing (its run diverged)."""
-    if distance is None:
-        return "–"
-    return f"{rms_after_start(distance):.3g} ({np.max(distance):.3g})"

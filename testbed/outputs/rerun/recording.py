@@ -7,9 +7,10 @@ file (without footer) holding all but its last unwritten steps, laid out by the 
 ``close`` writes the rest, the description (``note`` adds the run's facts to it), the final blueprint
 (plots spanning the whole run, y ranges from the data) and the footer. ``recording`` writes a run's
 file under a partial name and renames it into place when the run completes; ``record_trajectory``
-records a finished ``Trajectory`` with the same entity paths and rows. What a recording holds and how
-it is laid out is in ``testbed.outputs.rerun.layout``; reading files back is ``testbed.outputs.rerun.rrd_files``
-(the data) and ``testbed.outputs.rerun.views.read_blueprint`` (the layout).
+records a finished ``Trajectory`` with the same entity paths and rows. Given a tracking run's ``reference``, a
+recording also holds, per step, the errors against it (``testbed.outputs.rerun.tracking_errors``). What a recording
+holds and how it is laid out is in ``testbed.outputs.rerun.layout``, how the buffered data is sent in
+``testbed.outputs.rerun.chunks``; reading files back is ``testbed.outputs.rerun.rrd_files``.
 """
 
 from __future__ import annotations
@@ -24,24 +25,23 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from testbed.control.closed_loop import followed
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.errors import ConfigError
-from testbed.outputs.rerun.columns import ComponentColumns, time_column
+from testbed.outputs.rerun.chunks import Measured, Plans, RunChunks
+from testbed.outputs.rerun.description import describe_run
 from testbed.outputs.rerun.layout import (
-    PATHS,
-    SIGNALS,
-    TRAIL_POINTS,
-    TRAIL_STEPS,
     blueprint,
-    body_frame,
-    describe_run,
     follow_half_width,
+    log_error_style,
+    log_follow_grid,
+    log_map_grid,
     log_measurement_style,
     log_plan_style,
     log_reference,
     log_static,
 )
-from testbed.outputs.rerun.views import data_range, log_description
+from testbed.outputs.rerun.views import log_description
 
 PARTIAL_SUFFIX = ".partial.rrd"
 """A recording is written as ``<stem>.partial.rrd`` until its run completes (``recording``)."""
@@ -74,6 +74,10 @@ class RunRecorder:
         application_id: the Rerun application id (the viewer keeps one layout per application).
         reference_xy: a closed loop's reference path, shape ``(m, 2)``, ``[m, m]``, world frame; or None. With
             it the recording has the follow view and the controller-time plot.
+        reference: a tracking run's whole reference run, or None. With it the recording adds, per step, the
+            reference's speed and the errors against it at the step's time (``testbed.outputs.rerun.tracking_errors``;
+            under realism against its true path, as ``testbed.control.closed_loop.followed``) and their plots; its
+            path is ``reference_xy`` if that is None.
 
     Raises:
         ConfigError: a path not ending in ``.rrd`` or not writable, an empty run id, ``flush_every``
@@ -91,6 +95,7 @@ class RunRecorder:
         min_flush_interval_s: float = 0.1,
         application_id: str = "testbed",
         reference_xy: np.ndarray | None = None,
+        reference: Trajectory | None = None,
     ):
         if not run_id:
             raise ConfigError("RunRecorder: run_id must be a non-empty string")
@@ -99,37 +104,40 @@ class RunRecorder:
         if not (isinstance(min_flush_interval_s, (int, float)) and min_flush_interval_s >= 0.0):
             raise ConfigError(f"RunRecorder: min_flush_interval_s must be >= 0, got {min_flush_interval_s!r}")
         track = None if track_xy is None else _validate_track(track_xy)
-        reference = None if reference_xy is None else _validate_track(reference_xy)
+        reference = None if reference is None else followed(reference)  # under realism: its true path
+        if reference_xy is None and reference is not None:
+            reference_xy = reference.states[:, :2]
+        path_xy = None if reference_xy is None else _validate_track(reference_xy)
+        self._reference = reference
         self.path = _writable_rrd_path(path)
         self.run_id = run_id
         self.flush_every = flush_every
         self.min_flush_interval_s = float(min_flush_interval_s)
-        self._follow = reference is not None
+        self._follow = path_xy is not None
         self._rows: list[tuple[float, ...]] = []
         self._last_row: tuple[float, ...] = (0.0,) * len(COLUMNS)
-        self._plans: list[tuple[float, np.ndarray, float, np.ndarray | None, tuple[float, ...]]] = []
+        self._plans: Plans = []
         self._plans_styled = False
-        self._measured: list[tuple[float, np.ndarray, np.ndarray | None, tuple[float, ...]]] = []
+        self._measured: Measured = []
         self._measured_styled = False
-        self._last_xy: np.ndarray | None = None
-        self._recent = np.empty((0, 2))  # the last TRAIL_STEPS positions sent (the follow view's trail)
-        self._ranges: dict[str, tuple[float, float]] = {}
-        for drawn in (line for line in (track, reference) if line is not None):  # the map's extent: "x", "y"
-            self._extend_range("x", drawn[:, 0]), self._extend_range("y", drawn[:, 1])
-        self._t_end = 0.0
         self._facts: dict[str, Any] = {}
-        self._reach: list[np.ndarray] = []  # how far each plan and window reach from the car, m
         self._steps = 0
         self._closed = False
-        self._columns = ComponentColumns.create()
         self._stream = rr.RecordingStream(application_id, recording_id=run_id)
+        self._chunks = chunks = RunChunks(self._stream, follow=self._follow, reference=reference)
+        for drawn in (line for line in (track, path_xy) if line is not None):  # the map's extent: "x", "y"
+            chunks.extend_range("x", drawn[:, 0]), chunks.extend_range("y", drawn[:, 1])
         try:
             self._stream.save(self.path)
-            self._stream.send_blueprint(blueprint(closed_loop=self._follow), make_active=True, make_default=True)
+            provisional = blueprint(closed_loop=self._follow, errors=reference is not None)
+            self._stream.send_blueprint(provisional, make_active=True, make_default=True)
             self._stream.send_recording_name(run_id)
             log_static(self._stream, track)
+            log_map_grid(self._stream, chunks.ranges.get("x"), chunks.ranges.get("y"))
+            if path_xy is not None:
+                log_reference(self._stream, path_xy)
             if reference is not None:
-                log_reference(self._stream, reference)
+                log_error_style(self._stream)
             log_description(self._stream, _UNFINISHED.format(run_id=run_id))  # replaced at close
             self._stream.flush(timeout_sec=0.0)
         except BaseException:
@@ -232,7 +240,7 @@ class RunRecorder:
         if rows.ndim != 2 or rows.shape[1] != len(COLUMNS):
             raise ConfigError(f"RunRecorder.log_rows: rows must have shape (n, {len(COLUMNS)}), got {rows.shape}")
         self._send_buffer()
-        self._send(rows)
+        self._chunks.send_rows(rows)
         self._steps += len(rows)
         if len(rows):
             self._last_row = tuple(rows[-1])
@@ -260,19 +268,25 @@ class RunRecorder:
             self._send_buffer()
             text = describe_run(
                 self.run_id,
-                self._facts,
+                {**self._facts, **self._chunks.facts},
                 steps=self._steps,
-                t_end_s=self._t_end,
+                t_end_s=self._chunks.t_end,
                 closed_loop=self._follow,
                 stopped=stopped,
+                errors=self._reference is not None,
             )
             log_description(self._stream, text)
-            reach = np.concatenate(self._reach) if self._reach else np.empty(0)
+            chunks = self._chunks
+            half_width = follow_half_width(np.concatenate(chunks.reach) if chunks.reach else np.empty(0))
+            log_map_grid(self._stream, chunks.ranges.get("x"), chunks.ranges.get("y"))
+            if self._follow:
+                log_follow_grid(self._stream, half_width)
             final = blueprint(
                 closed_loop=self._follow,
-                t_end_s=self._t_end,
-                ranges=self._ranges,
-                follow_half_width_m=follow_half_width(reach),
+                errors=self._reference is not None,
+                t_end_s=chunks.t_end,
+                ranges=chunks.ranges,
+                follow_half_width_m=half_width,
             )
             self._stream.send_blueprint(final, make_active=True, make_default=True)
             self._stream.flush()
@@ -283,109 +297,23 @@ class RunRecorder:
         if self._rows:
             rows = np.array(self._rows, dtype=float)
             self._rows.clear()
-            self._send(rows)
+            self._chunks.send_rows(rows)
         if self._plans:
             plans, self._plans = self._plans, []
-            self._send_plans(plans)
+            self._chunks.send_plans(plans)
         if self._measured:
             measured, self._measured = self._measured, []
-            self._send_measured(measured)
-
-    def _extend_range(self, name: str, values: np.ndarray) -> None:
-        """Widen signal ``name``'s (min, max) over the run by ``values`` (non-finite ones ignored)."""
-        found = data_range(values)
-        if found is not None:
-            low, high = self._ranges.get(name, found)
-            self._ranges[name] = (min(low, found[0]), max(high, found[1]))
-
-    def _send_measured(self, measured: list[tuple[float, np.ndarray, np.ndarray | None, tuple[float, ...]]]) -> None:
-        """Send buffered measured (and estimated) positions as one chunk per entity, on the map and (for a closed
-        loop) in the car's body frame."""
-        times = time_column(np.array([m[0] for m in measured]))
-        offsets = np.arange(len(measured) + 1, dtype=np.int32)
-        send, build = self._stream.send_columns, self._columns
-        poses = np.array([m[3] for m in measured])
-        for column, on_map, in_car in (
-            (1, PATHS.measured, PATHS.plan_measured),
-            (2, PATHS.estimate, PATHS.plan_estimate),
-        ):
-            if not all(m[column] is not None for m in measured):
-                continue
-            points = np.array([m[column] for m in measured])
-            send(on_map, times, build.points(points.astype(np.float32), offsets), strict=True)
-            if self._follow:
-                send(in_car, times, build.points(body_frame(points, poses), offsets), strict=True)
-
-    def _send_plans(self, plans: list[tuple[float, np.ndarray, float, np.ndarray | None, tuple[float, ...]]]) -> None:
-        """Send buffered plans as one chunk per entity: the predicted paths and the reference windows in the car's
-        body frame, the controller's times."""
-        n = len(plans)
-        times = time_column(np.array([p[0] for p in plans]))
-        offsets = np.arange(n + 1, dtype=np.int32)
-        build, send = self._columns, self._stream.send_columns
-        poses = np.array([p[4] for p in plans])
-        counts = np.array([len(p[1]) for p in plans])
-        body = body_frame(np.concatenate([p[1] for p in plans]), np.repeat(poses, counts, axis=0))
-        lengths = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        send(PATHS.plan, times, build.strips(body, lengths, offsets), strict=True)
-        reach = np.maximum.reduceat(np.abs(body).max(axis=1), lengths[:-1])  # each plan's farthest point, m
-        windows = [np.empty((0, 2)) if p[3] is None else p[3] for p in plans]
-        counts = np.array([len(w) for w in windows])
-        if counts.any():
-            body = body_frame(np.concatenate(windows), np.repeat(poses, counts, axis=0))
-            starts = np.concatenate([[0], np.cumsum(counts)])
-            send(PATHS.plan_window, times, build.points(body, starts), strict=True)
-            if counts.all():
-                reach = np.maximum(reach, np.maximum.reduceat(np.abs(body).max(axis=1), starts[:-1]))
-        self._reach.append(reach)
-        solve_ms = np.array([p[2] for p in plans], dtype=float)
-        self._extend_range("solve_ms", solve_ms)
-        send(PATHS.solve_ms, times, build.scalars(solve_ms, offsets), strict=True)
-
-    def _send(self, rows: np.ndarray) -> None:
-        """Send rows, shape ``(n, 9)``, as one chunk per entity (and, for a closed loop, the follow view's trail)."""
-        n = len(rows)
-        if n == 0:
-            return
-        build = self._columns
-        times = time_column(rows[:, 0])
-        offsets = np.arange(n + 1, dtype=np.int32)  # one component instance per row
-        pose = np.zeros((n, 7), dtype=np.float32)  # translation (x, y, 0), quaternion (0, 0, sin, cos)
-        pose[:, 0:2] = rows[:, 1:3]
-        pose[:, 5] = np.sin(0.5 * rows[:, 3])
-        pose[:, 6] = np.cos(0.5 * rows[:, 3])
-        segments = np.empty((n, 2, 2), dtype=np.float32)  # (previous position, position)
-        segments[:, 1] = pose[:, 0:2]
-        segments[0, 0] = pose[0, 0:2] if self._last_xy is None else self._last_xy
-        segments[1:, 0] = pose[:-1, 0:2]
-        self._last_xy = pose[-1, 0:2].copy()
-        self._t_end = max(self._t_end, float(rows[-1, 0]))
-        send = self._stream.send_columns
-        send(PATHS.car, times, build.pose(pose, offsets), strict=True)
-        send(PATHS.trail, times, build.segments(segments, offsets), strict=True)
-        self._extend_range("x", rows[:, 1]), self._extend_range("y", rows[:, 2])
-        for name in SIGNALS:
-            values = np.ascontiguousarray(rows[:, COLUMNS.index(name)])
-            self._extend_range(name, values)
-            send(getattr(PATHS, name), times, build.scalars(values, offsets), strict=True)
-        if self._follow:
-            send(PATHS.plan_trail, times, build.strips(*self._trail(rows), offsets), strict=True)
-
-    def _trail(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Each row's last ``TRAIL_STEPS`` positions (``TRAIL_POINTS`` of them, oldest first; from the run's start
-        while it is shorter) in its body frame: points, shape ``(n * TRAIL_POINTS, 2)``, and strip lengths."""
-        n, kept = len(rows), len(self._recent)
-        history = np.vstack([self._recent, rows[:, 1:3]])
-        back = np.rint(np.linspace(TRAIL_STEPS, 0, TRAIL_POINTS)).astype(int)
-        index = np.maximum(kept + np.arange(n)[:, None] - back[None, :], 0)
-        points = body_frame(history[index].reshape(-1, 2), np.repeat(rows[:, 1:4], TRAIL_POINTS, axis=0))
-        self._recent = history[-TRAIL_STEPS:]
-        return points, (TRAIL_POINTS * np.arange(n + 1)).astype(np.int32)
+            self._chunks.send_measured(measured)
 
 
 @contextlib.contextmanager
 def recording(
-    path: str | Path, *, run_id: str, track_xy: np.ndarray | None = None, reference_xy: np.ndarray | None = None
+    path: str | Path,
+    *,
+    run_id: str,
+    track_xy: np.ndarray | None = None,
+    reference_xy: np.ndarray | None = None,
+    reference: Trajectory | None = None,
 ) -> Iterator[RunRecorder]:
     """A ``RunRecorder`` writing ``<stem>.partial.rrd`` beside ``path``, renamed onto ``path`` when the block
     completes without an exception (a killed or failed run leaves only the partial file).
@@ -395,7 +323,8 @@ def recording(
     """
     path = Path(path)
     partial = path.with_name(path.stem + PARTIAL_SUFFIX)
-    with RunRecorder(partial, run_id=run_id, track_xy=track_xy, reference_xy=reference_xy) as recorder:
+    options = {"track_xy": track_xy, "reference_xy": reference_xy, "reference": reference}
+    with RunRecorder(partial, run_id=run_id, **options) as recorder:
         yield recorder
     partial.replace(path)
 
