@@ -30,16 +30,22 @@ _MAX_LEGEND_RUNS = 8
 _MIN_TAU_SPREAD = 1e-3  # below this, colour by run rather than by throttle
 _ROW_HEIGHT_IN = 3.4
 _WIDTH_IN = 15.0
+Y_FLOORS = {"v": 0.05, "omega": 0.1}
+"""The least y span of the overview's speed (m/s) and yaw-rate (rad/s) axes, centred on the data, so that a steady
+signal is drawn as the flat line it is instead of its float noise magnified (a straight run's yaw rate autoscaled to
++-4e-14 rad/s): speed +-0.025 m/s, the recordings' speed floor (an eighth of Nigel's 0.2 m/s cruise, finer than the
+spread between runs one throttle step apart); yaw rate +-0.05 rad/s, below which Nigel at 0.2 m/s turns on a radius
+over 4 m, straight on the testbed's 2 m tracks."""
 
 
 def campaign_overview(dataset: Dataset, path: str | Path, *, title: str | None = None, dpi: int = 110) -> Path:
     """Write an overview of a dataset: one row per maneuver, with paths, speed and yaw rate.
 
     Columns: (1) the x–y paths (equal aspect, start points dotted), (2) speed ``v`` against time, (3) yaw
-    rate ``omega`` against time. Each panel is titled with the maneuver and its number of runs. A row's
-    runs are coloured by their mean applied throttle (the row's colour bar on the right) or, when they
-    share one throttle, one colour per run; a maneuver with at most 8 runs gets a legend of run ids and
-    throttles. Lines are thin and translucent, so that hundreds of runs stay readable.
+    rate ``omega`` against time, their y axes at least ``Y_FLOORS`` wide. Each panel is titled with the maneuver
+    and its number of runs. A row's runs are coloured by their mean applied throttle (the row's colour bar on the
+    right) or, when they share one throttle, one colour per run; a maneuver with at most 8 runs gets a legend of run
+    ids and throttles. Lines are thin and translucent, so that hundreds of runs stay readable.
 
     Args:
         dataset: the runs to draw (at least one).
@@ -53,9 +59,18 @@ def campaign_overview(dataset: Dataset, path: str | Path, *, title: str | None =
     Raises:
         DataError: the dataset is empty.
     """
+    return _save(overview_figure(dataset, title=title), path, dpi)
+
+
+def overview_figure(dataset: Dataset, *, title: str | None = None) -> Figure:
+    """The figure ``campaign_overview`` writes (its docstring), not yet saved: its axes are in row-major order, three
+    per maneuver (path, speed, yaw rate).
+
+    Raises:
+        DataError: the dataset is empty.
+    """
     if not len(dataset):
         raise DataError("campaign_overview: the dataset has no runs to draw")
-    path = Path(path)
     by_maneuver: dict[str, list[Trajectory]] = {}
     for run, maneuver in zip(dataset, dataset.maneuvers, strict=True):
         by_maneuver.setdefault(maneuver, []).append(run)
@@ -65,7 +80,7 @@ def campaign_overview(dataset: Dataset, path: str | Path, *, title: str | None =
     for row, name in zip(axes, names, strict=True):
         _draw_row(fig, row, name, by_maneuver[name])
     fig.suptitle(title or f"{len(dataset)} runs, {len(names)} maneuvers, dt = {dataset.dt * 1e3:.4g} ms")
-    return _save(fig, path, dpi)
+    return fig
 
 
 def _save(figure: Figure, path: str | Path, dpi: int) -> Path:
@@ -91,8 +106,10 @@ def _draw_row(fig: Figure, row: np.ndarray, name: str, runs: list[Trajectory]) -
     _label(path_ax, f"{heading}: path", "x [m]", "y [m]")
     _lines(speed_ax, [np.column_stack([run.t, run.states[:, 3]]) for run in runs], colours, alpha)
     _label(speed_ax, f"{heading}: speed", "t [s]", "v [m/s]")
+    _floor_ylim(speed_ax, Y_FLOORS["v"])
     _lines(yaw_ax, [np.column_stack([run.t, run.states[:, 4]]) for run in runs], colours, alpha)
     _label(yaw_ax, f"{heading}: yaw rate", "t [s]", "omega [rad/s]")
+    _floor_ylim(yaw_ax, Y_FLOORS["omega"])
     if mappable is not None:
         fig.colorbar(mappable, ax=yaw_ax, label="mean throttle tau [-]", fraction=0.06, pad=0.02)
     if len(runs) <= _MAX_LEGEND_RUNS:
@@ -105,6 +122,14 @@ def _lines(ax: Axes, curves: list[np.ndarray], colours: np.ndarray, alpha: float
     """Draw curves (each shape ``(n, 2)``) as one collection and rescale the axes to them."""
     ax.add_collection(LineCollection(curves, colors=colours, linewidths=0.8, alpha=alpha))
     ax.autoscale_view()
+
+
+def _floor_ylim(ax: Axes, floor: float) -> None:
+    """Widen ``ax``'s y limits to at least ``floor``, centred where they were (kept if already wider)."""
+    low, high = ax.get_ylim()
+    if high - low < floor:
+        centre = 0.5 * (low + high)
+        ax.set_ylim(centre - 0.5 * floor, centre + 0.5 * floor)
 
 
 def _label(ax: Axes, title: str, xlabel: str, ylabel: str) -> None:
