@@ -78,11 +78,14 @@ koopman: $(STAMP)
 sim2real: $(STAMP)
 	$(BIN)/python scripts/sim_to_real_demo.py --out runs/sim-to-real --docs docs/sim-to-real.md
 
-## screenshots: a quick campaign with recordings, a tracking run and a quick fidelity study (runs/screens/), a
-## recording of each shot in Rerun's web viewer to docs/recording_*.png (needs chromium; ~3 min + 40 s a shot)
+## screenshots: a quick campaign with recordings, a tracking run and a quick fidelity study, made afresh in
+## runs/screens/ (a kept recording would show the layout of the code that wrote it), and a recording of each
+## shot in Rerun's web viewer to docs/recording_*.png, each taken once the viewer shows it (needs chromium;
+## measured on a shared 2-core machine: 5 to 6.5 min, the runs 1.5 min and each shot 1 to 1.5 min)
 SCREENS := runs/screens
 SHOT := $(BIN)/python scripts/rrd_screenshot.py
 screenshots: $(STAMP)
+	rm -rf $(SCREENS)
 	$(BIN)/testbed campaign quick --rrd --out $(SCREENS)/campaign
 	$(BIN)/testbed track --controller bicycle --reference $(SCREENS)/campaign/data/eight_tau0.8_r0.parquet \
 	  --rrd --name eight --out $(SCREENS)/track

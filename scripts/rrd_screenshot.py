@@ -1,19 +1,25 @@
 """Screenshot a Rerun recording as a viewer shows it: Rerun's web viewer, rendered by headless Chromium, to a PNG.
 
-    python scripts/rrd_screenshot.py RECORDING.rrd OUT.png [--wait 40] [--size 1600x1000]
+    python scripts/rrd_screenshot.py RECORDING.rrd OUT.png [--timeout 300] [--size 1600x1000]
 
 Opens RECORDING.rrd in Rerun's web viewer (``rerun --web-viewer``, the viewer the project's venv installs),
-points a headless Chromium at it, waits ``--wait`` seconds for the viewer to load and lay the recording out, and
-saves what the browser shows. The viewer applies the recording's own blueprint, so the picture is what
-``rerun RECORDING.rrd`` opens with. Chromium renders WebGL in software (SwiftShader), which is slow: a recording
-needs about 35 s before the shot.
+points a headless Chromium at it, waits until the viewer shows the recording laid out, and saves what the browser
+shows. The viewer applies the recording's own blueprint, so the picture is what ``rerun RECORDING.rrd`` opens with.
+
+The viewer draws into one canvas (there is no page text to read), so the script watches the pixels: every
+``POLL_S`` seconds it takes a half-size shot, and the recording counts as shown when ``STEADY`` shots in a row
+have drawn content (at least ``MIN_CONTENT`` of the pixels below the top bar in colour: the plots' lines, the
+paths; an empty viewer, "No data available" or a loading page is grey) and are the same (at most ``MAX_CHANGE``
+of the pixels changed: the data has stopped arriving). Then it saves a full-size shot. If that has not happened
+within ``--timeout`` seconds it exits 1, saving nothing. Chromium renders WebGL in software (SwiftShader), which
+is slow: a recording takes 30 s to 2 min to show on a loaded machine.
 
 Needs Chromium, which is not part of the set-up: ``apt-get update && apt-get install -y chromium`` (Debian,
 Ubuntu: ``chromium-browser``), or pass ``--chromium PATH``. The viewer and the browser listen on loopback only (the
 browser is driven over a pipe, not a port) and are stopped on every exit, Ctrl-C and SIGTERM included.
 
-Exit status: 0 the PNG is written; 1 the viewer or the browser failed; 2 a missing file, program or bad option
-(one line on stderr); 130/143 stopped by SIGINT/SIGTERM.
+Exit status: 0 the PNG is written; 1 the viewer or the browser failed, or the recording did not show within
+``--timeout``; 2 a missing file, program or bad option (one line on stderr); 130/143 stopped by SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -21,7 +27,10 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import dataclasses
 import fcntl
+import io
+import itertools
 import json
 import os
 import re
@@ -37,9 +46,59 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from PIL import Image
+
 NAME = "rrd_screenshot"
 INSTALL = "apt-get update && apt-get install -y chromium"
 _VIEWER_URL = re.compile(r"connect at (http://127\.0\.0\.1:\d+\S*)")
+POLL_S = 2.0
+"""Seconds between two looks at the page."""
+STEADY = 3
+"""Shots in a row that must have content and agree before the recording counts as shown."""
+MIN_CONTENT = 0.002
+"""The least share of pixels (below the top bar) in colour for a shot to have content: a loaded recording's plot
+lines and paths are 0.4 % to 3 % of a 1600x1000 window, an empty viewer's grey text and frames none."""
+MAX_CHANGE = 0.001
+"""The most share of pixels that may change between two shots of a recording that has finished loading."""
+_TOP_BAR = 0.05
+"""The share of the window's height, from the top, left out of the content (the viewer's menu bar has coloured
+badges whatever it shows)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Shot:
+    """One look at the page: its pixels below the top bar, RGB, shape ``(h, w, 3)``, uint8, and how much of it is
+    in colour (a share of the pixels)."""
+
+    pixels: np.ndarray
+    content: float
+
+    @classmethod
+    def from_png(cls, png: bytes) -> Shot:
+        rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+        below = rgb[round(_TOP_BAR * rgb.shape[0]) :]
+        spread = below.max(axis=2).astype(int) - below.min(axis=2)
+        return cls(pixels=below, content=float(np.mean(spread > 60)) if spread.size else 0.0)
+
+
+def verdict(shots: list[Shot], elapsed_s: float, timeout_s: float) -> str:
+    """What to do after the latest of ``shots`` (oldest first), taken ``elapsed_s`` after the page was opened:
+    ``"ready"`` when the last ``STEADY`` shots all have content and each differs from the one before in at most
+    ``MAX_CHANGE`` of its pixels; else ``"timeout"`` once ``elapsed_s`` >= ``timeout_s``; else ``"wait"``."""
+    last = shots[-STEADY:]
+    if len(last) == STEADY and all(shot.content >= MIN_CONTENT for shot in last):
+        if all(_changed(a, b) <= MAX_CHANGE for a, b in itertools.pairwise(last)):
+            return "ready"
+    return "timeout" if elapsed_s >= timeout_s else "wait"
+
+
+def _changed(a: Shot, b: Shot) -> float:
+    """The share of pixels that differ (by more than a little, in any channel) between two shots; 1 if their sizes
+    differ."""
+    if a.pixels.shape != b.pixels.shape:
+        return 1.0
+    return float(np.mean(np.abs(a.pixels.astype(int) - b.pixels).max(axis=2) > 24))
 
 
 class Failure(Exception):
@@ -59,7 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("recording", type=Path, help="the .rrd file to show")
     parser.add_argument("out", type=Path, help="the PNG to write (its folder is created)")
     parser.add_argument(
-        "--wait", type=float, default=40.0, metavar="S", help="seconds the viewer gets to load before the shot (40)"
+        "--timeout",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="the most seconds the viewer gets to show the recording; exit 1 after it (300)",
     )
     parser.add_argument("--size", default="1600x1000", metavar="WxH", help="the browser window in pixels (1600x1000)")
     parser.add_argument("--chromium", metavar="PATH", help="the browser (default: chromium, chromium-browser)")
@@ -68,13 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop)
     try:
         width, height = _size(args.size)
-        if not args.wait >= 0.0:
-            raise Failure(f"--wait must be >= 0 seconds, got {args.wait}", 2)
+        if not args.timeout > 0.0:
+            raise Failure(f"--timeout must be > 0 seconds, got {args.timeout}", 2)
         if not args.recording.is_file():
             raise Failure(f"{args.recording}: no such file", 2)
         rerun, chromium = _rerun(args.rerun), _chromium(args.chromium)
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        png = screenshot(args.recording, rerun, chromium, width=width, height=height, wait_s=args.wait)
+        png = screenshot(args.recording, rerun, chromium, width=width, height=height, timeout_s=args.timeout)
         args.out.write_bytes(png)
     except Failure as failure:
         print(f"{NAME}: {failure}", file=sys.stderr)
@@ -93,11 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def screenshot(recording: Path, rerun: str, chromium: str, *, width: int, height: int, wait_s: float) -> bytes:
-    """The PNG of ``recording`` in Rerun's web viewer after ``wait_s`` seconds, in a ``width`` x ``height`` window.
+def screenshot(recording: Path, rerun: str, chromium: str, *, width: int, height: int, timeout_s: float) -> bytes:
+    """The PNG of ``recording`` in Rerun's web viewer once it shows it (``verdict``), in a ``width`` x ``height``
+    window.
 
     Raises:
-        Failure: the viewer did not come up, or the browser failed or exited.
+        Failure: the viewer did not come up, the browser failed or exited, or the recording did not show within
+            ``timeout_s`` seconds.
     """
     with tempfile.TemporaryDirectory(prefix="rrd-screenshot-") as folder:
         log = Path(folder) / "viewer.log"
@@ -107,8 +172,19 @@ def screenshot(recording: Path, rerun: str, chromium: str, *, width: int, height
             url = _viewer_url(process, log)
             with _Browser(chromium, Path(folder) / "profile", width, height) as browser:
                 browser.open(url)
-                time.sleep(wait_s)
-                return browser.capture()
+                opened, shots = time.monotonic(), []
+                while True:
+                    time.sleep(POLL_S)
+                    shots = [*shots[-STEADY:], Shot.from_png(browser.capture(scale=0.5))]
+                    elapsed = time.monotonic() - opened
+                    decided = verdict(shots, elapsed, timeout_s)
+                    if decided == "ready":
+                        return browser.capture()
+                    if decided == "timeout":
+                        raise Failure(
+                            f"the viewer did not show the recording within {timeout_s:g} s (the last look: "
+                            f"{shots[-1].content:.2%} of the window drawn in colour, {len(shots)} looks); nothing saved"
+                        )
 
 
 @contextlib.contextmanager
@@ -222,9 +298,11 @@ class _Browser:
         self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
         self.call("Page.navigate", url=url)
 
-    def capture(self) -> bytes:
-        """The page as a PNG."""
-        return base64.b64decode(self.call("Page.captureScreenshot", format="png", timeout_s=60.0)["data"])
+    def capture(self, *, scale: float = 1.0) -> bytes:
+        """The page as a PNG, ``scale`` times the window's size."""
+        width, height = self.size
+        clip = {"x": 0, "y": 0, "width": width, "height": height, "scale": scale}
+        return base64.b64decode(self.call("Page.captureScreenshot", format="png", clip=clip, timeout_s=60.0)["data"])
 
     def call(self, method: str, *, timeout_s: float = 30.0, **params: Any) -> dict[str, Any]:
         """Send one DevTools command and return its result (events on the way are skipped)."""
