@@ -25,12 +25,13 @@ import numpy as np
 import pandas as pd
 
 from testbed.car import vehicle
-from testbed.car.spec import DRIVE_INPUTS, VehicleSpec
+from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
 from testbed.config import from_mapping
 from testbed.driving import tracks
 from testbed.driving.drivers import Driver, OpenLoop, PathDriver, SpeedHold
-from testbed.errors import ConfigError, InputError, first_line
+from testbed.driving.inputs_file import drive_column, read_inputs
+from testbed.errors import ConfigError, InputError
 
 DIRECTIONS = ("ccw", "cw")
 
@@ -387,43 +388,11 @@ class Replay(Maneuver):
 
     def drive_column(self) -> str:
         """The file's drive column: ``tau`` or ``speed_cmd``."""
-        return "speed_cmd" if "speed_cmd" in self.table().columns else "tau"
+        return drive_column(self.table())
 
     def table(self) -> pd.DataFrame:
-        """The validated inputs table.
-
-        Raises:
-            InputError: missing or unreadable file, missing column, non-numeric or non-finite value, non-increasing t.
-        """
-        path = Path(self.path)
-        try:
-            frame = pd.read_csv(path)
-        except FileNotFoundError:
-            raise InputError(f"inputs file {path}: no such file") from None
-        except IsADirectoryError:
-            raise InputError(f"inputs file {path}: a directory, not a CSV file") from None
-        except OSError as error:
-            raise InputError(f"inputs file {path}: cannot read it ({error.strerror or first_line(error)})") from None
-        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
-            raise InputError(f"inputs file {path}: not a CSV table ({first_line(error)})") from None
-        drives = [c for c in DRIVE_INPUTS.values() if c in frame.columns]
-        if len(drives) > 1:
-            raise InputError(f"inputs file {path}: columns 'tau' and 'speed_cmd': give one drive input, not both")
-        for column in ("t", drives[0] if drives else "tau", "delta_cmd"):
-            if column not in frame.columns:
-                raise InputError(
-                    f"inputs file {path}: column {column!r}: missing (expected t, tau or speed_cmd, delta_cmd)"
-                )
-            values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
-            if not np.isfinite(values).all():
-                row = int(np.argmax(~np.isfinite(values)))
-                raise InputError(f"inputs file {path}: column {column!r}: non-numeric or non-finite value at row {row}")
-            frame[column] = values
-        if len(frame) < 1:
-            raise InputError(f"inputs file {path}: no rows")
-        if not (np.diff(frame["t"].to_numpy()) > 0).all() or frame["t"].iloc[0] < 0:
-            raise InputError(f"inputs file {path}: column 't': must start at >= 0 and increase strictly")
-        return frame
+        """The validated inputs table (``testbed.driving.inputs_file.read_inputs``)."""
+        return read_inputs(Path(self.path))
 
     def default_duration(self) -> float:
         t = self.table()["t"].to_numpy()
