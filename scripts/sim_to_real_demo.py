@@ -1,14 +1,15 @@
 """The sim-to-real walk-through behind docs/sim-to-real.md: logs of a "real car", calibration, fidelity before/after.
 
 No real log ships with the repository, so the "real car" is one we plant: Nigel in MuJoCo, 10 % heavier than
-its spec, with a servo that steers only 85 % of the command plus 0.015 rad of offset, and commands that reach
-the actuators 0.07 s late; its logger measures the pose and speed with mocap-class noise at a jittered
-28-32 Hz and writes what a car's logger writes: stamped state and command files, no yaw rate, no steering
+its spec, with a servo that steers only 85 % of the command plus 0.015 rad of offset, and steering commands that
+reach the servo 0.07 s late (the drive's on time); its logger measures the pose and speed with mocap-class noise
+at a jittered 28-32 Hz and writes what a car's logger writes: stamped state and command files, no yaw rate, no steering
 angle. Training logs: skidpads, slaloms and straights; held-out logs: figure-eights and lane changes (other
 maneuvers, never seen by the calibration).
 
 Then, as a user with real logs would: ``testbed import`` each set, ``testbed calibrate --to-logs`` on the
-training logs (its own split holds out a share of them to report before/after residuals), and
+training logs (its own split holds out a share of them to check the fit on: one-step residuals and multi-step
+replays, and it writes the spec only if those replays did not get worse), and
 ``testbed fidelity --logs`` on the held-out logs with the spec (``nigel``) and with the fitted spec.
 
 Usage: .venv/bin/python scripts/sim_to_real_demo.py [--out runs/sim-to-real] [--docs docs/sim-to-real.md]
@@ -28,10 +29,11 @@ from testbed.car.vehicle import NIGEL
 from testbed.cli import main as cli
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
+from testbed.identify.calibrate_logs import GROUPS
 from testbed.plants.registry import make_plant
 from testbed.realism.profile import load_profile
 
-PLANTED = {"steer_gain": 0.85, "steer_offset_rad": 0.015, "latency_s": 0.07}
+PLANTED = {"steer_gain": 0.85, "steer_offset_rad": 0.015, "steer_latency_s": 0.07, "drive_latency_s": 0.0}
 """The real car's actuators, unknown to the spec."""
 HEAVIER = 1.1
 """The real car's mass over the spec's (not something the logs' calibration fits)."""
@@ -82,15 +84,16 @@ def write_logs(root: Path, maneuvers: list[tuple[str, dict]], seed: int, *, plan
     return mapping
 
 
-def run(args: list[str]) -> dict:
-    """A ``testbed`` command with ``--json``; its JSON (the command must succeed)."""
+def run(args: list[str], *, refusal: bool = False) -> dict:
+    """A ``testbed`` command with ``--json``; its JSON (the command must succeed; with ``refusal``, a calibration
+    may also refuse to write its spec, exit 1)."""
     import contextlib
     import io
 
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):
         status = cli.main([*args, "--json"])
-    if status != 0:
+    if status not in ((0, 1) if refusal else (0,)):
         raise SystemExit(f"testbed {' '.join(args)} exited {status}")
     return json.loads(buffer.getvalue().strip().splitlines()[-1])
 
@@ -119,7 +122,8 @@ def main() -> None:
             "nigel",
             "--out",
             str(out / "spec-fit.toml"),
-        ]
+        ],
+        refusal=True,
     )
     (out / "calibration.json").write_text(json.dumps(calibration, indent=1))
     before = run(["fidelity", "--logs", str(out / "data-held-out"), "--vehicle", "nigel", "--out", str(out / "before")])
@@ -147,6 +151,38 @@ def _table_gap(a: dict, b: dict) -> float:
     return float(np.max(np.abs(x / y - 1))) if x.shape == y.shape and x.size else math.nan
 
 
+def _check_rows(label: str, check: dict) -> list[str]:
+    """The calibration's multi-step check as table rows: per plant, the 1 s position error and the heading RMSE on
+    its validation runs, given spec -> fitted."""
+    rows = []
+    for plant, before in check["before"].items():
+        after = check["after"][plant]
+        rows.append(
+            f"| {label} | {plant} | {before['pos_error_0.5s_m'] * 1e3:.2f} -> {after['pos_error_0.5s_m'] * 1e3:.2f} | "
+            f"{before['pos_error_1s_m'] * 1e3:.2f} -> {after['pos_error_1s_m'] * 1e3:.2f} | "
+            f"{before['theta_rmse_rad'] * 1e3:.1f} -> {after['theta_rmse_rad'] * 1e3:.1f} |"
+        )
+    return rows
+
+
+def _selection(calibration: dict) -> str:
+    """Which latencies the calibration held at the spec's values, and why."""
+    chosen = calibration["latency_selection"][-1]
+    if chosen["worse"]:
+        return "no choice replayed the fit runs no worse, and the full fit went on to the check"
+    if not chosen["held"]:
+        return "both fitted latencies kept"
+    rejected = "; ".join(w for row in calibration["latency_selection"][:-1] for w in row["worse"])
+    return f"{' and '.join(chosen['held'])} held (with both fitted: {rejected})"
+
+
+def _verdict(calibration: dict) -> str:
+    check = calibration["multistep"]
+    if check["accepted"]:
+        return "written: none of its replays got worse"
+    return "refused (exit 1, not written): " + "; ".join(check["worse"])
+
+
 def report(calibration: dict, control: dict, before: dict, after: dict, fitted: Path) -> str:
     """The walk-through's page, every number from this run."""
     values, own = calibration.get("fitted", {}), control.get("fitted", {})
@@ -157,7 +193,8 @@ def report(calibration: dict, control: dict, before: dict, after: dict, fitted: 
         "",
         'No real log ships with the repository, so the "real car" is planted: Nigel in MuJoCo, '
         f"{HEAVIER - 1:.0%} heavier than its spec, whose servo steers {PLANTED['steer_gain']} of the command plus "
-        f"{PLANTED['steer_offset_rad']} rad, with commands reaching the actuators {PLANTED['latency_s']} s late; its "
+        f"{PLANTED['steer_offset_rad']} rad, with steering commands reaching the servo {PLANTED['steer_latency_s']} s "
+        f"late and drive commands {PLANTED['drive_latency_s']} s late; its "
         "logger writes stamped state (mocap-class noise: 1 mm, 5 mrad, 5 mm/s) and command files at a jittered "
         "28-32 Hz, without yaw rate or steering angle. "
         f"Training logs: {len(TRAINING)} skidpads, slaloms and straights (10 s each); held-out logs: "
@@ -168,24 +205,50 @@ def report(calibration: dict, control: dict, before: dict, after: dict, fitted: 
         "| parameter | planted | spec | fitted to the real car's logs | fitted to the spec's own car's logs |",
         "|---|---|---|---|---|",
     ]
-    for key in [*PLANTED, *sorted(set(values) - set(PLANTED))]:
+    for key in (k for fields in GROUPS.values() for k in fields):
         planted = PLANTED.get(key, "(not planted)")
-        found, control_found = _shown(values.get(key, math.nan)), _shown(own.get(key, math.nan))
+        found, control_found = _shown(values.get(key, "(kept)")), _shown(own.get(key, "(kept)"))
         lines.append(f"| {key} | {planted} | {_shown(getattr(NIGEL, key, ''))} | {found} | {control_found} |")
     lines += [
         "",
+        "(kept): the spec's value stays; the report says why. The calibration fits both latencies, then replays "
+        "its fit runs under fits that hold one or both at the spec's values and keeps the first whose replays are "
+        f"no worse than the spec's: {_selection(calibration)} for the real car, {_selection(control)} for the "
+        "spec's own car.",
+    ]
+    lines += [
+        "",
         "The last column calibrates logs of the spec's own MuJoCo car (ideal actuators, the same logger and "
-        "maneuvers): what it finds there is MuJoCo's, not the planted car's. Its servo follows the target through "
-        f"a PD loop, which reads as {own.get('latency_s', math.nan):.3g} s of latency; so the real car's fitted "
-        "latency is the planted one plus that, and a MuJoCo plant of the fitted spec has both (its own servo and "
-        f"the fitted latency). The two fitted speed tables differ by at most {_table_gap(values, own):.1%} (the "
+        "maneuvers): what it finds there is MuJoCo's, not the planted car's. Its steering link follows the servo "
+        "target through a PD loop, which the calibration's kinematic servo model reads as "
+        f"{own.get('steer_latency_s', math.nan):.3g} s of steering latency, and its torque-driven drive as "
+        f"{own.get('drive_latency_s', math.nan):.3g} s of drive latency; so the real car's fitted latencies are the "
+        "planted ones plus those, and a MuJoCo plant of the fitted spec has both (its own lags and the fitted "
+        f"latencies). The two fitted speed tables differ by at most {_table_gap(values, own):.1%} (the "
         "steady speed barely depends on the mass) and from the published one by at most "
         f"{_table_gap(values, {'speed_table_mps': NIGEL.speed_table_mps}):.1%} (the MuJoCo car's calibration "
         "tolerance, models/README.md).",
         "",
-        f"The fitted spec is `{fitted}`; `{fitted.parent / 'calibration.json'}` holds `calibrate`'s report: its "
-        "before/after residuals on its own held-out share of the training logs, and what it could not identify, "
-        "and why.",
+        "## The calibration's own check (its validation runs, replayed)",
+        "",
+        "`calibrate --to-logs` holds out a share of the logs it is given (here "
+        f"{len(calibration['report']['split']['validation_runs'])} of the training logs), replays them open loop "
+        "under the spec and under the fitted spec as `fidelity --logs` does, and writes the fitted spec only if no "
+        "plant's replays got worse: on each plant the relative changes of the position error at 0.5 s and 1 s and "
+        "of the heading RMSE may average at most +1 %, and none may exceed +10 % (changes within 0.1 mm or mrad "
+        "count as none). Mean over the validation runs, spec -> fitted:",
+        "",
+        "| logs | plant | pos error 0.5 s [mm] | pos error 1 s [mm] | θ RMSE [mrad] |",
+        "|---|---|---|---|---|",
+        *_check_rows("real car", calibration["multistep"]),
+        *_check_rows("spec's own car", control["multistep"]),
+        "",
+        f"- real car: {_verdict(calibration)}.",
+        f"- spec's own car: {_verdict(control)}.",
+        "",
+        f"The fitted spec is `{fitted}`; `{fitted.parent / 'calibration.json'}` holds `calibrate`'s report: each "
+        "parameter group before and after, the one-step residuals and the replays on its validation runs, and what "
+        "it could not identify, and why.",
         "",
         "## Fidelity on the held-out logs, before and after (`testbed fidelity --logs`)",
         "",

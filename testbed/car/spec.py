@@ -8,7 +8,8 @@ the same sections::
                  tire_width_m, cg_height_m
     [mass]       mass_kg, yaw_inertia_kgm2
     [steering]   max_rad, slew_radps, (gain = 1.0, offset_rad = 0.0: a calibration's findings)
-    [actuation]  (latency_s = 0.0: how late both commands reach the actuators, a calibration's finding)
+    [actuation]  (steer_latency_s = 0.0, drive_latency_s = 0.0: how late each command reaches its actuator, a
+                 calibration's finding; an older file's single latency_s is read as both)
     [drive]      wheels = "rear" | "all", actuation = "throttle" | "speed", speed_lag_s, and
                  throttle: throttle_max, speed_table_tau, speed_table_mps (steady speed per throttle);
                  speed: speed_min_mps, speed_max_mps, accel_max_mps2, scripted_speed_mps
@@ -27,9 +28,10 @@ The actuation names the drive input: ``tau`` (normalized throttle in [-1, 1], ma
 table) or ``speed_cmd`` (a desired speed in m/s, held by a motor controller: v' = clip((speed_cmd - v) / lag,
 +-accel_max)). A scripted maneuver's ``tau`` is the normalized drive of either kind: a speed car commands
 ``tau * scripted_speed_mps``. The steering ``gain`` and ``offset_rad`` describe how a real car's servo answers
-its command (it steers toward gain * delta_cmd + offset), ``latency_s`` how late the commands arrive (every
-plant applies the command issued latency_s earlier); the built-ins have ideal actuators, and
-``testbed calibrate --to-logs`` writes a spec with the values it finds.
+its command (it steers toward gain * delta_cmd + offset), ``steer_latency_s`` and ``drive_latency_s`` how late
+each command arrives (every plant applies the steering command issued steer_latency_s earlier and the drive
+command issued drive_latency_s earlier); the built-ins have ideal actuators, and ``testbed calibrate --to-logs``
+writes a spec with the values it finds.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ from testbed.car.bounds import check_bounds
 from testbed.car.speed_map import SpeedMap
 from testbed.errors import ConfigError
 
+LATENCY_FIELDS = ("steer_latency_s", "drive_latency_s")
+"""The per-channel actuation latencies (a spec written before they were split had one ``latency_s`` for both)."""
 BUILTIN_DIR = Path(__file__).resolve().parent / "vehicles"
 """Folder of the built-in vehicle specs (``<name>.toml``)."""
 ACTUATIONS = ("throttle", "speed")
@@ -67,7 +71,7 @@ _SECTIONS: dict[str, dict[str, Any]] = {
     },
     "mass": {"mass_kg": None, "yaw_inertia_kgm2": None},
     "steering": {"max_rad": None, "slew_radps": None, "gain": 1.0, "offset_rad": 0.0},
-    "actuation": {"latency_s": 0.0},
+    "actuation": {"steer_latency_s": 0.0, "drive_latency_s": 0.0},
     "drive": {
         "wheels": None,
         "actuation": None,
@@ -103,7 +107,7 @@ class VehicleSpec:
             tire_width_m, cg_height_m.
         mass_kg, yaw_inertia_kgm2 (about the CG).
         steer_max_rad, steer_slew_radps; steer_gain, steer_offset_rad (the servo's answer).
-        latency_s: the actuation latency of both commands, s.
+        steer_latency_s, drive_latency_s: how late the steering and the drive command reach their actuators, s.
         wheels ("rear" or "all"), actuation ("throttle" or "speed"), speed_lag_s.
         throttle_max, speed_table_tau, speed_table_mps: a throttle car's drive.
         speed_min_mps, speed_max_mps, accel_max_mps2, scripted_speed_mps: a speed car's drive.
@@ -129,7 +133,8 @@ class VehicleSpec:
     steer_slew_radps: float
     steer_gain: float = 1.0
     steer_offset_rad: float = 0.0
-    latency_s: float = 0.0
+    steer_latency_s: float = 0.0
+    drive_latency_s: float = 0.0
     wheels: str
     actuation: str
     speed_lag_s: float
@@ -174,11 +179,12 @@ class VehicleSpec:
             raise ConfigError(f"{where}: 'cg_to_front_axle_m' must be less than the wheelbase {self.wheelbase_m} m")
         if self.steer_max_rad >= math.pi / 2:
             raise ConfigError(f"{where}: 'steer_max_rad' must be below pi/2, got {self.steer_max_rad}")
-        for field in ("steer_offset_rad", "latency_s"):
+        for field in ("steer_offset_rad", *LATENCY_FIELDS):
             if not (_is_number(getattr(self, field)) and math.isfinite(getattr(self, field))):
                 raise ConfigError(f"{where}: {field!r} must be a finite number, got {getattr(self, field)!r}")
-        if not 0 <= self.latency_s <= 1.0:
-            raise ConfigError(f"{where}: 'latency_s' must be in [0, 1] s, got {self.latency_s}")
+        for field in LATENCY_FIELDS:
+            if not 0 <= getattr(self, field) <= 1.0:
+                raise ConfigError(f"{where}: {field!r} must be in [0, 1] s, got {getattr(self, field)}")
         if len(self.body_size_m) != 3 or not all(_is_number(s) and s > 0 for s in self.body_size_m):
             raise ConfigError(f"{where}: 'body_size_m' must be three positive lengths, got {list(self.body_size_m)}")
         stiffness = self.cornering_stiffness_nprad
@@ -280,8 +286,12 @@ class VehicleSpec:
 
     @property
     def ideal_actuators(self) -> bool:
-        """Whether the servo steers to the command itself, with no latency (gain 1, offset 0, latency 0)."""
-        return self.steer_gain == 1.0 and self.steer_offset_rad == 0.0 and self.latency_s == 0.0
+        """Whether the servo steers to the command itself, with no latency (gain 1, offset 0, both latencies 0)."""
+        return (
+            self.steer_gain == 1.0
+            and self.steer_offset_rad == 0.0
+            and self.steer_latency_s == self.drive_latency_s == 0
+        )
 
     def servo_target(self, delta_cmd: float) -> float:
         """The angle the servo steers toward for command ``delta_cmd``: gain * delta_cmd + offset, clipped to
@@ -307,6 +317,7 @@ class VehicleSpec:
         if not isinstance(data, dict):
             raise ConfigError(f"{where}: a vehicle must be an object of spec fields, got {type(data).__name__}")
         values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        _read_legacy_latency(values, where)
         if values.get("accel_max_mps2", 0.0) is None:
             values["accel_max_mps2"] = math.inf
         try:
@@ -336,10 +347,23 @@ _FIELD = {
     ("steering", "slew_radps"): "steer_slew_radps",
     ("steering", "gain"): "steer_gain",
     ("steering", "offset_rad"): "steer_offset_rad",
-    ("actuation", "latency_s"): "latency_s",
     ("tires", "model"): "tire_model",
 }
 """Spec fields whose name differs from their key in the TOML section."""
+
+
+def _read_legacy_latency(values: dict[str, Any], where: str) -> None:
+    """Replace an older spec's single ``latency_s`` in ``values`` by both per-channel fields (``ConfigError``: beside
+    one of them)."""
+    if "latency_s" not in values:
+        return
+    if any(field in values for field in LATENCY_FIELDS):
+        raise ConfigError(
+            f"{where}: give either 'latency_s' (an older spec's, for both commands) or 'steer_latency_s' and "
+            "'drive_latency_s', not both"
+        )
+    legacy = values.pop("latency_s")
+    values.update(dict.fromkeys(LATENCY_FIELDS, legacy))
 
 
 def _is_number(value: Any) -> bool:
@@ -373,6 +397,9 @@ def parse_vehicle(document: dict[str, Any], where: str) -> VehicleSpec:
         table = document.get(section, {} if None not in keys.values() else None)
         if not isinstance(table, dict):
             raise ConfigError(f"{where}: missing section [{section}]")
+        if section == "actuation":
+            table = dict(table)
+            _read_legacy_latency(table, f"{where}: [actuation]")
         bad = set(table) - set(keys)
         if bad:
             raise ConfigError(f"{where}: [{section}] unknown key {sorted(bad)[0]!r}; valid keys: {', '.join(keys)}")

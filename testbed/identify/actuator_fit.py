@@ -1,24 +1,25 @@
-"""Fits of a car's actuators to logged runs: the steering servo from the heading, the drive from the speed.
+"""Fits of a car's actuators to logged runs: the runs as arrays, the commands' delay, and the steering servo fitted
+to the heading.
 
 ``LogArrays`` holds runs padded to one length, time-major and batch-first: shape ``(n_runs, n_samples)``.
 Sample k is logged at t_k = k dt and its inputs act over [t_k, t_k+1) (``testbed.data.trajectory``).
 
 The actuators are modelled as every plant applies them (``testbed.plants.base.Plant._actuate``): a command
-issued at t takes effect at t + latency, so over each interval [t_k, t_k+1) the command issued one interval
-earlier acts for r = latency - m dt s and command k - m for the rest (m = floor(latency / dt)); before the first
-command arrives the car holds no drive and its initial steering angle.
+issued at t takes effect at t + latency, each input with its own latency (the steering's and the drive's), so over
+each interval [t_k, t_k+1) the command issued one interval earlier acts for r = latency - m dt s and command
+k - m for the rest (m = floor(latency / dt)); before the first command arrives the car holds no drive and its
+initial steering angle.
 
 - **Heading**: theta_k+1 - theta_k = int v(t) tan(delta(t)) / L dt over each interval (the kinematic bicycle),
   v linear between the samples, delta the servo's angle: it steers toward
   clip(gain delta_cmd(t - latency) + offset, +-steer_max) at the slew rate, exact in closed form on each of
   the two pieces of an interval and integrated by Simpson's rule on sub-steps (``heading_increments``).
-  ``fit_steering``: (gain, offset) by nonlinear least squares for a latency; the latency on a grid of sample
-  resolution, then refined between the best point's neighbours.
-- **Drive**: the first-order lag v' = (v_ss(u(t - latency)) - v) / T over both pieces of an interval,
-  v_k+1 = e1 e2 v_k + e2 (1 - e1) v_ss(u_before) + (1 - e2) v_ss(u_after), e1 = exp(-r / T),
-  e2 = exp(-(dt - r) / T). A speed car's v_ss is its command (``fit_speed_lag``: T by least squares); a throttle
-  car's is its speed table, linear in the table's values for a given T (``fit_speed_table``: linear least
-  squares on a grid of T, refined between neighbours).
+  ``fit_steering``: (gain, offset) by nonlinear least squares for a steering latency on the heading changes over
+  windows of ``HEADING_WINDOW_S`` (sums of the increments: a per-sample noise on theta weighs a window's change as
+  much as one increment, the signal grows with the window); the latency on a grid of sample resolution, then
+  refined between the best point's neighbours.
+
+The drive's fits, on the same arrays, are ``testbed.identify.drive_fit``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ import numpy as np
 from scipy.optimize import least_squares, minimize_scalar
 
 from testbed.car.spec import VehicleSpec
-from testbed.car.speed_map import SpeedMap
 from testbed.data.trajectory import Trajectory
 
 MIN_SPEED_MPS = 0.02
@@ -42,10 +42,9 @@ SUBSTEPS = 16
 """Simpson sub-steps per sample interval (half on each piece)."""
 MAX_LATENCY_S = 0.5
 """The latency search range is [0, MAX_LATENCY_S], s."""
-MIN_KNOT_SUPPORT = 5.0
-"""A speed-table knot is fitted only where the logs' throttles put at least this many samples' weight on it."""
-LAG_GRID_S = tuple(float(x) for x in np.geomspace(0.01, 2.0, 61))
-"""The drive lags tried before the refinement, s."""
+HEADING_WINDOW_S = 0.5
+"""The heading fit compares the heading's change over windows of this length (or one sample interval where no
+run has a window of heading samples that long), s."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -148,8 +147,9 @@ def _simpson(half: int) -> tuple[np.ndarray, np.ndarray]:
 def heading_increments(
     logs: LogArrays, car: VehicleSpec, *, gain: float, offset_rad: float, latency_s: float
 ) -> np.ndarray:
-    """The kinematic bicycle's theta_k+1 - theta_k for servo ``gain``, ``offset_rad`` and ``latency_s`` (module
-    docstring), with car ``car``'s wheelbase, steering range and slew rate; shape ``(n_runs, n - 1)``, rad."""
+    """The kinematic bicycle's theta_k+1 - theta_k for servo ``gain``, ``offset_rad`` and steering latency
+    ``latency_s`` (module docstring), with car ``car``'s wheelbase, steering range and slew rate; shape
+    ``(n_runs, n - 1)``, rad."""
     dt, slew, limit = logs.dt, car.steer_slew_radps, car.steer_max_rad
     target = np.clip(gain * logs.delta_cmd + offset_rad, -limit, limit)
     start = np.where(np.isnan(logs.delta0), target[:, 0], logs.delta0)
@@ -177,6 +177,22 @@ def heading_increments(
     return total / car.wheelbase_m
 
 
+def latency_grid(dt: float) -> list[float]:
+    """The latencies tried before the refinement: every sample period over [0, ``MAX_LATENCY_S``], s."""
+    return [k * dt for k in range(math.floor(MAX_LATENCY_S / dt + 1e-9) + 1)]
+
+
+def window_sums(increments: np.ndarray, steps: int) -> np.ndarray:
+    """Sums of ``steps`` consecutive increments, shape ``(n_runs, m - steps + 1)`` for ``(n_runs, m)``."""
+    total = np.concatenate([np.zeros((len(increments), 1)), np.cumsum(increments, axis=1)], axis=1)
+    return total[:, steps:] - total[:, :-steps]
+
+
+def window_mask(mask: np.ndarray, steps: int) -> np.ndarray:
+    """The windows of ``steps`` consecutive intervals all in ``mask``, indexed by their first interval."""
+    return window_sums(mask.astype(float), steps) > steps - 0.5
+
+
 def grid_then_refine(cost: Callable[[float], float], grid: Sequence[float], *, xatol: float) -> tuple[float, float]:
     """(x, cost(x)): the best of ``grid``, refined by a bounded scalar search between its neighbours."""
     values = [cost(x) for x in grid]
@@ -192,7 +208,7 @@ def grid_then_refine(cost: Callable[[float], float], grid: Sequence[float], *, x
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class SteeringFit:
-    """The servo's fitted (gain, offset, latency) and the heading residual's RMSE on the fit samples."""
+    """The servo's fitted (gain, offset, steering latency) and the heading residual's RMSE on the fit samples."""
 
     gain: float
     offset_rad: float
@@ -203,19 +219,24 @@ class SteeringFit:
 def fit_steering(
     logs: LogArrays, car: VehicleSpec, mask: np.ndarray, *, fit_gain: bool = True, fit_latency: bool = True
 ) -> SteeringFit:
-    """The servo's gain, offset and latency that best predict the heading increments at ``mask``.
+    """The servo's gain, offset and steering latency that best predict the heading's changes over the windows of
+    ``HEADING_WINDOW_S`` whose increments are all in ``mask`` (module docstring); the RMSE is per window.
 
     For a latency, (gain, offset) by ``scipy.optimize.least_squares`` (gain in [0.05, 5], offset within half the
     steering range); the latency on a grid of sample resolution over [0, ``MAX_LATENCY_S``], then by a bounded
     scalar search between the best point's neighbours. Without ``fit_gain`` the gain stays the car's, without
-    ``fit_latency`` the latency.
+    ``fit_latency`` the steering latency.
 
     Args:
         logs: the runs.
         car: the vehicle (wheelbase, steering range, slew rate; the values kept).
         mask: the intervals to fit, shape ``(n_runs, n - 1)``.
     """
-    measured = np.diff(logs.theta, axis=1)[mask]
+    steps = max(1, round(HEADING_WINDOW_S / logs.dt))
+    windows = window_mask(mask, steps)
+    if not windows.any():
+        steps, windows = 1, mask
+    measured = window_sums(np.diff(logs.theta, axis=1), steps)[windows]
     bound = 0.5 * car.steer_max_rad
     best: dict[float, tuple[float, np.ndarray]] = {}
     start = [np.array([car.steer_gain, car.steer_offset_rad])]
@@ -223,7 +244,8 @@ def fit_steering(
     def solve(latency: float) -> float:
         def residual(p: np.ndarray) -> np.ndarray:
             gain, offset = (p[0], p[1]) if fit_gain else (car.steer_gain, p[0])
-            return heading_increments(logs, car, gain=gain, offset_rad=offset, latency_s=latency)[mask] - measured
+            turn = heading_increments(logs, car, gain=gain, offset_rad=offset, latency_s=latency)
+            return window_sums(turn, steps)[windows] - measured
 
         x0 = start[0] if fit_gain else start[0][1:]
         lower, upper = ([0.05, -bound], [5.0, bound]) if fit_gain else ([-bound], [bound])
@@ -235,118 +257,9 @@ def fit_steering(
         return cost
 
     if fit_latency:
-        grid = [k * logs.dt for k in range(math.floor(MAX_LATENCY_S / logs.dt + 1e-9) + 1)]
-        latency, cost = grid_then_refine(solve, grid, xatol=1e-4)
+        latency, cost = grid_then_refine(solve, latency_grid(logs.dt), xatol=1e-4)
     else:
-        latency = car.latency_s
+        latency = car.steer_latency_s
         cost = solve(latency)
     gain, offset = best[latency][1]
     return SteeringFit(gain=float(gain), offset_rad=float(offset), latency_s=float(latency), rmse_rad=math.sqrt(cost))
-
-
-def predicted_speed(
-    logs: LogArrays, car: VehicleSpec, *, latency_s: float, lag_s: float, table_mps: Sequence[float] = ()
-) -> np.ndarray:
-    """v_k+1 by the drive's lag ``lag_s`` (module docstring) with latency ``latency_s``, the speed table
-    ``table_mps`` at ``car``'s knots for a throttle car, a speed car's acceleration clipped to its limit;
-    shape ``(n_runs, n - 1)``, m/s."""
-    before, after, r = delayed(logs.drive, np.where(logs.at_rest, 0.0, logs.drive[:, 0]), latency_s, logs.dt)
-    if car.actuation == "throttle":
-        speed_map = SpeedMap(np.array(car.speed_table_tau), np.array(table_mps, dtype=float))
-        before, after = speed_map.speed(before), speed_map.speed(after)
-    first, second = math.exp(-r / lag_s), math.exp(-(logs.dt - r) / lag_s)
-    v = logs.v[:, :-1]
-    step = first * second * v + second * (1 - first) * before + (1 - second) * after - v
-    if math.isfinite(car.accel_max_mps2):
-        step = np.clip(step, -car.accel_max_mps2 * logs.dt, car.accel_max_mps2 * logs.dt)
-    return v + step
-
-
-def fit_speed_lag(logs: LogArrays, car: VehicleSpec, mask: np.ndarray, *, latency_s: float) -> tuple[float, float]:
-    """A speed car's lag T that best predicts v_k+1 at ``mask``, and the residual's RMSE: least squares over a
-    grid of lags, refined between neighbours; steps the acceleration limit may have cut (a command more than
-    0.9 accel_max T from the speed, at the car's T, then again at the fitted one) are left out. (s, m/s)."""
-    before, after, _ = delayed(logs.drive, np.where(logs.at_rest, 0.0, logs.drive[:, 0]), latency_s, logs.dt)
-    gap = np.maximum(np.abs(before - logs.v[:, :-1]), np.abs(after - logs.v[:, :-1]))
-    measured = logs.v[:, 1:]
-    lag = car.speed_lag_s
-    for _ in range(2):
-        rows = mask & (gap < 0.9 * car.accel_max_mps2 * lag)
-
-        def cost(t: float, rows: np.ndarray = rows) -> float:
-            return float(
-                np.mean((predicted_speed(logs, car, latency_s=latency_s, lag_s=t)[rows] - measured[rows]) ** 2)
-            )
-
-        lag, mse = grid_then_refine(cost, LAG_GRID_S, xatol=1e-4)
-    return lag, math.sqrt(mse)
-
-
-def knot_weights(drive: np.ndarray, knots: np.ndarray) -> np.ndarray:
-    """W with ``SpeedMap(knots, m).speed(drive) == W @ m`` for every table m, shape ``(*drive.shape, len(knots))``:
-    linear interpolation through the origin, odd in the throttle, extrapolated along the last segment."""
-    grid = np.concatenate([[0.0], knots])
-    a = np.abs(drive)
-    segment = np.clip(np.searchsorted(grid, a, side="right") - 1, 0, len(knots) - 1)
-    frac = (a - grid[segment]) / (grid[segment + 1] - grid[segment])
-    weights = np.zeros((*a.shape, len(grid)))
-    np.put_along_axis(weights, segment[..., None], (1 - frac)[..., None], axis=-1)
-    np.put_along_axis(weights, segment[..., None] + 1, frac[..., None], axis=-1)
-    return np.sign(drive)[..., None] * weights[..., 1:]
-
-
-def spread_matrix(knots: np.ndarray, table: np.ndarray, fitted: np.ndarray) -> np.ndarray:
-    """P with the full table = P @ (the values at the ``fitted`` knots), shape ``(len(knots), fitted.sum())``: a
-    knot without data gets the car's value ``table`` scaled by the fitted/car ratio, interpolated linearly between
-    the nearest fitted knots (constant beyond them)."""
-    index = np.flatnonzero(fitted)
-    spread = np.zeros((len(knots), len(index)))
-    for column, i in enumerate(index):
-        basis = np.zeros(len(index))
-        basis[column] = 1.0
-        spread[:, column] = table * np.interp(knots, knots[index], basis) / table[i]
-    return spread
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class TableFit:
-    """A throttle car's fitted drive: lag (s), table at the car's knots (m/s), which knots the logs reached, and
-    the residual's RMSE on the fit samples (m/s)."""
-
-    lag_s: float
-    table_mps: tuple[float, ...]
-    fitted_knots: tuple[bool, ...]
-    rmse_mps: float
-
-
-def fit_speed_table(logs: LogArrays, car: VehicleSpec, mask: np.ndarray, *, latency_s: float) -> TableFit | None:
-    """A throttle car's speed table (at its knots) and lag that best predict v_k+1 at ``mask``: for each lag of
-    a grid (refined between neighbours) the table by linear least squares, over the knots that carry at least
-    ``MIN_KNOT_SUPPORT`` samples' weight (the others scaled from the car's table, ``spread_matrix``); then made
-    positive and increasing. None when the logs reach no knot."""
-    knots, table = np.array(car.speed_table_tau), np.array(car.speed_table_mps)
-    before, after, r = delayed(logs.drive, np.where(logs.at_rest, 0.0, logs.drive[:, 0]), latency_s, logs.dt)
-    w_before, w_after = knot_weights(before[mask], knots), knot_weights(after[mask], knots)
-    fitted = 0.5 * (np.abs(w_before) + np.abs(w_after)).sum(axis=0) >= MIN_KNOT_SUPPORT
-    if not fitted.any():
-        return None
-    spread = spread_matrix(knots, table, fitted)
-    v0, v1 = logs.v[:, :-1][mask], logs.v[:, 1:][mask]
-    solved: dict[float, np.ndarray] = {}
-
-    def cost(lag: float) -> float:
-        first, second = math.exp(-r / lag), math.exp(-(logs.dt - r) / lag)
-        design = (second * (1 - first) * w_before + (1 - second) * w_after) @ spread
-        target = v1 - first * second * v0
-        values, *_ = np.linalg.lstsq(design, target, rcond=None)
-        solved[lag] = spread @ values
-        return float(np.mean((design @ values - target) ** 2))
-
-    lag, mse = grid_then_refine(cost, LAG_GRID_S, xatol=1e-4)
-    values = np.maximum.accumulate(np.maximum(solved[lag], 1e-6)) + np.arange(len(knots)) * 1e-9
-    return TableFit(
-        lag_s=lag,
-        table_mps=tuple(float(x) for x in values),
-        fitted_knots=tuple(bool(f) for f in fitted),
-        rmse_mps=math.sqrt(mse),
-    )

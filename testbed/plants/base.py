@@ -99,7 +99,8 @@ class Plant(abc.ABC):
         self._last_input = (0.0, 0.0)
         self._restart_clock()
         self._applied = (0.0, 0.0)
-        self._pending: collections.deque[tuple[float, float, float]] = collections.deque()
+        self._pending: tuple[collections.deque[tuple[float, float]], ...] = (collections.deque(), collections.deque())
+        """Per input (drive, steering): the commands in flight, (arrival time, value)."""
 
     @staticmethod
     def vehicle_settings(car: VehicleSpec) -> dict[str, Any]:
@@ -107,32 +108,40 @@ class Plant(abc.ABC):
         return {}
 
     def _hold_actuators(self, delta: float) -> None:
-        """At reset: nothing in flight; until the first command arrives the actuators hold no drive and
-        ``delta`` (the vehicle's latency)."""
+        """At reset: nothing in flight; until its first command arrives each actuator holds its own: no drive,
+        steering angle ``delta`` (the vehicle's latencies)."""
         self._applied = (0.0, delta)
-        self._pending.clear()
+        self._pending = (collections.deque(), collections.deque())
 
     def _actuate(self, pieces: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
         """The (drive, servo target, duration) the actuators see over the commanded ``pieces`` (starting at
-        ``_clock``): the servo's gain and offset applied, and each command taking effect ``latency_s`` after it
-        was issued (the pieces split where a delayed command arrives). ``pieces`` as they are for an ideal
-        vehicle."""
+        ``_clock``): the servo's gain and offset applied, each drive command taking effect ``drive_latency_s`` and
+        each steering command ``steer_latency_s`` after it was issued (the pieces split where a delayed command
+        arrives; two that arrive together switch at once). ``pieces`` as they are for an ideal vehicle."""
         spec = self.vehicle
         if spec.ideal_actuators:
             return pieces
         targeted = [(u, spec.servo_target(d), duration) for u, d, duration in pieces]
-        if spec.latency_s == 0:
+        if spec.drive_latency_s == spec.steer_latency_s == 0:
             return targeted
+        latency = (spec.drive_latency_s, spec.steer_latency_s)
         out: list[tuple[float, float, float]] = []
         start = self._clock
-        for u, d, duration in targeted:
-            self._pending.append((start + spec.latency_s, u, d))
+        for *command, duration in targeted:
+            for channel in (0, 1):
+                self._pending[channel].append((start + latency[channel], command[channel]))
             end, cursor = start + duration, start
-            while self._pending and self._pending[0][0] < end - 1e-12:
-                arrival, *applied = self._pending.popleft()
+            while True:
+                waiting = [c for c in (0, 1) if self._pending[c] and self._pending[c][0][0] < end - 1e-12]
+                if not waiting:
+                    break
+                channel = min(waiting, key=lambda c: self._pending[c][0][0])
+                arrival, value = self._pending[channel].popleft()
                 if arrival > cursor + 1e-12:
                     out.append((*self._applied, arrival - cursor))
                     cursor = arrival
+                applied = list(self._applied)
+                applied[channel] = value
                 self._applied = (applied[0], applied[1])
             out.append((*self._applied, end - cursor))
             start = end

@@ -1,7 +1,8 @@
 """Vehicles as data: the spec format, the F1TENTH car built from it in MuJoCo, a speed car's plants, the
-vehicle's actuators (servo gain and offset, actuation latency), and a speed car's logs through import, fit and
-evaluate. Checked against what holds independently of our code: the spec's own figures in the compiled model,
-the exact Ackermann angles, the speed law integrated finely, plants fed delayed commands by hand, L / tan."""
+vehicle's actuators (servo gain and offset, each command's actuation latency, an older spec's single latency),
+and a speed car's logs through import, fit and evaluate. Checked against what holds independently of our code:
+the spec's own figures in the compiled model, the exact Ackermann angles, the speed law integrated finely, plants
+fed delayed commands by hand, L / tan."""
 
 from __future__ import annotations
 
@@ -119,7 +120,9 @@ def test_campaign_quick_on_f1tenth_reaches_the_commanded_speed(tmp_path: Path, c
 def test_actuation_latency_is_the_command_delayed_exactly() -> None:
     period = 1 / 30
     commands = [(0.6, 0.3 * math.sin(0.2 * k)) for k in range(60)]
-    late = make_plant("kinematic-bicycle", vehicle=vehicle.NIGEL.replace(latency_s=2 * period))
+    late = make_plant(
+        "kinematic-bicycle", vehicle=vehicle.NIGEL.replace(steer_latency_s=2 * period, drive_latency_s=2 * period)
+    )
     late.reset()
     ideal = make_plant("kinematic-bicycle")
     ideal.reset()
@@ -132,7 +135,11 @@ def test_actuation_latency_is_the_command_delayed_exactly() -> None:
     # the pose in RK4 steps of 1/6000 s, so that what differs is only where the commands switch)
     fast = make_plant("kinematic-bicycle", {"control_rate_hz": 600.0})
     fast.reset()
-    frac = make_plant("kinematic-bicycle", {"substeps": 200}, vehicle=vehicle.NIGEL.replace(latency_s=0.045))
+    frac = make_plant(
+        "kinematic-bicycle",
+        {"substeps": 200},
+        vehicle=vehicle.NIGEL.replace(steer_latency_s=0.045, drive_latency_s=0.045),
+    )
     frac.reset()
     fine = [(0.0, 0.0)] * 27 + [c for c in commands for _ in range(20)]
     for k in range(60):
@@ -140,6 +147,41 @@ def test_actuation_latency_is_the_command_delayed_exactly() -> None:
         for j in range(20):
             b = fast.step(*fine[20 * k + j])
         np.testing.assert_allclose(a.as_array(), b.as_array(), atol=1e-9)
+
+
+@pytest.mark.parametrize(("steer_periods", "drive_periods"), [(2, 0), (0, 3), (1, 4)])
+def test_each_command_is_delayed_by_its_own_latency(steer_periods: int, drive_periods: int) -> None:
+    """A plant with a steering latency of ``steer_periods`` and a drive latency of ``drive_periods`` control periods
+    equals the ideal plant fed each command that many periods late (the actuators holding 0 until then)."""
+    period = 1 / 30
+    commands = [(0.5 + 0.3 * math.cos(0.3 * k), 0.3 * math.sin(0.2 * k)) for k in range(60)]
+    car = vehicle.NIGEL.replace(steer_latency_s=steer_periods * period, drive_latency_s=drive_periods * period)
+    late = make_plant("kinematic-bicycle", vehicle=car)
+    late.reset()
+    ideal = make_plant("kinematic-bicycle")
+    ideal.reset()
+    drive = [0.0] * drive_periods + [u for u, _ in commands]
+    steer = [0.0] * steer_periods + [d for _, d in commands]
+    for k in range(60):
+        a, b = late.step(*commands[k]), ideal.step(drive[k], steer[k])
+        np.testing.assert_allclose(a.as_array(), b.as_array(), atol=1e-12)
+
+
+def test_an_older_specs_single_latency_is_read_as_both(tmp_path: Path) -> None:
+    text = vehicle.NIGEL.to_toml()
+    assert "steer_latency_s = 0.0\ndrive_latency_s = 0.0\n" in text
+    path = tmp_path / "old.toml"
+    path.write_text(text.replace("steer_latency_s = 0.0\ndrive_latency_s = 0.0\n", "latency_s = 0.07\n"))
+    old = load_vehicle(path)
+    assert (old.steer_latency_s, old.drive_latency_s) == (0.07, 0.07)
+    legacy = {k: v for k, v in vehicle.NIGEL.to_dict().items() if k not in ("steer_latency_s", "drive_latency_s")}
+    from_metadata = type(old).from_dict({**legacy, "latency_s": 0.05})  # a run's metadata written before the split
+    assert (from_metadata.steer_latency_s, from_metadata.drive_latency_s) == (0.05, 0.05)
+    path.write_text(text.replace("steer_latency_s = 0.0\n", "steer_latency_s = 0.0\nlatency_s = 0.07\n"))
+    with pytest.raises(ConfigError, match="either 'latency_s'"):
+        load_vehicle(path)
+    with pytest.raises(ConfigError, match="'drive_latency_s' must be in \\[0, 1\\] s"):
+        vehicle.NIGEL.replace(drive_latency_s=1.5)
 
 
 def test_servo_gain_and_offset_set_the_circle() -> None:

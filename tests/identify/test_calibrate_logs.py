@@ -1,7 +1,10 @@
-"""Calibration to logs: a vehicle with a planted servo gain, offset, latency and drive lag, driven on the project's
-plants, exported as a real car logs (headerless CSV, no yaw rate, no steering angle) and imported, gives those
-values back through ``testbed calibrate --to-logs``; what the logs cannot identify is kept and said; bad input
-exits 2 in one line."""
+"""Calibration to logs: a vehicle with a planted servo gain, offset, steering and drive latencies and drive lag,
+driven on the project's plants, exported as a real car logs (headerless CSV, no yaw rate, no steering angle) and
+imported, gives those values back through ``testbed calibrate --to-logs``; each latency is recovered on its own;
+what the logs cannot identify is kept and said; the spec is written only when its multi-step error on the
+validation runs did not grow (on the stock spec's own logs what it leaves is within 2 % of the stock spec), and
+otherwise refused (exit 1) or, with ``--force``, written under a warning (exit 1); bad input exits 2 in one
+line."""
 
 from __future__ import annotations
 
@@ -20,12 +23,13 @@ from testbed.data.dataset import Dataset
 from testbed.driving.maneuvers import make_maneuver
 from testbed.driving.simulate import simulate
 from testbed.errors import DataError
-from testbed.identify.actuator_fit import knot_weights
 from testbed.identify.calibrate_logs import calibrate_to_logs, split_runs
+from testbed.identify.drive_fit import knot_weights
 from testbed.plants.registry import make_plant
+from testbed.realism.profile import RealismProfile
 
-PLANTED = {"steer_gain": 0.8, "steer_offset_rad": 0.02, "latency_s": 0.085}
-"""The servo and latency planted in every synthetic car (0.085 s: not a multiple of the 1/30 s period)."""
+PLANTED = {"steer_gain": 0.8, "steer_offset_rad": 0.02, "steer_latency_s": 0.085, "drive_latency_s": 0.05}
+"""The servo and latencies planted in every synthetic car (neither a multiple of the 1/30 s period)."""
 MANEUVERS = [
     ("skidpad", {"tau": 0.6, "delta": 0.3}),
     ("skidpad", {"tau": 0.4, "delta": 0.2, "direction": "cw"}),
@@ -36,13 +40,16 @@ MANEUVERS = [
 ]
 
 
-def export_and_import(root: Path, plant: str, car: VehicleSpec, logged_as: str) -> Path:
-    """Drive ``MANEUVERS`` (6 s each) on ``plant`` with vehicle ``car``, write each run as a real car logs it
-    (trajectory.csv: x, y, theta wrapped, v; input.csv: the drive input and delta_cmd; headerless) and import them
-    as vehicle ``logged_as``; returns the dataset directory."""
+def export_and_import(
+    root: Path, plant: str, car: VehicleSpec, logged_as: str, *, realism: RealismProfile | None = None
+) -> Path:
+    """Drive ``MANEUVERS`` (6 s each) on ``plant`` with vehicle ``car`` (logged through ``realism``'s sensors, if
+    given), write each run as a real car logs it (trajectory.csv: x, y, theta wrapped, v; input.csv: the drive
+    input and delta_cmd; headerless) and import them as vehicle ``logged_as``; returns the dataset directory."""
     drive = car.drive_input
     for k, (name, params) in enumerate(MANEUVERS):
-        run = simulate(make_plant(plant, None, car), make_maneuver(name, params), duration_s=6.0, seed=k)
+        plant_k = make_plant(plant, None, car)
+        run = simulate(plant_k, make_maneuver(name, params), duration_s=6.0, seed=k, realism=realism)
         folder = root / f"run_{k}"
         folder.mkdir(parents=True)
         wrapped = np.remainder(run.states[:, 2] + math.pi, math.tau) - math.pi
@@ -58,10 +65,10 @@ def export_and_import(root: Path, plant: str, car: VehicleSpec, logged_as: str) 
     return root / "data"
 
 
-def calibrate(data: Path, out: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> dict:
-    """``testbed calibrate --to-logs DATA --out OUT --json``: its JSON."""
+def calibrate(data: Path, out: Path, capsys: pytest.CaptureFixture[str], *extra: str, status: int = 0) -> dict:
+    """``testbed calibrate --to-logs DATA --out OUT --json``, which must exit ``status``: its JSON."""
     capsys.readouterr()
-    assert cli.main(["calibrate", "--to-logs", str(data), "--out", str(out), "--json", *extra]) == 0
+    assert cli.main(["calibrate", "--to-logs", str(data), "--out", str(out), "--json", *extra]) == status
     return json.loads(capsys.readouterr().out)
 
 
@@ -77,12 +84,14 @@ def test_servo_latency_and_drive_are_recovered_from_imported_logs(nigel_logs, tm
     result = calibrate(nigel_logs, out, capsys)
     fitted = result["fitted"]
     assert fitted["steer_gain"] == pytest.approx(0.8, rel=0.05)
-    assert fitted["latency_s"] == pytest.approx(0.085, rel=0.05)
+    assert fitted["steer_latency_s"] == pytest.approx(0.085, abs=0.005)
+    assert fitted["drive_latency_s"] == pytest.approx(0.05, abs=0.005)
     assert fitted["steer_offset_rad"] == pytest.approx(0.02, abs=0.005)
     assert fitted["speed_lag_s"] == pytest.approx(0.15, rel=0.05)
+    assert result["written"] and result["multistep"]["accepted"]
     spec = load_vehicle(out)
     assert spec.name == "nigel-fit" and "fitted to" in spec.description
-    for field in ("steer_gain", "steer_offset_rad", "latency_s", "speed_lag_s"):
+    for field in ("steer_gain", "steer_offset_rad", "steer_latency_s", "drive_latency_s", "speed_lag_s"):
         assert getattr(spec, field) == pytest.approx(fitted[field], rel=1e-12)
     nigel = load_vehicle("nigel")
     np.testing.assert_allclose(spec.speed_table_mps, nigel.speed_table_mps, rtol=0.01)  # the true table
@@ -92,6 +101,15 @@ def test_servo_latency_and_drive_are_recovered_from_imported_logs(nigel_logs, tm
     assert split["validation_runs"] and not set(split["validation_runs"]) & set(split["fit_runs"])
     for row in result["report"]["residuals"].values():
         assert row["after"] < 0.05 * row["before"]
+    groups = result["report"]["groups"]
+    assert list(groups) == ["steering gain and offset", "latencies", "drive lag and speed table", "mu bound"]
+    assert groups["latencies"]["drive_latency_s"]["before"] == 0.0
+    assert groups["latencies"]["drive_latency_s"]["after"] == fitted["drive_latency_s"]
+    assert "kept" in groups["mu bound"]["mu"]
+    before, after = result["multistep"]["before"], result["multistep"]["after"]
+    for plant in after:  # the planted servo and latencies: worse before on every plant, far worse on the logs' own
+        assert after[plant]["pos_error_1s_m"] < 0.5 * before[plant]["pos_error_1s_m"]
+    assert after["kinematic-bicycle"]["pos_error_1s_m"] < 1e-3 * before["kinematic-bicycle"]["pos_error_1s_m"]
 
 
 def test_text_output_names_the_values_the_residuals_and_the_file(nigel_logs, tmp_path: Path, capsys) -> None:
@@ -99,7 +117,8 @@ def test_text_output_names_the_values_the_residuals_and_the_file(nigel_logs, tmp
     capsys.readouterr()
     assert cli.main(["calibrate", "--to-logs", str(nigel_logs), "--out", str(out), "--seed", "3"]) == 0
     text = capsys.readouterr().out
-    assert "steer_gain" in text and "latency_s" in text and "heading_rad" in text and f"wrote {out}" in text
+    assert "steer_gain" in text and "drive_latency_s" in text and "heading_rad" in text and f"wrote {out}" in text
+    assert "latencies:" in text and "position error at 1 s" in text and "none worse" in text
     assert out.is_file()
 
 
@@ -129,7 +148,7 @@ def test_mujoco_logs_recover_the_servo(tmp_path: Path, capsys) -> None:
     fitted = calibrate(data, tmp_path / "fit.toml", capsys)["fitted"]
     assert fitted["steer_gain"] == pytest.approx(0.8, rel=0.05)
     assert fitted["steer_offset_rad"] == pytest.approx(0.02, abs=0.005)
-    assert 0.085 <= fitted["latency_s"] <= 0.085 + 0.05
+    assert 0.085 <= fitted["steer_latency_s"] <= 0.085 + 0.05
 
 
 def test_speed_car_lag_and_latency_are_recovered(tmp_path: Path, capsys) -> None:
@@ -138,7 +157,8 @@ def test_speed_car_lag_and_latency_are_recovered(tmp_path: Path, capsys) -> None
     result = calibrate(data, tmp_path / "f1tenth-fit.toml", capsys)
     fitted = result["fitted"]
     assert fitted["speed_lag_s"] == pytest.approx(0.3, rel=0.05)
-    assert fitted["latency_s"] == pytest.approx(0.085, rel=0.05)
+    assert fitted["steer_latency_s"] == pytest.approx(0.085, abs=0.005)
+    assert fitted["drive_latency_s"] == pytest.approx(0.05, abs=0.005)
     assert fitted["steer_gain"] == pytest.approx(0.8, rel=0.05)
     spec = load_vehicle(tmp_path / "f1tenth-fit.toml")
     assert spec.actuation == "speed" and spec.speed_lag_s == pytest.approx(fitted["speed_lag_s"])
@@ -168,14 +188,30 @@ def _runs(*maneuvers: tuple[str, dict], duration_s: float = 4.0) -> Dataset:
     return Dataset(tuple(runs))
 
 
+@pytest.mark.parametrize(("steer_s", "drive_s"), [(0.08, 0.0), (0.0, 0.08)])
+def test_each_latency_is_recovered_on_its_own(steer_s: float, drive_s: float) -> None:
+    """The stock vehicle's kinematic bicycle with only the steering (or only the drive) command late: each channel's
+    latency comes back within 0.01 s, the other stays 0."""
+    car = load_vehicle("nigel").replace(steer_latency_s=steer_s, drive_latency_s=drive_s)
+    runs = [
+        simulate(make_plant("kinematic-bicycle", None, car), make_maneuver(n, p), duration_s=6.0, run_id=f"run_{k}")
+        for k, (n, p) in enumerate(MANEUVERS)
+    ]
+    fitted = calibrate_to_logs(Dataset(tuple(runs)), "nigel").fitted
+    assert abs(fitted["steer_latency_s"] - steer_s) < 0.01
+    assert abs(fitted["drive_latency_s"] - drive_s) < 0.01
+
+
 def test_what_the_logs_cannot_time_is_kept_and_said() -> None:
     """Straights and a steady skidpad separate gain from offset but never change the command while moving."""
     data = _runs(("straight", {"tau": 0.5}), ("skidpad", {"tau": 0.5, "delta": 0.3}), ("straight", {"tau": 0.6}))
     result = calibrate_to_logs(data, "nigel")
-    assert "latency_s" not in result.fitted and "latency_s" in result.report["not_identified"]
-    assert result.spec.latency_s == 0.0
+    assert "steer_latency_s" not in result.fitted and "steer_latency_s" in result.report["not_identified"]
+    assert result.spec.steer_latency_s == 0.0
+    assert result.fitted["drive_latency_s"] == pytest.approx(0.0, abs=1e-3)  # the starts from rest time the drive
     assert result.fitted["steer_gain"] == pytest.approx(1.0, abs=0.01)
-    assert result.to_dict()["vehicle"]["name"] == "nigel-fit" and "kept latency_s" in result.to_text()
+    text = result.to_text()
+    assert result.to_dict()["vehicle"]["name"] == "nigel-fit" and "steer_latency_s    0 kept: no run's" in text
 
 
 @pytest.mark.parametrize(

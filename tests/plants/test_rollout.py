@@ -133,7 +133,9 @@ def test_what_the_batch_cannot_run_fails_as_the_plant_loop_fails() -> None:
     blown = MujocoPlant(NigelVariant(motor_gain=1e6))  # diverges within a step: rollout stops at MuJoCo's warning
     with pytest.raises(PhysicsDivergenceError, match="diverged"):
         rollout_open_loop([(blown, OpenLoopRun(inputs=np.tile([1.0, 0.0], (10, 1))))])
-    late = make_plant("nigel", vehicle=vehicle.NIGEL.replace(latency_s=0.045))  # its inputs arrive mid-period
+    late = make_plant(
+        "nigel", vehicle=vehicle.NIGEL.replace(steer_latency_s=0.045, drive_latency_s=0.02)
+    )  # its inputs arrive mid-period
     run = OpenLoopRun(inputs=_bang_bang(1.0))
     (path,) = rollout_open_loop([(late, run)])
     assert not path.batched

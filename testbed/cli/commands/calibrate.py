@@ -1,11 +1,14 @@
 """``testbed calibrate``: drive a plant through the calibration experiments and print measured against target
 (exit 1 when a target is missed); with ``--to-logs DIR``, fit a vehicle spec to logged runs
-(``testbed.identify.calibrate_logs``; docs/calibrate-to-logs.md)."""
+(``testbed.identify.calibrate_logs``), check it on the validation runs over several steps
+(``testbed.studies.calibration_check``) and write it only when that error did not grow, or with ``--force``
+(docs/calibrate-to-logs.md)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from testbed.car.spec import load_vehicle
@@ -14,7 +17,6 @@ from testbed.cli.arguments import parse_assignments
 from testbed.data.dataset import load_dataset
 from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
-from testbed.identify.calibrate_logs import calibrate_to_logs
 from testbed.plants.calibration import calibrate_plant
 
 LOG_OPTIONS = ("to_logs", "out", "seed", "validation_fraction")
@@ -27,8 +29,11 @@ def uses_logs(args: argparse.Namespace) -> bool:
 
 
 def calibrate_to_logs_command(args: argparse.Namespace) -> int:
-    """Fit the vehicle (``--vehicle``, default the logs' own) to the runs in ``--to-logs``, write the fitted spec to
-    ``--out`` (atomically) and print the fitted values and the validation residuals (``--json``: one object).
+    """Fit the vehicle (``--vehicle``, default the logs' own) to the runs in ``--to-logs``, its latencies chosen and
+    the fit checked on replays of the logs (``calibrate_and_check``), write the fitted spec to ``--out``
+    (atomically) when no multi-step error grew, and print each parameter group given -> fitted and the validation
+    errors before -> after (``--json``: one object). When an error grew: the spec is not written, a line on stderr
+    says what grew, exit 1; with ``--force`` it is written anyway, under a warning, exit 1.
 
     Raises:
         ConfigError: options without ``--to-logs``, no ``--out``, an ``--out`` that is a directory or not a
@@ -53,16 +58,40 @@ def calibrate_to_logs_command(args: argparse.Namespace) -> int:
     fraction = 0.3 if args.validation_fraction is None else args.validation_fraction
     if not 0 < fraction < 1:
         raise ConfigError(f"--validation-fraction must be in (0, 1), got {fraction}")
+    force = bool(getattr(args, "force", False))
+    # the check replays logs as fidelity --logs does; its module (sim_to_real) also holds the study's writers, which
+    # load Rerun and matplotlib: imported here, so that the plant calibration (no --to-logs) loads neither
+    from testbed.studies.calibration_check import calibrate_and_check
+
     data = load_dataset(args.to_logs)
     vehicle = data.vehicle() if args.vehicle is None else load_vehicle(args.vehicle)
-    result = calibrate_to_logs(data, vehicle, seed=seed, validation_fraction=fraction)
-    write_text_atomic(out, result.spec.to_toml())
+    checked = calibrate_and_check(data, vehicle, seed=seed, validation_fraction=fraction)
+    result, check = checked.calibration, checked.check
+    written = check.accepted or force
+    if written:
+        write_text_atomic(out, result.spec.to_toml())
     if args.json:
-        print(json.dumps({**result.to_dict(), "out": str(out)}))
+        print(json.dumps({**checked.to_dict(), "written": written, "out": str(out)}))
     else:
-        print(result.to_text())
-        print(f"wrote {out} (vehicle {result.spec.name})")
-    return 0
+        print(checked.to_text())
+        if written:
+            print(f"wrote {out} (vehicle {result.spec.name})")
+    worse = "; ".join(check.worse)
+    if check.accepted:
+        return 0
+    if force:
+        print(
+            f"WARNING: --force: wrote {out} although the fitted spec is worse than {result.given.name} on the "
+            f"validation runs: {worse}",
+            file=sys.stderr,
+        )
+    else:
+        print(
+            f"calibrate: did not write {out}: the fitted spec is worse than {result.given.name} on the validation "
+            f"runs: {worse} (--force writes it anyway)",
+            file=sys.stderr,
+        )
+    return 1
 
 
 def run(args: argparse.Namespace) -> int:
