@@ -61,10 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="fit the vehicle (--vehicle, default the logs' own) to the logged runs in DIR (a `testbed import` "
-        "dataset): steering gain, offset, latency, drive lag and speed table, a bound on mu; needs --out",
+        "dataset): steering gain, offset, steering and drive latencies, drive lag and speed table, a bound on mu; "
+        "written to --out only if its replays of the validation runs do not get worse",
     )
     calibrate.add_argument(
         "--out", default=None, metavar="FILE.toml", help="with --to-logs: the fitted vehicle spec to write"
+    )
+    calibrate.add_argument(
+        "--force",
+        action="store_true",
+        help="with --to-logs: write the fitted spec even when its replays of the validation runs got worse (a "
+        "warning; exit 1)",
     )
     calibrate.add_argument(
         "--seed", type=int, default=None, help="with --to-logs: seed of the fit/validation split of the runs (0)"
@@ -241,6 +248,70 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="worker processes for campaigns, replays and tracking; threads of the MuJoCo replays (default 2)",
     )
+
+    tune = command(
+        "tune",
+        "tune",
+        "search a controller's weights, horizon (and estimator) on the training references of a dataset (Optuna TPE); "
+        "objective: mean over references x seeds of pos_mse + W * steer_step_rms^2, a failed run scoring 1 m^2 "
+        "(docs/tuning.md)",
+        PLANT,
+        SPLIT,
+        CONTROLLER_SET,
+        REALISM,
+        out_option(
+            "SETTINGS.toml",
+            "the chosen settings (a --controller-settings file); SETTINGS.json beside it "
+            "holds every trial, the search space and the references",
+            required=True,
+        ),
+        JSON,
+    )
+    tune.add_argument(
+        "--controller",
+        required=True,
+        help="the controller to tune: " + ", ".join(name for name in CONTROLLER_SUMMARIES if name != "replay"),
+    )
+    tune.add_argument(
+        "--data",
+        required=True,
+        metavar="DIR",
+        help="the dataset (a campaign) whose training split "
+        "(by --split, test fraction 0.2, seed 0: the studies' split) holds the references; the "
+        "bicycles are identified on it too",
+    )
+    tune.add_argument("--model", default=None, metavar="MODEL.npz", help="Koopman model (for the Koopman LMPCs)")
+    tune.add_argument("--budget", type=int, required=True, metavar="N", help="complete trials the study is to hold")
+    tune.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="K",
+        help="score every reference under realism seeds 0 .. K-1 (default 1; one under ideal)",
+    )
+    tune.add_argument(
+        "--per-maneuver",
+        type=int,
+        default=2,
+        metavar="N",
+        help="training skidpad, slalom and eight references per maneuver (default 2)",
+    )
+    tune.add_argument(
+        "--storage",
+        default=None,
+        metavar="URL",
+        help="the Optuna storage: an RDB URL (sqlite:///FILE.db) or journal:FILE (default: "
+        "sqlite:///SETTINGS.optuna.db beside --out); the same study resumes, several workers may share it",
+    )
+    tune.add_argument("--sampler-seed", type=int, default=0, metavar="S", help="the TPE sampler's seed (default 0)")
+    tune.add_argument(
+        "--effort-weight",
+        type=float,
+        default=1e-3,
+        metavar="W",
+        help="weight W of the steering step RMS squared, m^2/rad^2 (default 1e-3)",
+    )
+    tune.add_argument("--workers", type=int, default=1, help="worker processes of each trial's runs (default 1)")
 
     campaign = command(
         "campaign",
