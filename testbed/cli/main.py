@@ -38,7 +38,11 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
-    parser = _Parser(prog="testbed", description=__doc__.splitlines()[0])
+    parser = _Parser(
+        prog="testbed",
+        description="testbed: MuJoCo campaigns, Koopman models and MPC for small Ackermann-steered cars. "
+        "Every subcommand has --help; exit status 0 ok, 2 bad input (one line naming it), 1 a failed run.",
+    )
     parser.add_argument("--version", action="version", version=f"testbed {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
