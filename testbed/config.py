@@ -1,4 +1,5 @@
-"""Building frozen settings dataclasses from user-given mappings (CLI ``K=V`` pairs, TOML tables).
+"""Building frozen settings dataclasses from user-given mappings (CLI ``K=V`` pairs, TOML tables), and writing
+them back (``to_mapping``, ``toml_text``).
 
 One place converts and checks: unknown keys are refused with the valid ones listed, strings are
 converted to the field's type, other values must already have it (an int is accepted for a float).
@@ -10,6 +11,7 @@ Tuple fields (``tuple[float, ...]``, ``tuple[int, ...]``) take a comma-separated
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
@@ -103,3 +105,58 @@ def from_mapping(cls: type[T], values: Mapping[str, Any], what: str, *, base: T 
         return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError as error:
         raise ConfigError(f"{what}: {error}") from None
+
+
+def to_mapping(instance: Any) -> dict[str, Any]:
+    """The settable fields of dataclass ``instance`` (``settable_fields``) as plain values, tuples as lists:
+    ``from_mapping(type(instance), to_mapping(instance), ...)`` gives back an equal instance."""
+    return {
+        name: list(value) if isinstance(value := getattr(instance, name), tuple) else value
+        for name in settable_fields(type(instance))
+    }
+
+
+def toml_text(document: Mapping[str, Any]) -> str:
+    """TOML text of ``document``: its scalar (bool, int, float, str) and list values first, then each mapping value
+    as a ``[table]`` whose own mapping values are inline tables; None values are left out, keys keep their order.
+    ``tomllib.loads`` reads back the same values (floats by ``repr``, so exactly).
+
+    Raises:
+        ConfigError: a key that is not a bare TOML key, or a value of another type or a non-finite float.
+    """
+    top = {k: v for k, v in document.items() if v is not None and not isinstance(v, Mapping)}
+    lines = [f"{_bare_key(key)} = {_toml_value(value, key)}" for key, value in top.items()]
+    for table, values in document.items():
+        if isinstance(values, Mapping):
+            lines += [*([""] if lines else []), f"[{_bare_key(table)}]"]
+            lines += [
+                f"{_bare_key(key)} = {_toml_value(value, f'{table}.{key}')}"
+                for key, value in values.items()
+                if value is not None
+            ]
+    return "\n".join(lines) + "\n"
+
+
+def _bare_key(key: str) -> str:
+    if not key or not all(c.isalnum() or c in "-_" for c in key):
+        raise ConfigError(f"TOML key {key!r}: only letters, digits, '-' and '_' are written")
+    return key
+
+
+def _toml_value(value: Any, where: str) -> str:
+    if isinstance(value, Mapping):
+        items = (f"{_bare_key(k)} = {_toml_value(v, f'{where}.{k}')}" for k, v in value.items() if v is not None)
+        return "{ " + ", ".join(items) + " }" if value else "{}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(item, where) for item in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ConfigError(f"{where}: a non-finite float ({value}) is not written")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string: JSON's escapes are TOML's
+    raise ConfigError(f"{where}: {type(value).__name__} values are not written to TOML")

@@ -17,7 +17,7 @@ from pathlib import Path
 from testbed.errors import ConfigError, first_line
 from testbed.files import TEMPORARY_PREFIX
 
-FILE_OUTPUTS = {"simulate": ("out", "rrd"), "fit": ("out",), "calibrate": ("out",), "split": ("out",)}
+FILE_OUTPUTS = {"simulate": ("out", "rrd"), "fit": ("out",), "calibrate": ("out",), "split": ("out",), "tune": ("out",)}
 """The options that name a file a command writes (the rest of ``outputs`` are folders)."""
 FOLDER_COMMANDS = ("import", "evaluate", "predict", "track", "reproduce", "regime", "fidelity", "campaign")
 """The commands whose ``--out`` is a folder."""

@@ -38,7 +38,16 @@ CONTROLLER_SET = parent(
             "default": [],
             "metavar": "[NAME.]K=V",
             "help": "controller setting, e.g. horizon=12 or bicycle.r=0.01,0.001 (tuples as comma lists; "
-            "NAME. picks one controller; repeatable)",
+            "NAME. picks one controller; repeatable; applied over --controller-settings)",
+        },
+    ),
+    (
+        ("--controller-settings",),
+        {
+            "default": None,
+            "metavar": "FILE.toml",
+            "help": "controller settings from a TOML file, a table [NAME] per controller with its keys (testbed tune "
+            "writes one); a table of a controller the command does not run is checked, not used",
         },
     ),
 )

@@ -8,23 +8,29 @@ identified ``BicycleSettings``), ``dynamic-bicycle`` (the NMPC on an identified 
 loop, the trivial baseline). ``--controller-set`` pairs reach their settings dataclasses (``LMPCSettings``,
 ``NMPCSettings``, ``DynamicNMPCSettings``): a plain ``KEY=VALUE`` sets the field on every controller of the run
 that has it, ``NAME.KEY=VALUE`` on controller ``NAME`` only; tuple fields take comma lists
-(``q=1e4,1e4,100,10``). A tracking run is built and run by ``testbed.tracking``.
+(``q=1e4,1e4,100,10``). A settings file (``--controller-settings FILE``, ``read_settings_file``) holds one TOML
+table ``[NAME]`` per controller with its keys; ``write_settings_file`` writes every settable field of each
+controller's settings, so that ``load_settings_file`` reads back equal settings. A tracking run is built and run by
+``testbed.tracking``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
-from testbed.config import from_mapping, settable_fields
+from testbed.config import from_mapping, settable_fields, to_mapping, toml_text
 from testbed.control.dynamic_nmpc import DynamicBicycleNMPC, DynamicNMPCSettings
 from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
 from testbed.control.plan import Controller
 from testbed.errors import ConfigError
+from testbed.files import write_text_atomic
 from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import RealismProfile
@@ -175,6 +181,78 @@ def controller_settings(
         )
         for name, values in chosen.items()
     }
+
+
+def read_settings_file(path: str | Path, *, option: str = "--controller-settings") -> dict[str, dict[str, Any]]:
+    """The tables of a controller settings file: controller name -> {field: value}, each value converted to its
+    field's type (tuples as tuples) and each table checked by building its controller's settings from it.
+
+    Args:
+        path: the TOML file, one table ``[NAME]`` per controller of ``REGISTRY`` that takes settings.
+        option: how messages name the file's option.
+
+    Raises:
+        ConfigError: one line, ``"<option> <path>: ..."``: a missing or unreadable file, invalid TOML, a key outside
+            a table, an unknown controller (or the replay, which takes no settings), and, naming the table and the
+            key, an unknown key or a value of the wrong type or range.
+    """
+    where = f"{option} {path}"
+    try:
+        document = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{where}: no such file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{where}: cannot read it ({error})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{where}: invalid TOML ({error})") from None
+    tables: dict[str, dict[str, Any]] = {}
+    for name, table in document.items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: {name!r} is not a table; write a [NAME] table per controller")
+        settings_type = REGISTRY[name].settings_type if name in REGISTRY else None
+        if settings_type is None:
+            takers = ", ".join(n for n, entry in REGISTRY.items() if entry.settings_type is not None)
+            raise ConfigError(f"{where}: [{name}] is not a controller that takes settings; valid tables: {takers}")
+        built = from_mapping(settings_type, table, f"{where}: [{name}]")
+        tables[name] = {key: getattr(built, key) for key in table}
+    return tables
+
+
+def load_settings_file(path: str | Path, *, option: str = "--controller-settings") -> dict[str, Any]:
+    """Each controller's settings in a settings file (``read_settings_file``): its table over the settings'
+    defaults. The inverse of ``write_settings_file``.
+
+    Raises:
+        ConfigError: as ``read_settings_file``.
+    """
+    return {
+        name: from_mapping(REGISTRY[name].settings_type, table, f"{option} {path}: [{name}]")  # type: ignore[arg-type]
+        for name, table in read_settings_file(path, option=option).items()
+    }
+
+
+def write_settings_file(path: str | Path, settings: Mapping[str, Any]) -> Path:
+    """Write controller name -> settings as a settings file (atomically): a table per controller with every
+    settable field, so that ``load_settings_file`` reads back equal settings.
+
+    Raises:
+        ConfigError: an unknown controller, or settings that are not its entry's ``settings_type``.
+    """
+    for name, value in settings.items():
+        expected = entry_of(name).settings_type
+        if expected is None or type(value) is not expected:
+            raise ConfigError(
+                f"controller {name}: settings must be {getattr(expected, '__name__', 'None')}, got "
+                f"{type(value).__name__}"
+            )
+    write_text_atomic(Path(path), toml_text({name: to_mapping(value) for name, value in settings.items()}))
+    return Path(path)
+
+
+def settings_file_pairs(tables: Mapping[str, Mapping[str, Any]], controllers: Sequence[str]) -> dict[str, Any]:
+    """``NAME.KEY`` -> value (``controller_settings``'s pairs) of the tables of ``controllers``, the controllers of
+    a run (a file's tables of other controllers are checked on reading but not used)."""
+    return {f"{name}.{key}": value for name in controllers for key, value in tables.get(name, {}).items()}
 
 
 def _fields(settings_type: type | None) -> tuple[str, ...]:

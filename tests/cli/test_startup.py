@@ -12,7 +12,20 @@ import pytest
 
 from testbed.cli.names import CONTROLLER_SUMMARIES, MANEUVER_NAMES, METHOD_KEYS, MOSTLY
 
-HEAVY = ("sympy", "numba", "rerun", "matplotlib", "distributed", "osqp", "gymnasium", "scipy", "mujoco", "pandas")
+HEAVY = (
+    "sympy",
+    "numba",
+    "rerun",
+    "matplotlib",
+    "distributed",
+    "osqp",
+    "gymnasium",
+    "scipy",
+    "mujoco",
+    "pandas",
+    "optuna",
+    "sqlalchemy",
+)
 """Libraries that take from a tenth of a second to seconds to import."""
 
 _HELP = """
@@ -27,7 +40,9 @@ print(json.dumps({"code": code, "printed": len(out.getvalue()), "modules": sorte
 """
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["simulate", "--help"], ["track", "--help"], ["fidelity", "--help"]])
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["simulate", "--help"], ["track", "--help"], ["fidelity", "--help"], ["tune", "--help"]]
+)
 def test_help_imports_none_of_the_heavy_libraries(argv: list[str]) -> None:
     done = subprocess.run([sys.executable, "-c", _HELP, *argv], capture_output=True, text=True, check=True)
     seen = json.loads(done.stdout)
@@ -35,6 +50,15 @@ def test_help_imports_none_of_the_heavy_libraries(argv: list[str]) -> None:
     loaded = {name.split(".")[0] for name in seen["modules"]}
     assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
     assert not [m for m in seen["modules"] if m.startswith("testbed.cli.commands")], "imported when one runs"
+
+
+def test_import_testbed_loads_no_optimizer() -> None:
+    script = "import json, sys, testbed; print(json.dumps(sorted(sys.modules)))"
+    loaded = {
+        name.split(".")[0]
+        for name in json.loads(subprocess.run([sys.executable, "-c", script], capture_output=True, check=True).stdout)
+    }
+    assert "testbed" in loaded and not loaded & {"optuna", "sqlalchemy", "alembic"}, sorted(loaded)
 
 
 def test_the_names_the_help_lists_are_their_tables() -> None:
@@ -71,9 +95,11 @@ NOT_USED = {
     "reproduce": {"distributed", "gymnasium"},
     "regime": {"distributed", "gymnasium"},
     "fidelity": {"distributed", "gymnasium"},
+    "tune": {"matplotlib", "distributed", "gymnasium", "optuna", "sqlalchemy"},
 }
 """For each subcommand's module, heavy libraries it does not use (Dask only with ``campaign --scheduler``, Rerun
-only with ``--rrd`` where recording is optional, sympy only for the Lie-bracket dictionaries)."""
+only with ``--rrd`` where recording is optional, sympy only for the Lie-bracket dictionaries, Optuna only once
+``tune`` runs)."""
 
 
 def test_each_subcommand_imports_only_what_it_uses() -> None:

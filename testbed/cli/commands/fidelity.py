@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from testbed.car.spec import load_vehicle
-from testbed.cli.arguments import parse_assignments
+from testbed.cli.arguments import controller_pairs
 from testbed.cli.progress import say_unless_json
 from testbed.data.dataset import load_dataset
 from testbed.errors import ConfigError
@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
         plants=plants,
         split=args.split,
         workers=args.workers,
-        controller_set=parse_assignments(args.controller_set, "--controller-set"),
+        controller_set=controller_pairs(args, ("koopman", "bicycle")),
         realism=load_profile(args.realism),
     )
     result = run_fidelity(settings, progress=say_unless_json(args))

@@ -6,8 +6,9 @@ import argparse
 import json
 from pathlib import Path
 
-from testbed.cli.arguments import parse_assignments, parse_offset
+from testbed.cli.arguments import controller_pairs, parse_offset
 from testbed.cli.progress import say_unless_json
+from testbed.control.registry import CONTROLLERS
 from testbed.realism.profile import load_profile
 from testbed.studies.reproduce import ReproduceSettings, reproduce
 
@@ -22,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
         methods=methods,
         workers=args.workers,
         rrd=not args.no_rrd,
-        controller_set=parse_assignments(args.controller_set, "--controller-set"),
+        controller_set=controller_pairs(args, CONTROLLERS),
         realism=load_profile(args.realism),
         start_offset=parse_offset(args.start_offset),
     )

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from testbed.car.spec import load_vehicle
-from testbed.cli.arguments import parse_assignments, parse_offset
+from testbed.cli.arguments import controller_pairs, parse_assignments, parse_offset
 from testbed.control.closed_loop import check_reference, check_share
 from testbed.control.registry import controller_settings, entry_of
 from testbed.data.dataset import load_dataset
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if args.name is not None:
         check_name(args.name)
     realism = load_profile(args.realism)
-    pairs = parse_assignments(args.controller_set, "--controller-set")
+    pairs = controller_pairs(args, [args.controller])
     car_spec = load_vehicle(args.vehicle)
     settings = controller_settings(pairs, [args.controller], realism=realism, vehicle=car_spec)[args.controller]
     offset = parse_offset(args.start_offset)

@@ -1,0 +1,1 @@
+"""Tuning a controller's weights and structure on training references (``search.tune``)."""

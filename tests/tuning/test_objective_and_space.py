@@ -1,0 +1,78 @@
+"""The tuning objective and search space: a failed run scores as failed, never by its errors; the steering effort is
+the RMS of the command's steps; the space sets the fields it names and, under a profile with an estimator, searches
+it."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import optuna
+import pandas as pd
+import pytest
+
+from testbed.control.registry import controller_settings
+from testbed.errors import ConfigError
+from testbed.realism.profile import load_profile
+from testbed.tuning import objective, space
+
+
+def test_the_steering_effort_is_the_rms_of_the_commands_steps(tmp_path: Path) -> None:
+    path = tmp_path / "run.parquet"
+    pd.DataFrame({"delta_cmd": [0.0, 0.1, 0.3, 0.3]}).to_parquet(path)
+    assert objective.steer_step_rms(path) == pytest.approx(math.sqrt((0.01 + 0.04 + 0.0) / 3))
+    scored = objective.run_score({"steps": 4, "failed": False, "x_mse": 1e-4, "y_mse": 2e-4}, path, 0.01)
+    assert scored["score"] == pytest.approx(3e-4 + 0.01 * (0.05 / 3))
+
+
+def test_a_failed_run_scores_failed_whatever_its_errors() -> None:
+    lost = {"steps": 200, "failed": True, "failure": "lost the car", "x_mse": 1e-9, "y_mse": 1e-9}
+    never = {"steps": 0, "failed": True, "x_mse": None, "y_mse": None}
+    for metrics in (lost, never):  # no file is read for a failed run
+        assert objective.run_score(metrics, "no-such-file.parquet", 1e-3)["score"] == objective.FAILED_SCORE
+    good = {"score": 2e-4, "failed": False, "pos_mse": 1e-4, "steer_step_rms": 0.1}
+    failed = objective.run_score(lost, "none", 1e-3)
+    value = objective.trial_value([good, failed])
+    assert value["objective"] == pytest.approx((2e-4 + objective.FAILED_SCORE) / 2)
+    assert (value["failed_runs"], value["pos_mse"], value["steer_step_rms"]) == (1, 1e-4, 0.1)
+    assert objective.trial_value([failed])["pos_mse"] is None
+    assert objective.FAILED_SCORE > 10 * 0.3**2  # worse than any run that did not fail
+
+
+PARAMS = {"q_xy": 2e3, "q_theta": 50.0, "q_v": 3.0, "rate_drive": 0.2, "rate_steer": 0.1, "horizon": 15}
+
+
+@pytest.mark.parametrize(("controller", "rates"), [("bicycle", "r"), ("dynamic-bicycle", "r"), ("koopman", "p")])
+def test_a_trials_parameters_set_the_weights_and_horizon_and_nothing_else(controller: str, rates: str) -> None:
+    paper = load_profile("paper")
+    settings = space.trial_settings(controller, PARAMS, paper, base={"eps_abs": "1e-4"})
+    assert settings.q == (2e3, 2e3, 50.0, 3.0) and getattr(settings, rates) == (0.2, 0.1) and settings.horizon == 15
+    base = controller_settings({"eps_abs": "1e-4"}, [controller], realism=paper)[controller]
+    assert settings.eps_abs == 1e-4 and settings.delay_s == base.delay_s == paper.controller_delay_s()
+    assert space.base_params(controller, base, paper) == {
+        "q_xy": 1e4,
+        "q_theta": 100.0,
+        "q_v": 10.0,
+        "rate_drive": base.r[0] if rates == "r" else base.p[0],
+        "rate_steer": 1e-3,
+        "horizon": 20,
+    }
+
+
+def test_the_estimator_is_searched_only_under_a_profile_that_runs_one() -> None:
+    harsh, paper = load_profile("harsh"), load_profile("paper")
+    assert "estimator" not in space.describe("bicycle", paper)["parameters"]
+    assert space.describe("bicycle", harsh)["parameters"]["estimator"] == {"choices": ["ekf", "none"]}
+    drawn = space.suggest(optuna.trial.FixedTrial({**PARAMS, "estimator": "none"}), harsh)
+    off = space.trial_realism(harsh, drawn)
+    assert off.estimator.kind == "none" and off.name == "harsh-estimator-none" and off.sensors == harsh.sensors
+    assert space.trial_realism(harsh, {**drawn, "estimator": "ekf"}) is harsh
+    # without the estimator the controller compensates the sensing latency too
+    assert space.trial_settings("bicycle", drawn, harsh).delay_s == pytest.approx(0.07 + 0.03)
+    assert space.trial_settings("bicycle", {**drawn, "estimator": "ekf"}, harsh).delay_s == pytest.approx(0.07)
+    assert "estimator" not in space.suggest(optuna.trial.FixedTrial(PARAMS), paper)
+
+
+def test_the_replay_has_nothing_to_tune() -> None:
+    with pytest.raises(ConfigError, match="nothing to tune"):
+        space.rate_field("replay")
