@@ -32,7 +32,7 @@ from testbed._version import __version__
 from testbed.files import write_text_atomic
 
 NUMERICS_VERSION: Mapping[str, int] = MappingProxyType(
-    {"campaign": 1, "fit": 1, "tracking": 1, "replay": 1, "figure": 1}
+    {"campaign": 1, "fit": 1, "tracking": 2, "replay": 1, "figure": 1}
 )
 """Per stage, the version of the numerics its results come from: bump a stage's number when its results change
 for the same inputs (module docstring)."""

@@ -7,10 +7,11 @@ measurement, or the estimate) and the reference's (x, y, theta, v) samples over 
 clock (continued past the run's end along the arc the car was on: its last speed and yaw rate held); nothing
 else of the reference, not its recorded inputs: it starts from a neutral input, the throttle the reference's
 first speed implies through the published tau -> v map and straight steering. Scores are Table 2's: MSE of the
-true x, y and wrapped theta (and v) against the reference at the same (true) times. A run in which more than
-``max_fallback_share`` of the steps (``MOSTLY`` by default) fell back to the controller's previous plan, or that was
-ever more than ``LOST_M`` from the reference, failed: its scores are not a controller's. A fallback holds the
-controller's own previous plan (at the start, the neutral input), never an input of the reference.
+true x, y and wrapped theta (and v) against the reference at the same (true) times, and beside them the actuator
+effort (``testbed.control.effort``). A run in which more than ``max_fallback_share`` of the steps (``MOSTLY`` by
+default) fell back to the controller's previous plan, or that was ever more than ``LOST_M`` from the reference,
+failed: its scores are not a controller's. A fallback holds the controller's own previous plan (at the start,
+the neutral input), never an input of the reference.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import pandas as pd
 from testbed.angles import wrap_angle
 from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
+from testbed.control.effort import actuator_effort
 from testbed.control.plan import Controller, Plan
 from testbed.data.trajectory import Trajectory, write_parquet
 from testbed.driving.simulate import MeasurementSink, RunLogger, note_run
@@ -64,10 +66,9 @@ class ClosedLoopResult:
         reference: the reference run.
         plan_states: each step's predicted (x, y, theta, v), shape ``(n, H + 1, 4)``.
         plan_inputs: each step's planned (tau, delta_cmd), shape ``(n, H, 2)``.
-        status: each step's solver status, ``(n,)``.
-        iterations: each step's solver iterations, ``(n,)``.
-        solve_time_s: each step's controller time, ``(n,)``, s.
-        fallback: each step's fallback flag, ``(n,)``.
+        status, iterations, solve_time_s, fallback: each step's solver status, solver iterations, controller
+            time (s) and fallback flag, ``(n,)``.
+        steer_slew_radps: the plant's steering slew-rate limit, rad/s (its vehicle's).
         max_fallback_share: the share of fallback steps (in [0, 1]) above which the run failed.
     """
 
@@ -81,6 +82,7 @@ class ClosedLoopResult:
     iterations: np.ndarray
     solve_time_s: np.ndarray
     fallback: np.ndarray
+    steer_slew_radps: float
     max_fallback_share: float = MOSTLY
 
     def reference_states(self) -> np.ndarray:
@@ -112,19 +114,18 @@ class ClosedLoopResult:
         return None
 
     def metrics(self) -> dict[str, Any]:
-        """Table 2's MSEs (of the true state), the failure count and verdict, solve-time percentiles, the
-        controller's settings, the realism profile's name and seed (None under ``ideal``) and the start offset;
-        the keys of ``track --json``."""
-        e = self.errors()
-        ms = self.solve_time_s * 1e3
-        failure = self.failure()
-        realism = self.trajectory.meta.get("realism")
+        """Table 2's MSEs (of the true state), the actuator effort (``testbed.control.effort``), the failure count
+        and verdict, solve-time percentiles, the controller's settings, the realism profile's name and seed (None
+        under ``ideal``) and the start offset; the keys of ``track --json``."""
+        e, ms, failure = self.errors(), self.solve_time_s * 1e3, self.failure()
+        run, realism = self.trajectory, self.trajectory.meta.get("realism")
         return {
             "controller": self.controller,
             "x_mse": float(np.mean(e[:, 0] ** 2)),
             "y_mse": float(np.mean(e[:, 1] ** 2)),
             "theta_mse": float(np.mean(e[:, 2] ** 2)),
             "v_mse": float(np.mean(e[:, 3] ** 2)),
+            **actuator_effort(run.inputs, run.true_t, run.true_states[:, 5], self.steer_slew_radps),
             "steps": len(self.status),
             "failures": int(self.fallback.sum()),
             "max_fallback_share": self.max_fallback_share,
@@ -141,7 +142,7 @@ class ClosedLoopResult:
             "controller_settings": self.controller_settings,
             "realism": realism["profile"]["name"] if realism else "ideal",
             "seed": realism["seed"] if realism else None,
-            "start_offset": self.trajectory.meta.get("start_offset", [0.0, 0.0, 0.0]),
+            "start_offset": run.meta.get("start_offset", [0.0, 0.0, 0.0]),
         }
 
     def to_pandas(self) -> pd.DataFrame:
@@ -384,14 +385,12 @@ class _Drive:
         recorder: PlanSink | None,
     ) -> ClosedLoopResult:
         plant, reference, profile, ahead = self.plant, self.reference, self.profile, self.lookahead
-        loop = RealismLoop(plant, profile, seed=self.seed)
-        period = plant.control_period
+        loop, period = RealismLoop(plant, profile, seed=self.seed), plant.control_period
         x0, y0, theta0 = start_pose(reference, self.start_offset)
         v0, delta0 = float(reference.states[0, 3]), float(reference.states[0, 5])
         observation = loop.reset(x=x0, y=y0, theta=theta0, v=v0, delta=delta0)
         start(observation, v0)
-        jittered = profile.timing.rate_hz_range is not None
-        steps = len(reference.t)
+        jittered, steps = profile.timing.rate_hz_range is not None, len(reference.t)
         rows = steps if not jittered else max(2, math.ceil(reference.t[-1] * profile.timing.rate_hz_range[1]) + 2)
         padded = None
         if not jittered and on_grid(reference, period):
@@ -447,4 +446,5 @@ class _Drive:
             iterations=iterations[:k],
             solve_time_s=times[:k],
             fallback=fallback[:k],
+            steer_slew_radps=plant.vehicle.steer_slew_radps,
         )

@@ -22,9 +22,9 @@ A cell is (mu, speed, maneuver, controller). A run is *lost* when it failed by t
 ``testbed.control.closed_loop.LOST_M`` from the reference, most of its steps fell back to the previous plan, or
 the plant diverged. ``lost_fraction`` counts those, and the cell's ``pos_mse`` (x
 and y MSEs summed, m^2) and ``theta_mse`` average the runs that were not lost (None when every run was);
-``pos_mse_ci95`` is the bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``). A
-reference whose own car slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip
-there.
+``pos_mse_ci95`` is the bootstrap interval over references and seeds (``testbed.studies.table2.bootstrap_ci``);
+the actuator effort (``testbed.control.effort.EFFORT_KEYS``) averages the same runs. A reference whose own car
+slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip there.
 
 Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tune/`` (the tuning
 runs), ``runs/mu<mu>/<controller>[@x<scale>]/`` (each tracking run's Parquet, metrics JSON and recording; the
@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from testbed.control.closed_loop import LOST_M
+from testbed.control.effort import EFFORT_KEYS
 from testbed.control.registry import controller_settings
 from testbed.data.dataset import Dataset, load_dataset
 from testbed.data.trajectory import Trajectory
@@ -58,7 +59,7 @@ from testbed.realism.profile import RealismProfile, load_profile
 from testbed.store import Tally, file_sha256
 from testbed.studies.common import fit_or_reuse, tracking_path
 from testbed.studies.regime_report import CONTROLLERS, summarize
-from testbed.studies.table2 import bootstrap_ci
+from testbed.studies.table2 import bootstrap_ci, mean_of
 from testbed.tracking.job import TrackingJob
 from testbed.tracking.run import run_jobs
 
@@ -335,7 +336,8 @@ def _cells(cells: list[tuple[float, Trajectory, str]], results: list[dict[str, A
         grid = np.array(
             [[math.nan if lost(m) else m["x_mse"] + m["y_mse"] for m in runs] for runs in by_reference.values()]
         )
-        theta = [m["theta_mse"] for _, m in members if not lost(m)]
+        kept = [m for _, m in members if not lost(m)]
+        theta = [m["theta_mse"] for m in kept]
         is_lost = [lost(m) for _, m in members]
         interval = bootstrap_ci(grid)
         rows.append(
@@ -348,6 +350,7 @@ def _cells(cells: list[tuple[float, Trajectory, str]], results: list[dict[str, A
                 "pos_mse": float(np.nanmean(grid)) if np.isfinite(grid).any() else None,
                 "theta_mse": float(np.mean(theta)) if theta else None,
                 "pos_mse_ci95": list(interval) if interval else None,
+                **{key: mean_of(kept, key) for key in EFFORT_KEYS},
                 "lost_fraction": float(np.mean(is_lost)),
                 "n_runs": len(members),
                 "references": sorted(by_reference),

@@ -3,12 +3,14 @@
 The task, the trivial baseline and the spread are stated first; then, per maneuver, a table of (mu, speed)
 with each controller's position MSE (lost runs counted apart), and the answers to the paper's question: where
 the Koopman LTV-MPC beats the kinematic NMPC, where the dynamic NMPC is best, and where every controller loses
-the car.
+the car; then every cell's actuator effort (the runs that kept the car), and the dynamic bicycle of each floor.
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+from testbed.studies.table2 import EFFORT_HEADERS, effort_cells
 
 CONTROLLERS = ("koopman", "koopman-lateral", "bicycle", "dynamic-bicycle")
 """The map's controllers: the LTV-MPC on the paper's Koopman model (``lie``, bilinear inputs, planning in the
@@ -84,6 +86,22 @@ def summarize(report: dict[str, Any]) -> str:
         lines += ["", "\\* a reference there slid beyond 0.3 rad of sideslip: its own car was past the grip.", ""]
     lines += ["## Answers", ""]
     lines += _answers(cells, mus, speeds, maneuvers, controllers)
+    lines += ["", "## Actuator effort", ""]
+    lines += [
+        "Mean over each cell's runs that kept the car (`testbed.control.effort`): the steering command's "
+        "step-to-step change, the true steering angle's rate, the share of steps at the servo's slew limit, and "
+        "the drive input's (throttle) step-to-step change.",
+        "",
+        "| maneuver | mu | speed m/s | controller | " + " | ".join(EFFORT_HEADERS) + " |",
+        "|---|---|---|---|" + "---|" * len(EFFORT_HEADERS),
+    ]
+    for maneuver in maneuvers:
+        for mu in mus:
+            for speed in speeds:
+                for c in controllers:
+                    cell = cells.get((mu, speed, maneuver, c))
+                    if cell is not None:
+                        lines.append(f"| {maneuver} | {mu:g} | {speed:g} | {LABELS.get(c, c)} | {effort_cells(cell)} |")
     lines += ["", "## The dynamic bicycle identified on each floor", ""]
     lines += [
         "Fitted to that floor's training runs (`identify_dynamic_bicycle`): the Fiala tire's cornering stiffness "

@@ -13,7 +13,9 @@ inputs enter, whether the lift keeps the raw heading) and the frame it plans in.
   planned in the reference's frame, and re-anchored at the car every step.
 
 ``table_rows`` averages each (maneuver, method) over its references x seeds, leaving failed runs out of the
-mean (and counting them), with a 95 % bootstrap confidence interval over references and seeds.
+mean (and counting them), with a 95 % bootstrap confidence interval over references and seeds; beside the MSEs,
+the same mean of each run's actuator effort (``testbed.control.effort``: the replay's is that of the reference's
+own inputs, as it plays them).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from testbed.control.effort import EFFORT_KEYS
 from testbed.studies.common import TRACKED
 
 PAPER_TABLE2 = {
@@ -42,6 +45,8 @@ BOOTSTRAP = 2000
 """Bootstrap resamples of a cell's confidence interval."""
 METRICS = ("x_mse", "y_mse", "theta_mse", "v_mse", "pos_mse")
 """The averaged scores: Table 2's MSEs and the position MSE x + y (m²)."""
+EFFORT_HEADERS = ("steer step RMS [rad]", "steer rate RMS [rad/s]", "at slew limit", "drive step RMS")
+"""The Markdown headers of ``EFFORT_KEYS``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +188,8 @@ def table_rows(
     split: str = "condition",
 ) -> list[dict[str, Any]]:
     """One row per (maneuver, method) with runs: the mean of each MSE over the runs that did not fail, its 95 %
-    bootstrap CI (``*_ci95``, [low, high]; None if every run failed), the counts and the paper's numbers.
+    bootstrap CI (``*_ci95``, [low, high]; None if every run failed), the mean of each effort metric
+    (``EFFORT_KEYS``) over the same runs (None if every run failed), the counts and the paper's numbers.
 
     Args:
         results: (maneuver, method key) -> the metrics (``ClosedLoopResult.metrics()`` plus ``reference`` and
@@ -211,6 +217,7 @@ def table_rows(
             for key in METRICS:
                 row[key] = float(np.mean([r[key] for r in scored])) if scored else None
                 row[f"{key}_ci95"] = bootstrap_ci(grid[key]) if key != "v_mse" else None
+            row |= {key: mean_of(scored, key) for key in EFFORT_KEYS}
             paper = PAPER_TABLE2.get((maneuver, method.paper)) if method.paper else None
             row |= {
                 "n_references": len(references),
@@ -233,6 +240,20 @@ def table_rows(
     return rows
 
 
+def mean_of(runs: Sequence[Mapping[str, Any]], key: str) -> float | None:
+    """The mean of ``key`` over ``runs`` that have it (not None), or None where none has."""
+    values = [r[key] for r in runs if r.get(key) is not None]
+    return float(np.mean(values)) if values else None
+
+
+def effort_cells(row: Mapping[str, Any]) -> str:
+    """A row's effort (``EFFORT_KEYS``) as Markdown cells ``a | b | c | d`` ("-" where it has none)."""
+    formats = ("{:.3g}", "{:.3g}", "{:.1%}", "{:.3g}")
+    return " | ".join(
+        "-" if row.get(k) is None else f.format(row[k]) for k, f in zip(EFFORT_KEYS, formats, strict=True)
+    )
+
+
 def _cell(row: Mapping[str, Any], key: str) -> str:
     value, ci = row[key], row.get(f"{key}_ci95")
     if value is None:
@@ -250,7 +271,8 @@ def _runs(row: Mapping[str, Any]) -> str:
 
 def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """The tables as Markdown: Table 2 (x, y and θ MSE with CIs, the paper's in brackets), then the ingredients
-    and the paper's variants (position MSE x + y and θ-MSE with CIs); runs = references × seeds."""
+    and the paper's variants (position MSE x + y and θ-MSE with CIs), each row with its actuator effort; runs =
+    references × seeds."""
     lines: list[str] = []
     main = [r for r in rows if r["group"] == GROUPS[0]]
     if main:
@@ -258,8 +280,10 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             f"**{GROUPS[0]}** (mean over references × seeds [95 % CI]; in brackets the paper's number, measured on "
             "AutoDRIVE: another plant, noise and rate):",
             "",
-            "| maneuver | method | x-MSE [m²] | y-MSE [m²] | θ-MSE [rad²] | runs | fallbacks | median step [ms] |",
-            "|---|---|---|---|---|---|---|---|",
+            "| maneuver | method | x-MSE [m²] | y-MSE [m²] | θ-MSE [rad²] | runs | fallbacks | median step [ms] | "
+            + " | ".join(EFFORT_HEADERS)
+            + " |",
+            "|---|---|---|---|---|---|---|---|" + "---|" * len(EFFORT_HEADERS),
         ]
         for r in main:
 
@@ -269,7 +293,7 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             lines.append(
                 f"| {r['maneuver']} | {r['label']} | {_cell(r, 'x_mse')}{paper('x_mse')} | "
                 f"{_cell(r, 'y_mse')}{paper('y_mse')} | {_cell(r, 'theta_mse')}{paper('theta_mse')} | {_runs(r)} | "
-                f"{r['fallbacks']} | {r['solve_ms_median']:.2f} |"
+                f"{r['fallbacks']} | {r['solve_ms_median']:.2f} | {effort_cells(r)} |"
             )
         replay = [r for r in main if r["method"] == "replay"]
         if replay and all(r["x_mse"] == r["y_mse"] == r["theta_mse"] == 0.0 for r in replay):
@@ -291,19 +315,21 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             continue
         lines += ["", f"**{group}** (mean [95 % CI]):", ""]
         lines += [
-            "| maneuver | method | position MSE x + y [m²] | θ-MSE [rad²] | runs | fallbacks |",
-            "|---|---|---|---|---|---|",
+            "| maneuver | method | position MSE x + y [m²] | θ-MSE [rad²] | runs | fallbacks | "
+            + " | ".join(EFFORT_HEADERS)
+            + " |",
+            "|---|---|---|---|---|---|" + "---|" * len(EFFORT_HEADERS),
         ]
         for r in mine:
             lines.append(
                 f"| {r['maneuver']} | {r['label']} | {_cell(r, 'pos_mse')} | {_cell(r, 'theta_mse')} | "
-                f"{_runs(r)} | {r['fallbacks']} |"
+                f"{_runs(r)} | {r['fallbacks']} | {effort_cells(r)} |"
             )
     return "\n".join(lines) + "\n"
 
 
 def table2_csv(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The rows' numbers as CSV (one row per maneuver and method; CI ends as their own columns)."""
+    """The rows' numbers as CSV (one row per maneuver and method; CI ends as their own columns; the effort last)."""
     flat = []
     for r in rows:
         item = {k: r[k] for k in ("maneuver", "method", "group", *METRICS, "n_references", "n_seeds", "n_failed")}
@@ -311,5 +337,6 @@ def table2_csv(rows: Sequence[Mapping[str, Any]]) -> str:
             ci = r[f"{key}_ci95"] or (None, None)
             item[f"{key}_ci_low"], item[f"{key}_ci_high"] = ci
         item |= {k: r[k] for k in ("fallbacks", "solve_ms_median", "paper_x_mse", "paper_y_mse", "paper_theta_mse")}
+        item |= {k: r.get(k) for k in EFFORT_KEYS}
         flat.append(item)
     return pd.DataFrame(flat).to_csv(index=False, lineterminator="\n")

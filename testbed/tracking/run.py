@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from testbed.control.closed_loop import ClosedLoopResult, PlanSink, replay_reference, run_closed_loop
+from testbed.control.effort import EFFORT_KEYS
 from testbed.control.registry import Given, entry_of, make_controller
 from testbed.data.trajectory import write_parquet
 from testbed.driving.campaign import process_pool
@@ -126,9 +127,9 @@ def run_job(job: TrackingJob, *, key: str | None = None, models: ModelCache | No
 
 
 def failed_metrics(controller: str, failure: str) -> dict[str, Any]:
-    """The metrics of a run that ended before it could be scored (``failure``: why)."""
+    """The metrics of a run that ended before it could be scored (``failure``: why): no score, no effort."""
     metrics: dict[str, Any] = dict.fromkeys(
-        ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "max_theta_error_rad"), None
+        ("x_mse", "y_mse", "theta_mse", "v_mse", *EFFORT_KEYS, "max_pos_error_m", "max_theta_error_rad"), None
     )
     return metrics | {
         "controller": controller,

@@ -19,6 +19,7 @@ from testbed import KoopmanEDMDc, Trajectory, make_plant
 from testbed.cli.main import main
 from testbed.control import plan, qp_backends
 from testbed.control.closed_loop import MOSTLY, neutral_input, run_closed_loop
+from testbed.control.effort import EFFORT_KEYS
 from testbed.control.lmpc import KoopmanLMPC, LMPCSettings
 from testbed.control.nmpc import BicycleNMPC, NMPCSettings
 from testbed.data.trajectory import read_metadata
@@ -275,12 +276,13 @@ def _metrics(reference: str, *, failed: bool, x: float = 1e-6, failure: str | No
         "max_pos_error_m": 0.01,
         "max_theta_error_rad": 0.01,
         "solve_ms": {"median": 0.1},
+        **dict.fromkeys(EFFORT_KEYS, 1.0 if failed else x),
     }
 
 
 def test_every_report_flags_and_counts_a_failed_run_and_keeps_the_others_numbers() -> None:
     """A run that fell back on every step, though it scored 0, is left out of Table 2's mean, the fidelity matrix
-    and the regime map, and counted in each."""
+    and the regime map, and counted in each; its actuator effort is left out with its score."""
     fell_back = "120 of 120 steps fell back to the previous plan (more than 50% of them)"
     ok = [_metrics("a", failed=False, x=1e-6), _metrics("b", failed=False, x=3e-6)]
     faked = _metrics("c", failed=True, x=0.0, failure=fell_back)
@@ -289,9 +291,11 @@ def test_every_report_flags_and_counts_a_failed_run_and_keeps_the_others_numbers
     (clean,) = table_rows({("skidpad", method.key): ok}, methods=[method])
     assert row["n_failed"] == 1 and row["n_runs"] == 3 and fell_back in row["failures"][0]
     assert row["x_mse"] == clean["x_mse"] == pytest.approx(2e-6) and row["fallbacks"] == 120
+    assert all(row[k] == clean[k] == pytest.approx(2e-6) for k in EFFORT_KEYS)
 
     def cell(reference: str, metrics: dict) -> Cell:
         values = {k: metrics[k] for k in ("x_mse", "y_mse", "theta_mse", "v_mse", "steps", "max_pos_error_m")}
+        values |= {k: metrics[k] for k in EFFORT_KEYS}
         status = "failed" if metrics["failed"] else "ok"
         return Cell(
             controller="k",
@@ -309,5 +313,6 @@ def test_every_report_flags_and_counts_a_failed_run_and_keeps_the_others_numbers
     cells = [cell(m["reference"], m) for m in (*ok, faked)]
     rows = {r["maneuver"]: r for r in matrix_rows(cells, fit_plants={"k": "p"}, plants=["p"])}
     assert rows["skidpad"]["failed"] == 1 and rows["skidpad"]["x_mse"] == pytest.approx(2e-6)
+    assert all(rows["skidpad"][k] == pytest.approx(2e-6) for k in EFFORT_KEYS)
     assert lost(faked) and not any(lost(m) for m in ok)
     assert math.isclose(faked["x_mse"], 0.0), "the failed run's own score was perfect"

@@ -15,6 +15,7 @@ import pytest
 
 from testbed import make_maneuver, simulate
 from testbed.cli import main as cli
+from testbed.control.effort import EFFORT_KEYS
 from testbed.data.dataset import load_dataset
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.overlay import OVERLAY_PATHS, read_distances
@@ -113,6 +114,13 @@ def test_a_cell_is_the_tracking_run_it_names(quick: tuple[Path, dict]) -> None:
         metrics["y_mse"],
         metrics["theta_mse"],
     )
+    assert {k: cell[k] for k in EFFORT_KEYS} == {k: metrics[k] for k in EFFORT_KEYS}
+    (row,) = (
+        r
+        for r in printed["closed_loop"]["rows"]
+        if (r["controller"], r["plant"], r["maneuver"]) == ("koopman@nigel", "dynamic-bicycle", cell["maneuver"])
+    )
+    assert {k: row[k] for k in EFFORT_KEYS} == {k: cell[k] for k in EFFORT_KEYS}, "one reference per maneuver"
 
 
 def test_json_markdown_and_figure_agree(quick: tuple[Path, dict]) -> None:
@@ -207,6 +215,10 @@ def _cell(controller: str, plant: str, maneuver: str, pos: float, theta: float =
         "theta_mse": theta,
         "v_mse": 0.0,
         "max_pos_error_m": math.sqrt(pos),
+        "steer_step_rms_rad": 0.01,
+        "steer_rate_rms_radps": 0.3,
+        "slew_limited_fraction": 0.0,
+        "drive_step_rms": 0.02,
         "steps": 100,
         "fallbacks": 0,
         "solve_ms_median": 0.5,
@@ -256,6 +268,8 @@ def test_matrix_rows_average_per_maneuver_and_overall_and_count_failures_unscore
     assert rows[("a", ALL)]["diagonal"] and not rows[("b", ALL)]["diagonal"]
     assert rows[("b", "slalom")]["pos_mse"] is None and rows[("b", "slalom")]["failed"] == 1
     assert rows[("b", "skidpad")]["n_references"] == 0
+    assert rows[("a", ALL)]["steer_rate_rms_radps"] == pytest.approx(0.3)
+    assert rows[("b", "slalom")]["steer_step_rms_rad"] is None, "a failed run's effort, like its score, is not a mean"
 
 
 def _by_key(found: list) -> dict:
@@ -332,6 +346,9 @@ def test_matrix_markdown_has_every_cell_bold_diagonal_and_failures() -> None:
     slalom = text.split("Position MSE [m²], slalom:")[1]
     assert "| bicycle@a | **3.00e-08** | failed |" in slalom
     assert "- bicycle@a on b: 1 of 2 failed" in text
+    effort = text.split("Actuator effort, mean over all references")[1]
+    assert "| koopman@a | a | 0.01 | 0.3 | 0.0% | 0.02 |" in effort
+    assert effort.count("\n| koopman@") == 4 and effort.count("\n| bicycle@a |") == 2
 
 
 def test_bad_plants_and_workers_are_one_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -10,6 +10,7 @@ import pytest
 
 from testbed.cli import main as cli
 from testbed.control.closed_loop import LOST_M
+from testbed.control.effort import EFFORT_KEYS
 from testbed.studies.regime import lost
 
 pytestmark = pytest.mark.integration
@@ -25,6 +26,7 @@ KEYS = {
     "pos_mse_ci95",
     "lost_fraction",
     "n_runs",
+    *EFFORT_KEYS,
 }
 
 
@@ -47,6 +49,14 @@ def test_quick_regime_writes_every_cell_its_summary_and_a_heatmap_per_controller
         assert (cell["pos_mse"] is None) == (cell["lost_fraction"] == 1.0)
     summary = (quick / "regime.md").read_text()
     assert "## Answers" in summary and "Every controller loses the car at:" in summary
+    effort = summary.split("## Actuator effort")[1].split("## ")[0]
+    assert effort.count("\n| skidpad | 0.4 | 1.5 | ") == effort.count("\n| slalom | 0.4 | 1.5 | ") == 4
+    for cell in cells:  # one run per cell: its effort is that run's, unless it lost the car
+        scale = report["tuning"][cell["controller"]]["chosen_scale"]
+        name = cell["controller"] if scale == 1 else f"{cell['controller']}@x{scale:g}"
+        (reference,) = cell["references"]
+        run = json.loads((quick / "runs" / "mu0.4" / name / f"{reference}.seed0.json").read_text())
+        assert {k: cell[k] for k in EFFORT_KEYS} == {k: None if lost(run) else run[k] for k in EFFORT_KEYS}
     for controller in ("koopman", "koopman-lateral", "bicycle", "dynamic-bicycle"):
         assert (quick / f"regime_{controller}.png").stat().st_size > 5000
     # the dynamic NMPC's identified tires are in the report

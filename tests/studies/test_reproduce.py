@@ -15,6 +15,7 @@ import pytest
 from PIL import Image
 
 from testbed import store
+from testbed.control.effort import EFFORT_KEYS
 from testbed.data.dataset import load_dataset
 from testbed.data.splits import condition
 from testbed.data.trajectory import Trajectory, read_metadata
@@ -22,7 +23,7 @@ from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.studies.common import TRACKED
 from testbed.studies.reproduce import ReproduceSettings, reproduce
-from testbed.studies.table2 import METHODS, bootstrap_ci
+from testbed.studies.table2 import EFFORT_HEADERS, METHODS, bootstrap_ci
 from tests.support.cli import run_json
 
 pytestmark = pytest.mark.integration
@@ -57,7 +58,7 @@ def test_each_row_is_the_mean_of_the_runs_it_lists(quick_reproduction: Path) -> 
         assert (row["n_references"], row["n_seeds"], row["n_runs"]) == (1, 1, len(runs)) == (1, 1, 1)
         scored = [m for m in runs if not m["failed"]]
         assert row["n_failed"] == len(runs) - len(scored)
-        for key in ("x_mse", "y_mse", "theta_mse", "v_mse"):
+        for key in ("x_mse", "y_mse", "theta_mse", "v_mse", *EFFORT_KEYS):
             if scored:  # a failed run is counted, never scored
                 assert row[key] == pytest.approx(np.mean([m[key] for m in scored]), rel=1e-12)
                 assert line[key] == pytest.approx(row[key], rel=1e-12)
@@ -65,15 +66,28 @@ def test_each_row_is_the_mean_of_the_runs_it_lists(quick_reproduction: Path) -> 
                 assert row[key] is None and np.isnan(line[key])
         assert row["fallbacks"] == sum(m["failures"] for m in runs)
         assert row["label"] in markdown
+        if scored:
+            effort = (f"{row[k]:.3g}" for k in ("steer_step_rms_rad", "steer_rate_rms_radps"))
+            assert f"| {' | '.join(effort)} | {row['slew_limited_fraction']:.1%} | {row['drive_step_rms']:.3g} |" in (
+                markdown
+            )
         assert row["controller_settings"] == runs[0]["controller_settings"]
         assert row["realism"] == "ideal" and row["seeds"] == [0] and row["split"] == "condition"
+    assert markdown.count(" | ".join(EFFORT_HEADERS)) == 3, "every table has the effort columns"
 
 
 def test_the_replay_is_exactly_the_reference_under_ideal(quick_reproduction: Path) -> None:
+    """Its score is 0 and its effort is the effort of the reference's recorded inputs and steering."""
     rows = [r for r in json.loads((quick_reproduction / "table2.json").read_text()) if r["method"] == "replay"]
     assert [r["maneuver"] for r in rows] == list(TRACKED)
     for row in rows:
         assert row["x_mse"] == row["y_mse"] == row["theta_mse"] == 0.0, row
+        (reference,) = row["references"]
+        recorded = pd.read_parquet(quick_reproduction / "campaign" / "data" / f"{reference}.parquet")
+        assert row["steer_step_rms_rad"] == np.sqrt(np.mean(np.diff(recorded["delta_cmd"]) ** 2))
+        assert row["drive_step_rms"] == np.sqrt(np.mean(np.diff(recorded["tau"]) ** 2))
+        rate = np.diff(recorded["delta"]) / np.diff(recorded["t"])
+        assert row["steer_rate_rms_radps"] == pytest.approx(np.sqrt(np.mean(rate**2)), rel=1e-12)
 
 
 def test_references_are_whole_conditions_held_out_of_every_fit(quick_reproduction: Path) -> None:
@@ -153,7 +167,9 @@ def test_a_numerics_change_recomputes_that_stage_and_says_what_it_reused(
     data = {p: p.stat().st_mtime_ns for p in (out / "campaign").rglob("*.parquet")}
     models = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*.npz")}
     runs = {p: p.stat().st_mtime_ns for p in (out / "tracking").rglob("*.json")}
-    monkeypatch.setattr(store, "NUMERICS_VERSION", {**store.NUMERICS_VERSION, "tracking": 2})
+    monkeypatch.setattr(
+        store, "NUMERICS_VERSION", {**store.NUMERICS_VERSION, "tracking": store.NUMERICS_VERSION["tracking"] + 1}
+    )
     said.clear()
     reproduce(settings, progress=said.append)
     assert any("6 tracking runs: 0 reused, 6 to compute (6 stale)" in line for line in said), said

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from testbed.control.closed_loop import LOST_M
+from testbed.control.effort import EFFORT_KEYS
 from testbed.files import json_ready
 from testbed.studies.common import TRACKED
 
@@ -33,6 +34,8 @@ class Cell:
         x_mse, y_mse: position MSEs, m² (NaN if the plant diverged; a failed run's numbers are kept but never
             averaged). theta_mse: wrapped-heading MSE, rad². v_mse: m²/s².
         max_pos_error_m: the largest distance from the reference, m.
+        steer_step_rms_rad, steer_rate_rms_radps, slew_limited_fraction, drive_step_rms: the run's actuator
+            effort (``testbed.control.effort``; NaN if it ran no step).
         steps: control steps run. fallbacks: steps whose solve failed and fell back to the previous plan.
         solve_ms_median: the controller's median time per step, ms (not part of the results' identity).
         fingerprint: the key of its tracking run (``testbed.tracking.job.TrackingJob.key``).
@@ -49,6 +52,10 @@ class Cell:
     theta_mse: float
     v_mse: float
     max_pos_error_m: float
+    steer_step_rms_rad: float
+    steer_rate_rms_radps: float
+    slew_limited_fraction: float
+    drive_step_rms: float
     steps: int
     fallbacks: int
     solve_ms_median: float
@@ -65,7 +72,7 @@ class Cell:
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> Cell:
-        floats = ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "solve_ms_median")
+        floats = ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", *EFFORT_KEYS, "solve_ms_median")
         return cls(**{k: (math.nan if k in floats and v is None else v) for k, v in values.items()})
 
     @classmethod
@@ -82,6 +89,7 @@ class Cell:
                 "status": "failed" if metrics["failed"] else "ok",
                 "error": metrics["failure"],
                 **{k: metrics[k] for k in ("x_mse", "y_mse", "theta_mse", "v_mse", "max_pos_error_m", "steps")},
+                **{k: metrics.get(k) for k in EFFORT_KEYS},
                 "fallbacks": metrics["failures"],
                 "solve_ms_median": metrics["solve_ms"]["median"] if ran else None,
                 "fingerprint": metrics["key"],
@@ -101,9 +109,10 @@ def matrix_rows(cells: Sequence[Cell], *, fit_plants: Mapping[str, str], plants:
     Returns:
         dicts with ``controller, fit_plant, plant, maneuver, diagonal`` (identified on the plant it drives),
         ``pos_mse`` [m²], ``x_mse``, ``y_mse``, ``theta_mse`` [rad²] (means over the references that did not
-        fail; None if all failed), ``max_pos_error_m`` (of those), ``n_references``, ``failed`` (diverged, lost
-        the car or mostly fell back), ``lost`` (of the failed: ever more than ``LOST_M`` from the reference),
-        ``fallbacks`` (solver fallback steps of the runs that did not fail, summed).
+        fail; None if all failed), ``max_pos_error_m`` (of those), the effort (``EFFORT_KEYS``: means over the same
+        references), ``n_references``, ``failed`` (diverged, lost the car or mostly fell back), ``lost`` (of the
+        failed: ever more than ``LOST_M`` from the reference), ``fallbacks`` (solver fallback steps of the runs that
+        did not fail, summed).
     """
     by_key: dict[tuple[str, str, str], list[Cell]] = {}
     for cell in cells:
@@ -132,6 +141,7 @@ def matrix_rows(cells: Sequence[Cell], *, fit_plants: Mapping[str, str], plants:
                         "y_mse": mean([c.y_mse for c in ok]),
                         "theta_mse": mean([c.theta_mse for c in ok]),
                         "max_pos_error_m": float(max(c.max_pos_error_m for c in ok)) if ok else None,
+                        **{key: _finite_mean([getattr(c, key) for c in ok]) for key in EFFORT_KEYS},
                         "n_references": len(group),
                         "failed": len(group) - len(ok),
                         "lost": sum(c.max_pos_error_m > LOST_M for c in group),
@@ -139,6 +149,12 @@ def matrix_rows(cells: Sequence[Cell], *, fit_plants: Mapping[str, str], plants:
                     }
                 )
     return rows
+
+
+def _finite_mean(values: list[float]) -> float | None:
+    """The mean of the finite ``values``, None if there is none."""
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
 
 
 def matrix_arrays(

@@ -12,8 +12,9 @@ whose key still matches is reused from the store, so an interrupted study resume
 diverges is a failed cell (status and error recorded), not a failure of the study.
 
 The matrix: rows are controllers, columns the driven plants, entries the mean over the references of the
-position MSE (x-MSE + y-MSE, m²) and of the wrapped-heading MSE (rad²), per maneuver and over all of them.
-On the diagonal a model drives the plant it was identified on; the off-diagonal loss is the sim-to-sim gap.
+position MSE (x-MSE + y-MSE, m²) and of the wrapped-heading MSE (rad²), per maneuver and over all of them, and
+beside them the mean actuator effort (``testbed.control.effort``). On the diagonal a model drives the plant it
+was identified on; the off-diagonal loss is the sim-to-sim gap.
 """
 
 from __future__ import annotations

@@ -25,6 +25,7 @@ from testbed.studies.fidelity.cells import ALL, cell_path, matrix_arrays
 from testbed.studies.fidelity.closed_loop import LIFTING, ClosedLoopStudy
 from testbed.studies.fidelity.open_loop import Divergence, open_loop_markdown
 from testbed.studies.fidelity.summary import summarize
+from testbed.studies.table2 import EFFORT_HEADERS, effort_cells
 
 
 def write_report(
@@ -173,7 +174,7 @@ def matrix_markdown(
     references: Sequence[tuple[str, str]],
 ) -> str:
     """The matrix as Markdown tables: position and heading MSE over all references, position MSE per maneuver,
-    and the cells with failures, lost cars or solver fallbacks."""
+    the actuator effort over all references, and the cells with failures, lost cars or solver fallbacks."""
     by_key = {(r["controller"], r["plant"], r["maneuver"]): r for r in rows}
     maneuvers = list(dict.fromkeys(m for _, m in references))
     counts = ", ".join(f"{sum(m == n for _, m in references)} {n}" for n in maneuvers)
@@ -202,6 +203,14 @@ def matrix_markdown(
     table("Heading MSE [rad²], mean over all references:", ALL, "theta_mse")
     for maneuver in maneuvers:
         table(f"Position MSE [m²], {maneuver}:", maneuver, "pos_mse")
+    lines += [
+        "Actuator effort, mean over all references (of the runs that did not fail; `testbed.control.effort`):",
+        "",
+        "| controller | plant | " + " | ".join(EFFORT_HEADERS) + " |",
+        "|---|---|" + "---|" * len(EFFORT_HEADERS),
+        *(f"| {c} | {p} | {effort_cells(by_key[(c, p, ALL)])} |" for c in controllers for p in plants),
+        "",
+    ]
     notes = [
         f"- {r['controller']} on {r['plant']}: {r['failed']} of {r['n_references']} failed ({r['lost']} lost the car, "
         f"> {LOST_M} m off), {r['fallbacks']} solver fallback steps in the others"
