@@ -190,6 +190,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="the rows to track (default all): " + ", ".join(METHOD_KEYS),
     )
     repro.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings of the tracking runs")
+    repro.add_argument(
+        "--no-tune",
+        action="store_true",
+        help="track with the controllers' settings as given (--controller-set, --controller-settings), untuned",
+    )
+    repro.add_argument(
+        "--tune-budget",
+        type=int,
+        default=None,
+        metavar="N",
+        help="tuning trials per controller, on training references under the study's profile (default 12; --quick 6)",
+    )
 
     regime = command(
         "regime",

@@ -19,6 +19,8 @@ that draw the same settings share their runs.
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -30,6 +32,7 @@ from testbed.car.vehicle import NIGEL
 from testbed.config import to_mapping
 from testbed.control.registry import controller_settings
 from testbed.data.trajectory import Trajectory
+from testbed.driving.campaign import process_pool
 from testbed.errors import ConfigError, first_line
 from testbed.files import json_ready
 from testbed.plants.dynamic import DynamicBicycleSettings
@@ -41,6 +44,8 @@ from testbed.tracking.run import finished, run_jobs
 from testbed.tuning import objective, space
 from testbed.tuning.references import check_disjoint
 
+RECORDED = ("pos_mse", "steer_step_rms", "drive_step_rms", "failed_runs", "runs")
+"""What the record keeps of the best and the baseline trial."""
 STARTUP_TRIALS = 5
 """Trials drawn at random (uniformly in the space) before TPE models the ones completed."""
 
@@ -154,6 +159,8 @@ def tune(
     """
     import optuna
 
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # its own progress lines: ours say more
+
     if not references:
         raise ConfigError("tune: no references to tune on")
     check_disjoint(references, held_out)
@@ -191,24 +198,13 @@ def tune(
         f"{len(seeds)} seeds per trial"
     )
     start, new = time.perf_counter(), 0
-    while done < settings.budget:
-        study.sampler = optuna.samplers.TPESampler(
-            seed=trial_seed(settings.sampler_seed, done), n_startup_trials=STARTUP_TRIALS
+    with contextlib.ExitStack() as stack:  # one pool for every trial: its workers import and compile once
+        pool = (
+            stack.enter_context(process_pool(settings.workers))
+            if settings.workers > 1 and done < settings.budget
+            else None
         )
-        trial = study.ask()
-        params = space.suggest(trial, realism)
-        began = time.perf_counter()
-        result = problem.evaluate(params)
-        for key, value in {**result, "base": params == baseline, "wall_s": time.perf_counter() - began}.items():
-            trial.set_user_attr(key, value)
-        study.tell(trial, result["objective"])
-        done, new = done + 1, new + 1
-        say(
-            f"  trial {trial.number} ({done}/{settings.budget}): objective {result['objective']:.4g} (pos_mse "
-            f"{_number(result['pos_mse'])} m^2, steer step RMS {_number(result['steer_step_rms'])} rad, "
-            f"{result['failed_runs']} of {result['runs']} runs failed; {result['reused']} reused), "
-            f"{time.perf_counter() - began:.1f} s"
-        )
+        done, new = _run_trials(study, problem, settings, realism, baseline, done, pool, say)
     trials = study.get_trials(deepcopy=False, states=(complete,))
     best = min(trials, key=lambda t: (t.value, t.number))
     chosen = space.trial_settings(controller, best.params, realism, base=problem.base, vehicle=vehicle)
@@ -220,6 +216,42 @@ def tune(
         "trial_wall_s": {"mean": sum(walls) / len(walls), "max": max(walls)} if walls else None,
     }
     return TuningResult(settings=chosen, realism=space.trial_realism(realism, best.params), record=record)
+
+
+def _run_trials(
+    study: Any,
+    problem: _Problem,
+    settings: TuningSettings,
+    realism: RealismProfile,
+    baseline: Mapping[str, Any],
+    done: int,
+    pool: concurrent.futures.Executor | None,
+    say: Callable[[str], None],
+) -> tuple[int, int]:
+    """Ask, run and tell trials until ``settings.budget`` are complete; (complete, new)."""
+    import optuna
+
+    new = 0
+    while done < settings.budget:
+        study.sampler = optuna.samplers.TPESampler(
+            seed=trial_seed(settings.sampler_seed, done), n_startup_trials=STARTUP_TRIALS
+        )
+        trial = study.ask()
+        params = space.suggest(trial, realism)
+        began = time.perf_counter()
+        result = problem.evaluate(params, pool)
+        for key, value in {**result, "base": params == baseline, "wall_s": time.perf_counter() - began}.items():
+            trial.set_user_attr(key, value)
+        study.tell(trial, result["objective"])
+        done, new = done + 1, new + 1
+        say(
+            f"  trial {trial.number} ({done}/{settings.budget}): objective {result['objective']:.4g} (pos_mse "
+            f"{_number(result['pos_mse'])} m^2, steer step RMS {_number(result['steer_step_rms'])} rad, drive step RMS "
+            f"{_number(result['drive_step_rms'])}, "
+            f"{result['failed_runs']} of {result['runs']} runs failed; {result['reused']} reused), "
+            f"{time.perf_counter() - began:.1f} s"
+        )
+    return done, new
 
 
 def _number(value: float | None) -> str:
@@ -263,6 +295,7 @@ class _Problem:
                 "base": self.base,
                 "effort_weight": self.effort_weight,
                 "failed_score": objective.FAILED_SCORE,
+                "objective_version": objective.OBJECTIVE_VERSION,
                 "space": space.describe(self.controller, self.realism),
             }
         )
@@ -297,15 +330,13 @@ class _Problem:
             for seed in self.seeds
         ]
 
-    def evaluate(self, params: Mapping[str, Any]) -> dict[str, Any]:
+    def evaluate(self, params: Mapping[str, Any], pool: concurrent.futures.Executor | None = None) -> dict[str, Any]:
         """A trial's runs (reused where finished) and its objective (``objective.trial_value``), with how many runs
         were reused and the runs' scores."""
         jobs = self.jobs(params)
         reused = sum(finished(job, job.key()) is not None for job in jobs)
-        metrics = run_jobs(jobs, workers=self.workers)
-        scores = [
-            objective.run_score(m, job.path or "", self.effort_weight) for job, m in zip(jobs, metrics, strict=True)
-        ]
+        metrics = run_jobs(jobs, workers=self.workers, executor=pool)
+        scores = [objective.run_score(m, self.effort_weight) for m in metrics]
         runs = [
             {"reference": job.reference.run_id, "seed": job.seed, **score, "failure": m.get("failure")}
             for job, m, score in zip(jobs, metrics, scores, strict=True)
@@ -357,12 +388,15 @@ class _Problem:
                     "trial": best.number,
                     "objective": best.value,
                     "params": best.params,
-                    **{k: best.user_attrs.get(k) for k in ("pos_mse", "steer_step_rms", "failed_runs", "runs")},
+                    **{k: best.user_attrs.get(k) for k in RECORDED},
                 },
                 "baseline": next(
                     (
                         {"trial": t.number, "objective": t.value, "params": t.params}
-                        | {k: t.user_attrs.get(k) for k in ("pos_mse", "steer_step_rms", "failed_runs", "runs")}
+                        | {
+                            k: t.user_attrs.get(k)
+                            for k in ("pos_mse", "steer_step_rms", "drive_step_rms", "failed_runs", "runs")
+                        }
                         for t in sorted(trials, key=lambda t: t.number)
                         if t.user_attrs.get("base")
                     ),

@@ -15,15 +15,17 @@ import pytest
 from PIL import Image
 
 from testbed import store
+from testbed.config import to_mapping
 from testbed.control.effort import EFFORT_KEYS
+from testbed.control.registry import load_settings_file
 from testbed.data.dataset import load_dataset
 from testbed.data.splits import condition
 from testbed.data.trajectory import Trajectory, read_metadata
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.studies.common import TRACKED
-from testbed.studies.reproduce import ReproduceSettings, reproduce
-from testbed.studies.table2 import EFFORT_HEADERS, METHODS, bootstrap_ci
+from testbed.studies.reproduce import QUICK_TUNE_BUDGET, ReproduceSettings, reproduce
+from testbed.studies.table2 import EFFORT_HEADERS, METHOD, METHODS, bootstrap_ci
 from tests.support.cli import run_json
 
 pytestmark = pytest.mark.integration
@@ -186,7 +188,7 @@ def test_a_numerics_change_recomputes_that_stage_and_says_what_it_reused(
 def test_reproduce_applies_and_records_controller_settings(quick_reproduction: Path, tmp_path: Path) -> None:
     out = tmp_path / "h12"
     shutil.copytree(quick_reproduction, out)
-    run_json(["reproduce", "--quick", "--out", out, "--no-rrd", "--controller-set", "horizon=12"])
+    run_json(["reproduce", "--quick", "--out", out, "--no-rrd", "--no-tune", "--controller-set", "horizon=12"])
     for row in json.loads((out / "table2.json").read_text()):
         if row["method"] != "replay":
             assert row["controller_settings"]["horizon"] == 12, row["method"]
@@ -250,3 +252,21 @@ def test_bootstrap_intervals_resample_references_and_seeds() -> None:
 def test_bad_reproduce_options_exit_2(extra: list[str], needle: str, tmp_path: Path, exits_2) -> None:
     exits_2(["reproduce", "--quick", "--out", tmp_path / "r", *extra], needle)
     assert not (tmp_path / "r").exists()
+
+
+def test_each_controller_is_tuned_on_training_references_and_tracks_with_what_was_chosen(
+    quick_reproduction: Path,
+) -> None:
+    rows = json.loads((quick_reproduction / "table2.json").read_text())
+    held_out = {reference for row in rows for reference in row["references"]}
+    for row in rows:
+        if row["method"] == "replay":
+            assert row["tuning"] is None
+            continue
+        tuning = row["tuning"]
+        assert tuning["trials"] == QUICK_TUNE_BUDGET and tuning["best_objective"] <= tuning["baseline_objective"]
+        assert not set(tuning["references"]) & held_out
+        controller = METHOD[row["method"]].controller
+        chosen = load_settings_file(quick_reproduction / "tuning" / f"{controller}.toml")[controller]
+        written = {k: v for k, v in json.loads(json.dumps(to_mapping(chosen))).items() if k != "frame"}
+        assert {k: row["controller_settings"][k] for k in written} == written, row["method"]

@@ -5,10 +5,8 @@ it."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import optuna
-import pandas as pd
 import pytest
 
 from testbed.control.registry import controller_settings
@@ -17,21 +15,26 @@ from testbed.realism.profile import load_profile
 from testbed.tuning import objective, space
 
 
-def test_the_steering_effort_is_the_rms_of_the_commands_steps(tmp_path: Path) -> None:
-    path = tmp_path / "run.parquet"
-    pd.DataFrame({"delta_cmd": [0.0, 0.1, 0.3, 0.3]}).to_parquet(path)
-    assert objective.steer_step_rms(path) == pytest.approx(math.sqrt((0.01 + 0.04 + 0.0) / 3))
-    scored = objective.run_score({"steps": 4, "failed": False, "x_mse": 1e-4, "y_mse": 2e-4}, path, 0.01)
-    assert scored["score"] == pytest.approx(3e-4 + 0.01 * (0.05 / 3))
+def test_a_run_scores_its_position_error_plus_the_weighted_efforts_of_its_metrics() -> None:
+    metrics = {"steps": 4, "failed": False, "x_mse": 1e-4, "y_mse": 2e-4}
+    scored = objective.run_score({**metrics, "steer_step_rms_rad": 0.2, "drive_step_rms": 0.1}, 0.01)
+    assert scored["score"] == pytest.approx(3e-4 + 0.01 * (0.04 + 0.01))
+    assert (scored["steer_step_rms"], scored["drive_step_rms"]) == (0.2, 0.1)
+    value = objective.trial_value(
+        [scored, objective.run_score({**metrics, "steer_step_rms_rad": 0.0, "drive_step_rms": 0.3}, 0.01)]
+    )
+    assert value["steer_step_rms"] == pytest.approx(math.sqrt(0.02)) and value["drive_step_rms"] == pytest.approx(
+        math.sqrt(0.05)
+    )
 
 
 def test_a_failed_run_scores_failed_whatever_its_errors() -> None:
     lost = {"steps": 200, "failed": True, "failure": "lost the car", "x_mse": 1e-9, "y_mse": 1e-9}
     never = {"steps": 0, "failed": True, "x_mse": None, "y_mse": None}
-    for metrics in (lost, never):  # no file is read for a failed run
-        assert objective.run_score(metrics, "no-such-file.parquet", 1e-3)["score"] == objective.FAILED_SCORE
-    good = {"score": 2e-4, "failed": False, "pos_mse": 1e-4, "steer_step_rms": 0.1}
-    failed = objective.run_score(lost, "none", 1e-3)
+    for metrics in (lost, never):
+        assert objective.run_score(metrics, 1e-3)["score"] == objective.FAILED_SCORE
+    good = {"score": 2e-4, "failed": False, "pos_mse": 1e-4, "steer_step_rms": 0.1, "drive_step_rms": 0.2}
+    failed = objective.run_score(lost, 1e-3)
     value = objective.trial_value([good, failed])
     assert value["objective"] == pytest.approx((2e-4 + objective.FAILED_SCORE) / 2)
     assert (value["failed_runs"], value["pos_mse"], value["steer_step_rms"]) == (1, 1e-4, 0.1)

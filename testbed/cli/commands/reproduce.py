@@ -26,6 +26,8 @@ def run(args: argparse.Namespace) -> int:
         controller_set=controller_pairs(args, CONTROLLERS),
         realism=load_profile(args.realism),
         start_offset=parse_offset(args.start_offset),
+        tune=not args.no_tune,
+        tune_budget=args.tune_budget,
     )
     result = reproduce(settings, progress=say_unless_json(args))
     if args.json:
