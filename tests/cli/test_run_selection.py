@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from testbed.car.vehicle import NIGEL
 from testbed.cli import main as cli
 from testbed.cli.commands.fit import stability
 from testbed.cli.selection import expand_runs, read_split_file
@@ -140,3 +141,25 @@ def test_the_bootstrap_over_runs_spans_the_runs_own_errors() -> None:
     assert (low, high) == pytest.approx((1.0, 3.0))
     one = np.array([1.0, 4.0, 4.0])
     assert bootstrap_rmse(one, np.zeros(3, int)) == pytest.approx((math.sqrt(3.0), math.sqrt(3.0)))
+
+
+def test_fit_says_what_it_holds_out_and_what_its_spectral_radius_means(
+    quick_campaign: Path, tmp_path: Path, capsys
+) -> None:
+    capsys.readouterr()
+    assert cli.main(["fit", str(quick_campaign), *FIT, "--out", str(tmp_path / "m.npz")]) == 0
+    out, err = capsys.readouterr()
+    assert "fit: 25 runs" in err and "held out" in err and "split by condition, test_fraction 0.2, seed 0" in err
+    assert f"lifting {len(KoopmanEDMDc.load(tmp_path / 'm.npz').train_runs_)} runs with identity" in err
+    radius = KoopmanEDMDc.load(tmp_path / "m.npz").spectral_radius()
+    assert f"spectral radius {radius:.5f}: {stability(radius, 1 / 30)}" in out
+
+
+def test_lifting_lists_the_parameters_as_fit_sets_them_for_a_vehicle(capsys) -> None:
+    assert cli.main(["lifting", "--vehicle", "f1tenth"]) == 0
+    text = capsys.readouterr().out
+    assert "on f1tenth's data (wheelbase 0.3302 m" in text and "(wheelbase=0.3302)" in text
+    assert cli.main(["lifting", "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    lie = next(d for d in listed["dictionaries"] if d["name"] == "lie")
+    assert listed["vehicle"] == "nigel" and lie["parameters"]["wheelbase"]["default"] == NIGEL.wheelbase_m
