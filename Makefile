@@ -99,10 +99,10 @@ screenshots: $(STAMP)
 docs: koopman run screenshots
 	cp runs/reproduce/figure2.png docs/figure2.png
 	cp runs/reproduce/table2.md docs/table2.md
-	$(BIN)/testbed reproduce --out runs/reproduce-ideal
+	$(BIN)/testbed reproduce --no-tune --out runs/reproduce-ideal
 	cp runs/reproduce-ideal/table2.md docs/table2_ideal.md
 	cp runs/reproduce-ideal/figure2.png docs/figure2_ideal.png
-	$(BIN)/testbed reproduce --split run --methods koopman-linear,koopman,bicycle,replay --out runs/reproduce-ideal-run
+	$(BIN)/testbed reproduce --no-tune --split run --methods koopman-linear,koopman,bicycle,replay --out runs/reproduce-ideal-run
 	cp runs/reproduce-ideal-run/table2.md docs/table2_ideal_run.md
 	$(BIN)/python scripts/table2_compare.py "ideal, by run"=runs/reproduce-ideal-run \
 	  "ideal, by condition"=runs/reproduce-ideal "paper, 5 seeds"=runs/reproduce > docs/table2_compare.md
