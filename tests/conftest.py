@@ -30,6 +30,9 @@ from tests.support.cli import run_json
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
+FIXTURE_TUNE_BUDGET = 2
+"""Tuning trials per controller of the shared quick reproduction (``quick_reproduction``)."""
+
 
 @pytest.fixture(scope="module")
 def nigel() -> MujocoPlant:
@@ -66,10 +69,11 @@ def exits_2(capsys: pytest.CaptureFixture[str]) -> ExitTwo:
 
 @pytest.fixture(scope="session")
 def quick_reproduction(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``testbed reproduce --quick`` (the ``ideal`` profile, one seed, every method), run once per test session;
-    tests that change it put it back."""
+    """``testbed reproduce --quick --tune-budget 2`` (the ``ideal`` profile, one seed, every method, each controller
+    tuned with 2 trials: the given settings and one drawn), run once per test session; tests that change it put it
+    back."""
     out = tmp_path_factory.mktemp("reproduce") / "quick"
-    run_json(["reproduce", "--quick", "--out", out])
+    run_json(["reproduce", "--quick", "--tune-budget", str(FIXTURE_TUNE_BUDGET), "--out", out])
     return out
 
 

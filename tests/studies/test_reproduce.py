@@ -24,8 +24,9 @@ from testbed.data.trajectory import Trajectory, read_metadata
 from testbed.koopman.edmd import KoopmanEDMDc
 from testbed.outputs.rerun.rrd_files import read_recording, verify_rrd
 from testbed.studies.common import TRACKED
-from testbed.studies.reproduce import QUICK_TUNE_BUDGET, ReproduceSettings, reproduce
+from testbed.studies.reproduce import ReproduceSettings, reproduce
 from testbed.studies.table2 import EFFORT_HEADERS, METHOD, METHODS, bootstrap_ci
+from tests.conftest import FIXTURE_TUNE_BUDGET
 from tests.support.cli import run_json
 
 pytestmark = pytest.mark.integration
@@ -143,12 +144,12 @@ def test_figure2_draws_a_row_of_panels_per_maneuver(quick_reproduction: Path) ->
 def test_reproduce_reuses_what_is_done_and_redoes_what_is_stale(quick_reproduction: Path) -> None:
     out = quick_reproduction
     before = {p: p.stat().st_mtime_ns for p in (out / "tracking").rglob("*.json")}
-    run_json(["reproduce", "--quick", "--out", out])
+    run_json(["reproduce", "--quick", "--tune-budget", str(FIXTURE_TUNE_BUDGET), "--out", out])
     assert {p: p.stat().st_mtime_ns for p in (out / "tracking").rglob("*.json")} == before
     stale = sorted(before)[0]  # as if tracked with other settings (or another model, reference or seed)
     metrics = json.loads(stale.read_text())
     stale.write_text(json.dumps({**metrics, "key": "0" * 64}))
-    run_json(["reproduce", "--quick", "--out", out])
+    run_json(["reproduce", "--quick", "--tune-budget", str(FIXTURE_TUNE_BUDGET), "--out", out])
     after = {p: p.stat().st_mtime_ns for p in (out / "tracking").rglob("*.json")}
     assert [p for p in before if after[p] != before[p]] == [stale]
     again = json.loads(stale.read_text())
@@ -162,7 +163,9 @@ def test_a_numerics_change_recomputes_that_stage_and_says_what_it_reused(
     fits, tracks every run again (their keys changed), and says so."""
     out = tmp_path / "old"
     shutil.copytree(quick_reproduction, out)
-    settings = ReproduceSettings(out=out, quick=True, methods=("koopman-linear", "replay"), rrd=False, workers=1)
+    settings = ReproduceSettings(
+        out=out, quick=True, methods=("koopman-linear", "replay"), rrd=False, workers=1, tune_budget=FIXTURE_TUNE_BUDGET
+    )
     said: list[str] = []
     reproduce(settings, progress=said.append)
     assert any("6 tracking runs: 6 reused, 0 to compute" in line for line in said), said
@@ -188,7 +191,8 @@ def test_a_numerics_change_recomputes_that_stage_and_says_what_it_reused(
 def test_reproduce_applies_and_records_controller_settings(quick_reproduction: Path, tmp_path: Path) -> None:
     out = tmp_path / "h12"
     shutil.copytree(quick_reproduction, out)
-    run_json(["reproduce", "--quick", "--out", out, "--no-rrd", "--no-tune", "--controller-set", "horizon=12"])
+    argv = ["reproduce", "--quick", "--out", out, "--no-rrd", "--no-tune", "--methods", "koopman,bicycle,replay"]
+    run_json([*argv, "--controller-set", "horizon=12"])
     for row in json.loads((out / "table2.json").read_text()):
         if row["method"] != "replay":
             assert row["controller_settings"]["horizon"] == 12, row["method"]
@@ -199,7 +203,19 @@ def test_under_a_profile_every_cell_has_seeds_and_an_interval(tmp_path: Path) ->
     other group, to keep the suite short)."""
     methods = "koopman-linear,koopman,bicycle,replay,generic-bilinear,linear-car-frame"
     result = run_json(
-        ["reproduce", "--quick", "--realism", "paper", "--seeds", "3", "--methods", methods, "--out", tmp_path / "q"]
+        [
+            "reproduce",
+            "--quick",
+            "--realism",
+            "paper",
+            "--seeds",
+            "3",
+            "--methods",
+            methods,
+            "--no-tune",
+            "--out",
+            tmp_path / "q",
+        ]
     )
     rows = result["table2"]
     assert rows == json.loads((tmp_path / "q" / "table2.json").read_text())
@@ -264,7 +280,7 @@ def test_each_controller_is_tuned_on_training_references_and_tracks_with_what_wa
             assert row["tuning"] is None
             continue
         tuning = row["tuning"]
-        assert tuning["trials"] == QUICK_TUNE_BUDGET and tuning["best_objective"] <= tuning["baseline_objective"]
+        assert tuning["trials"] == FIXTURE_TUNE_BUDGET and tuning["best_objective"] <= tuning["baseline_objective"]
         assert not set(tuning["references"]) & held_out
         controller = METHOD[row["method"]].controller
         chosen = load_settings_file(quick_reproduction / "tuning" / f"{controller}.toml")[controller]
