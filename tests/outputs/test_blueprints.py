@@ -33,7 +33,7 @@ from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import load_profile
 from testbed.tracking.job import TrackingJob
 from testbed.tracking.run import track
-from tests.support.blueprints import Boundary, read_blueprint, read_description
+from tests.support.blueprints import Boundary, read_blueprint, read_description, read_scalars
 
 SPEED = 0.05536995
 """A constant speed, m/s (the issue's: plotted from 0.05536995 to 0.05536998 it looked like a cliff)."""
@@ -82,17 +82,6 @@ def runs(folder: Path) -> dict[str, Path]:
     return {"campaign": folder / "skidpad.rrd", "tracking": folder / "tracked.rrd"}
 
 
-def scalars(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """(sim_time in s, values) of a ``Scalars`` entity."""
-    times, values = [], []
-    for chunk in read_chunks(path):
-        if chunk.entity_path == f"/{entity}" and not chunk.is_static:
-            batch = chunk.to_record_batch()
-            times.append(batch.column(TIMELINE).cast(pa.int64()).to_numpy() * 1e-9)
-            values.append(np.array([v[0] for v in batch.column("Scalars:scalars").to_pylist()]))
-    return np.concatenate(times), np.concatenate(values)
-
-
 def positions(path: Path, entity: str, component: str) -> list[np.ndarray]:
     """Each row of a ``Points2D`` or ``LineStrips2D`` entity (points, ``(m, 2)``), in time order."""
     rows: list[tuple[int, np.ndarray]] = []
@@ -127,7 +116,7 @@ def test_every_signal_plot_spans_the_whole_run_with_a_floored_centred_y_range(
     views = [v for v in read_blueprint(path) if v.kind == "TimeSeries"]
     plots = plots_of(name)
     assert [v.name for v in views] == list(plots)
-    t_end = scalars(path, PATHS.v)[0].max()
+    t_end = read_scalars(path, PATHS.v)[0].max()
     for view in views:
         assert view.origin == f"/{PATHS.signals}"
         assert view.contents == tuple(f"/{getattr(PATHS, s)}" for s in plots[view.name])
@@ -136,7 +125,7 @@ def test_every_signal_plot_spans_the_whole_run_with_a_floored_centred_y_range(
         assert (start, end.kind) == (Boundary("absolute", 0.0), "absolute"), view.name
         assert end.seconds == pytest.approx(t_end, abs=1e-9), view.name
         assert view.time_ranges[TIMELINE] == (Boundary("infinite"), Boundary("infinite")), view.name
-        values = np.concatenate([scalars(path, getattr(PATHS, s))[1] for s in plots[view.name]])
+        values = np.concatenate([read_scalars(path, getattr(PATHS, s))[1] for s in plots[view.name]])
         low, high = view.y_range
         floor = max(FLOORS[s] for s in plots[view.name])
         assert high - low >= floor * (1 - 1e-9), view.name

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
 import pytest
 
 from testbed import make_maneuver, make_plant, simulate
@@ -18,29 +17,16 @@ from testbed.control.closed_loop import LOST_M
 from testbed.data.trajectory import Trajectory
 from testbed.outputs.rerun.layout import ERROR_PLOTS, PATHS
 from testbed.outputs.rerun.recording import RunRecorder
-from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, verify_rrd
+from testbed.outputs.rerun.rrd_files import verify_rrd
 from testbed.outputs.rerun.tracking_errors import ERROR_FLOORS
 from testbed.plants.kinematic import BicycleSettings
 from testbed.tracking.job import TrackingJob
 from testbed.tracking.run import run_job
-from tests.support.blueprints import read_blueprint, read_description
+from tests.support.blueprints import read_blueprint, read_description, read_scalars
 
 DT = 1.0 / 30.0
 N = 60
 SPEED = 0.2
-
-
-def scalars(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """(sim_time in s, values) of a ``Scalars`` entity, in time order."""
-    times, values = [], []
-    for chunk in read_chunks(path):
-        if chunk.entity_path == f"/{entity}" and not chunk.is_static:
-            batch = chunk.to_record_batch()
-            times.append(batch.column(TIMELINE).cast(pa.int64()).to_numpy() * 1e-9)
-            values.append(np.array([v[0] for v in batch.column("Scalars:scalars").to_pylist()]))
-    t, v = np.concatenate(times), np.concatenate(values)
-    order = np.argsort(t, kind="stable")
-    return t[order], v[order]
 
 
 def reference_run(xy: np.ndarray, theta: np.ndarray) -> Trajectory:
@@ -85,10 +71,10 @@ def test_a_known_offset_from_a_straight_reference_is_recorded_as_that_error(tmp_
     reference = straight(heading)
     path = record(tmp_path / "straight.rrd", reference, offset(reference, 0.004, 0.010, 0.02))
     for entity, expected in ((PATHS.along_mm, 4.0), (PATHS.cross_mm, 10.0), (PATHS.heading_mrad, 20.0)):
-        times, values = scalars(path, entity)
+        times, values = read_scalars(path, entity)
         np.testing.assert_allclose(times, reference.t, atol=1e-9)
         np.testing.assert_allclose(values, expected, atol=1e-9, err_msg=entity)
-    np.testing.assert_allclose(scalars(path, PATHS.ref_v)[1], SPEED, atol=1e-12)
+    np.testing.assert_allclose(read_scalars(path, PATHS.ref_v)[1], SPEED, atol=1e-12)
 
 
 def test_signs_follow_the_reference_on_a_curve_and_the_heading_error_is_wrapped(tmp_path: Path) -> None:
@@ -98,9 +84,9 @@ def test_signs_follow_the_reference_on_a_curve_and_the_heading_error_is_wrapped(
     poses = offset(reference, -0.003, -0.008, -0.05)
     poses[:, 2] += 2.0 * math.pi * np.where(np.arange(N) % 2, 1.0, -1.0)  # the same heading, a turn apart
     path = record(tmp_path / "curve.rrd", reference, poses)
-    np.testing.assert_allclose(scalars(path, PATHS.along_mm)[1], -3.0, atol=1e-9)
-    np.testing.assert_allclose(scalars(path, PATHS.cross_mm)[1], -8.0, atol=1e-9)
-    np.testing.assert_allclose(scalars(path, PATHS.heading_mrad)[1], -50.0, atol=1e-9)
+    np.testing.assert_allclose(read_scalars(path, PATHS.along_mm)[1], -3.0, atol=1e-9)
+    np.testing.assert_allclose(read_scalars(path, PATHS.cross_mm)[1], -8.0, atol=1e-9)
+    np.testing.assert_allclose(read_scalars(path, PATHS.heading_mrad)[1], -50.0, atol=1e-9)
 
 
 def test_between_samples_the_reference_is_interpolated_in_time(tmp_path: Path) -> None:
@@ -110,7 +96,7 @@ def test_between_samples_the_reference_is_interpolated_in_time(tmp_path: Path) -
     poses = np.column_stack([np.interp(times, reference.t, reference.states[:, i]) for i in range(3)])
     path = record(tmp_path / "between.rrd", reference, poses, times=times)
     for entity in (PATHS.along_mm, PATHS.cross_mm, PATHS.heading_mrad):
-        np.testing.assert_allclose(scalars(path, entity)[1], 0.0, atol=1e-9, err_msg=entity)
+        np.testing.assert_allclose(read_scalars(path, entity)[1], 0.0, atol=1e-9, err_msg=entity)
 
 
 def test_a_run_more_than_lost_m_off_is_described_as_lost_from_the_step_it_left(tmp_path: Path) -> None:
@@ -160,8 +146,8 @@ def test_the_tracking_stage_records_the_errors_its_run_file_gives(tmp_path: Path
         (PATHS.heading_mrad, 1e3 * (np.remainder(frame["theta"] - frame["ref_theta"] + math.pi, math.tau) - math.pi)),
         (PATHS.ref_v, frame["ref_v"]),
     ):
-        times, recorded = scalars(recording, entity)
+        times, recorded = read_scalars(recording, entity)
         np.testing.assert_allclose(times, frame["t"], atol=1e-9)
         np.testing.assert_allclose(recorded, values, atol=1e-9, err_msg=entity)
-    first = [scalars(recording, e)[1][0] for e in (PATHS.along_mm, PATHS.cross_mm, PATHS.heading_mrad)]
+    first = [read_scalars(recording, e)[1][0] for e in (PATHS.along_mm, PATHS.cross_mm, PATHS.heading_mrad)]
     np.testing.assert_allclose(first, [10.0, -20.0, 50.0], atol=1e-6, err_msg="the start offset, as given")

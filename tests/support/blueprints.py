@@ -8,12 +8,13 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 from rerun.chunk import Chunk, RrdReader
 
 from testbed.errors import DataError
-from testbed.outputs.rerun.rrd_files import read_chunks
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks
 from testbed.outputs.rerun.views import DESCRIPTION_PATH
 
 
@@ -162,3 +163,16 @@ def _range(ranges: Any, i: int) -> tuple[Boundary, Boundary]:
         return Boundary(kind, union.field(code)[union.offsets[i].as_py()].as_py() * 1e-9)
 
     return boundary(ranges.field("start")), boundary(ranges.field("end"))
+
+
+def read_scalars(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sim_time in s, values) of a recording's ``Scalars`` entity, in time order."""
+    times, values = [], []
+    for chunk in read_chunks(path):
+        if chunk.entity_path == f"/{entity}" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            times.append(batch.column(TIMELINE).cast(pa.int64()).to_numpy() * 1e-9)
+            values.append(np.array([v[0] for v in batch.column("Scalars:scalars").to_pylist()]))
+    t, v = np.concatenate(times), np.concatenate(values)
+    order = np.argsort(t, kind="stable")
+    return t[order], v[order]
