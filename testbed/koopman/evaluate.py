@@ -94,13 +94,10 @@ def score(
         raise ConfigError("evaluation needs at least one run")
     dt = runs[0].dt
     out = {}
+    check_horizons(horizons_s, runs)
     for horizon in horizons_s:
-        if not (math.isfinite(horizon) and horizon > 0):
-            raise ConfigError(f"--horizon must be a positive number of seconds, got {horizon}")
         steps = max(1, round(horizon / dt))
         batch = prediction_windows(runs, horizon=steps, stride=stride)
-        if len(batch.x0) == 0:
-            raise ConfigError(f"horizon {horizon} s is longer than every evaluation run")
         e = predictor.predict_batch(batch.x0, batch.u)[:, -1] - batch.truth[:, -1]
         heading = wrap_angle(e[:, 2])
         squared = e[:, 0] ** 2 + e[:, 1] ** 2
@@ -114,6 +111,17 @@ def score(
             runs=len(np.unique(batch.run_index)),
         )
     return out
+
+
+def check_horizons(horizons_s: Sequence[float], runs: Dataset | Sequence[Trajectory]) -> None:
+    """Raise ``ConfigError`` on a horizon that is not a positive number of seconds, or that no run of ``runs`` is
+    long enough to give a window of."""
+    longest = max(len(run.t) for run in runs)
+    for horizon in horizons_s:
+        if not (math.isfinite(horizon) and horizon > 0):
+            raise ConfigError(f"--horizon must be a positive number of seconds, got {horizon}")
+        if max(1, round(horizon / next(iter(runs)).dt)) + 1 > longest:
+            raise ConfigError(f"horizon {horizon} s is longer than every evaluation run")
 
 
 def bootstrap_rmse(squared: np.ndarray, groups: np.ndarray, *, seed: int = 0) -> tuple[float, float]:

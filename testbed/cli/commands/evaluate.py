@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ from testbed.errors import ConfigError
 from testbed.files import write_text_atomic
 from testbed.identify.kinematic import identify_bicycle
 from testbed.koopman.edmd import KoopmanEDMDc
-from testbed.koopman.evaluate import evaluate_models, example_predictions
+from testbed.koopman.evaluate import check_horizons, evaluate_models, example_predictions
 from testbed.koopman.fit import run_digest, training_bicycle
 from testbed.outputs.figures import prediction_figure
 from testbed.plants.kinematic import BicycleSettings
@@ -104,12 +103,7 @@ def run(args: argparse.Namespace) -> int:
     bicycle, source = _bicycle(args, models, data)
     test = data.select(run_ids=test_ids)
     horizons = args.horizon or [0.5, 1.0, 3.0]
-    longest = max(len(r.t) for r in test) * test.dt
-    for horizon in horizons:  # refused before any progress line
-        if not (math.isfinite(horizon) and 0 < horizon < longest):
-            raise ConfigError(
-                f"--horizon must be a positive number of seconds below the longest run's {longest:g} s, got {horizon}"
-            )
+    check_horizons(horizons, test)  # refused before any progress line
     say(f"evaluate: {chosen}; {source}")
     named = [
         (model.meta()["dictionary"]["name"] + ("" if model.inputs == "linear" else f"+{model.inputs}"), path, model)
