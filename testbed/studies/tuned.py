@@ -33,14 +33,12 @@ TUNING_SEEDS = 2
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Target:
-    """One controller to tune and what its runs are built from (``testbed.tracking.job.TrackingJob``'s fields)."""
+    """One controller to tune, the model file it plans with and the identified bicycle (on the study's plant,
+    ``nigel``, and vehicle)."""
 
     controller: str
     model_path: str | None = None
     bicycle: Any = None
-    car: Any = None
-    plant: str = "nigel"
-    vehicle: Any = None
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -91,9 +89,6 @@ def tune_stage(
             held_out=list(held_out),
             model_path=target.model_path,
             bicycle=target.bicycle,
-            car=target.car,
-            plant=target.plant,
-            **({"vehicle": target.vehicle} if target.vehicle is not None else {}),
             base=base,
             say=lambda line: say(f"      {line}"),
         )
