@@ -3,9 +3,12 @@ tracking stage jobs (``testbed.tracking``: reused by key), scored by ``testbed.t
 
 A study lives in an Optuna storage: an RDB URL (``sqlite:///path.db``, what ``testbed tune`` makes next to its
 ``--out`` by default) or ``journal:PATH`` (Optuna's journal file). Its name is the controller and the key of the
-problem (the references and their samples, the seeds, the profile, the plant, the vehicle, the identified models, the
-base settings, the objective's weight, the search space's version and the sampler's seed), so that another problem in
-the same storage is another study. ``tune`` runs trials until the study holds ``budget`` complete ones: run again
+problem (``testbed.tuning.problem``: the references and their samples, the seeds, the profile, the plant, the
+vehicle, the identified models, the base settings, the objective's weight, the search space's version and the
+sampler's seed), so that another problem in the same storage is another study. ``tune`` scores every reference on
+the same models and plant settings; ``tune_groups`` takes the references in groups, each group's runs with its own
+(the regime map tunes on two floors, each with the models fitted on it), and a trial's objective is the mean over
+every group's runs. ``tune`` runs trials until the study holds ``budget`` complete ones: run again
 with the same budget, it reuses every finished trial and computes nothing; with a larger one it adds the rest.
 Workers may share a storage (each runs trials until the budget is reached; the last may overshoot it by one each).
 
@@ -29,25 +32,16 @@ from typing import Any
 
 from testbed.car.spec import VehicleSpec
 from testbed.car.vehicle import NIGEL
-from testbed.config import to_mapping
 from testbed.control.registry import controller_settings
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import process_pool
 from testbed.errors import ConfigError, first_line
-from testbed.files import json_ready
 from testbed.plants.dynamic import DynamicBicycleSettings
 from testbed.plants.kinematic import BicycleSettings
 from testbed.realism.profile import RealismProfile
-from testbed.store import digest, file_sha256
-from testbed.tracking.job import TrackingJob
-from testbed.tracking.run import finished, run_jobs
 from testbed.tuning import objective, space
+from testbed.tuning.problem import STARTUP_TRIALS, Problem, ReferenceGroup
 from testbed.tuning.references import check_disjoint
-
-RECORDED = ("pos_mse", "steer_step_rms", "drive_step_rms", "failed_runs", "runs")
-"""What the record keeps of the best and the baseline trial."""
-STARTUP_TRIALS = 5
-"""Trials drawn at random (uniformly in the space) before TPE models the ones completed."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -136,7 +130,8 @@ def tune(
     base: Mapping[str, str] | None = None,
     say: Callable[[str], None] = lambda message: None,
 ) -> TuningResult:
-    """Search ``controller``'s settings on ``references`` (module docstring).
+    """Search ``controller``'s settings on ``references``, every run built from the same models and plant
+    settings (module docstring; ``tune_groups`` with one group).
 
     Args:
         references: the training references, none of them held out (checked against ``held_out``).
@@ -154,30 +149,77 @@ def tune(
         The best trial's settings, its profile and the study's record.
 
     Raises:
-        ConfigError: no references, a held-out one, a bad ``base`` pair, a storage Optuna cannot open, or what
-            ``TrackingJob`` refuses (a Koopman controller without a model).
+        ConfigError: as ``tune_groups``.
+    """
+    group = ReferenceGroup(
+        references=references, model_path=model_path, bicycle=bicycle, car=car, plant_settings=plant_settings or {}
+    )
+    return tune_groups(
+        [group],
+        controller,
+        realism=realism,
+        settings=settings,
+        storage=storage,
+        folder=folder,
+        held_out=held_out,
+        plant=plant,
+        vehicle=vehicle,
+        base=base,
+        say=say,
+    )
+
+
+def tune_groups(
+    groups: Sequence[ReferenceGroup],
+    controller: str,
+    *,
+    realism: RealismProfile,
+    settings: TuningSettings,
+    storage: str,
+    folder: str | Path,
+    held_out: Sequence[Trajectory] = (),
+    plant: str = "nigel",
+    vehicle: VehicleSpec = NIGEL,
+    base: Mapping[str, str] | None = None,
+    say: Callable[[str], None] = lambda message: None,
+) -> TuningResult:
+    """Search ``controller``'s settings on every group's references, each group's runs built from its own models
+    and plant settings (module docstring); a trial's objective is the mean over all of them.
+
+    Args:
+        groups: the training references in groups (``ReferenceGroup``), none of them held out (checked against
+            ``held_out``), no run id in two groups.
+        controller, realism, settings, storage, folder, held_out, plant, vehicle, base, say: as ``tune``.
+
+    Returns:
+        The best trial's settings, its profile and the study's record.
+
+    Raises:
+        ConfigError: no references (or a group without any), a reference in two groups, a held-out one, a bad
+            ``base`` pair, a storage Optuna cannot open, or what ``TrackingJob`` refuses (a Koopman controller
+            without a model).
     """
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # its own progress lines: ours say more
 
-    if not references:
-        raise ConfigError("tune: no references to tune on")
+    references = [r for group in groups for r in group.references]
+    if not references or not all(group.references for group in groups):
+        raise ConfigError("tune: no references to tune on" + (" in a group" if references else ""))
+    ids = [r.run_id for r in references]
+    if len(set(ids)) != len(ids):
+        twice = next(i for i in ids if ids.count(i) > 1)
+        raise ConfigError(f"tune: reference {twice} is in two groups: each run is tuned on once")
     check_disjoint(references, held_out)
     space.rate_field(controller)
     seeds = [0] if realism.is_ideal else list(range(settings.seeds))
-    problem = _Problem(
+    problem = Problem(
         controller=controller,
-        references=tuple(references),
+        groups=tuple(groups),
         realism=realism,
         seeds=tuple(seeds),
         folder=Path(folder),
-        model_path=model_path,
-        model_sha256=file_sha256(Path(model_path)) if model_path else None,
-        bicycle=bicycle,
-        car=car,
         plant=plant,
-        plant_settings=dict(plant_settings or {}),
         vehicle=vehicle,
         base=dict(base or {}),
         effort_weight=float(settings.effort_weight),
@@ -220,7 +262,7 @@ def tune(
 
 def _run_trials(
     study: Any,
-    problem: _Problem,
+    problem: Problem,
     settings: TuningSettings,
     realism: RealismProfile,
     baseline: Mapping[str, Any],
@@ -256,157 +298,3 @@ def _run_trials(
 
 def _number(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3g}"
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class _Problem:
-    """What every trial's runs are made of but its settings, and how a trial is run and scored."""
-
-    controller: str
-    references: tuple[Trajectory, ...]
-    realism: RealismProfile
-    seeds: tuple[int, ...]
-    folder: Path
-    model_path: str | None
-    model_sha256: str | None
-    bicycle: BicycleSettings | None
-    car: DynamicBicycleSettings | None
-    plant: str
-    plant_settings: dict[str, Any]
-    vehicle: VehicleSpec
-    base: dict[str, str]
-    effort_weight: float
-    workers: int
-
-    def how(self) -> dict[str, Any]:
-        """The problem as JSON (the references' samples apart)."""
-        return json_ready(
-            {
-                "controller": self.controller,
-                "references": [r.run_id for r in self.references],
-                "realism": self.realism.to_dict(),
-                "seeds": list(self.seeds),
-                "model_sha256": self.model_sha256,
-                "bicycle": None if self.bicycle is None else dataclasses.asdict(self.bicycle),
-                "car": None if self.car is None else dataclasses.asdict(self.car),
-                "plant": self.plant,
-                "plant_settings": self.plant_settings,
-                "vehicle": self.vehicle.to_dict(),
-                "base": self.base,
-                "effort_weight": self.effort_weight,
-                "failed_score": objective.FAILED_SCORE,
-                "objective_version": objective.OBJECTIVE_VERSION,
-                "space": space.describe(self.controller, self.realism),
-            }
-        )
-
-    def key(self, sampler_seed: int) -> str:
-        """The study's key: ``how()``, the sampler's seed and start, and the references' samples."""
-        arrays = [a for r in self.references for a in (r.t, r.states, r.inputs)]
-        return digest([self.how(), sampler_seed, STARTUP_TRIALS], *arrays)
-
-    def jobs(self, params: Mapping[str, Any]) -> list[TrackingJob]:
-        """A trial's tracking jobs: every reference under every seed."""
-        settings = space.trial_settings(self.controller, params, self.realism, base=self.base, vehicle=self.vehicle)
-        realism = space.trial_realism(self.realism, params)
-        stem = f"{self.controller}-{digest([to_mapping(settings), realism.to_dict()])[:12]}"
-        return [
-            TrackingJob(
-                controller=self.controller,
-                reference=reference,
-                settings=settings,
-                model_path=self.model_path,
-                model_sha256=self.model_sha256,
-                bicycle=self.bicycle,
-                car=self.car,
-                plant=self.plant,
-                plant_settings=self.plant_settings,
-                vehicle=self.vehicle,
-                realism=realism,
-                seed=seed,
-                path=str(self.folder / stem / f"{reference.run_id}.seed{seed}.parquet"),
-            )
-            for reference in self.references
-            for seed in self.seeds
-        ]
-
-    def evaluate(self, params: Mapping[str, Any], pool: concurrent.futures.Executor | None = None) -> dict[str, Any]:
-        """A trial's runs (reused where finished) and its objective (``objective.trial_value``), with how many runs
-        were reused and the runs' scores."""
-        jobs = self.jobs(params)
-        reused = sum(finished(job, job.key()) is not None for job in jobs)
-        metrics = run_jobs(jobs, workers=self.workers, executor=pool)
-        scores = [objective.run_score(m, self.effort_weight) for m in metrics]
-        runs = [
-            {"reference": job.reference.run_id, "seed": job.seed, **score, "failure": m.get("failure")}
-            for job, m, score in zip(jobs, metrics, scores, strict=True)
-        ]
-        return {
-            **objective.trial_value(scores),
-            "reused": reused,
-            "folder": str(Path(jobs[0].path or "").parent),
-            "scores": runs,
-        }
-
-    def record(
-        self,
-        name: str,
-        storage: str,
-        settings: TuningSettings,
-        trials: Sequence[Any],
-        best: Any,
-        chosen: Any,
-    ) -> dict[str, Any]:
-        """The study's record (``TuningResult.record``)."""
-        return json_ready(
-            {
-                "controller": self.controller,
-                "study": name,
-                "storage": storage,
-                "objective": objective.describe(self.effort_weight),
-                "space": space.describe(self.controller, self.realism),
-                "sampler": {
-                    "name": "TPESampler",
-                    "seed": settings.sampler_seed,
-                    "n_startup_trials": STARTUP_TRIALS,
-                    "trial_seed": "trial k (the k-th to complete) is drawn with seed (seed * 1000003 + k) mod 2^32",
-                },
-                "budget": settings.budget,
-                "trials_complete": len(trials),
-                "references": [
-                    {"run_id": r.run_id, "maneuver": r.maneuver, "params": r.meta.get("params") or {}}
-                    for r in self.references
-                ],
-                "seeds": list(self.seeds),
-                "realism": self.realism.name,
-                "plant": self.plant,
-                "plant_settings": self.plant_settings,
-                "vehicle": self.vehicle.name,
-                "model_sha256": self.model_sha256,
-                "base": self.base,
-                "best": {
-                    "trial": best.number,
-                    "objective": best.value,
-                    "params": best.params,
-                    **{k: best.user_attrs.get(k) for k in RECORDED},
-                },
-                "baseline": next(
-                    (
-                        {"trial": t.number, "objective": t.value, "params": t.params}
-                        | {
-                            k: t.user_attrs.get(k)
-                            for k in ("pos_mse", "steer_step_rms", "drive_step_rms", "failed_runs", "runs")
-                        }
-                        for t in sorted(trials, key=lambda t: t.number)
-                        if t.user_attrs.get("base")
-                    ),
-                    None,
-                ),
-                "settings": to_mapping(chosen),
-                "estimator": space.trial_realism(self.realism, best.params).estimator.kind,
-                "trials": [
-                    {"number": t.number, "objective": t.value, "params": t.params, **t.user_attrs}
-                    for t in sorted(trials, key=lambda t: t.number)
-                ],
-            }
-        )
