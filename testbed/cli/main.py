@@ -206,7 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     regime = command(
         "regime",
         "regime",
-        "the regime map: the fast car over speed x mu with the Koopman, kinematic and dynamic controllers",
+        "the regime map: the fast car over speed x mu with the Koopman, kinematic and dynamic controllers, each "
+        "tuned on training runs first",
+        CONTROLLER_SET,
         REALISM,
         out_option("DIR", "output folder (default runs/regime)", default="runs/regime"),
         JSON,
@@ -223,6 +225,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.15,
         choices=(0.15, 0.3),
         help="the references' steering amplitude, rad (default 0.15; 0.3 doubles the lateral demand)",
+    )
+    regime.add_argument(
+        "--no-tune",
+        action="store_true",
+        help="map the controllers with their settings as given (--controller-set, --controller-settings), untuned",
+    )
+    regime.add_argument(
+        "--tune-budget",
+        type=int,
+        default=None,
+        metavar="N",
+        help="tuning trials per controller, on training runs (skidpads and slaloms at 1.25 and 1.75 m/s on mu 1 and "
+        "0.4) under the map's profile (default 14; --quick 3)",
     )
 
     fidelity = command(
@@ -325,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1e-3,
         metavar="W",
-        help="weight W of the steering step RMS squared, m^2/rad^2 (default 1e-3)",
+        help="weight W of the effort term, the steering and the drive command's step RMS squared, m^2 per unit^2 "
+        "(default 1e-3)",
     )
     tune.add_argument("--workers", type=int, default=1, help="worker processes of each trial's runs (default 1)")
 

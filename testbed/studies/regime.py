@@ -6,11 +6,14 @@ mu fits and identifies every controller's model on that mu's runs at the trainin
 same with the lateral features, ``lie+lateral``, planning in the car's frame), the kinematic
 bicycle (tau -> v map, speed lag) and the dynamic bicycle (its tires too, ``identify_dynamic_bicycle``).
 
-Every controller's input-rate weights were chosen for Nigel at 0.27 m/s; the fast car's throttle is 11 times
-stronger. Before the map, each controller's weights are scaled by each factor of ``TUNE_SCALES`` and tried on
-*training* runs (skidpads and slaloms at ``TUNE_SPEEDS`` on ``TUNE_MUS``); the factor with the fewest lost runs,
-then the lowest MSE, is the controller's for the whole map (``regime.json`` ``tuning``). The map then tracks the
-held-out references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s) with steering
+Every controller's settings were chosen for Nigel at 0.27 m/s; the fast car's throttle is 11 times stronger.
+Before the map, each controller's weights and horizon are tuned with Optuna (``testbed.studies.regime_tuning``:
+``tune_budget`` trials, ``TUNE_BUDGET`` or ``QUICK_TUNE_BUDGET``, the first the settings as given) under the map's
+profile on *training* runs (skidpads and slaloms at ``TUNE_SPEEDS`` on ``TUNE_MUS``, each floor's runs with its own
+models; never a map speed); what the best trial chose is the controller's for the whole map, and ``regime.json``
+``tuning`` records it and its search. Without tuning (``tune`` off, ``--no-tune``) the controllers run their given
+settings (``controller_set``: ``--controller-settings``, ``--controller-set``). The map then tracks the held-out
+references, the skidpads and slaloms at the map's speeds (0.5, 1.0, 1.5, 2.0 m/s) with steering
 amplitude ``steer_rad`` (0.15 rad: a lateral acceleration v^2 tan(delta) / L of 0.03 to 0.44 g over the
 speeds; ``--steer 0.3`` doubles it), both directions, that no training run shares, with each controller on the
 plant of their cell, under the realism profile and seeds asked for. Under a profile the campaign is logged
@@ -26,10 +29,11 @@ and y MSEs summed, m^2) and ``theta_mse`` average the runs that were not lost (N
 the actuator effort (``testbed.control.effort.EFFORT_KEYS``) averages the same runs. A reference whose own car
 slid beyond ``SLIDING_RAD`` of sideslip is marked: the plant itself was past its grip there.
 
-Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tune/`` (the tuning
-runs), ``runs/mu<mu>/<controller>[@x<scale>]/`` (each tracking run's Parquet, metrics JSON and recording; the
-folder names the weights' factor), ``regime.json``, ``regime.md`` and ``regime_<controller>.png``. Everything is
-reused when its inputs did not change (``testbed.tracking``).
+Files under ``--out``: ``campaign/`` (the fast campaign), ``models/`` (the fits), ``tuning/`` (the Optuna storage
+``studies.db``, each controller's trial runs in ``tuning/<controller>/`` and its choice as ``<controller>.toml``
+and ``.json``), ``runs/mu<mu>/<controller>/`` (each tracking run's Parquet, metrics JSON and recording),
+``regime.json``, ``regime.md`` and ``regime_<controller>.png``. Everything is reused when its inputs did not change
+(``testbed.tracking``; a finished trial by its study in the storage).
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +55,7 @@ from testbed.data.dataset import Dataset, load_dataset
 from testbed.data.trajectory import Trajectory
 from testbed.driving.campaign import run_campaign
 from testbed.driving.spec import CampaignSpec, load_spec, parse_spec
+from testbed.errors import ConfigError
 from testbed.files import json_ready, write_text_atomic
 from testbed.identify.dynamic import identify_dynamic_bicycle
 from testbed.identify.kinematic import identify_bicycle
@@ -59,6 +64,18 @@ from testbed.realism.profile import RealismProfile, load_profile
 from testbed.store import Tally, file_sha256
 from testbed.studies.common import fit_or_reuse, tracking_path
 from testbed.studies.regime_report import CONTROLLERS, summarize
+from testbed.studies.regime_tuning import (
+    KOOPMAN,
+    QUICK_TUNE_BUDGET,
+    TUNE_BUDGET,
+    TUNE_MUS,
+    TUNE_SPEEDS,
+    Chosen,
+    given_settings,
+    planner,
+    speed_of,
+    tune_methods,
+)
 from testbed.studies.table2 import bootstrap_ci, mean_of
 from testbed.tracking.job import TrackingJob
 from testbed.tracking.run import run_jobs
@@ -71,15 +88,6 @@ MUS = (1.0, 0.6, 0.4, 0.2)
 """The map's friction levels."""
 MANEUVERS = ("skidpad", "slalom")
 """The maneuvers tracked in every cell."""
-KOOPMAN = {"koopman": (False, "world"), "koopman-lateral": (True, "car")}
-"""Each Koopman method's model (lateral or not) and the frame its LTV-MPC plans in."""
-TUNE_SPEEDS = (1.25, 1.75)
-"""The speeds of the runs the input-rate weights are tuned on: training speeds, never a map speed."""
-TUNE_MUS = (1.0, 0.4)
-"""The floors they are tuned on."""
-TUNE_SCALES = (1.0, 10.0, 100.0)
-"""The factors tried on each controller's input-rate weights (``NMPCSettings.r``, ``LMPCSettings.p``: chosen
-for Nigel at 0.27 m/s; the fast car's throttle is 11 times stronger)."""
 SLIDING_RAD = 0.3
 """A reference whose own sideslip exceeded this (rad) was driven past the grip of its plant."""
 QUICK_SPEC = {
@@ -116,6 +124,10 @@ class RegimeConfig:
         workers: worker processes. record: write a recording of every tracking run.
         controllers: the controllers compared (``CONTROLLERS``).
         steer_rad: the references' steering amplitude (the fast campaign has 0.15 and 0.3 rad).
+        controller_set: ``controller_settings`` pairs (``KEY`` or ``NAME.KEY``; ``--controller-settings`` and
+            ``--controller-set``): the given settings, the tuner's first trial (``regime_tuning.given_pairs``).
+        tune: tune each controller before the map; off, the map runs the given settings.
+        tune_budget: complete trials per controller (None: ``TUNE_BUDGET``, or ``QUICK_TUNE_BUDGET`` with quick).
     """
 
     out: Path
@@ -126,6 +138,29 @@ class RegimeConfig:
     record: bool = True
     controllers: tuple[str, ...] = CONTROLLERS
     steer_rad: float = 0.15
+    controller_set: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    tune: bool = True
+    tune_budget: int | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "controller_set", dict(self.controller_set))
+        budget = self.budget()
+        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
+            raise ConfigError(f"--tune-budget must be an integer >= 1, got {budget!r}")
+        unknown = [c for c in self.controllers if c not in CONTROLLERS]
+        if unknown or not self.controllers:
+            name = unknown[0] if unknown else "(none)"
+            raise ConfigError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}")
+        planners = sorted({planner(c) for c in self.controllers})
+        controller_settings(self.controller_set, planners, realism=self.realism)  # a bad pair: its key, now
+        for method in self.controllers:
+            given_settings(self.controller_set, method, self.realism or load_profile("ideal"))
+
+    def budget(self) -> int:
+        """The tuning budget: complete trials per controller."""
+        if self.tune_budget is not None:
+            return self.tune_budget
+        return QUICK_TUNE_BUDGET if self.quick else TUNE_BUDGET
 
     def spec(self) -> CampaignSpec:
         return parse_spec(QUICK_SPEC) if self.quick else load_spec("fast")
@@ -136,19 +171,11 @@ class RegimeConfig:
     def tune_speeds(self) -> tuple[float, ...]:
         return (1.25,) if self.quick else TUNE_SPEEDS
 
-    def tune_scales(self) -> tuple[float, ...]:
-        return (1.0, 100.0) if self.quick else TUNE_SCALES
-
-
-def _speed(run: Trajectory) -> float | None:
-    value = run.meta.get("params", {}).get("speed_mps")
-    return float(value) if isinstance(value, int | float) and value > 0 else None
-
 
 def _training(runs: Dataset, mu: float, speeds: tuple[float, ...]) -> Dataset:
     """The runs of ``mu`` that are not at a map speed (the straights included)."""
     return runs.select(
-        run_ids=[r.run_id for r in runs if r.meta.get("variant", {}).get("mu") == mu and _speed(r) not in speeds]
+        run_ids=[r.run_id for r in runs if r.meta.get("variant", {}).get("mu") == mu and speed_of(r) not in speeds]
     )
 
 
@@ -159,7 +186,7 @@ def _references(runs: Dataset, mu: float, speeds: tuple[float, ...], steer: floa
         for r in runs
         if r.meta.get("variant", {}).get("mu") == mu
         and r.meta.get("maneuver") in MANEUVERS
-        and _speed(r) in speeds
+        and speed_of(r) in speeds
         and abs(float(r.meta["params"].get("delta", 0.0)) - steer) < 1e-9
     ]
     return sorted(chosen, key=lambda r: r.run_id)
@@ -201,31 +228,38 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
         fitted[mu] = {"koopman": koopman, "bicycle": bicycle, "car": car}
         models[f"{mu:g}"] = {"dynamic_bicycle": dataclasses.asdict(car), "tire_fit": fit.to_dict()}
     say(f"      {len(mus) * len(KOOPMAN)} Koopman fits: {fits.line()}")
-    scales = config.tune_scales()
     tune_mus = tuple(mu for mu in TUNE_MUS if mu in mus) or mus[:1]
     validation = {mu: _references(runs, mu, config.tune_speeds(), config.steer_rad) for mu in tune_mus}
-    say(
-        f"[3/5] tuning the input-rate weights (x{', x'.join(f'{k:g}' for k in scales)}) on training runs at "
-        f"{', '.join(f'{v:g}' for v in config.tune_speeds())} m/s, mu {', '.join(f'{m:g}' for m in tune_mus)}"
+    held_out = [r for r in runs if speed_of(r) in config.speeds()]  # every run at a map speed: never tuned on
+    if config.tune:
+        speeds = ", ".join(f"{v:g}" for v in config.tune_speeds())
+        say(
+            f"[3/5] tuning {', '.join(config.controllers)} under {realism.name}, {config.budget()} trials each, on "
+            f"{sum(map(len, validation.values()))} training runs at {speeds} m/s, mu "
+            f"{', '.join(f'{m:g}' for m in tune_mus)} -> {out / 'tuning'}"
+        )
+    else:
+        say("[3/5] tuning: off (the controllers' settings as given)")
+    chosen = tune_methods(
+        config.controllers,
+        validation,
+        held_out,
+        fitted,
+        plant=PLANT,
+        realism=realism,
+        pairs=config.controller_set,
+        budget=config.budget() if config.tune else None,
+        seeds=config.seeds,
+        workers=config.workers,
+        out=out,
+        say=say,
     )
-    tune_jobs, tune_cells = [], []
-    for mu, references in validation.items():
-        for method in config.controllers:
-            for scale in scales:
-                folder = out / "tune" / f"mu{mu:g}"
-                made = _jobs(config, realism, fitted[mu], mu, method, scale, references, folder, record=False)
-                tune_jobs += made
-                tune_cells += [(method, scale)] * len(made)
-    tune_results = run_jobs(tune_jobs, workers=config.workers, say=say)
-    tuning = _tuning(config.controllers, scales, tune_cells, tune_results)
-    say("      chosen: " + ", ".join(f"{m} x{t['chosen_scale']:g}" for m, t in tuning.items()))
     jobs, cells = [], []
     for mu in mus:
         references = _references(runs, mu, config.speeds(), config.steer_rad)
         for method in config.controllers:
-            scale = tuning[method]["chosen_scale"]
             folder = out / "runs" / f"mu{mu:g}"
-            made = _jobs(config, realism, fitted[mu], mu, method, scale, references, folder, record=config.record)
+            made = _jobs(config, chosen[method], fitted[mu], mu, method, references, folder, record=config.record)
             jobs += made
             cells += [(mu, job.reference, method) for job in made]
     say(f"[4/5] tracking: {len(jobs)} runs ({len(config.controllers)} controllers, {config.seeds} seed(s))")
@@ -242,7 +276,14 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
         "mus": list(mus),
         "controllers": list(config.controllers),
         "lost_m": LOST_M,
-        "tuning": tuning,
+        "tune": {
+            "budget": config.budget() if config.tune else None,
+            "speeds_mps": list(config.tune_speeds()),
+            "mus": list(tune_mus),
+            "references": {f"{mu:g}": [r.run_id for r in refs] for mu, refs in validation.items()},
+            "storage": str(out / "tuning" / "studies.db") if config.tune else None,
+        },
+        "tuning": {method: c.record for method, c in chosen.items()},
         "models": models,
         "cells": table,
         "wall_s": time.perf_counter() - start,
@@ -257,76 +298,46 @@ def run_regime(config: RegimeConfig, say: Callable[[str], None] = print) -> dict
 
 def _jobs(
     config: RegimeConfig,
-    realism: RealismProfile,
+    chosen: Chosen,
     fitted: dict[str, Any],
     mu: float,
     method: str,
-    scale: float,
     references: list[Trajectory],
     folder: Path,
     *,
     record: bool,
 ) -> list[TrackingJob]:
-    """The tracking jobs of one method, its input-rate weights scaled by ``scale``, on ``references`` (recorded
-    with ``record``)."""
+    """The tracking jobs of one method with its chosen settings and profile on ``references`` (recorded with
+    ``record``)."""
     path = fitted["koopman"].get(method)  # the model file of a Koopman method, None for an NMPC
-    controller = "koopman" if path is not None else method
-    settings = controller_settings({}, [controller], realism=realism)[controller]  # delay-aware defaults
-    if path is not None:
-        settings = dataclasses.replace(settings, frame=KOOPMAN[method][1], p=tuple(scale * w for w in settings.p))
-    else:
-        settings = dataclasses.replace(settings, r=tuple(scale * w for w in settings.r))
-    plant_settings = {"mu": mu}
-    name = method if scale == 1 else f"{method}@x{scale:g}"
     sha256 = file_sha256(path) if path is not None else None
     return [
         TrackingJob(
-            controller=controller,
+            controller=planner(method),
             reference=reference,
-            settings=settings,
+            settings=chosen.settings,
             model_path=str(path) if path is not None else None,
             model_sha256=sha256,
             bicycle=fitted["bicycle"],
             car=fitted["car"],
             plant=PLANT,
-            plant_settings=plant_settings,
-            realism=realism,
+            plant_settings={"mu": mu},
+            realism=chosen.realism,
             seed=seed,
-            path=str(tracking_path(folder, name, reference, seed)),
+            path=str(tracking_path(folder, method, reference, seed)),
             record=record,
-            label={"method": name, "seed": seed},
+            label={"method": method, "seed": seed},
         )
         for reference in references
         for seed in range(config.seeds)
     ]
 
 
-def _tuning(
-    controllers: tuple[str, ...], scales: tuple[float, ...], cells: list[tuple[str, float]], results: list[dict]
-) -> dict[str, Any]:
-    """Per controller, each scale's lost runs and mean position MSE of the rest on the validation runs, and the
-    chosen scale: fewest lost, then lowest MSE."""
-    tuning: dict[str, Any] = {}
-    for method in controllers:
-        rows = {}
-        for scale in scales:
-            mine = [m for (c, k), m in zip(cells, results, strict=True) if c == method and k == scale]
-            kept = [m["x_mse"] + m["y_mse"] for m in mine if not lost(m)]
-            rows[f"{scale:g}"] = {
-                "lost": sum(lost(m) for m in mine),
-                "runs": len(mine),
-                "pos_mse": float(np.mean(kept)) if kept else None,
-            }
-        best = min(scales, key=lambda k: (rows[f"{k:g}"]["lost"], rows[f"{k:g}"]["pos_mse"] or math.inf))
-        tuning[method] = {"scales": rows, "chosen_scale": best}
-    return tuning
-
-
 def _cells(cells: list[tuple[float, Trajectory, str]], results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (mu, speed, maneuver, controller) (module docstring)."""
     groups: dict[tuple[float, float, str, str], list[tuple[Trajectory, dict[str, Any]]]] = {}
     for (mu, reference, controller), metrics in zip(cells, results, strict=True):
-        key = (mu, _speed(reference) or 0.0, reference.meta["maneuver"], controller)
+        key = (mu, speed_of(reference) or 0.0, reference.meta["maneuver"], controller)
         groups.setdefault(key, []).append((reference, metrics))
     rows = []
     for (mu, speed, maneuver, controller), members in sorted(groups.items()):

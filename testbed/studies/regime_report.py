@@ -1,7 +1,8 @@
 """``regime.md``: the regime map's summary, every sentence generated from the cells of ``regime.json``.
 
 The task, the trivial baseline and the spread are stated first; then, per maneuver, a table of (mu, speed)
-with each controller's position MSE (lost runs counted apart), and the answers to the paper's question: where
+with each controller's position MSE (lost runs counted apart); how each controller was tuned (budget, references,
+objective) and what it chose; and the answers to the paper's question: where
 the Koopman LTV-MPC beats the kinematic NMPC, where the dynamic NMPC is best, and where every controller loses
 the car; then every cell's actuator effort (the runs that kept the car), and the dynamic bicycle of each floor.
 """
@@ -52,9 +53,9 @@ def summarize(report: dict[str, Any]) -> str:
         "Task: track held-out runs of the fast car (skidpads and slaloms at the map's speeds, steering amplitude "
         f"{report.get('steer_rad', 0.15):g} rad, both directions, driven by the scripted driver on the same floor) "
         "from their first state, with each controller's model fitted or identified on that floor's runs at other "
-        "speeds, and its input-rate weights scaled by the factor that did best on training runs ("
-        + ", ".join(f"{LABELS.get(m, m)} x{t['chosen_scale']:g}" for m, t in report.get("tuning", {}).items())
-        + "). Score: position MSE "
+        "speeds, and one setting per controller for the whole map ("
+        + ("tuned on training runs" if (report.get("tune") or {}).get("budget") else "as given, untuned")
+        + ", see Tuning). Score: position MSE "
         "(m^2) of the runs that kept the car; a run is lost (failed: counted, never scored) when the car was ever "
         f"more than {report['lost_m']} m from the reference, most steps fell back, or the plant diverged. "
         f"{max(n_refs.values()) if n_refs else 0} reference(s) per cell x {report['seeds']} seed(s); "
@@ -84,6 +85,7 @@ def summarize(report: dict[str, Any]) -> str:
                 mark = " *" if sliding else ""
                 lines.append(f"| {mu:g} | {speed:g}{mark} | " + " | ".join(row) + " |")
         lines += ["", "\\* a reference there slid beyond 0.3 rad of sideslip: its own car was past the grip.", ""]
+    lines += _tuning(report)
     lines += ["## Answers", ""]
     lines += _answers(cells, mus, speeds, maneuvers, controllers)
     lines += ["", "## Actuator effort", ""]
@@ -121,6 +123,72 @@ def summarize(report: dict[str, Any]) -> str:
             f"{fit['rms_front_n']:.2f} | {fit['rms_rear_n']:.2f} | {fit['samples']} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _tuning(report: dict[str, Any]) -> list[str]:
+    """How each controller was tuned (budget, references, objective) and what it chose, or that it ran untuned."""
+    tune, tuning = report.get("tune") or {}, report.get("tuning") or {}
+    lines = ["## Tuning", ""]
+    searches = {m: t["search"] for m, t in tuning.items() if t.get("search")}
+    if not tune.get("budget") or not searches:
+        lines += [
+            "Off (`--no-tune`): each controller ran its settings as given (`--controller-settings`, "
+            "`--controller-set` over the defaults, the delay the profile puts in the loop compensated; each Koopman "
+            "method plans in its own frame).",
+            "",
+            "| controller | q_xy | q_theta | q_v | rate drive | rate steer | horizon | estimator |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        return (
+            lines
+            + [
+                f"| {LABELS.get(m, m)} | {_settings_cells(t['settings'])} | {t.get('estimator', '-')} |"
+                for m, t in tuning.items()
+            ]
+            + [""]
+        )
+    objective = next(iter(searches.values()))["objective"]
+    runs = sum(len(refs) for refs in tune["references"].values())
+    lines += [
+        "Each controller's weights on the x, y, heading and speed errors (`q`, x and y sharing one), its input-rate "
+        "weights (the LTV-MPC's `p`, the NMPCs' `r`) and its horizon were searched with Optuna's TPE sampler "
+        f"(`testbed.tuning`), {tune['budget']} trials per controller, the first its settings as given, under "
+        f"`{report['realism']}`, on {runs} training runs: the skidpads and slaloms at "
+        f"{', '.join(f'{v:g}' for v in tune['speeds_mps'])} m/s (training speeds, never a map speed) with the map's "
+        f"steering amplitude on mu {', '.join(f'{m:g}' for m in tune['mus'])}, each floor's runs with the models "
+        "fitted on that floor. Objective: the mean over those runs of pos_mse + "
+        f"{objective['effort_weight']:g} x (steer_step_rms^2 + drive_step_rms^2) + "
+        f"{objective.get('limit_penalty', 0):g} x (over(steer_step_rms, {objective.get('steer_step_limit', 0):g})^2 + "
+        f"over(drive_step_rms, {objective.get('drive_step_limit', 0):g})^2), over(x, limit) = max(0, x / limit - 1) "
+        f"(objective v{objective.get('version', 1)}), a run that lost the car scoring "
+        f"{objective['failed_score']:g} m^2. The best trial's settings serve the whole map (every field in "
+        "regime.json `tuning`; the studies in `tuning/studies.db`, each choice as `tuning/<controller>.toml`).",
+        "",
+        "| controller | objective as given | best (trial) | lost runs as given -> best | q_xy | q_theta | q_v | "
+        "rate drive | rate steer | horizon | estimator |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for method, t in tuning.items():
+        found = t.get("search")
+        if found is None:
+            continue
+        lines.append(
+            f"| {LABELS.get(method, method)} | {_number(found['baseline_objective'])} | "
+            f"{_number(found['best_objective'])} ({found['best_trial']} of {found['trials']}) | "
+            f"{found['baseline_failed_runs']}/{found['runs']} -> {found['best_failed_runs']}/{found['runs']} | "
+            f"{_settings_cells(t['settings'])} | {t.get('estimator', '-')} |"
+        )
+    return [*lines, ""]
+
+
+def _settings_cells(settings: dict[str, Any]) -> str:
+    q = settings["q"]
+    rates = settings["p"] if "p" in settings else settings["r"]
+    return " | ".join([*(_number(v) for v in (q[0], q[2], q[3], rates[0], rates[1])), str(settings["horizon"])])
+
+
+def _number(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g}"
 
 
 def _answers(cells: dict, mus: list, speeds: list, maneuvers: list, controllers: list) -> list[str]:

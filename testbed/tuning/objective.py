@@ -1,12 +1,21 @@
 """How a trial is scored: the study's position error plus a declared actuator-effort term; a failed run scores as
 failed, never by its errors.
 
-A run that finished scores ``pos_mse + effort_weight * (steer_step_rms**2 + drive_step_rms**2)``: ``pos_mse`` the x
-and y MSEs of the true state summed (m^2, the tracking stage's metrics, as the regime map's), ``steer_step_rms`` the
-RMS of the steering command's change from one control step to the next (rad) and ``drive_step_rms`` the drive
-command's (tau, normalized; or m/s for a speed-commanded car), both the run's metrics
-(``testbed.control.effort``). A run that failed (``ClosedLoopResult.failure``: it lost the car, mostly fell back, or
-the plant diverged; or it ended before its first step) scores ``FAILED_SCORE``. A trial's objective is the mean
+A run that finished scores
+
+    pos_mse + effort_weight * (steer_step_rms**2 + drive_step_rms**2)
+            + LIMIT_PENALTY * (over(steer_step_rms, STEER_STEP_LIMIT)**2 + over(drive_step_rms, DRIVE_STEP_LIMIT)**2),
+
+``pos_mse`` the x and y MSEs of the true state summed (m^2, the tracking stage's metrics, as the regime map's),
+``steer_step_rms`` the RMS of the steering command's change from one control step to the next (rad) and
+``drive_step_rms`` the drive command's (tau, normalized; or m/s for a speed-commanded car), both the run's metrics
+(``testbed.control.effort``), and ``over(x, limit) = max(0, x / limit - 1)``. The weighted term prefers the calmer
+of two equally accurate controllers; the limits are what a car owner accepts of a servo and a motor (steering steps
+of at most 0.05 rad, throttle steps of at most 0.1), taken 20 % tighter so that settings tuned on a few training
+references stay inside them on others: a run 10 % over a limit pays 1e-4 m^2, more than a good run's position MSE,
+so the search keeps inside them wherever it can (an exterior penalty, not a hard constraint: a controller that cannot
+track within them still gets a score). A run that failed (``ClosedLoopResult.failure``: it lost the car, mostly fell
+back, or the plant diverged; or it ended before its first step) scores ``FAILED_SCORE``. A trial's objective is the mean
 score over its references and seeds, so one failed run of n adds at least ``FAILED_SCORE / n``.
 """
 
@@ -20,12 +29,18 @@ import numpy as np
 
 from testbed.control.closed_loop import LOST_M
 
-OBJECTIVE_VERSION = 2
-"""Bumped when the objective's formula changes (1: the steering term alone; 2: steering and drive), so that a study
-scored otherwise is another study."""
+OBJECTIVE_VERSION = 3
+"""Bumped when the objective's formula changes (1: the steering term alone; 2: steering and drive; 3: and the
+effort limits), so that a study scored otherwise is another study."""
 EFFORT_WEIGHT = 1e-3
 """The default weight of the effort terms, m^2 per (rad or unit of throttle)^2: a controller whose commands jump
 0.29 per step pays 8.4e-5 m^2 for each, about the position MSE of a good run under the ``paper`` profile."""
+STEER_STEP_LIMIT = 0.04
+"""The steering command's step RMS a run may reach before it pays ``LIMIT_PENALTY``, rad (0.05 less 20 %)."""
+DRIVE_STEP_LIMIT = 0.08
+"""The drive command's step RMS a run may reach before it pays ``LIMIT_PENALTY`` (0.1 less 20 %)."""
+LIMIT_PENALTY = 1e-2
+"""m^2 per (relative excess over a limit)^2 (module docstring)."""
 FAILED_SCORE = 1.0
 """What a failed run scores, m^2: more than 10 times ``LOST_M ** 2`` (0.09 m^2), the largest position MSE of a run
 that did not fail."""
@@ -38,13 +53,19 @@ def run_score(metrics: Mapping[str, Any], effort_weight: float) -> dict[str, Any
         return {"score": FAILED_SCORE, "failed": True, "pos_mse": None, "steer_step_rms": None, "drive_step_rms": None}
     pos_mse = float(metrics["x_mse"]) + float(metrics["y_mse"])
     steer, drive = float(metrics["steer_step_rms_rad"]), float(metrics["drive_step_rms"])
+    excess = over(steer, STEER_STEP_LIMIT) ** 2 + over(drive, DRIVE_STEP_LIMIT) ** 2
     return {
-        "score": pos_mse + effort_weight * (steer**2 + drive**2),
+        "score": pos_mse + effort_weight * (steer**2 + drive**2) + LIMIT_PENALTY * excess,
         "failed": False,
         "pos_mse": pos_mse,
         "steer_step_rms": steer,
         "drive_step_rms": drive,
     }
+
+
+def over(value: float, limit: float) -> float:
+    """How far ``value`` is over ``limit``, relative to it: ``max(0, value / limit - 1)``."""
+    return max(0.0, value / limit - 1.0)
 
 
 def trial_value(scores: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -64,13 +85,17 @@ def trial_value(scores: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 def describe(effort_weight: float) -> dict[str, Any]:
     """The objective in words and numbers, for a study's record and ``tune``'s output."""
     return {
-        "formula": "mean over references x seeds of (pos_mse + effort_weight * (steer_step_rms^2 + drive_step_rms^2)); "
-        "a failed run scores failed_score",
+        "formula": "mean over references x seeds of (pos_mse + effort_weight * (steer_step_rms^2 + drive_step_rms^2) "
+        "+ limit_penalty * (over(steer_step_rms, steer_step_limit)^2 + over(drive_step_rms, drive_step_limit)^2)), "
+        "over(x, limit) = max(0, x / limit - 1); a failed run scores failed_score",
         "version": OBJECTIVE_VERSION,
         "pos_mse": "x_mse + y_mse of the true state, m^2",
         "steer_step_rms": "RMS of delta_cmd[k+1] - delta_cmd[k], rad",
         "drive_step_rms": "RMS of the drive command's step (tau, or speed_cmd in m/s)",
         "effort_weight": effort_weight,
+        "steer_step_limit": STEER_STEP_LIMIT,
+        "drive_step_limit": DRIVE_STEP_LIMIT,
+        "limit_penalty": LIMIT_PENALTY,
         "failed_score": FAILED_SCORE,
         "failed_run": f"lost the car (more than {LOST_M} m from the reference), mostly fell back, or diverged",
     }

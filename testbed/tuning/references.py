@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
-import numpy as np
-
 from testbed.data.dataset import Dataset
 from testbed.data.splits import Condition, condition
 from testbed.data.trajectory import Trajectory
@@ -40,8 +38,11 @@ def shares_held_out(run: Trajectory, held_out: tuple[set[str], set[Condition]]) 
 def training_references(
     train: Dataset, held_out: Dataset, maneuvers: Sequence[str], *, per_maneuver: int
 ) -> list[Trajectory]:
-    """Up to ``per_maneuver`` training runs of each of ``maneuvers``, spread evenly over the run ids, none sharing a
-    condition with a held-out run (module docstring).
+    """Up to ``per_maneuver`` training runs of each of ``maneuvers``, none sharing a condition with a held-out run
+    (module docstring): the runs sorted by id (so by throttle level, then steering) split into ``per_maneuver``
+    equal parts, and the middle run of each. One per maneuver is the middle of the training conditions (a
+    campaign over tau 0.2 .. 1 gives a tau 0.6 run), not the slowest, so that settings tuned on it carry to the
+    faster and slower ones.
 
     Raises:
         ConfigError: ``per_maneuver`` < 1, or a maneuver with no such run.
@@ -59,8 +60,8 @@ def training_references(
                 f"no training {maneuver} run to tune on that is not a held-out run's mirror or repeat; the campaign "
                 f"needs more {maneuver} runs"
             )
-        picks = np.linspace(0, len(runs) - 1, min(per_maneuver, len(runs))).round().astype(int)
-        chosen += [runs[i] for i in sorted(set(picks))]
+        parts = min(per_maneuver, len(runs))
+        chosen += [runs[int((i + 0.5) * len(runs) / parts)] for i in range(parts)]
     return chosen
 
 

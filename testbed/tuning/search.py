@@ -53,7 +53,7 @@ class TuningSettings:
         seeds: realism seeds 0 .. seeds - 1 of every reference (>= 1; under ``ideal`` a run does not depend on its
             seed, and one is run).
         sampler_seed: the TPE sampler's seed (>= 0).
-        effort_weight: the objective's weight on the steering step RMS squared, m^2/rad^2 (>= 0).
+        effort_weight: the objective's weight on the steering and drive step RMS squared, m^2 per unit^2 (>= 0).
         workers: worker processes of each trial's runs (>= 1).
     """
 

@@ -8,8 +8,10 @@ Searched, each on a log scale except the horizon and the estimator:
 - input-rate weights (the NMPCs' ``r`` on (v_cmd, delta), the LMPCs' ``p`` on (tau, delta_cmd)): ``rate_drive``,
   ``rate_steer``;
 - ``horizon``, steps, in ``HORIZONS``;
-- ``estimator``: under a profile that runs one (``estimator.kind = "ekf"``), whether the controller sees its
-  estimate or the plain measurement (``"none"``); under a profile without one nothing is searched.
+- ``estimator``: whether the controller sees the EKF's estimate (``"ekf"``) or the plain measurement (``"none"``),
+  under a profile whose sensors are not exact (noise, bias, outliers or their own rates): the profile's own choice
+  first. The filter uses only what the controller could have known (the measurements and its own commands), so
+  running one is the controller's choice, as it is on a real car. Under exact sensing nothing is searched.
 
 The controllers' costs have no weight on the inputs themselves and no terminal weight, so neither is searched.
 Every other field keeps the base settings' value (``controller_settings``: the delay the profile puts in the
@@ -29,8 +31,9 @@ from testbed.control.registry import controller_settings, entry_of
 from testbed.errors import ConfigError
 from testbed.realism.profile import EstimatorSettings, RealismProfile
 
-SPACE_VERSION = 1
-"""Bumped when a range or a parameter of the search changes: a study with another version is another study."""
+SPACE_VERSION = 2
+"""Bumped when a range or a parameter of the search changes: a study with another version is another study (2: the
+estimator is searched under any inexact sensing, not only under a profile that runs one)."""
 HORIZONS = (10, 15, 20, 25, 30)
 """The horizons tried, steps (the default 20 among them)."""
 LOG_RANGES: Mapping[str, tuple[float, float]] = {
@@ -61,9 +64,11 @@ def rate_field(controller: str) -> str:
 
 
 def estimators(realism: RealismProfile) -> tuple[str, ...]:
-    """The estimators tried under ``realism``: its own and ``"none"`` when it runs one; none (nothing is searched)
-    when it runs none."""
-    return (realism.estimator.kind, "none") if realism.estimator.kind != "none" else ()
+    """The estimators tried under ``realism``: its own first, then the other of ``"ekf"`` and ``"none"``; none
+    (nothing is searched) when its sensors are exact and it runs no estimator."""
+    if realism.estimator.kind != "none":
+        return (realism.estimator.kind, "none")
+    return () if realism.sensors.exact else ("none", "ekf")
 
 
 def describe(controller: str, realism: RealismProfile) -> dict[str, Any]:

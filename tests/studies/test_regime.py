@@ -1,5 +1,5 @@
-"""The regime map: ``regime --quick`` writes its cells, summary and heatmaps from one run, resumes without
-tracking again, and counts a lost run as lost."""
+"""The regime map: ``regime --quick`` tunes each controller, writes its cells, summary and heatmaps from one run,
+resumes without tuning or tracking again, and counts a lost run as lost."""
 
 from __future__ import annotations
 
@@ -47,15 +47,20 @@ def test_quick_regime_writes_every_cell_its_summary_and_a_heatmap_per_controller
         assert KEYS <= set(cell) and cell["plant"] == "nigel-fast" and cell["mu"] == 0.4
         assert cell["speed_mps"] == 1.5 and cell["n_runs"] == 1
         assert (cell["pos_mse"] is None) == (cell["lost_fraction"] == 1.0)
+    for controller, tuned in report["tuning"].items():  # each tuned on training runs, its search recorded
+        search = tuned["search"]
+        assert search["trials"] == 3 and search["best_objective"] <= search["baseline_objective"]
+        assert tuned["controller"] == ("koopman" if controller.startswith("koopman") else controller)
+        assert (quick / "tuning" / f"{controller}.toml").is_file()
+    assert report["tuning"]["koopman-lateral"]["settings"]["frame"] == "car"
+    assert all(r.startswith(("skidpad", "slalom")) for r in report["tune"]["references"]["0.4"])
     summary = (quick / "regime.md").read_text()
-    assert "## Answers" in summary and "Every controller loses the car at:" in summary
+    assert "## Tuning" in summary and "## Answers" in summary and "Every controller loses the car at:" in summary
     effort = summary.split("## Actuator effort")[1].split("## ")[0]
     assert effort.count("\n| skidpad | 0.4 | 1.5 | ") == effort.count("\n| slalom | 0.4 | 1.5 | ") == 4
     for cell in cells:  # one run per cell: its effort is that run's, unless it lost the car
-        scale = report["tuning"][cell["controller"]]["chosen_scale"]
-        name = cell["controller"] if scale == 1 else f"{cell['controller']}@x{scale:g}"
         (reference,) = cell["references"]
-        run = json.loads((quick / "runs" / "mu0.4" / name / f"{reference}.seed0.json").read_text())
+        run = json.loads((quick / "runs" / "mu0.4" / cell["controller"] / f"{reference}.seed0.json").read_text())
         assert {k: cell[k] for k in EFFORT_KEYS} == {k: None if lost(run) else run[k] for k in EFFORT_KEYS}
     for controller in ("koopman", "koopman-lateral", "bicycle", "dynamic-bicycle"):
         assert (quick / f"regime_{controller}.png").stat().st_size > 5000
@@ -67,7 +72,8 @@ def test_quick_regime_resumes_without_tracking_again(quick: Path, capsys) -> Non
     before = (quick / "regime.json").read_text()
     assert cli.main(["regime", "--quick", "--no-rrd", "--out", str(quick)]) == 0
     err = capsys.readouterr().err
-    assert "16 tracking runs: 16 reused, 0 to compute" in err and "8 tracking runs: 8 reused, 0 to compute" in err
+    assert err.count("; 0 new trials") == 4, "every controller's tuning study is reused whole"
+    assert "8 tracking runs: 8 reused, 0 to compute" in err
     assert json.loads(before)["cells"] == json.loads((quick / "regime.json").read_text())["cells"]
 
 

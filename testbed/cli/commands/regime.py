@@ -7,11 +7,14 @@ import argparse
 import json
 from pathlib import Path
 
+from testbed.cli.arguments import controller_pairs
 from testbed.cli.progress import say_unless_json
 from testbed.errors import ConfigError
 from testbed.files import json_ready
 from testbed.realism.profile import load_profile
 from testbed.studies.regime import RegimeConfig, run_regime
+from testbed.studies.regime_report import CONTROLLERS
+from testbed.studies.regime_tuning import planner
 
 
 def run(args: argparse.Namespace) -> int:
@@ -25,6 +28,9 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         record=not args.no_rrd,
         steer_rad=args.steer,
+        controller_set=controller_pairs(args, sorted({planner(c) for c in CONTROLLERS})),
+        tune=not args.no_tune,
+        tune_budget=args.tune_budget,
     )
     report = run_regime(config, say=say_unless_json(args) or (lambda message: None))
     if args.json:

@@ -91,13 +91,14 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({**record, "outputs": written}))
     else:
-        weight, failed = record["objective"]["effort_weight"], record["objective"]["failed_score"]
+        stated = record["objective"]
         print(
             f"{args.controller}: trial {best['trial']} of {record['trials_complete']} is best: objective "
-            f"{best['objective']:.4g} = pos_mse {_number(best['pos_mse'])} m^2 + {weight:g} x (steer_step_rms "
-            f"{_number(best['steer_step_rms'])} rad, squared + drive_step_rms {_number(best['drive_step_rms'])}, "
-            f"squared) ({best['failed_runs']} of {best['runs']} runs failed, each scoring {failed:g}); "
-            f"{record['new_trials']} new trials in {record['wall_s']:.1f} s"
+            f"{best['objective']:.4g}: pos_mse {_number(best['pos_mse'])} m^2, steer_step_rms "
+            f"{_number(best['steer_step_rms'])} rad (limit {stated['steer_step_limit']:g}), drive_step_rms "
+            f"{_number(best['drive_step_rms'])} (limit {stated['drive_step_limit']:g}), effort weight "
+            f"{stated['effort_weight']:g}; {best['failed_runs']} of {best['runs']} runs failed, each scoring "
+            f"{stated['failed_score']:g}; {record['new_trials']} new trials in {record['wall_s']:.1f} s"
         )
         print("  " + ", ".join(f"{k}={_number(v)}" for k, v in best["params"].items()))
         for name, path in written.items():
