@@ -105,7 +105,7 @@ def test_campaign_quick_on_f1tenth_reaches_the_commanded_speed(tmp_path: Path, c
     out = tmp_path / "quick"
     assert cli.main(["campaign", "quick", "--vehicle", "f1tenth", "--out", str(out), "--json"]) == 0
     data = load_dataset(out)
-    assert len(data) == 25 and data.vehicle() == F1TENTH
+    assert len(data) == 35 and data.vehicle() == F1TENTH
     straights = [run for run in data if run.meta["maneuver"] == "straight"]
     assert len(straights) == 5
     for run in straights:

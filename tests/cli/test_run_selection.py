@@ -75,8 +75,8 @@ def test_fit_and_evaluate_with_one_split_file_use_exactly_its_runs(
         capsys,
     )
     listed = json.loads(split.read_text())
-    assert made["train"] == len(listed["train"]) == 13 and made["test"] == len(listed["test"]) == 8
-    assert "4 runs in neither list left out" in listed["description"], "the eights"
+    assert made["train"] == len(listed["train"]) == 17 and made["test"] == len(listed["test"]) == 12
+    assert "6 runs in neither list left out" in listed["description"], "the eights"
     model = tmp_path / "m.npz"
     _json(["fit", quick_campaign, *FIT, "--split-file", split, "--out", model], capsys)
     fitted = KoopmanEDMDc.load(model)
@@ -85,7 +85,7 @@ def test_fit_and_evaluate_with_one_split_file_use_exactly_its_runs(
     assert report["test_runs"] == listed["test"] and "split file" in report["selection"]
     for block in report["horizons"].values():
         low, high = block["pos_rmse_ci95_m"]
-        assert low <= block["pos_rmse_m"] <= high and block["runs"] == 8
+        assert low <= block["pos_rmse_m"] <= high and block["runs"] == 12
 
 
 def test_evaluate_scores_a_new_file_as_it_is_and_refuses_a_training_runs_file(
@@ -149,7 +149,7 @@ def test_fit_says_what_it_holds_out_and_what_its_spectral_radius_means(
     capsys.readouterr()
     assert cli.main(["fit", str(quick_campaign), *FIT, "--out", str(tmp_path / "m.npz")]) == 0
     out, err = capsys.readouterr()
-    assert "fit: 25 runs" in err and "held out" in err and "split by condition, test_fraction 0.2, seed 0" in err
+    assert "fit: 35 runs" in err and "held out" in err and "split by condition, test_fraction 0.2, seed 0" in err
     assert f"lifting {len(KoopmanEDMDc.load(tmp_path / 'm.npz').train_runs_)} runs with identity" in err
     radius = KoopmanEDMDc.load(tmp_path / "m.npz").spectral_radius()
     assert f"spectral radius {radius:.5f}: {stability(radius, 1 / 30)}" in out

@@ -75,7 +75,7 @@ def test_tracking_key_follows_settings_model_reference_and_plant(quick: Path, tm
 
 
 def _reference(quick: Path, maneuver: str) -> Path:
-    return next((quick / "campaign" / "data").glob(f"{maneuver}_*.parquet"))
+    return sorted((quick / "campaign" / "data").glob(f"{maneuver}_*.parquet"))[0]
 
 
 def _track(quick: Path, out: Path, *extra: str, controller: str = "koopman") -> dict:

@@ -24,13 +24,19 @@ as ``held_out_run_ids`` chose them before splits were described, could be listed
 
 def spec_dataset(name: str) -> Dataset:
     """The runs of a built-in campaign spec as two-step runs with their ids, maneuvers and parameters (all a
-    split reads)."""
+    split reads); ``quick-25`` is the quick campaign as it was when the goldens were written (before its skidpads
+    and slaloms at tau 1 and eights at tau 0.4 were added, so that its held-out tau 0.8 lies inside every
+    maneuver's training levels)."""
     t = np.arange(2) / 30.0
+    specs = load_spec("quick" if name == "quick-25" else name).runs
+    if name == "quick-25":
+        added = {("skidpad", 1.0), ("slalom", 1.0), ("eight", 0.4)}
+        specs = [r for r in specs if (r.maneuver, r.params.get("tau")) not in added]
     runs = [
         Trajectory(
             t, np.zeros((2, 6)), np.zeros((2, 2)), {"run_id": r.run_id, "maneuver": r.maneuver, "params": r.params}
         )
-        for r in load_spec(name).runs
+        for r in specs
     ]
     return Dataset(tuple(runs))
 
@@ -46,10 +52,11 @@ def digest(ids: tuple[str, ...]) -> dict:
 
 def test_the_existing_arguments_split_as_before() -> None:
     golden = json.loads(SPLITS_GOLDEN.read_text())
-    datasets = {name: spec_dataset(name) for name in ("table1", "quick")}
-    assert len(golden) == 24
+    datasets = {name: spec_dataset(name) for name in ("table1", "quick-25")}
+    assert len(golden) == 24 and len(datasets["quick-25"]) == 25
     for key, expected in golden.items():
         name, by, fraction, seed = key.split("/")
+        name = "quick-25" if name == "quick" else name
         train, test = datasets[name].split(test_fraction=float(fraction), seed=int(seed), by=by)
         assert digest(test.run_ids) == expected, key
         assert len(train) + len(test) == len(datasets[name])
@@ -62,19 +69,19 @@ def test_a_split_unpacks_and_indexes_as_train_and_test(quick: Dataset) -> None:
     assert isinstance(result, DatasetSplit) and len(result) == 2
     train, test = result
     assert train is result.train is result[0] and test is result.test is result[1]
-    assert set(train.run_ids).isdisjoint(test.run_ids) and len(train) + len(test) == 25
+    assert set(train.run_ids).isdisjoint(test.run_ids) and len(train) + len(test) == 35
 
 
 def test_the_description_says_what_was_held_out_and_why(quick: Dataset) -> None:
     by_condition = quick.split(seed=0)
     assert by_condition.description == (
-        "held out 11 of 25 runs: the whole throttle level tau=0.8, every maneuver and direction "
+        "held out 11 of 35 runs: the whole throttle level tau=0.8, every maneuver and direction "
         "(split by condition, test_fraction 0.2, seed 0)"
     )
     assert {run.meta["params"]["tau"] for run in by_condition.test} == {0.8} and len(by_condition.test) == 11
     by_run = split(quick, seed=0, by="run")
     assert by_run.description == (
-        f"held out {len(by_run.test)} of 25 runs: round(0.2 k) of each maneuver's k runs, drawn "
+        f"held out {len(by_run.test)} of 35 runs: round(0.2 k) of each maneuver's k runs, drawn "
         "(at least 1, at most k - 1) (split by run, test_fraction 0.2, seed 0)"
     )
     two = spec_dataset("table1").split(seed=1, test_fraction=0.5)
@@ -101,7 +108,7 @@ def test_runs_without_a_throttle_level_are_described_as_split_by_run() -> None:
 def test_test_fraction_zero_trains_on_every_run(quick: Dataset, by: str) -> None:
     train, test = result = quick.split(test_fraction=0, seed=0, by=by)
     assert train.run_ids == quick.run_ids and len(test) == 0
-    assert result.description == f"held out 0 of 25 runs: test_fraction 0, every run trains (split by {by}, " + (
+    assert result.description == f"held out 0 of 35 runs: test_fraction 0, every run trains (split by {by}, " + (
         "test_fraction 0, seed 0)"
     )
 
@@ -127,7 +134,7 @@ def test_listed_test_runs_are_held_out_and_the_rest_trains(quick: Dataset) -> No
     assert test.run_ids == tuple(r for r in quick.run_ids if r in chosen)  # in the dataset's order
     assert train.run_ids == tuple(r for r in quick.run_ids if r not in chosen)
     assert result.description == (
-        "held out 2 of 25 runs: the test_runs given (straight_tau1, eight_tau0.8_r0), every other run trains"
+        "held out 2 of 35 runs: the test_runs given (straight_tau1, eight_tau0.8_r0), every other run trains"
     )
     assert quick.split(test_runs="straight_tau1").test.run_ids == ("straight_tau1",)  # a string is one id
     assert len(quick.split(test_runs=[]).test) == 0
@@ -136,13 +143,13 @@ def test_listed_test_runs_are_held_out_and_the_rest_trains(quick: Dataset) -> No
 def test_listed_train_runs_train_and_both_lists_give_each_set(quick: Dataset) -> None:
     straights = [r for r in quick.run_ids if r.startswith("straight")]
     train, test = result = quick.split(train_runs=straights)
-    assert train.run_ids == tuple(straights) and len(test) == 20
-    assert result.description == "held out 20 of 25 runs: every run not in the train_runs given"
+    assert train.run_ids == tuple(straights) and len(test) == 30
+    assert result.description == "held out 30 of 35 runs: every run not in the train_runs given"
     train, test = result = quick.split(train_runs=straights[:3], test_runs=straights[3:], seed=4)  # seed unused
     assert train.run_ids == tuple(straights[:3]) and test.run_ids == tuple(straights[3:])
     assert result.description == (
-        f"held out 2 of 25 runs: the test_runs given ({', '.join(straights[3:])}), trained on the train_runs given; "
-        "20 runs in neither list left out"
+        f"held out 2 of 35 runs: the test_runs given ({', '.join(straights[3:])}), trained on the train_runs given; "
+        "30 runs in neither list left out"
     )
 
 

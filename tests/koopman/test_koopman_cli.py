@@ -154,7 +154,7 @@ def test_damaged_model_files_are_refused(campaign: Path, tmp_path: Path, exits_2
 
 @pytest.mark.integration
 def test_dataset_with_nan_names_the_run_and_column(campaign: Path, tmp_path: Path, exits_2) -> None:
-    source = next((campaign / "data").glob("slalom*.parquet"))
+    source = sorted((campaign / "data").glob("slalom*.parquet"))[0]
     bad = tmp_path / "nan" / source.name
     bad.parent.mkdir()
     table = pq.read_table(source)

@@ -61,7 +61,9 @@ def quick(quick_campaign: Path) -> Path:
 @pytest.mark.integration
 def test_ideal_writes_exactly_what_the_code_wrote_before_profiles(quick: Path, tmp_path: Path) -> None:
     manifest = json.loads((quick / "manifest.json").read_text())
-    assert {r["run_id"]: r["sha256"] for r in manifest["runs"]} == json.loads(GOLDEN.read_text())
+    golden, written = json.loads(GOLDEN.read_text()), {r["run_id"]: r["sha256"] for r in manifest["runs"]}
+    assert len(golden) == 25 and {run_id: written[run_id] for run_id in golden} == golden
+    assert len(written) == 35, "and the 10 runs added since (skidpads and slaloms at tau 1, eights at tau 0.4)"
     # the numbers alone, whatever the metadata (the files changed when run fingerprints were added; these not)
     data = {}
     for path in sorted((quick / "data").glob("*.parquet")):
@@ -69,7 +71,8 @@ def test_ideal_writes_exactly_what_the_code_wrote_before_profiles(quick: Path, t
         digest = hashlib.sha256(",".join(frame.columns).encode())
         digest.update(np.ascontiguousarray(frame.to_numpy(dtype=float)).tobytes())
         data[path.stem] = digest.hexdigest()
-    assert data == json.loads(GOLDEN_DATA.read_text())
+    golden_data = json.loads(GOLDEN_DATA.read_text())
+    assert {run_id: data[run_id] for run_id in golden_data} == golden_data
     status, _ = _json(["campaign", "quick", "--realism", "ideal", "--out", tmp_path / "ideal"])
     assert status == 0
     again = json.loads((tmp_path / "ideal" / "manifest.json").read_text())
@@ -170,7 +173,7 @@ def test_a_real_loop_costs_both_controllers_and_delay_compensation_wins_back(
 
 @pytest.mark.integration
 def test_the_controller_starts_from_a_neutral_input_not_the_references(quick: Path, model: Path) -> None:
-    reference = Trajectory.from_parquet(next((quick / "data").glob("slalom*.parquet")))
+    reference = Trajectory.from_parquet(sorted((quick / "data").glob("slalom*.parquet"))[0])
     controller = KoopmanLMPC(KoopmanEDMDc.load(model))
     recorded = []
     original = controller.reset
@@ -184,7 +187,7 @@ def test_the_controller_starts_from_a_neutral_input_not_the_references(quick: Pa
 def test_a_run_that_only_falls_back_fails_and_track_exits_1(quick: Path, model: Path, tmp_path: Path) -> None:
     """One OSQP iteration per solve: no step is solved, every step holds the previous plan (which, on a
     constant-input skidpad, would reproduce the reference: the score would be perfect)."""
-    reference = next((quick / "data").glob("skidpad*.parquet"))
+    reference = sorted((quick / "data").glob("skidpad*.parquet"))[0]
     argv = ["track", "--controller", "koopman", "--model", model, "--reference", reference, "--out", tmp_path / "o"]
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
@@ -220,7 +223,7 @@ def test_bad_profiles_exit_2_naming_the_file_and_key(text: str, needle: str, tmp
 def test_track_starts_off_the_reference_and_comes_back(quick: Path, model: Path, tmp_path: Path, exits_2) -> None:
     """--start-offset 0,0.1,0.1: the car starts 10 cm left of the reference's first pose, turned 0.1 rad, and the
     controller brings it back (the last second within 2 cm); the offset is part of the result's identity."""
-    path = next((quick / "data").glob("slalom*.parquet"))
+    path = sorted((quick / "data").glob("slalom*.parquet"))[0]  # slalom_tau0.4_delta0.2094_ccw
     reference = Trajectory.from_parquet(path)
     argv = ["track", "--controller", "koopman", "--model", model, "--reference", path, "--out", tmp_path / "o"]
     status, metrics = _json([*argv, "--start-offset", "0,0.1,0.1"])
