@@ -27,8 +27,9 @@ from testbed.tuning.search import TuningResult, TuningSettings, tune
 
 MANEUVERS = ("skidpad", "slalom", "eight")
 """The maneuvers a study tracks, and so tunes on."""
-TUNING_SEEDS = 2
-"""At most this many realism seeds per reference in a trial (fewer when the study runs fewer)."""
+TUNING_SEEDS = 1
+"""Realism seeds per reference in a trial: one; two references of each maneuver (``StageSettings.per_maneuver``)
+tell a trial more than one reference under two draws of the noise, at the same cost."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -47,7 +48,7 @@ class StageSettings:
     each maneuver, under the study's profile and seeds (at most ``TUNING_SEEDS``), on ``workers`` processes."""
 
     budget: int
-    per_maneuver: int = 1
+    per_maneuver: int = 2
     seeds: int = 1
     workers: int = 2
     sampler_seed: int = 0

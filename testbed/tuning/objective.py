@@ -4,7 +4,8 @@ failed, never by its errors.
 A run that finished scores
 
     pos_mse + effort_weight * (steer_step_rms**2 + drive_step_rms**2)
-            + LIMIT_PENALTY * (over(steer_step_rms, STEER_STEP_LIMIT)**2 + over(drive_step_rms, DRIVE_STEP_LIMIT)**2),
+            + min(LIMIT_PENALTY * (over(steer_step_rms, STEER_STEP_LIMIT)**2
+                                   + over(drive_step_rms, DRIVE_STEP_LIMIT)**2), PENALTY_CAP),
 
 ``pos_mse`` the x and y MSEs of the true state summed (m^2, the tracking stage's metrics, as the regime map's),
 ``steer_step_rms`` the RMS of the steering command's change from one control step to the next (rad) and
@@ -14,9 +15,11 @@ of two equally accurate controllers; the limits are what a car owner accepts of 
 of at most 0.05 rad, throttle steps of at most 0.1), taken 20 % tighter so that settings tuned on a few training
 references stay inside them on others: a run 10 % over a limit pays 1e-4 m^2, more than a good run's position MSE,
 so the search keeps inside them wherever it can (an exterior penalty, not a hard constraint: a controller that cannot
-track within them still gets a score). A run that failed (``ClosedLoopResult.failure``: it lost the car, mostly fell
-back, or the plant diverged; or it ended before its first step) scores ``FAILED_SCORE``. A trial's objective is the mean
-score over its references and seeds, so one failed run of n adds at least ``FAILED_SCORE / n``.
+track within them still gets a score). The penalty stops at ``PENALTY_CAP``, half a failed run's score, so a run that
+kept the car always scores better than one that lost it, however hard it worked the servo. A run that failed
+(``ClosedLoopResult.failure``: it lost the car, mostly fell back, or the plant diverged; or it ended before its first
+step) scores ``FAILED_SCORE``. A trial's objective is the mean score over its references and seeds, so one failed run of
+n adds at least ``FAILED_SCORE / n``.
 """
 
 from __future__ import annotations
@@ -29,9 +32,9 @@ import numpy as np
 
 from testbed.control.closed_loop import LOST_M
 
-OBJECTIVE_VERSION = 3
+OBJECTIVE_VERSION = 4
 """Bumped when the objective's formula changes (1: the steering term alone; 2: steering and drive; 3: and the
-effort limits), so that a study scored otherwise is another study."""
+effort limits; 4: their penalty capped), so that a study scored otherwise is another study."""
 EFFORT_WEIGHT = 1e-3
 """The default weight of the effort terms, m^2 per (rad or unit of throttle)^2: a controller whose commands jump
 0.29 per step pays 8.4e-5 m^2 for each, about the position MSE of a good run under the ``paper`` profile."""
@@ -41,6 +44,9 @@ DRIVE_STEP_LIMIT = 0.08
 """The drive command's step RMS a run may reach before it pays ``LIMIT_PENALTY`` (0.1 less 20 %)."""
 LIMIT_PENALTY = 1e-2
 """m^2 per (relative excess over a limit)^2 (module docstring)."""
+PENALTY_CAP = 0.5
+"""The most the limit penalty adds to a run's score, m^2: half of ``FAILED_SCORE``, so that with the position MSE
+of a run that kept the car (below ``LOST_M ** 2``, 0.09 m^2) and its weighted effort it stays below a failed run's."""
 FAILED_SCORE = 1.0
 """What a failed run scores, m^2: more than 10 times ``LOST_M ** 2`` (0.09 m^2), the largest position MSE of a run
 that did not fail."""
@@ -55,7 +61,7 @@ def run_score(metrics: Mapping[str, Any], effort_weight: float) -> dict[str, Any
     steer, drive = float(metrics["steer_step_rms_rad"]), float(metrics["drive_step_rms"])
     excess = over(steer, STEER_STEP_LIMIT) ** 2 + over(drive, DRIVE_STEP_LIMIT) ** 2
     return {
-        "score": pos_mse + effort_weight * (steer**2 + drive**2) + LIMIT_PENALTY * excess,
+        "score": pos_mse + effort_weight * (steer**2 + drive**2) + min(LIMIT_PENALTY * excess, PENALTY_CAP),
         "failed": False,
         "pos_mse": pos_mse,
         "steer_step_rms": steer,
@@ -86,8 +92,8 @@ def describe(effort_weight: float) -> dict[str, Any]:
     """The objective in words and numbers, for a study's record and ``tune``'s output."""
     return {
         "formula": "mean over references x seeds of (pos_mse + effort_weight * (steer_step_rms^2 + drive_step_rms^2) "
-        "+ limit_penalty * (over(steer_step_rms, steer_step_limit)^2 + over(drive_step_rms, drive_step_limit)^2)), "
-        "over(x, limit) = max(0, x / limit - 1); a failed run scores failed_score",
+        "+ min(limit_penalty * (over(steer_step_rms, steer_step_limit)^2 + over(drive_step_rms, drive_step_limit)^2), "
+        "penalty_cap)), over(x, limit) = max(0, x / limit - 1); a failed run scores failed_score",
         "version": OBJECTIVE_VERSION,
         "pos_mse": "x_mse + y_mse of the true state, m^2",
         "steer_step_rms": "RMS of delta_cmd[k+1] - delta_cmd[k], rad",
@@ -96,6 +102,7 @@ def describe(effort_weight: float) -> dict[str, Any]:
         "steer_step_limit": STEER_STEP_LIMIT,
         "drive_step_limit": DRIVE_STEP_LIMIT,
         "limit_penalty": LIMIT_PENALTY,
+        "penalty_cap": PENALTY_CAP,
         "failed_score": FAILED_SCORE,
         "failed_run": f"lost the car (more than {LOST_M} m from the reference), mostly fell back, or diverged",
     }

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
+import numpy as np
+
 from testbed.data.dataset import Dataset
 from testbed.data.splits import Condition, condition
 from testbed.data.trajectory import Trajectory
@@ -39,10 +41,10 @@ def training_references(
     train: Dataset, held_out: Dataset, maneuvers: Sequence[str], *, per_maneuver: int
 ) -> list[Trajectory]:
     """Up to ``per_maneuver`` training runs of each of ``maneuvers``, none sharing a condition with a held-out run
-    (module docstring): the runs sorted by id (so by throttle level, then steering) split into ``per_maneuver``
-    equal parts, and the middle run of each. One per maneuver is the middle of the training conditions (a
-    campaign over tau 0.2 .. 1 gives a tau 0.6 run), not the slowest, so that settings tuned on it carry to the
-    faster and slower ones.
+    (module docstring), spread over the training conditions (``spread``): the first of each maneuver is the run at
+    the centre of its throttle levels and steering amplitudes (the ``table1`` campaign's tau 0.6, |delta| 0.31
+    skidpad), the second its most demanding corner (tau 1, |delta| 0.52), so that settings tuned on them carry to
+    the conditions around and between them.
 
     Raises:
         ConfigError: ``per_maneuver`` < 1, or a maneuver with no such run.
@@ -60,9 +62,34 @@ def training_references(
                 f"no training {maneuver} run to tune on that is not a held-out run's mirror or repeat; the campaign "
                 f"needs more {maneuver} runs"
             )
-        parts = min(per_maneuver, len(runs))
-        chosen += [runs[int((i + 0.5) * len(runs) / parts)] for i in range(parts)]
+        chosen += spread(runs, min(per_maneuver, len(runs)))
     return chosen
+
+
+def spread(runs: Sequence[Trajectory], count: int) -> list[Trajectory]:
+    """``count`` of ``runs`` spread over their conditions: each run a point (tau, |delta|), each coordinate scaled to
+    [0, 1] over the runs' range (0 where it is constant or absent); first the run nearest the centre of that box,
+    then each next the run farthest from every run chosen (maximin). Ties (within 1e-3) go to the more demanding
+    run, the larger tau^2 tan|delta| (the lateral acceleration's proxy; tau alone without delta), then to the first
+    in ``runs``' order: the second of a grid's runs is its fastest, tightest corner. The runs in the order
+    chosen."""
+    points = np.array([[c[1] or 0.0, c[2] or 0.0] if (c := _condition(r)) else [0.0, 0.0] for r in runs], float)
+    demand = points[:, 0] ** 2 * np.where(points[:, 1] > 0, np.tan(points[:, 1]), 1.0)
+    low, span = points.min(axis=0), np.ptp(points, axis=0)
+    scaled = np.divide(points - low, span, out=np.zeros_like(points), where=span > 0)
+    picks = [_best(-np.linalg.norm(scaled - np.where(span > 0, 0.5, 0.0), axis=1), demand)]
+    while len(picks) < count:
+        nearest = np.min(np.linalg.norm(scaled[:, None, :] - scaled[None, picks, :], axis=2), axis=1)
+        nearest[picks] = -np.inf
+        picks.append(_best(nearest, demand))
+    return [runs[i] for i in picks]
+
+
+def _best(score: np.ndarray, demand: np.ndarray) -> int:
+    """The index of the highest ``score``, ties (within 1e-3: grid levels rounded to 4 digits) to the highest
+    ``demand``, then to the first."""
+    tied = np.flatnonzero(score >= score.max() - 1e-3)
+    return int(tied[np.argmax(demand[tied])])
 
 
 def check_disjoint(references: Sequence[Trajectory], held_out: Iterable[Trajectory]) -> None:

@@ -110,5 +110,11 @@ def test_a_run_over_an_effort_limit_pays_the_stated_penalty_and_one_inside_pays_
         pytest.approx(0.8 * 0.05),
         pytest.approx(0.8 * 0.1),
     )
+    # the penalty stops at half a failed run: a run that kept the car, however hard it worked, scores below one lost
+    wild = {"steps": 4, "failed": False, "x_mse": 0.045, "y_mse": 0.045, "steer_step_rms_rad": 0.5, "drive_step_rms": 2}
+    capped = objective.run_score(wild, 1e-3)["score"]
+    assert capped == pytest.approx(0.09 + 1e-3 * (0.5**2 + 2**2) + objective.PENALTY_CAP)
+    assert capped < objective.FAILED_SCORE == objective.run_score({"failed": True}, 1e-3)["score"]
     described = objective.describe(1e-3)
-    assert described["version"] == objective.OBJECTIVE_VERSION == 3 and described["steer_step_limit"] == 0.04
+    assert described["version"] == objective.OBJECTIVE_VERSION == 4 and described["steer_step_limit"] == 0.04
+    assert described["penalty_cap"] == objective.PENALTY_CAP == 0.5
