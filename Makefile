@@ -99,6 +99,8 @@ screenshots: $(STAMP)
 docs: koopman run screenshots
 	cp runs/reproduce/figure2.png docs/figure2.png
 	cp runs/reproduce/table2.md docs/table2.md
+	$(BIN)/testbed reproduce --realism paper --seeds 5 --no-tune --out runs/reproduce-untuned
+	cp runs/reproduce-untuned/table2.md docs/table2_untuned.md
 	$(BIN)/testbed reproduce --no-tune --out runs/reproduce-ideal
 	cp runs/reproduce-ideal/table2.md docs/table2_ideal.md
 	cp runs/reproduce-ideal/figure2.png docs/figure2_ideal.png

@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help="tuning trials per controller, on training references under the study's profile (default 12; --quick 6)",
+        help="tuning trials per controller, on training references under the study's profile (default 24; --quick 6)",
     )
 
     regime = command(

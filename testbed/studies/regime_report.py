@@ -157,9 +157,10 @@ def _tuning(report: dict[str, Any]) -> list[str]:
         f"{', '.join(f'{v:g}' for v in tune['speeds_mps'])} m/s (training speeds, never a map speed) with the map's "
         f"steering amplitude on mu {', '.join(f'{m:g}' for m in tune['mus'])}, each floor's runs with the models "
         "fitted on that floor. Objective: the mean over those runs of pos_mse + "
-        f"{objective['effort_weight']:g} x (steer_step_rms^2 + drive_step_rms^2) + "
+        f"{objective['effort_weight']:g} x (steer_step_rms^2 + drive_step_rms^2) + min("
         f"{objective.get('limit_penalty', 0):g} x (over(steer_step_rms, {objective.get('steer_step_limit', 0):g})^2 + "
-        f"over(drive_step_rms, {objective.get('drive_step_limit', 0):g})^2), over(x, limit) = max(0, x / limit - 1) "
+        f"over(drive_step_rms, {objective.get('drive_step_limit', 0):g})^2), {objective.get('penalty_cap', 'inf')}), "
+        "over(x, limit) = max(0, x / limit - 1) "
         f"(objective v{objective.get('version', 1)}), a run that lost the car scoring "
         f"{objective['failed_score']:g} m^2. The best trial's settings serve the whole map (every field in "
         "regime.json `tuning`; the studies in `tuning/studies.db`, each choice as `tuning/<controller>.toml`).",
