@@ -71,7 +71,6 @@ from testbed.studies.regime_tuning import (
     TUNE_MUS,
     TUNE_SPEEDS,
     Chosen,
-    given_settings,
     planner,
     speed_of,
     tune_methods,
@@ -153,8 +152,6 @@ class RegimeConfig:
             raise ConfigError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}")
         planners = sorted({planner(c) for c in self.controllers})
         controller_settings(self.controller_set, planners, realism=self.realism)  # a bad pair: its key, now
-        for method in self.controllers:
-            given_settings(self.controller_set, method, self.realism or load_profile("ideal"))
 
     def budget(self) -> int:
         """The tuning budget: complete trials per controller."""

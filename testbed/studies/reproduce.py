@@ -55,7 +55,7 @@ MODEL_FILES = {"lie-bilinear": "koopman", "lie-linear": "koopman-linear"}
 TUNE_BUDGET = 24
 """Tuning trials per controller (``testbed.studies.tuned``): the first is the controller's given settings, five are
 drawn at random, and the rest are TPE's. (With 12 the NMPC's best trial was a horizon-10, low-q_xy draw that lost
-the tightest held-out skidpad's accuracy; the 24th found settings that beat its untuned position error on every
+the tightest held-out skidpad's accuracy; trial 22 found settings that beat its untuned position error on every
 held-out skidpad: docs/tuning.md.)"""
 QUICK_TUNE_BUDGET = 6
 """Tuning trials per controller of ``--quick``."""
