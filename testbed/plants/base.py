@@ -48,6 +48,21 @@ def rk4_step(rates: Callable[[float, Y], Y], t: float, y: Y, h: float) -> Y:
     return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def rk4_step_floats(
+    rates: Callable[[float, tuple[float, ...]], Sequence[float]], t: float, y: tuple[float, ...], h: float
+) -> tuple[float, ...]:
+    """``rk4_step`` on a tuple of floats, ``rates`` returning a sequence of floats: the same operations in the same
+    order, component by component, so the same bits as ``rk4_step`` on an array (``tests/plants/test_dynamic.py``),
+    without an array per stage (the analytic plants' substeps, where those arrays were most of the cost)."""
+    half = h / 2
+    k1 = rates(t, y)
+    k2 = rates(t + half, tuple([a + half * b for a, b in zip(y, k1, strict=True)]))
+    k3 = rates(t + half, tuple([a + half * b for a, b in zip(y, k2, strict=True)]))
+    k4 = rates(t + h, tuple([a + h * b for a, b in zip(y, k3, strict=True)]))
+    sixth = h / 6
+    return tuple([a + sixth * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)])
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class State:
     """The car's state at time ``t``, at the rear-axle centre (docs/design.md §2 conventions).

@@ -267,3 +267,25 @@ def test_a_recording_made_from_the_same_inputs_is_kept_and_any_change_rewrites_i
     write(title="Open loop, again")
     verify_rrd(path)
     assert read_distances(path)["nigel"][1] == pytest.approx(np.full(N, 1.0), abs=1e-9)
+
+
+def test_a_recording_that_does_not_read_back_as_written_is_an_error(tmp_path: Path, monkeypatch) -> None:
+    """The writer reads its file back (``read_written``); a distance series missing or short of samples there is
+    a one-line DataError naming the file, not a recording left to mislead."""
+    import testbed.outputs.rerun.overlay as overlay
+    from testbed.errors import DataError
+
+    t = DT * np.arange(N)
+    reference = circle(t)
+    paths = {"nigel": Compared(t, offset(t, reference, 1e-3 * expected_mm(0, 0, t)), reference)}
+    real = overlay.read_written
+    lost = f"/{OVERLAY_PATHS.distance}/"  # the distance series' chunks go missing
+
+    def without_distances(path: Path) -> list:
+        return [chunk for chunk in real(path) if not chunk.entity_path.startswith(lost)]
+
+    monkeypatch.setattr(overlay, "read_written", without_distances)
+    with pytest.raises(DataError, match=r"bad\.rrd: the recording does not read back as written"):
+        record_overlay(
+            tmp_path / "bad.rrd", t, reference, paths, group="plants", reference_label="r", title="t", what="w"
+        )

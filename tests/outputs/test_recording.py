@@ -20,7 +20,7 @@ from testbed import ConfigError, DataError, MujocoPlant
 from testbed.data.trajectory import COLUMNS, Trajectory
 from testbed.outputs.rerun.layout import PATHS, SIGNALS
 from testbed.outputs.rerun.recording import RunRecorder, record_trajectory
-from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, verify_rrd
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_recording, read_written, verify_rrd
 from tests.support.blueprints import read_blueprint
 from tests.support.paths import REPO
 
@@ -88,6 +88,7 @@ def columns(path: Path) -> dict[tuple[str, str], tuple[np.ndarray, list]]:
 
 def test_streamed_run_verifies_with_one_row_per_step_on_the_documented_paths(streamed: Path) -> None:
     verify_rrd(streamed)
+    assert len(read_written(streamed)) == len(read_chunks(streamed)) > 0  # a closed file reads back strictly
     rows = read_recording(streamed)
     assert set(rows) == STATIC | TEMPORAL
     assert {path: rows[path] for path in TEMPORAL} == dict.fromkeys(TEMPORAL, STEPS)
@@ -244,6 +245,8 @@ def test_a_run_killed_with_sigkill_leaves_a_readable_partial_file(tmp_path: Path
             child.stdout.close()
     with pytest.raises(DataError, match="footer"):
         verify_rrd(path)  # no footer: close never ran
+    with pytest.raises(DataError, match=r"not a complete Rerun recording.*footer"):
+        read_written(path)  # the writers' own check of a file they closed
     verify_rrd(path, require_footer=False)
     rows = read_recording(path)
     assert set(rows) == STATIC - {PATHS.track} | TEMPORAL
@@ -259,6 +262,8 @@ def test_a_cut_short_file_is_read_up_to_the_cut(streamed: Path, tmp_path: Path) 
     cut = tmp_path / "cut.rrd"
     cut.write_bytes(data[: int(0.4 * len(data))])  # inside a message, before the footer
     verify_rrd(cut, require_footer=False)
+    with pytest.raises(DataError, match=r"not a (complete|readable) Rerun recording"):
+        read_written(cut)
     rows = read_recording(cut)
     assert 0 < rows[PATHS.v] < STEPS
     assert rows[PATHS.v] % FLUSH_EVERY == 0
@@ -306,6 +311,8 @@ def test_files_that_are_not_recordings_are_rejected(tmp_path: Path, content: byt
         verify_rrd(garbage, require_footer=False)
     with pytest.raises(DataError, match="not a readable Rerun recording"):
         read_recording(garbage)
+    with pytest.raises(DataError, match=r"not a (complete|readable) Rerun recording"):
+        read_written(garbage)
 
 
 def test_missing_files_are_reported(tmp_path: Path) -> None:
@@ -313,6 +320,8 @@ def test_missing_files_are_reported(tmp_path: Path) -> None:
         verify_rrd(tmp_path / "missing.rrd")
     with pytest.raises(DataError, match="no such file"):
         read_recording(tmp_path / "missing.rrd")
+    with pytest.raises(DataError, match="no such file"):
+        read_written(tmp_path / "missing.rrd")
 
 
 def test_paths_are_fixed() -> None:

@@ -69,3 +69,28 @@ def test_batch_rollout_equals_the_plant_step_by_step() -> None:
         plant.reset(x=x, y=y, theta=theta, v=v, delta=delta)
         states = drive(plant, inputs[w])[:, [0, 1, 2, 3, 5]]
         np.testing.assert_allclose(batch[w, 1:], states, rtol=1e-12, atol=1e-12)
+
+
+def test_float_rk4_of_the_pose_has_the_bits_of_the_generic_rk4_step() -> None:
+    """The plant's float RK4 (``_pose_rk4``) against ``rk4_step`` on arrays, the slow reference it replaced: the
+    same IEEE operations in the same order, so equal to the last bit, over lags, ramps and slews."""
+    from testbed.plants.base import rk4_step
+    from testbed.plants.kinematic import _closed_form, _pose_rk4
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        v0, target = rng.uniform(-2, 2, 2)
+        d0, d_cmd = rng.uniform(-0.5, 0.5, 2)
+        accel = rng.choice([math.inf, rng.uniform(0.5, 5)])
+        speed, steer = _closed_form(v0, d0, target, d_cmd, rng.uniform(0.05, 0.3), 5.51, accel)
+        inv_l, h, n = 1 / 0.1415, rng.choice([1 / 300, 1 / 600, 0.004]), int(rng.integers(1, 12))
+        pose = tuple(rng.normal(size=3))
+
+        def rates(s: float, p: np.ndarray, speed=speed, steer=steer, inv_l=inv_l) -> np.ndarray:
+            v = speed(s)
+            return np.array([v * math.cos(p[2]), v * math.sin(p[2]), v * math.tan(steer(s)) * inv_l])
+
+        slow = np.array(pose)
+        for k in range(n):
+            slow = rk4_step(rates, k * h, slow, h)
+        assert _pose_rk4(speed, steer, inv_l, pose, h, n) == tuple(slow.tolist())

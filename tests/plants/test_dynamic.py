@@ -211,3 +211,27 @@ def test_track_cli_runs_the_dynamic_nmpc_identified_from_a_campaign(tmp_path, ca
     assert result["controller"] == "dynamic-bicycle" and not result["failed"]
     assert result["controller_settings"]["car"]["tire_mu"] == pytest.approx(0.4, rel=0.25)
     assert result["x_mse"] + result["y_mse"] < 1e-3
+
+
+def test_float_rk4_of_the_plant_has_the_bits_of_rk4_step_on_arrays() -> None:
+    """The plant integrates its floats with ``rk4_step_floats``; ``rk4_step`` on arrays (the slow reference it
+    replaced) on the same rates, pushed and not, at random states and steering: equal to the last bit."""
+    from testbed.plants.base import rk4_step, rk4_step_floats
+
+    plant = DynamicBicyclePlant()
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        z = (*rng.normal(size=3), rng.uniform(-0.5, 3), *rng.normal(scale=0.3, size=2))
+        delta, target = rng.uniform(-0.5, 0.5), rng.uniform(-1, 3)
+        push = None if rng.random() < 0.5 else tuple(rng.normal(size=3) * (1, 1, 0.1))
+
+        def on_arrays(s: float, y: np.ndarray, inputs: tuple = (target, delta, push)) -> np.ndarray:
+            return np.array(plant._rates(tuple(y.tolist()), *inputs))
+
+        def on_floats(s: float, y: tuple, inputs: tuple = (target, delta, push)) -> tuple:
+            return plant._rates(y, *inputs)
+
+        h = rng.choice([1 / 600, 1 / 300])
+        slow = rk4_step(on_arrays, 0.0, np.array(z), h)
+        fast = rk4_step_floats(on_floats, 0.0, z, h)
+        assert fast == tuple(slow.tolist())

@@ -37,16 +37,17 @@ import dataclasses
 import re
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from testbed.errors import ConfigError
+from testbed.errors import ConfigError, DataError
 from testbed.outputs.figures import plant_colours
 from testbed.outputs.rerun.columns import time_column
 from testbed.outputs.rerun.description import describe, panels_of
-from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, verify_rrd
+from testbed.outputs.rerun.rrd_files import TIMELINE, read_chunks, read_written
 from testbed.outputs.rerun.scales import log_grid, magnification, nice_ceiling
 from testbed.outputs.rerun.views import description_view, log_description, series_view, up_to_cursor
 from testbed.store import result_key, write_unless_current
@@ -148,7 +149,9 @@ def record_overlay(
     title: str,
     what: str,
 ) -> Path:
-    """Write an overlay recording (module docstring) and check it with ``rerun rrd verify``.
+    """Write an overlay recording (module docstring) and read it back (``read_written``: complete, readable, and
+    every distance series there with all its samples; the tests also run ``rerun rrd verify`` on it, which costs
+    about 15x as much: 20 s of the fidelity study's 40 recordings).
 
     Args:
         path: the ``.rrd`` file to write (replaced if it exists; kept as it is if it was written from the same
@@ -166,7 +169,7 @@ def record_overlay(
 
     Raises:
         ConfigError: no paths, names of mixed depth or with empty parts, a reference that does not fit.
-        DataError: if the file fails ``rerun rrd verify``.
+        DataError: if the file does not read back as written.
     """
     reference = Compared(t, reference_xy, reference_xy)  # validates the reference's times and positions
     _check_names(paths)
@@ -211,7 +214,11 @@ def record_overlay(
             stream.flush()
         finally:
             stream.disconnect()
-        verify_rrd(path)
+        logged = {name: len(values) for name, values in distances.items()}
+        read = {name: len(values) for name, (_, values) in _distance_series(read_written(path)).items()}
+        if read != logged:
+            raise DataError(f"{path}: the recording does not read back as written (distance series {read}, "
+                            f"written {logged})")  # fmt: skip
 
     write_unless_current(path, fingerprint, write)
     return path
@@ -229,9 +236,14 @@ def read_distances(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]
     Raises:
         DataError: if the file is missing or is not a readable recording.
     """
+    return _distance_series(read_chunks(path))
+
+
+def _distance_series(chunks: list[Any]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``read_distances`` on a recording's chunks."""
     prefix = f"/{OVERLAY_PATHS.distance}/"
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for chunk in read_chunks(path):
+    for chunk in chunks:
         if chunk.is_static or not chunk.entity_path.startswith(prefix):
             continue
         batch = chunk.to_record_batch()

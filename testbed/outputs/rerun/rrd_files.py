@@ -1,7 +1,8 @@
 """Reading Rerun recordings back, and verifying them (for tests, checks and ``testbed`` commands).
 
 ``read_chunks`` returns a file's chunks (salvaging the part of a killed run's file that was written),
-``read_recording`` counts the rows logged per entity, ``verify_rrd`` runs ``rerun rrd verify``. The
+``read_recording`` counts the rows logged per entity, ``read_written`` reads a just-written file back strictly,
+``verify_rrd`` runs ``rerun rrd verify``. The
 entity paths are those of ``testbed.outputs.rerun.layout``; ``TIMELINE`` is every recording's timeline.
 """
 
@@ -100,6 +101,30 @@ def verify_rrd(path: str | Path, *, require_footer: bool = True) -> None:
         raise DataError(f"{path}: rerun rrd verify failed: {_tool_message(output)}")
     if not re.search(r"^1 files? verified without error", output, flags=re.MULTILINE):
         raise DataError(f"{path}: not an RRD file (rerun rrd verify: {_tool_message(output)})")
+
+
+def read_written(path: str | Path) -> list[Chunk]:
+    """The chunks of a recording its writer has just closed, read back strictly: unlike ``read_chunks``, a file
+    without the footer ``close`` writes, or one Rerun's loader cannot read whole, is a ``DataError`` (nothing is
+    salvaged). What a writer checks of its own file: ``verify_rrd`` (``rerun rrd verify``, which also checks every
+    component against its schema) costs about 15x as much, and the tests run it on every writer's output.
+
+    Raises:
+        DataError: the file is missing, has no footer, or cannot be read.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RerunWarning)
+        try:
+            chunks = RrdReader(path).stream().to_chunks()
+        except (RuntimeError, ValueError) as error:
+            raise DataError(f"{path}: not a readable Rerun recording ({_tool_message(str(error))})") from None
+    for warning in caught:
+        if issubclass(warning.category, RerunWarning):
+            raise DataError(f"{path}: not a complete Rerun recording ({_tool_message(str(warning.message))})")
+    return chunks
 
 
 def _read_chunks(path: Path) -> list[Chunk]:

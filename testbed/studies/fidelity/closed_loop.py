@@ -213,10 +213,14 @@ def closed_loop_study(
     splits = {plant: data.split(test_fraction=0.2, seed=seed, by=split) for plant, data in datasets.items()}
 
     say(f"      fits: {LIFTING} (bilinear inputs) on each plant's training runs; NMPC on {reference_plant}'s")
+    fitting = [_submit(executor, _fit_koopman, out / plant / "koopman.npz", splits[plant][0], seed) for plant in plants]
+    bicycle = identify_bicycle(splits[reference_plant][0])  # here, while the executor fits
     fits = Tally()
-    controllers = [_koopman(plant, out, splits[plant][0], seed, configs["koopman"], profile, fits) for plant in plants]
+    for tally in (future.result() for future in fitting):
+        for why in ("reused", "new", "stale", "incomplete"):
+            setattr(fits, why, getattr(fits, why) + getattr(tally, why))
+    controllers = [_koopman(plant, out, configs["koopman"], profile) for plant in plants]
     say(f"      {len(plants)} Koopman fits: {fits.line()}")
-    bicycle = identify_bicycle(splits[reference_plant][0])
     controllers.append(_bicycle(reference_plant, bicycle, configs["bicycle"], profile))
     spread = {plant: _speed_map_spread(identify_bicycle(splits[plant][0]), bicycle) for plant in plants}
     references = held_out_references(splits[reference_plant][1], references_per_maneuver)
@@ -250,11 +254,27 @@ def campaign_progress(say: Progress) -> Callable[[int, int, int, float], None]:
     return report
 
 
-def _koopman(
-    plant: str, out: Path, train: Dataset, seed: int, settings: Any, realism: RealismProfile, fits: Tally
-) -> TrackingController:
+def _submit(
+    executor: concurrent.futures.Executor | None, fn: Callable[..., Any], *args: Any
+) -> concurrent.futures.Future:
+    """``fn(*args)`` on ``executor``, or here (a finished future) without one."""
+    if executor is not None:
+        return executor.submit(fn, *args)
+    future: concurrent.futures.Future = concurrent.futures.Future()
+    future.set_result(fn(*args))
+    return future
+
+
+def _fit_koopman(path: Path, train: Dataset, seed: int) -> Tally:
+    """The ``LIFTING`` model with bilinear inputs fit on ``train`` into ``path``, or the one there reused (a task
+    of the executor: the plants' fits run side by side); how it went, counted."""
+    tally = Tally()
+    fit_or_reuse(path, LIFTING, "bilinear", train, seed, tally=tally)
+    return tally
+
+
+def _koopman(plant: str, out: Path, settings: Any, realism: RealismProfile) -> TrackingController:
     path = out / plant / "koopman.npz"
-    fit_or_reuse(path, LIFTING, "bilinear", train, seed, tally=fits)
     return TrackingController(
         name=f"koopman@{plant}",
         kind="koopman",
