@@ -23,14 +23,16 @@ For each MPC it prints, over the steps (median and p99, ms):
   - the tracking RMS error, and for a Hessian rule other than exact its MSE relative to exact's.
 Then the NMPC's step on the same loop (alternated with the others), as a ratio to CVXPY+SCS's median solve of the
 first MPC's QPs and to that MPC's step, and a 30 s tracking run of a MuJoCo eight on the MuJoCo plant, recorded to
-an .rrd, as simulated s per wall s, against the plant driving the reference itself (no controller, no recording).
+an .rrd, as simulated s per wall s, against the plant driving the reference itself (no controller, no recording),
+at each of ``--tracking-horizons`` (20, the default ``LMPCSettings.horizon``, and 10, the horizon tuning chose for
+every controller of Table 2, ``make run``).
 Every MPC runs once per ``--solver`` (``LMPCSettings.solver``: OSQP, the default, and DAQP) on the same loop.
 Targets (issue 16): the LTV-MPC >= 20x faster than CVXPY+SCS, the linear LMPC >= 40x, the 30 s tracking run >= 60x
 real time.
 
     python benchmarks/mpc_speed.py [--inputs both|linear|bilinear] [--model FILE ...] [--hessian exact,keep]
         [--solver osqp,daqp]
-        [--warm-start-from plan|unconstrained] [--steps 600] [--rounds 5] [--json]
+        [--warm-start-from plan|unconstrained] [--steps 600] [--rounds 5] [--tracking-horizons 20,10] [--json]
 """
 
 from __future__ import annotations
@@ -301,9 +303,20 @@ def main() -> None:
     parser.add_argument("--warm-start-from", choices=("plan", "unconstrained"), default="plan")
     parser.add_argument("--steps", type=int, default=600, help="closed-loop steps")
     parser.add_argument("--horizon", type=int, default=20, help="MPC horizon H")
+    parser.add_argument(
+        "--tracking-horizons",
+        default="20,10",
+        help="horizons of the 30 s tracking runs, comma list (10: the one tuning chose for Table 2's LTV-MPC)",
+    )
     parser.add_argument("--rounds", type=int, default=5, help="alternated measurement rounds")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
+    try:
+        horizons = [int(h) for h in args.tracking_horizons.split(",")]
+    except ValueError:
+        parser.error(f"--tracking-horizons must be a comma list of integers, got {args.tracking_horizons!r}")
+    if any(h < 1 for h in horizons):
+        parser.error(f"--tracking-horizons must be >= 1, got {args.tracking_horizons!r}")
     eight = make_maneuver("eight", {"tau": 0.6, "laps": 3.0})
     target = lift_state(simulate(KinematicBicyclePlant(), eight, duration_s=(args.steps + 1) / 30).states)
     measured = cases(args)
@@ -335,7 +348,15 @@ def main() -> None:
         "nmpc_step": stats(nmpc),
         "nmpc_vs_cvxpy_scs": float(np.median(np.concatenate(anchor.solves)) / np.median(nmpc)),
         "nmpc_vs_mpc": float(np.median(nmpc) / np.median(np.concatenate(anchor.steps))),
-        "tracking_30s": [{"label": c.label, **tracking(c.model, c.settings)} for c in tracked],
+        "tracking_30s": [
+            {
+                "label": f"{c.label}, H = {h}",
+                "horizon": h,
+                **tracking(c.model, dataclasses.replace(c.settings, horizon=h)),
+            }
+            for c in tracked
+            for h in horizons
+        ],
     }
     if args.json:
         print(json.dumps({"horizon": args.horizon, "rounds": args.rounds, "mpcs": reports, **summary}, indent=2))

@@ -1,14 +1,16 @@
 """Wall time of the studies users run most, from scratch and then with everything in place, against the physics
-they need: ``testbed fidelity`` (issue 16's targets: <= 3 min from scratch, <= 20 s re-run) and ``testbed reproduce
+they need: ``testbed fidelity`` (targets: <= 4 min from scratch, with the contact car driven beside the slip-tire
+car, issue 25; issue 16 had asked 3 min of the smaller study; <= 20 s re-run) and ``testbed reproduce
 --realism paper --seeds 5``. Each runs as a user runs it, in a fresh interpreter (imports included), into a new
 folder.
 
 For each study it prints the wall time from scratch with its stages (from the progress lines' "(at N s)"), then each
 re-run's. Then the anchor, from the study's own campaign manifests: per campaign, its plant, runs and simulated
 seconds, the runs' own compute (the manifest's ``wall_s``, summed: the plant, its driver and the Parquet file) and,
-on a MuJoCo plant, what bare ``mj_step`` takes for those simulated seconds (one ``mj_step(nstep=20)`` call a 30 Hz
-period of the default Nigel on a steady skidpad, measured in this run; variants with other timesteps or tires differ);
-and the campaigns' compute over the workers: the least the campaign stages can take at the plants' speed.
+on a MuJoCo plant, what bare ``mj_step`` takes for those simulated seconds (one ``mj_step(nstep=N)`` call a 30 Hz
+period of the default Nigel, N its substeps, on a steady skidpad, measured in this run; variants with other
+timesteps or tires differ); and the campaigns' compute over the workers: the least the campaign stages can take
+at the plants' speed.
 
     python benchmarks/study_time.py [--study fidelity,reproduce] [--reruns 3] [--workers 2] [--out DIR] [--keep]
 """
@@ -34,8 +36,8 @@ COMMANDS = {
     "fidelity": ["fidelity"],
     "reproduce": ["reproduce", "--realism", "paper", "--seeds", "5"],
 }
-TARGETS = {"fidelity": (180.0, 20.0)}
-"""(from scratch, re-run) wall-time targets in s (issue 16)."""
+TARGETS = {"fidelity": (240.0, 20.0)}
+"""(from scratch, re-run) wall-time targets in s (issues 25 and 16)."""
 _STAGE = re.compile(r"^\[(\d+)/(\d+)\] (.*) \(at (\d+) s\)$")
 
 
