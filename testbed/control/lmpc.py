@@ -39,6 +39,7 @@ so in ``Plan.fallback``, count it in ``failures`` and start the next solve from 
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import math
 import time
@@ -253,7 +254,9 @@ class KoopmanLMPC:
         if self.delay_steps:
             self._sent.append(plan[:N_INPUTS].copy())
         outputs = qp.y  # y_0, then Y_bar + Gamma (U - U_bar), in place (this step's own array)
-        outputs[self._m.n_out :] += qp.gamma @ (plan if qp.u_bar is None else plan - qp.u_bar)
+        quiet = contextlib.nullcontext() if finite else np.errstate(invalid="ignore", over="ignore")
+        with quiet:  # an overflowed rollout (a fallback step, counted) predicts non-finite states, not a warning
+            outputs[self._m.n_out :] += qp.gamma @ (plan if qp.u_bar is None else plan - qp.u_bar)
         states = self._m.plan_states(outputs.reshape(self.horizon + 1, -1), float(x[2]))
         if pose is not None:
             states = out_of_frame(pose, states)
