@@ -107,7 +107,7 @@ docs: koopman run screenshots
 	$(BIN)/testbed reproduce --no-tune --split run --methods koopman-linear,koopman,bicycle,replay --out runs/reproduce-ideal-run
 	cp runs/reproduce-ideal-run/table2.md docs/table2_ideal_run.md
 	$(BIN)/python scripts/table2_compare.py "ideal, by run"=runs/reproduce-ideal-run \
-	  "ideal, by condition"=runs/reproduce-ideal "paper, 5 seeds"=runs/reproduce > docs/table2_compare.md
+	  "ideal, by condition"=runs/reproduce-ideal "paper, 5 seeds, tuned"=runs/reproduce > docs/table2_compare.md
 	$(BIN)/testbed fidelity --out runs/fidelity
 	cp runs/fidelity/fidelity.png docs/fidelity.png
 	cp runs/fidelity/fidelity_closed_loop.png docs/fidelity_closed_loop.png

@@ -2,8 +2,8 @@
 
     python scripts/table2_compare.py LABEL=DIR [LABEL=DIR ...] [--methods a,b,...]
 
-Each DIR is a ``testbed reproduce`` output folder (its ``table2.json``); prints a Markdown table body, one row per
-(maneuver, method), one column per DIR ("failed (k/n)" where every run failed).
+Each DIR is a ``testbed reproduce`` output folder (its ``table2.json``); prints a Markdown table, its header the
+labels, one row per (maneuver, method), one column per DIR ("failed (k/n)" where every run failed).
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ def main() -> None:
     labels = {}
     for _, rows in columns:
         labels |= {m: r["label"] for (_, m), r in rows.items()}
+    print("| maneuver | method | " + " | ".join(label for label, _ in columns) + " |")
+    print("|---|---|" + "---|" * len(columns))
     for maneuver in ("skidpad", "slalom", "eight"):
         for method in methods:
             cells = " | ".join(cell(rows.get((maneuver, method))) for _, rows in columns)
