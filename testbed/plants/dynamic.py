@@ -152,7 +152,7 @@ def float_rates(settings: DynamicBicycleSettings, accel_max: float = math.inf) -
     """``rates(theta, v_x, v_y, omega, v_target, delta)`` on floats for one plant's settings: ``rates`` with
     ``SCALAR_MATH`` operation for operation (the same bits, ``tests/plants/test_dynamic.py``), its constants (the
     peaks, the wheelbase) computed once instead of at every call: the plant's substeps call it 80 times a control
-    step, and this takes half the time."""
+    step, and a call takes two thirds of the time (3.3 against 5.1 µs)."""
     s = settings
     lf, lr, wheelbase, mass, inertia = (
         s.cg_to_front_m,

@@ -151,7 +151,7 @@ def _pose_rk4(
 ) -> tuple[float, float, float]:
     """(x, y, theta) after ``substeps`` RK4 steps of ``h`` s of x' = v cos(theta), y' = v sin(theta), theta' =
     v tan(delta) / L, with v = speed(s) and delta = steer(s) from the period's start: ``rk4_step``'s arithmetic,
-    operation for operation, on floats instead of arrays (a control step 3.5x faster; the same bits,
+    operation for operation, on floats instead of arrays (8x faster, a control step 5x: 62 against 300 us; same bits,
     ``tests/plants/test_analytic.py``), the stage functions evaluated once per distinct time (RK4's two midpoint
     stages share v and delta)."""
     x, y, theta = pose
