@@ -118,6 +118,11 @@ class Tally:
         """Count one result: ``"reused"``, ``"new"``, ``"stale"`` or ``"incomplete"``."""
         setattr(self, why, getattr(self, why) + 1)
 
+    def add(self, other: Tally) -> None:
+        """Count ``other``'s results too (a tally kept where the work ran, in a worker)."""
+        for field in dataclasses.fields(self):
+            setattr(self, field.name, getattr(self, field.name) + getattr(other, field.name))
+
     @property
     def recomputed(self) -> int:
         """Results that were not reused."""

@@ -38,6 +38,8 @@ def test_the_tally_counts_why(tmp_path: Path) -> None:
     assert (tally.reused, tally.stale, tally.incomplete, tally.new, tally.recomputed) == (1, 1, 1, 1, 3)
     assert tally.line() == "1 reused, 3 to compute (1 stale, 1 incomplete)"
     assert store.Tally(reused=4).line() == "4 reused, 0 to compute"
+    tally.add(store.Tally(reused=2, new=1))  # a worker's tally, counted in
+    assert (tally.reused, tally.stale, tally.incomplete, tally.new) == (3, 1, 1, 2)
 
 
 def test_a_key_follows_its_inputs_the_version_and_the_stage_numerics(monkeypatch: pytest.MonkeyPatch) -> None:

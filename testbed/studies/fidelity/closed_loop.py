@@ -216,9 +216,8 @@ def closed_loop_study(
     fitting = [_submit(executor, _fit_koopman, out / plant / "koopman.npz", splits[plant][0], seed) for plant in plants]
     bicycle = identify_bicycle(splits[reference_plant][0])  # here, while the executor fits
     fits = Tally()
-    for tally in (future.result() for future in fitting):
-        for why in ("reused", "new", "stale", "incomplete"):
-            setattr(fits, why, getattr(fits, why) + getattr(tally, why))
+    for future in fitting:
+        fits.add(future.result())
     controllers = [_koopman(plant, out, configs["koopman"], profile) for plant in plants]
     say(f"      {len(plants)} Koopman fits: {fits.line()}")
     controllers.append(_bicycle(reference_plant, bicycle, configs["bicycle"], profile))
