@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -35,7 +34,7 @@ from testbed.car.speed_map import SpeedMap
 from testbed.car.vehicle import NIGEL
 from testbed.errors import ConfigError
 from testbed.plants.base import GRAVITY_MPS2, Plant, State, rk4_step_floats, slope_acceleration, validate_reset
-from testbed.plants.tires import ARRAY_MATH, fiala
+from testbed.plants.tires import ARRAY_MATH, SCALAR_MATH, fiala
 
 _NONNEGATIVE = ("front_stiffness_per_mps", "rear_stiffness_per_mps", "tire_mu")
 
@@ -122,8 +121,7 @@ def rates(
     accel_max: float = math.inf,
 ) -> tuple[Any, ...]:
     """The module docstring's ODE and blend, written once over ``lib`` (``testbed.plants.tires.SCALAR_MATH`` on
-    floats, of which the plant steps ``float_rates``, the same bits; ``ARRAY_MATH`` on arrays for
-    ``dynamic_rates``): the six derivatives of the CG state;
+    floats for the plant, ``ARRAY_MATH`` on arrays for ``dynamic_rates``): the six derivatives of the CG state;
     a speed car's motor controller clips the speed lag's acceleration to ``accel_max``."""
     s = settings
     lf, lr = s.cg_to_front_m, s.cg_to_rear_m
@@ -146,57 +144,6 @@ def rates(
         pull = lib.clip(pull, -accel_max, accel_max)
     dvx = pull + omega * vy
     return vx * c - vy * si, vx * si + vy * c, omega, dvx, dvy, domega
-
-
-def float_rates(settings: DynamicBicycleSettings, accel_max: float = math.inf) -> Callable[..., tuple[float, ...]]:
-    """``rates(theta, v_x, v_y, omega, v_target, delta)`` on floats for one plant's settings: ``rates`` with
-    ``SCALAR_MATH`` operation for operation (the same bits, ``tests/plants/test_dynamic.py``), its constants (the
-    peaks, the wheelbase) computed once instead of at every call: the plant's substeps call it 80 times a control
-    step, and a call takes two thirds of the time (3.3 against 5.1 µs)."""
-    s = settings
-    lf, lr, wheelbase, mass, inertia = (
-        s.cg_to_front_m,
-        s.cg_to_rear_m,
-        s.cg_to_front_m + s.cg_to_rear_m,
-        s.mass_kg,
-        s.yaw_inertia_kgm2,
-    )
-    c0f, c1f, c0r, c1r = (
-        s.front_stiffness_nprad,
-        s.front_stiffness_per_mps,
-        s.rear_stiffness_nprad,
-        s.rear_stiffness_per_mps,
-    )
-    peak_f, peak_r = s.peaks()
-    blend_speed, lag, limited = s.blend_speed_mps, s.speed_lag_s, accel_max != math.inf
-    atan2, tan, cos, sin, copysign = math.atan2, math.tan, math.cos, math.sin, math.copysign
-
-    def tire(slip: float, stiffness: float, peak: float) -> float:  # ``fiala`` on floats
-        if peak <= 0:
-            return -stiffness * slip
-        z = tan(slip)
-        zs = 3.0 * peak / (stiffness if stiffness > 1e-9 else 1e-9)
-        a = abs(z) / zs
-        a = a if a < 1.0 else 1.0
-        return -stiffness * copysign(abs(z) if abs(z) < zs else zs, z) * (1.0 - a + a * a / 3.0)
-
-    def on_floats(theta: float, vx: float, vy: float, omega: float, v_target: float, delta: float) -> tuple:
-        speed = abs(vx)
-        ff = tire(atan2(vy + lf * omega, vx) - delta, c0f + c1f * speed, peak_f)
-        fr = tire(atan2(vy - lr * omega, vx), c0r + c1r * speed, peak_r)
-        cos_d = cos(delta)
-        blend = vx / blend_speed
-        blend = 0.0 if blend < 0.0 else 1.0 if blend > 1.0 else blend
-        omega_kin = vx * tan(delta) / wheelbase
-        dvy = blend * ((ff * cos_d + fr) / mass - omega * vx) + (1 - blend) * (lr * omega_kin - vy) / lag
-        domega = blend * (lf * ff * cos_d - lr * fr) / inertia + (1 - blend) * (omega_kin - omega) / lag
-        c, si = cos(theta), sin(theta)
-        pull = (v_target - vx) / lag
-        if limited:
-            pull = -accel_max if pull < -accel_max else accel_max if pull > accel_max else pull
-        return vx * c - vy * si, vx * si + vy * c, omega, pull + omega * vy, dvy, domega
-
-    return on_floats
 
 
 def dynamic_rates(
@@ -222,7 +169,6 @@ class DynamicBicyclePlant(Plant):
         self._h = self.control_period / settings.substeps
         self._wheelbase = settings.cg_to_front_m + settings.cg_to_rear_m
         self._accel_max = self.vehicle.accel_max_mps2
-        self._float_rates = float_rates(settings, self._accel_max)
         self._z = np.zeros(6)  # x_cg, y_cg, theta, v_x, v_y, omega
         self._delta = 0.0
         self.reset()
@@ -270,7 +216,7 @@ class DynamicBicyclePlant(Plant):
     ) -> tuple[float, ...]:
         """dz/dt of the CG state as floats; ``push``: (F_x, F_y, slope) on the CG, the body-frame force (N) and the
         road's slope (rad)."""
-        derivatives = self._float_rates(*z[2:], v_target, delta)
+        derivatives = rates(*z[2:], v_target, delta, self.settings, SCALAR_MATH, self._accel_max)
         if push is None:
             return derivatives
         s = self.settings  # the tires hold the car against a lateral push only when they roll
